@@ -1,3 +1,3 @@
 """synthtraj: trajectory-prediction datasets from synthetic Markov-chain trajectories."""
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"

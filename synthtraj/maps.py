@@ -156,9 +156,10 @@ def _group(plans: list[MapPlan], label: int, owner: np.ndarray, thick: np.ndarra
         plans[v // 4096].strokes[(label, v % 4096)] = [polys[a:b]]
 
 
-def draw(plan: MapPlan) -> np.ndarray:
-    """Rasterise a plan: (360, 360) uint8 labels. Sidewalks first, then roads on top."""
-    canvas = np.zeros((MAP_SIZE, MAP_SIZE), dtype=np.uint8)
+def draw(plan: MapPlan, out: np.ndarray | None = None) -> np.ndarray:
+    """Rasterise a plan: (360, 360) uint8 labels (into `out`, all zeros, if given). Sidewalks first, then
+    roads on top."""
+    canvas = np.zeros((MAP_SIZE, MAP_SIZE), dtype=np.uint8) if out is None else out
     for label in (SIDEWALK, ROAD):
         for (lab, thickness), arrays in plan.strokes.items():
             if lab == label:
@@ -185,13 +186,14 @@ def noise_keep(u: np.ndarray, near: float, far: float, block: int) -> np.ndarray
 
 
 def apply_noise(canvas: np.ndarray, keep: np.ndarray, block: int) -> None:
-    """Zero the (block x block px) cells of canvas (360, 360) where keep (cells, cells) is 0, in place."""
-    cols = np.repeat(keep, block, axis=1)[:, :MAP_SIZE]  # (cells, 360)
-    if MAP_SIZE % block == 0:
-        rows = canvas.reshape(-1, block, MAP_SIZE)  # a view: rows of cells
-        rows *= cols[:, None, :]
+    """Zero the (block x block px) cells of canvas (..., 360, 360) where keep (..., cells, cells) is 0, in
+    place (a batch of maps in one operation)."""
+    cols = np.repeat(keep, block, axis=-1)[..., :MAP_SIZE]  # (..., cells, 360)
+    if MAP_SIZE % block == 0 and canvas.flags.c_contiguous:
+        rows = canvas.reshape(*canvas.shape[:-2], -1, block, MAP_SIZE)  # a view: rows of cells
+        rows *= cols[..., None, :]
     else:
-        canvas *= np.repeat(cols, block, axis=0)[:MAP_SIZE]
+        canvas *= np.repeat(cols, block, axis=-2)[..., :MAP_SIZE, :]
 
 
 def lidar_noise(canvas: np.ndarray, rng: np.random.Generator, near: float, far: float, block: int) -> None:

@@ -13,8 +13,8 @@ array operations over the batch; `build_sample` is a batch of one and gives the 
    drawn (maps) and LiDAR-like noise is added.
 
 Chain trajectories come from a bank drawn once per run and process (`make_bank`). Sample i depends only on
-(config, chain, seed, i): it draws a fixed-layout vector of uniforms and one byte string from
-`np.random.default_rng([seed, i])` and cuts its windows from the bank, itself a function of (chain, seed,
+(config, chain, seed, i): it draws a fixed-layout vector of uniforms and random bytes from its own stretch
+of the run's PCG64 stream (`_draws`) and cuts its windows from the bank, itself a function of (chain, seed,
 bank size); every array operation of a batch acts on each sample's own rows. So the same seed gives the same samples for any number
 of workers, and an interrupted run can resume.
 """
@@ -249,10 +249,27 @@ def _floor_int(u: np.ndarray, n) -> np.ndarray:
     return np.minimum(np.floor(u * n).astype(np.int64), np.asarray(n) - 1)
 
 
+SAMPLE_KEY = (0x5A3B, 0x1E5D)  # appended to the seed: the samples' random stream
+
+
+def _draws(seed: int, indices: list[int], size: int) -> np.ndarray:
+    """(n, size) uint64 random words of samples `indices`: sample i owns words i*size .. (i+1)*size - 1 of the
+    run's PCG64 stream, so they depend only on (seed, i). One generator per run of consecutive indices (one
+    per batch of generate_samples), advanced to its first sample: far cheaper than one generator per sample."""
+    idx = np.asarray(indices, dtype=np.int64)
+    breaks = np.flatnonzero(np.diff(idx) != 1) + 1
+    out = []
+    for run in np.split(idx, breaks):
+        bits = np.random.PCG64([seed, *SAMPLE_KEY])
+        bits.advance(int(run[0]) * size)
+        out.append(bits.random_raw(len(run) * size).reshape(len(run), size))
+    return out[0] if len(out) == 1 else np.concatenate(out)
+
+
 def build_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, indices) -> list[tuple[Sample, MapPlan]]:
     """Samples `indices` of run `seed` and the plans (strokes) of their maps, computed together; the maps are
-    drawn and noised. Sample i draws only from `np.random.default_rng([seed, i])` (a fixed number of values,
-    in a fixed layout) and every array operation is per sample, so a sample does not depend on the others of
+    drawn and noised. Sample i draws only its own words of the run's random stream (`_draws`: a fixed number
+    of values, in a fixed layout) and every array operation is per sample, so a sample does not depend on the others of
     its batch: build_samples(..., [i])[0] equals the i-th entry of any batch."""
     indices = [int(i) for i in indices]
     n = len(indices)
@@ -268,13 +285,10 @@ def build_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, indice
     n_level = (1 + n_slots) * LEVEL_COLUMNS
     cells = -(-MAP_SIZE // config.noise_block)
     n_bytes = n_level + (cells * cells if config.lidar_noise else 0)
-    uni, raw = [], []
-    for i in indices:
-        rng = np.random.default_rng([seed, i])
-        uni.append(rng.random(f["size"].start))
-        raw.append(rng.bytes(n_bytes))
-    u = np.stack(uni)  # (n, D)
-    raw = np.frombuffer(b"".join(raw), np.uint8).reshape(n, n_bytes)
+    n_uni = f["size"].start
+    words = _draws(seed, indices, n_uni + -(-n_bytes // 8))  # (n, W) uint64
+    u = (words[:, :n_uni] >> np.uint64(11)) * 2.0**-53  # (n, D) uniforms in [0, 1)
+    raw = words[:, n_uni:].view(np.uint8)[:, :n_bytes]  # (n, n_bytes) random bytes
     un = u[:, f["normal"]]  # Box-Muller: a standard normal from two uniforms
     normal = np.sqrt(-2 * np.log1p(-un[:, 0])) * np.cos(2 * np.pi * un[:, 1])
     rows = np.arange(n)
@@ -444,23 +458,17 @@ def build_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, indice
     q_past = _quantize(canon(traj_past))
     q_main = _quantize(canon(traj_main))
     q_cand = _quantize(canon(traj_cand))
-    out = []
+    maps = np.zeros((n, MAP_SIZE, MAP_SIZE), np.uint8)  # the batch's maps; each sample holds a view
     for r in range(n):
-        label_map = draw(plans[r])
-        if config.lidar_noise:
-            apply_noise(label_map, keep[r], config.noise_block)
-        futures = np.concatenate([q_main[r][None], q_cand[r][accepted[r]]])
-        sample = Sample(
-            index=indices[r],
-            source="synthetic",
-            map=label_map,
-            past=q_past[r],
-            futures=futures,
-            tags={"branches": str(int(nb[r])), "unreachable": str(int(n_unreach[r])),
-                  "lanes": str(round(width0[r] / lane))},
-        )
-        out.append((sample, plans[r]))
-    return out
+        draw(plans[r], maps[r])
+    if config.lidar_noise:
+        apply_noise(maps, keep, config.noise_block)
+    q_fut = np.concatenate([q_main[:, None], q_cand], axis=1)  # (n, 1 + NC, 40, 2)
+    chosen_f = np.concatenate([np.ones((n, 1), bool), accepted], axis=1)
+    tags = zip(nb.tolist(), n_unreach.tolist(), np.rint(width0 / lane).astype(np.int64).tolist())
+    return [(Sample(index=index, source="synthetic", map=maps[r], past=q_past[r], futures=q_fut[r][chosen_f[r]],
+                    tags={"branches": str(b), "unreachable": str(m), "lanes": str(k)}), plans[r])
+            for r, (index, (b, m, k)) in enumerate(zip(indices, tags))]
 
 
 def _pad_to(roads: np.ndarray, k: int) -> np.ndarray:
