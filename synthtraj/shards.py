@@ -29,11 +29,12 @@ from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.writer import CompressionType, Writer
+from mcap.records import Channel, Schema
 
 from synthtraj import __version__
 from synthtraj.errors import ShardError
 from synthtraj.geometry import FUTURE_LEN, MAP_RES, PAST_LEN
+from synthtraj.mcap_writer import McapWriter
 from synthtraj.samples import Sample
 
 SCHEMA_VERSION = 1  # bump when the message layout changes; readers refuse other versions
@@ -120,31 +121,39 @@ def _encode_upb(sample: Sample) -> bytes:
 
 
 def encode(sample: Sample) -> bytes:
-    """Serialize a Sample (deterministic bytes, equal to the protobuf runtime's deterministic output).
+    """Serialize a Sample (deterministic bytes, equal to the protobuf runtime's deterministic output)."""
+    return b"".join(encode_parts(sample)[0])
+
+
+def encode_parts(sample: Sample) -> tuple[list, int]:
+    """The bytes of `encode(sample)` as a list of buffers (the map array itself among them, not copied) and
+    their total length.
 
     Writes the wire format directly: field order, packed little-endian float32 trajectories, map entries
-    sorted by key; the map bytes are copied once. Unusual samples (empty strings, empty arrays) go through
-    the protobuf runtime instead."""
+    sorted by key. Unusual samples (empty strings, empty arrays) go through the protobuf runtime instead."""
     m = np.ascontiguousarray(sample.map, dtype=np.uint8)
     past = np.ascontiguousarray(sample.past, dtype="<f4")
     futures = np.ascontiguousarray(sample.futures, dtype="<f4")
     tags = sorted((k.encode(), v.encode()) for k, v in sample.tags.items())
     if m.ndim != 2 or m.size == 0 or past.size == 0 or futures.ndim < 2 or futures[0].size == 0 or not all(
             k and v for k, v in tags) or not sample.source:
-        return _encode_upb(sample)
+        data = _encode_upb(sample)
+        return [data], len(data)
     index = int(sample.index)
     src = sample.source.encode()
-    parts = [b"\x08" + _varint(index) if index else b"", b"\x12", _varint(len(src)), src,
-             b"\x18", _varint(m.shape[0]), b"\x20", _varint(m.shape[1]), _RESOLUTION,
-             b"\x32", _varint(m.size), m]
+    head = [b"\x08" + _varint(index) if index else b"", b"\x12", _varint(len(src)), src,
+            b"\x18", _varint(m.shape[0]), b"\x20", _varint(m.shape[1]), _RESOLUTION,
+            b"\x32", _varint(m.size)]
+    tail = []
     for tag, xy in [(b"\x3a", past)] + [(b"\x42", f) for f in futures]:
         n = 4 * xy.size
         inner = b"\x0a" + _varint(n)
-        parts += [tag, _varint(len(inner) + n), inner, xy]
+        tail += [tag, _varint(len(inner) + n), inner, xy.tobytes()]
     for k, v in tags:
         entry = b"\x0a" + _varint(len(k)) + k + b"\x12" + _varint(len(v)) + v
-        parts += [b"\x4a", _varint(len(entry)), entry]
-    return b"".join(parts)
+        tail += [b"\x4a", _varint(len(entry)), entry]
+    head, tail = b"".join(head), b"".join(tail)
+    return [head, m, tail], len(head) + m.size + len(tail)
 
 
 def _read_varint(buf: bytes | memoryview, pos: int) -> tuple[int, int]:
@@ -285,21 +294,17 @@ def write_shard(directory: str | os.PathLike, shard: int, samples: Iterable[Samp
     first, count = None, 0
     try:
         with open(tmp, "wb") as f:
-            w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
-            w.start(profile="", library=f"synthtraj/{__version__}")
-            schema_id = w.register_schema(name=SCHEMA_NAME, encoding="protobuf", data=SCHEMA_DATA)
-            channel = w.register_channel(
-                topic=TOPIC, message_encoding="protobuf", schema_id=schema_id,
-                metadata={"schema_version": str(SCHEMA_VERSION)},
-            )
+            schema = Schema(id=1, name=SCHEMA_NAME, encoding="protobuf", data=SCHEMA_DATA)
+            channel = Channel(id=1, topic=TOPIC, message_encoding="protobuf", schema_id=1,
+                              metadata={"schema_version": str(SCHEMA_VERSION)})
+            w = McapWriter(f, schema, channel, library=f"synthtraj/{__version__}", chunk_size=CHUNK_SIZE)
             for s in samples:
                 if first is None:
                     first = int(s.index)
                 elif s.index != first + count:
                     raise ShardError(f"{final}: sample indices must be consecutive ({s.index} after "
                                      f"{first + count - 1})")
-                w.add_message(channel, log_time=int(s.index), data=encode(s), publish_time=int(s.index),
-                              sequence=count)
+                w.add(int(s.index), *encode_parts(s))
                 count += 1
             w.add_metadata("synthtraj", {
                 "format": FORMAT,
