@@ -78,28 +78,32 @@ def resample_rows(pts: np.ndarray, centre: np.ndarray | None = None, spacing: fl
     counts = np.floor((stop - start) / spacing).astype(np.int64) + 2  # includes the last point
     # positions start + spacing * k, k < counts - 1, fall in segment j where arc[j] <= position < arc[j + 1]:
     # count them per segment from the arc lengths and spread the segment ids with one repeat (no search);
-    # a last column per row holds the K - counts + 1 copies of its last point
+    # a last column per row holds its last point. Only the counts (R,) points are computed, then padded
     kmax = int(counts.max())
     regular = counts - 1
     before = np.clip(np.ceil((arc - start[:, None]) / spacing).astype(np.int64), 0, regular[:, None])  # (R, L)
     per = np.empty((r, n), np.int64)
     np.subtract(before[:, 1:], before[:, :-1], out=per[:, :-1])
     per[:, -2] = regular - before[:, -2]  # anything left goes to the last segment
-    per[:, -1] = kmax - regular
+    per[:, -1] = 1
     knot_tab = np.arange(r * n).reshape(r, n)
     knot_tab[:, -1] = rows * n + last
     len_tab = np.zeros((r, n))
     len_tab[:, :-1] = seg
-    g = np.repeat(np.arange(r * n), per.ravel())  # (R * K,) table entry of every output point
+    g = np.repeat(np.arange(r * n), per.ravel())  # (sum of counts,) table entry of every output point
     knot = knot_tab.ravel()[g]
     length = len_tab.ravel()[g]
-    at = np.repeat(start, kmax) + spacing * np.tile(np.arange(kmax), r)
+    k = np.arange(len(g)) - np.repeat(np.cumsum(counts) - counts, counts)  # index of each point in its row
+    at = np.repeat(start, counts) + spacing * k
     t = (at - arc.ravel()[knot]) / np.where(length > 0, length, 1.0)
     t[length == 0] = 0.0
     nxt = np.minimum(knot + 1, r * n - 1)
     z = np.ascontiguousarray(pts, dtype=np.float64).reshape(-1, 2).view(np.complex128)[:, 0]  # x + iy
     p = z[knot]
-    return (p + t * (z[nxt] - p)).view(np.float64).reshape(r, kmax, 2), counts
+    out = np.empty((r, kmax), np.complex128)
+    out[:] = z[rows * n + last][:, None]  # padding: each row's last point
+    out[np.arange(kmax)[None, :] < counts[:, None]] = p + t * (z[nxt] - p)
+    return out.view(np.float64).reshape(r, kmax, 2), counts
 
 
 def plan_roads(roads: np.ndarray, counts: np.ndarray, widths: np.ndarray, sidewalk_max: float,
@@ -134,7 +138,10 @@ def plan_maps(roads: np.ndarray, counts: np.ndarray, widths: np.ndarray, owner: 
     n_pieces = -(-(k - 1) // step)
     first = np.arange(n_pieces) * step  # (P,)
     idx = np.minimum(first[:, None] + np.arange(step + 1)[None, :], k - 1)  # (P, step+1)
-    inside = (np.abs(roads) < HALF + 10.0).all(axis=-1)[:, idx].any(axis=-1)  # (R, P): a point in the map
+    seen = np.zeros((len(roads), k + 1), np.int32)  # points in the map up to each one
+    near = np.abs(roads) < HALF + 10.0
+    np.cumsum(near[..., 0] & near[..., 1], axis=1, out=seen[:, 1:])
+    inside = seen[:, idx[:, -1] + 1] > seen[:, first]  # (R, P): a point of the stretch in the map
     level = levels[:, np.arange(n_pieces) % levels.shape[1]]
     keep = (level > 0) & inside & (first[None, :] < counts[:, None] - 1)
     rr, pp = np.nonzero(keep)
