@@ -425,20 +425,25 @@ def build_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, indice
         want_u = 1 + _floor_int(u[:, f["want_u"]][:, 0], config.max_unreachable)
         grow = 2 * config.sidewalk_max + 6.0
         taken = np.zeros((n, COARSE_SIZE, COARSE_SIZE), np.uint8)
-        # every other point (8 m apart) and each road's last one, whatever the padding of the batch
-        sub = np.minimum(np.arange(0, roads.shape[1] + 1, 2)[None, :], counts[:, None] - 1)  # (R, K/2 + 1)
-        thin = roads[np.arange(len(roads))[:, None], sub]
-        coarse = np.rint((thin / COARSE_CELL + COARSE_SIZE / 2) * 4).astype(np.int32)
-        thick = np.maximum(np.rint((widths + grow) / COARSE_CELL).astype(np.int64), 1)
+        # the candidates' every other point (8 m apart: they cannot step over a mask stroke) and each road's
+        # last one, whatever the padding of the batch; the mask's strokes join every fourth point (16 m
+        # chords, within ~1.6 m of a 20 m radius curve: half the strokes of 8 m chords)
+        sub = np.minimum(np.arange(0, roads.shape[1] + 3, 2)[None, :], counts[:, None] - 1)  # (R, K/2 + 2)
+        cand_rows = np.flatnonzero(~keep_road)  # sorted by sample, then slot
+        thin = roads[cand_rows[:, None], sub[cand_rows]]
         reach = np.flatnonzero(keep_road)
+        mask_pts = roads[reach[:, None], sub[reach, ::2]]
+        coarse = np.zeros((len(roads), mask_pts.shape[1], 2), np.int32)
+        coarse[reach] = np.rint((mask_pts / COARSE_CELL + COARSE_SIZE / 2) * 4)
+        thick = np.maximum(np.rint((widths + grow) / COARSE_CELL).astype(np.int64), 1)
         key = owner[reach] * 4096 + thick[reach]
         order = np.argsort(key, kind="stable")
         values, starts_g = np.unique(key[order], return_index=True)
         for v, g0, g1 in zip(values.tolist(), starts_g.tolist(), [*starts_g[1:].tolist(), len(order)]):
             cv2.polylines(taken[v // 4096], coarse[reach[order[g0:g1]]], False, 1, v % 4096, cv2.LINE_8, 2)
-        cand_rows = np.flatnonzero(~keep_road)  # sorted by sample, then slot
-        cell = np.floor(thin[cand_rows] / COARSE_CELL + COARSE_SIZE / 2).astype(np.int64)  # (U, K/2 + 1, 2)
-        ok = np.all((cell >= 0) & (cell < COARSE_SIZE), axis=-1)
+        cell = np.floor(thin / COARSE_CELL + COARSE_SIZE / 2).astype(np.int64)  # (U, K/2 + 2, 2)
+        ok = (cell >= 0) & (cell < COARSE_SIZE)
+        ok = ok[..., 0] & ok[..., 1]  # (U, K/2 + 2) points on the grid
         cell = np.clip(cell, 0, COARSE_SIZE - 1)
         o = owner[cand_rows]
         free = ~(taken[o[:, None], cell[..., 1], cell[..., 0]].astype(bool) & ok).any(axis=1)
