@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import bisect
 import collections
+import functools
 import hashlib
 import json
 import os
@@ -140,20 +141,36 @@ def encode_parts(sample: Sample) -> tuple[list, int]:
         data = _encode_upb(sample)
         return [data], len(data)
     index = int(sample.index)
-    src = sample.source.encode()
-    head = [b"\x08" + _varint(index) if index else b"", b"\x12", _varint(len(src)), src,
-            b"\x18", _varint(m.shape[0]), b"\x20", _varint(m.shape[1]), _RESOLUTION,
-            b"\x32", _varint(m.size)]
-    tail = []
-    for tag, xy in [(b"\x3a", past)] + [(b"\x42", f) for f in futures]:
-        n = 4 * xy.size
-        inner = b"\x0a" + _varint(n)
-        tail += [tag, _varint(len(inner) + n), inner, xy.tobytes()]
-    for k, v in tags:
-        entry = b"\x0a" + _varint(len(k)) + k + b"\x12" + _varint(len(v)) + v
-        tail += [b"\x4a", _varint(len(entry)), entry]
-    head, tail = b"".join(head), b"".join(tail)
+    head = (b"\x08" + _varint(index) if index else b"") + _map_head(sample.source, m.shape[0], m.shape[1])
+    tail = [_traj_head(b"\x3a", past.size), past.tobytes()]
+    fut_head = _traj_head(b"\x42", futures[0].size)
+    for f in futures:
+        tail += [fut_head, f.tobytes()]
+    tail += [_tag_entry(k, v) for k, v in tags]
+    tail = b"".join(tail)
     return [head, m, tail], len(head) + m.size + len(tail)
+
+
+@functools.lru_cache(maxsize=64)
+def _map_head(source: str, h: int, w: int) -> bytes:
+    """Fields 2-5 and the key and length of field 6 (the map) of a Sample message."""
+    src = source.encode()
+    return b"".join([b"\x12", _varint(len(src)), src, b"\x18", _varint(h), b"\x20", _varint(w), _RESOLUTION,
+                     b"\x32", _varint(h * w)])
+
+
+@functools.lru_cache(maxsize=64)
+def _traj_head(tag: bytes, floats: int) -> bytes:
+    """Key and lengths before the packed floats of a Trajectory field (past 0x3a, futures 0x42)."""
+    inner = b"\x0a" + _varint(4 * floats)
+    return tag + _varint(len(inner) + 4 * floats) + inner
+
+
+@functools.lru_cache(maxsize=4096)
+def _tag_entry(k: bytes, v: bytes) -> bytes:
+    """One map<string, string> entry of field 9."""
+    entry = b"\x0a" + _varint(len(k)) + k + b"\x12" + _varint(len(v)) + v
+    return b"\x4a" + _varint(len(entry)) + entry
 
 
 def _read_varint(buf: bytes | memoryview, pos: int) -> tuple[int, int]:
