@@ -60,6 +60,8 @@ def resample_rows(pts: np.ndarray, centre: np.ndarray | None = None, spacing: fl
     centre, plus one point beyond each end (the map's half diagonal is 127 m). Every row's result depends
     only on that row. Returns (R, K, 2) padded with each row's last point, and the counts (R,)."""
     r, n = pts.shape[:2]
+    if r == 0:
+        return np.zeros((0, 1, 2)), np.zeros(0, np.int64)
     d = np.diff(pts, axis=1)
     seg = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)  # (R, L-1)
     arc = np.zeros((r, n))
@@ -155,18 +157,21 @@ def _group(plans: list[MapPlan], label: int, owner: np.ndarray, thick: np.ndarra
     """Add polylines (n, k, 2) to their maps' plans, one stroke array per (map, thickness)."""
     if len(polys) == 0:
         return
-    key = owner * 4096 + thick
+    span = int(thick.max()) + 1
+    key = owner * span + thick
+    if int(key.max()) < 1 << 16:
+        key = key.astype(np.uint16)  # a stable sort of 16-bit keys is a radix sort
     order = np.argsort(key, kind="stable")
-    values, starts = np.unique(key[order], return_index=True)
+    key = key[order]
+    starts = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
     polys = polys[order]
-    for v, a, b in zip(values.tolist(), starts.tolist(), [*starts[1:].tolist(), len(order)]):
-        plans[v // 4096].strokes[(label, v % 4096)] = [polys[a:b]]
+    for v, a, b in zip(key[starts].tolist(), starts.tolist(), [*starts[1:].tolist(), len(order)]):
+        plans[v // span].strokes[(label, v % span)] = [polys[a:b]]
 
 
-def draw(plan: MapPlan, out: np.ndarray | None = None) -> np.ndarray:
-    """Rasterise a plan: (360, 360) uint8 labels (into `out`, all zeros, if given). Sidewalks first, then
-    roads on top."""
-    canvas = np.zeros((MAP_SIZE, MAP_SIZE), dtype=np.uint8) if out is None else out
+def draw(plan: MapPlan) -> np.ndarray:
+    """Rasterise a plan: (360, 360) uint8 labels. Sidewalks first, then roads on top."""
+    canvas = np.zeros((MAP_SIZE, MAP_SIZE), dtype=np.uint8)
     for label in (SIDEWALK, ROAD):
         for (lab, thickness), arrays in plan.strokes.items():
             if lab == label:

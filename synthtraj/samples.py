@@ -310,10 +310,32 @@ def build_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, indice
     mid = np.where((np.arange(SPAN_MAX + 1) <= span[:, None])[..., None], road, last[:, None])
     main = np.concatenate([first[:, None], mid, last[:, None]], axis=1)  # (n, L+2, 2) straight ends
     p0 = pre + PAST_LEN - 1  # index of the present in `road`
+    width0 = lane * np.where(u[:, 4] < config.two_lane_prob, 2, 1)
+
+    # the canonical frame (geometry): origin at the shifted present (step 5), past[-5] on the -y axis; from
+    # here on every point is in it, so the roads built below need no transform
+    offset = np.zeros(n, np.complex128)
+    if config.shift:
+        dd = width0 * np.clip(config.shift_mean + config.shift_std * normal, -0.45, 0.45)
+        h = bank.heading[b0, a + p0 - 1]
+        offset = dd * (-np.sin(h) + 1j * np.cos(h))  # the driver's right: -x canonical
+    z_road = road.view(np.complex128)[..., 0]
+    origin = z_road[rows, p0] + offset
+    v = z_road[rows, p0 - 4] - z_road[rows, p0]
+    angle = np.where(v != 0, -np.pi / 2 - np.angle(v), 0.0)
+    spin = np.cos(angle) + 1j * np.sin(angle)  # (n,) the rotation as a unit complex number
+
+    def canon(xy: np.ndarray) -> np.ndarray:
+        """(n, ..., 2) world metres -> the canonical frame, per sample."""
+        z = np.ascontiguousarray(xy).view(np.complex128)[..., 0]
+        shape = (n,) + (1,) * (z.ndim - 1)
+        return ((z - origin.reshape(shape)) * spin.reshape(shape))[..., None].view(np.float64)
+
+    road, main = canon(road), canon(main)
+    offset = offset * spin  # the shift, canonical
     past = road[b_, pre[:, None] + np.arange(PAST_LEN)]  # (n, 20, 2)
     main_future = road[b_, p0[:, None] + 1 + np.arange(FUTURE_LEN)]  # (n, 40, 2)
-    present = past[:, -1]
-    width0 = lane * np.where(u[:, 4] < config.two_lane_prob, 2, 1)
+    present = past[:, -1]  # the unshifted present
 
     # 2. candidates for every other road, placed by one bank lookup: continuations at points of the future
     #    segment (same speed), forks/crossroads at points of the vehicle's road away from its future,
@@ -342,7 +364,7 @@ def build_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, indice
     speeds = np.concatenate([bank.speed[b0[:, None], a[:, None] + q - 1], 0.5 + u[:, f["speed"]]], axis=1)
     at = np.concatenate([road[b_, q], fork_xy,
                          -HALF + 2 * HALF * u[:, f["at"]].reshape(n, lay.nu, 2) + present[:, None]], axis=1)
-    heading = np.concatenate([bank.heading[b0[:, None], a[:, None] + q - 1], fork_h + turn,
+    heading = np.concatenate([bank.heading[b0[:, None], a[:, None] + q - 1] + angle[:, None], fork_h + turn,
                               np.pi * (2 * u[:, f["heading"]] - 1)], axis=1)  # (n, O)
     slot = np.arange(n_slots)[None, :]
     need = np.concatenate([slot[:, : lay.nc] < n_cont[:, None], slot[:, : lay.nb] < nb[:, None],
@@ -376,104 +398,93 @@ def build_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, indice
         accepted[:, c] = ok
         n_fut += ok
 
-    # 5. shift the trajectory across its road (right-hand bias), then everything into the canonical frame
-    traj_past, traj_cand, traj_main = past, cand, main_future
-    if config.shift:
-        dd = width0 * np.clip(config.shift_mean + config.shift_std * normal, -0.45, 0.45)
-        h = bank.heading[b0, a + p0 - 1]
-        offset = dd[:, None] * np.stack([-np.sin(h), np.cos(h)], axis=1)  # the driver's right: -x canonical
-        traj_past, traj_cand, traj_main = past + offset[:, None], cand + offset[:, None, None], \
-            main_future + offset[:, None]
-    origin = traj_past[:, -1]
-    v = traj_past[:, -5] - origin
-    angle = np.where((v != 0).any(axis=1), -np.pi / 2 - np.arctan2(v[:, 1], v[:, 0]), 0.0)
-    spin = np.cos(angle) + 1j * np.sin(angle)  # (n,) the rotation as a unit complex number
-    origin_c = np.ascontiguousarray(origin).view(np.complex128)[:, 0]
+    # 5. shift the trajectory across its road (right-hand bias; its frame was set up after step 1)
+    shift = offset.view(np.float64).reshape(n, 1, 2)
+    traj_past, traj_cand, traj_main = past + shift, cand + shift[:, None], main_future + shift
 
-    def canon(xy: np.ndarray, owner: np.ndarray | None = None) -> np.ndarray:
-        """(n, ..., 2) world -> canonical, per sample; with owner (R,), rows (R, K, 2) of sample owner[r]."""
-        xy = np.ascontiguousarray(xy)
-        z = xy.view(np.complex128)[..., 0]
-        if owner is None:
-            shape = (n,) + (1,) * (z.ndim - 1)
-            o, r = origin_c.reshape(shape), spin.reshape(shape)
-        else:
-            o, r = origin_c[owner, None], spin[owner, None]
-        return ((z - o) * r)[..., None].view(np.float64)
+    # the roads of every sample as rows: the vehicle's road (main), the kept continuations and the forks
+    sel = np.concatenate([accepted, need[:, lay.nc : lay.nc + lay.nb]], axis=1)  # (n, NC + NB)
+    owner_o, slot_o = np.nonzero(sel)
+    pos = np.searchsorted(idx_need, owner_o * n_slots + slot_o)
+    others = _with_ends(cut_n[pos], cs[pos], ce[pos], ext_start[owner_o, slot_o], ext_end[0, slot_o])
+    w_o = np.where(slot_o < lay.nc, width0[owner_o], w_other[owner_o, slot_o])
 
-    # the roads of every sample as rows: the vehicle's road, the kept continuations, the forks, the
-    # unreachable candidates; resampled within reach of the map and turned into the canonical frame
-    sel = np.concatenate([accepted, need[:, lay.nc :]], axis=1)  # (n, O)
-    idx_sel = np.flatnonzero(sel)
-    pos = np.searchsorted(idx_need, idx_sel)
-    owner_o, slot_o = idx_sel // n_slots, idx_sel % n_slots
-    others = _with_ends(cut_n[pos], cs[pos], ce[pos], ext_start.ravel()[idx_sel], ext_end[0, slot_o])
-    main_r, main_n = resample_rows(main, present)
-    oth_r, oth_n = resample_rows(others, present[owner_o])
-    kmax = max(main_r.shape[1], oth_r.shape[1])
-    owner = np.concatenate([rows, owner_o])
-    road_slot = np.concatenate([np.zeros(n, np.int64), 1 + slot_o])
-    roads = canon(np.concatenate([_pad_to(main_r, kmax), _pad_to(oth_r, kmax)]), owner)  # (R, K, 2)
-    counts = np.concatenate([main_n, oth_n])
-    widths = np.concatenate([width0, np.where(slot_o < lay.nc, width0[owner_o], w_other[owner_o, slot_o])])
-    keep_road = road_slot <= lay.nc + lay.nb  # reachable: the vehicle's road, continuations, forks
-
-    # 4. unreachable roads: candidates whose points stay off a coarse mask of the other roads (grown by
-    #    their sidewalks and a gap), every candidate point on the mask's 2 m grid
+    # 4. unreachable roads: candidates whose points stay off a coarse mask of the reachable roads (grown by
+    #    their sidewalks and a gap); the chosen ones join the other roads
     n_unreach = np.zeros(n, np.int64)
     if lay.nu:
         want_u = 1 + _floor_int(u[:, f["want_u"]][:, 0], config.max_unreachable)
         grow = 2 * config.sidewalk_max + 6.0
         taken = np.zeros((n, COARSE_SIZE, COARSE_SIZE), np.uint8)
-        # the candidates' every other point (8 m apart: they cannot step over a mask stroke) and each road's
-        # last one, whatever the padding of the batch; the mask's strokes join every fourth point (16 m
-        # chords, within ~1.6 m of a 20 m radius curve: half the strokes of 8 m chords)
-        sub = np.minimum(np.arange(0, roads.shape[1] + 3, 2)[None, :], counts[:, None] - 1)  # (R, K/2 + 2)
-        cand_rows = np.flatnonzero(~keep_road)  # sorted by sample, then slot
-        thin = roads[cand_rows[:, None], sub[cand_rows]]
-        reach = np.flatnonzero(keep_road)
-        mask_pts = roads[reach[:, None], sub[reach, ::2]]
-        coarse = np.zeros((len(roads), mask_pts.shape[1], 2), np.int32)
-        coarse[reach] = np.rint((mask_pts / COARSE_CELL + COARSE_SIZE / 2) * 4)
-        thick = np.maximum(np.rint((widths + grow) / COARSE_CELL).astype(np.int64), 1)
-        key = owner[reach] * 4096 + thick[reach]
-        order = np.argsort(key, kind="stable")
-        values, starts_g = np.unique(key[order], return_index=True)
-        for v, g0, g1 in zip(values.tolist(), starts_g.tolist(), [*starts_g[1:].tolist(), len(order)]):
-            cv2.polylines(taken[v // 4096], coarse[reach[order[g0:g1]]], False, 1, v % 4096, cv2.LINE_8, 2)
-        cell = np.floor(thin / COARSE_CELL + COARSE_SIZE / 2).astype(np.int64)  # (U, K/2 + 2, 2)
+        # mask strokes join every 8th chain step of a road (8 m chords at 1 m/step) and its ends; a straight
+        # end is one stroke
+        every = np.arange(0, SPAN_MAX + 8, 8)[None, :]
+        ends = np.concatenate([np.zeros((n, 1), np.int64), 1 + np.minimum(every, span[:, None]),
+                               1 + span[:, None], np.full((n, 1), main.shape[1] - 1)], axis=1)
+        _draw_mask(taken, main[b_, ends], rows, width0 + grow)
+        _draw_mask(taken, others[:, np.r_[0 : ROAD_STEPS + 1 : 8, ROAD_STEPS + 1, ROAD_STEPS + 2]], owner_o,
+                   w_o + grow)
+        # the candidates: every fourth chain step (2-6 m apart at their 0.5-1.5 m/step: they cannot step
+        # over a mask stroke, 15 m or wider) and the last one, each on the mask's 2 m grid
+        o, slot_u = np.nonzero(need[:, lay.nc + lay.nb :])  # (U,) sorted by sample, then slot
+        slot_u = slot_u + lay.nc + lay.nb
+        pos_u = np.searchsorted(idx_need, o * n_slots + slot_u)
+        cell = np.floor(cut_n[pos_u][:, np.r_[0 : ROAD_STEPS + 1 : 4, ROAD_STEPS]] / COARSE_CELL
+                        + COARSE_SIZE / 2).astype(np.int64)  # (U, 27, 2)
         ok = (cell >= 0) & (cell < COARSE_SIZE)
-        ok = ok[..., 0] & ok[..., 1]  # (U, K/2 + 2) points on the grid
+        ok = ok[..., 0] & ok[..., 1]  # points on the grid
         cell = np.clip(cell, 0, COARSE_SIZE - 1)
-        o = owner[cand_rows]
         free = ~(taken[o[:, None], cell[..., 1], cell[..., 0]].astype(bool) & ok).any(axis=1)
         total = np.cumsum(free)
         first = np.searchsorted(o, o)  # first candidate row of each one's sample
         rank = total - total[first] + free[first]  # free candidates so far in this sample
-        chosen = free & (rank <= want_u[o])
-        keep_road[cand_rows] = chosen
+        chosen = np.flatnonzero(free & (rank <= want_u[o]))
         n_unreach = np.bincount(o[chosen], minlength=n)
-    kr = np.flatnonzero(keep_road)
-    levels = raw[:, :n_level].reshape(n, 1 + n_slots, LEVEL_COLUMNS)[owner[kr], road_slot[kr]] % SIDEWALK_LEVELS
-    plans = plan_maps(roads[kr], counts[kr], widths[kr], owner[kr], levels, n, config.sidewalk_max,
-                      config.sidewalk_piece)
+        p = pos_u[chosen]
+        others = np.concatenate([others, _with_ends(cut_n[p], cs[p], ce[p], False, False)])
+        owner_o, slot_o = np.concatenate([owner_o, o[chosen]]), np.concatenate([slot_o, slot_u[chosen]])
+        w_o = np.concatenate([w_o, w_other[o[chosen], slot_u[chosen]]])
+
+    # every road resampled within reach of the map
+    main_r, main_n = resample_rows(main, present)
+    oth_r, oth_n = resample_rows(others, present[owner_o])
+    kmax = max(main_r.shape[1], oth_r.shape[1])
+    roads = np.concatenate([_pad_to(main_r, kmax), _pad_to(oth_r, kmax)])  # (R, K, 2)
+    counts = np.concatenate([main_n, oth_n])
+    owner = np.concatenate([rows, owner_o])
+    road_slot = np.concatenate([np.zeros(n, np.int64), 1 + slot_o])
+    widths = np.concatenate([width0, w_o])
+    levels = raw[:, :n_level].reshape(n, 1 + n_slots, LEVEL_COLUMNS)[owner, road_slot] % SIDEWALK_LEVELS
+    plans = plan_maps(roads, counts, widths, owner, levels, n, config.sidewalk_max, config.sidewalk_piece)
     if config.lidar_noise:
         keep = noise_keep(raw[:, n_level:].reshape(n, cells, cells), config.noise_near, config.noise_far,
                           config.noise_block)
-    q_past = _quantize(canon(traj_past))
-    q_main = _quantize(canon(traj_main))
-    q_cand = _quantize(canon(traj_cand))
-    maps = np.zeros((n, MAP_SIZE, MAP_SIZE), np.uint8)  # the batch's maps; each sample holds a view
-    for r in range(n):
-        draw(plans[r], maps[r])
+    q_past = _quantize(traj_past)
+    q_main = _quantize(traj_main)
+    q_cand = _quantize(traj_cand)
+    maps = [draw(plan) for plan in plans]  # one array per map: a batch array would be fresh pages every batch
     if config.lidar_noise:
-        apply_noise(maps, keep, config.noise_block)
+        for label_map, k in zip(maps, keep):
+            apply_noise(label_map, k, config.noise_block)
     q_fut = np.concatenate([q_main[:, None], q_cand], axis=1)  # (n, 1 + NC, 40, 2)
     chosen_f = np.concatenate([np.ones((n, 1), bool), accepted], axis=1)
     tags = zip(nb.tolist(), n_unreach.tolist(), np.rint(width0 / lane).astype(np.int64).tolist())
     return [(Sample(index=index, source="synthetic", map=maps[r], past=q_past[r], futures=q_fut[r][chosen_f[r]],
                     tags={"branches": str(b), "unreachable": str(m), "lanes": str(k)}), plans[r])
             for r, (index, (b, m, k)) in enumerate(zip(indices, tags))]
+
+
+def _draw_mask(taken: np.ndarray, pts: np.ndarray, owner: np.ndarray, width: np.ndarray) -> None:
+    """Draw polylines pts (R, k, 2) canonical metres as strokes `width` (R,) metres wide into the coarse
+    masks taken[owner] (n, COARSE_SIZE, COARSE_SIZE), one cv2 call per (mask, width)."""
+    px = np.rint((pts / COARSE_CELL + COARSE_SIZE / 2) * 4).astype(np.int32)  # 1/4 cells
+    thick = np.maximum(np.rint(width / COARSE_CELL).astype(np.int64), 1)
+    key = owner * 4096 + thick
+    order = np.argsort(key, kind="stable")
+    key = key[order]
+    starts = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
+    for v, a, b in zip(key[starts].tolist(), starts.tolist(), [*starts[1:].tolist(), len(order)]):
+        cv2.polylines(taken[v // 4096], px[order[a:b]], False, 1, v % 4096, cv2.LINE_8, 2)
 
 
 def _pad_to(roads: np.ndarray, k: int) -> np.ndarray:
