@@ -122,8 +122,10 @@ class TrajectoryBank:
     ahead: np.ndarray  # (B, L+1) int64: first point at least TANGENT metres after point t (or L)
     starts: np.ndarray  # (S, 2) int64 (trajectory, step) usable as the start of a new road, sorted by speed
     start_speed: np.ndarray  # (S,) float64 speed of the step before each start, ascending
+    below: np.ndarray  # (G,) int64: starts whose speed is below g * SPEED_GRID m/step (searchsorted as a table)
 
 
+SPEED_GRID = 1e-3  # m/step: resolution of the bank's speed table
 BANK_KEY = (0xBA4C, 0x5EED)  # appended to the seed: the bank's random stream, never a sample's [seed, i]
 TANGENT = 3.0  # metres over which a road's end direction is measured
 _BANKS: dict[tuple, TrajectoryBank] = {}
@@ -154,8 +156,10 @@ def make_bank(chain: MarkovChain, seed: int, size: int, steps: int) -> Trajector
     b, t = np.meshgrid(np.arange(size), np.arange(1, steps - ROAD_STEPS), indexing="ij")
     before = speed[b, t - 1].ravel()
     order = np.argsort(before, kind="stable")
+    grid = np.arange(int(before.max() / SPEED_GRID) + 2) * SPEED_GRID
     bank = TrajectoryBank(xy, heading, speed, np.clip(back, 0, steps), np.clip(ahead, 0, steps),
-                          np.stack([b.ravel()[order], t.ravel()[order]], axis=1), before[order])
+                          np.stack([b.ravel()[order], t.ravel()[order]], axis=1), before[order],
+                          np.searchsorted(before[order], grid, side="left"))
     _BANKS.clear()  # one run at a time per process
     _BANKS[key] = bank
     return bank
@@ -165,8 +169,9 @@ def _pick_starts(bank: TrajectoryBank, speed: np.ndarray, u: np.ndarray) -> np.n
     """(n, 2) bank (trajectory, step) whose previous step has about the given speeds (n,) m/step, chosen
     by uniforms u (n,) among the starts within tolerance."""
     tol = 0.05 + 0.1 * speed
-    lo = np.searchsorted(bank.start_speed, speed - tol, side="left")
-    hi = np.maximum(np.searchsorted(bank.start_speed, speed + tol, side="right"), lo + 1)
+    g = len(bank.below) - 1  # the window's ends, rounded inwards to the grid
+    lo = bank.below[np.clip(np.ceil((speed - tol) / SPEED_GRID).astype(np.int64), 0, g)]
+    hi = np.maximum(bank.below[np.clip(np.floor((speed + tol) / SPEED_GRID).astype(np.int64), 0, g)], lo + 1)
     k = np.minimum(lo + (u * (hi - lo)).astype(np.int64), len(bank.start_speed) - 1)
     return bank.starts[k]
 
@@ -190,7 +195,7 @@ def _cut(bank: TrajectoryBank, b: np.ndarray, s: np.ndarray, length: int, at: np
     if at is not None:
         turn = heading - bank.heading[b, s - 1]
         spin = np.cos(turn) + 1j * np.sin(turn)  # (n,)
-        seg = (seg - seg[:, :1]) * spin[:, None] + np.ascontiguousarray(at).view(np.complex128)
+        seg = seg * spin[:, None] + (np.ascontiguousarray(at).view(np.complex128)[:, 0] - seg[:, 0] * spin)[:, None]
         out_start, out_end = out_start * spin, out_end * spin
     seg = seg.view(np.float64).reshape(len(seg), length + 1, 2)
     out_start = out_start.view(np.float64).reshape(-1, 2)
@@ -373,9 +378,6 @@ def build_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, indice
     starts = _pick_starts(bank, speeds.ravel()[idx_need], u[:, f["pick"]].ravel()[idx_need])
     cut_n, cs, ce = _cut(bank, starts[:, 0], starts[:, 1], ROAD_STEPS, at.reshape(-1, 2)[idx_need],
                          heading.ravel()[idx_need])
-    cut = np.zeros((n * n_slots, ROAD_STEPS + 1, 2))
-    cut[idx_need] = cut_n
-    cut = cut.reshape(n, n_slots, ROAD_STEPS + 1, 2)
     ext_start = np.zeros((n, n_slots), bool)
     ext_start[:, lay.nc : lay.nc + lay.nb] = u[:, f["cross"]] < config.crossroad_prob
     ext_end = slot < lay.nc + lay.nb  # unreachable roads are fragments: they end in the map
@@ -384,8 +386,12 @@ def build_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, indice
     # 3. futures: the vehicle's own plus the distinct continuations, each keeping its road
     t = np.arange(FUTURE_LEN)[None, None, :]
     jj = j[..., None]
-    cand = np.where((t >= jj)[..., None], cut[b_[..., None], np.arange(lay.nc)[None, :, None],
-                                              np.clip(t - jj + 1, 0, ROAD_STEPS)], main_future[:, None])
+    pos_c = np.searchsorted(idx_need, rows[:, None] * n_slots + np.arange(lay.nc))  # (n, NC) rows of cut_n
+    pos_c = np.where(need[:, : lay.nc], pos_c, 0)  # (unused slots are never accepted)
+    flat = pos_c[..., None] * (ROAD_STEPS + 1) + np.clip(t - jj + 1, 0, ROAD_STEPS)  # (n, NC, 40)
+    z_cand = np.take(cut_n.reshape(-1, 2).view(np.complex128)[:, 0], flat)
+    z_main = main_future.view(np.complex128)[..., 0]  # (n, 40)
+    cand = np.where(t >= jj, z_cand, z_main[:, None])[..., None].view(np.float64)  # (n, NC, 40, 2)
     ends = np.zeros((n, 5, 2))
     ends[:, 0] = main_future[:, -1]
     n_fut = np.ones(n, np.int64)
@@ -416,13 +422,12 @@ def build_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, indice
         want_u = 1 + _floor_int(u[:, f["want_u"]][:, 0], config.max_unreachable)
         grow = 2 * config.sidewalk_max + 6.0
         taken = np.zeros((n, COARSE_SIZE, COARSE_SIZE), np.uint8)
-        # mask strokes join every 8th chain step of a road (8 m chords at 1 m/step) and its ends; a straight
-        # end is one stroke
-        every = np.arange(0, SPAN_MAX + 8, 8)[None, :]
+        # mask strokes join every MASK_STEP-th chain step of a road and its ends; a straight end is one stroke
+        every = np.arange(0, SPAN_MAX + MASK_STEP, MASK_STEP)[None, :]
         ends = np.concatenate([np.zeros((n, 1), np.int64), 1 + np.minimum(every, span[:, None]),
                                1 + span[:, None], np.full((n, 1), main.shape[1] - 1)], axis=1)
         _draw_mask(taken, main[b_, ends], rows, width0 + grow)
-        _draw_mask(taken, others[:, np.r_[0 : ROAD_STEPS + 1 : 8, ROAD_STEPS + 1, ROAD_STEPS + 2]], owner_o,
+        _draw_mask(taken, others[:, np.r_[0 : ROAD_STEPS + 1 : MASK_STEP, ROAD_STEPS + 1, ROAD_STEPS + 2]], owner_o,
                    w_o + grow)
         # the candidates: every fourth chain step (2-6 m apart at their 0.5-1.5 m/step: they cannot step
         # over a mask stroke, 15 m or wider) and the last one, each on the mask's 2 m grid
@@ -500,6 +505,8 @@ def build_sample(config: GeneratorConfig, chain: MarkovChain, seed: int, index: 
 
 
 COARSE_CELL, COARSE_SIZE = 2.0, 100  # metres per cell and cells per side of the unreachable-road check
+MASK_STEP = 16  # chain steps per mask stroke: ~5 m at the bank's median 0.33 m/step, 32 m at 2 m/step (on
+# the gentle curves of fast roads, radius > 60 m: within ~2 m of the road)
 QUANTUM = 1024  # synthetic positions are rounded to 1/1024 m (< 0.5 mm): float32 low bytes become zeros
 
 
