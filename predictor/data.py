@@ -144,3 +144,14 @@ class BalancedBatchSampler(Sampler[list[int]]):
         batches = np.concatenate([real, syn], axis=1)
         for b in range(self.rank, len(self) * self.world, self.world):
             yield rng.permutation(batches[b]).tolist()
+
+
+def mirror(past: torch.Tensor, crops: torch.Tensor, futures: torch.Tensor, flip: torch.Tensor):
+    """Left-right mirror the samples where `flip` (B,) bool is set: x -> -x for past (B, 20, 2) and futures
+    (B, F, 40, 2), metres; crops (B, 3, S, S) flipped column-wise, the left and right crops swapping places
+    (the mirrored right crop is the left crop of the mirrored map, as `crop_boxes` are symmetric)."""
+    sign = torch.where(flip, -1.0, 1.0).to(past.dtype)
+    past = torch.stack([past[..., 0] * sign[:, None], past[..., 1]], dim=-1)
+    futures = torch.stack([futures[..., 0] * sign[:, None, None], futures[..., 1]], dim=-1)
+    crops = torch.where(flip[:, None, None, None], crops.flip(-1)[:, [2, 1, 0]], crops)
+    return past, crops, futures

@@ -48,6 +48,11 @@ PAPER = {
 }
 
 
+RECIPE = 2  # the training recipe's version (model head, loss rule, augmentation, schedule): in run folder names,
+# so runs of an older recipe are never mistaken for finished runs of this one. 2: anchors, leftover none,
+# mirror, cosine schedule.
+
+
 @dataclass(frozen=True)
 class Budget:
     """How much training each run of a family gets. `full` is the paper-size setting for a GPU."""
@@ -82,12 +87,15 @@ class Run:
     chain_order: int = 2
     chain_clusters: int = 40
     attention: bool = True
+    anchors: bool = True  # K k-means anchors of the training futures (ours; False: the paper's head)
+    leftover: str = "none"  # multimodality's unmatched predictions: "none" (ours) or "nearest" (the paper)
 
     def key(self) -> str:
         """Folder name of the run: its settings, not its name, so equal rows of two families share one run
         (main's mixed is losses' multimodality and ablations' full model)."""
         parts = [self.data_key() if self.synthetic else "nosyn", "real" if self.real else "noreal", self.loss]
         parts += ["single"] * self.single_future + ["noattn"] * (not self.attention)
+        parts += ["noanchors"] * (not self.anchors) + [f"left-{self.leftover}"] * (self.leftover != "none")
         return "_".join(parts).replace("=", "-")
 
     def data_key(self) -> str:
@@ -112,6 +120,8 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="no unreachable roads", generator=(("unreachable", False),)),
         replace(MIXED, name="single chain states (N=1)", chain_order=1),
         replace(MIXED, name="no attention", attention=False),
+        replace(MIXED, name="no anchors", anchors=False),
+        replace(MIXED, name="paper's head (no anchors, leftover nearest)", anchors=False, leftover="nearest"),
         replace(MIXED, name="full model"),
     ],
     "clusters": [replace(MIXED, name=f"C={c}", chain_clusters=c) for c in (20, 40, 60, 80)],
@@ -181,24 +191,30 @@ def synthetic_shards(run: Run, budget: Budget, kitti: Path, work: Path, seed: in
 
 
 # ------------------------------------------------------------------------------------------------ runs
+def run_folder(run: Run, budget: Budget, work: Path, seed: int) -> Path:
+    """Where a run's checkpoints and result.json live: keyed by budget, recipe, settings and seed."""
+    budget_key = f"{budget.name}-w{budget.width}-s{budget.steps}-n{budget.synthetic}-r{RECIPE}"
+    return work / "runs" / budget_key / (run.key() + (f"_seed{seed}" if seed else ""))
+
+
 def run_one(run: Run, family: str, budget: Budget, kitti: Path, work: Path, seed: int,
             test: ShardDataset, log=click.echo) -> dict:
     """Train one row (resuming its folder) and evaluate its last model on the test split."""
-    folder = work / "runs" / f"{budget.name}-w{budget.width}-s{budget.steps}-n{budget.synthetic}" / (
-        run.key() + (f"_seed{seed}" if seed else ""))
+    folder = run_folder(run, budget, work, seed)
     done = folder / "result.json"
     if done.exists():  # this run, or the same settings under another family's name, is finished
         return json.loads(done.read_text()) | {"name": run.name, "family": family}
     shards = ([str(kitti_shards(kitti, work, "train"))] if run.real else []) + (
         [str(synthetic_shards(run, budget, kitti, work, seed))] if run.synthetic else [])
-    model_cfg = ModelConfig(width=budget.width, attention=run.attention)
+    model_cfg = ModelConfig(width=budget.width, attention=run.attention, anchors=run.anchors)
     probe = ShardDataset(shards, model_cfg)
     steps_per_epoch = max(1, len(probe) // budget.batch_size)
     epochs = -(-budget.steps // steps_per_epoch)
     cfg = TrainConfig(shards=shards, out=str(folder), epochs=epochs, loss=run.loss,
                       mix="balanced" if run.real and run.synthetic else "none",
                       batch_size=budget.batch_size, lr=budget.lr, seed=seed, max_steps=budget.steps,
-                      single_future=run.single_future, workers=budget.workers, precision=budget.precision,
+                      single_future=run.single_future, leftover=run.leftover, workers=budget.workers,
+                      precision=budget.precision,
                       threads=budget.threads,
                       resume=(folder / "last.pt").exists())
     log(f"[{family}] {run.name}: {len(probe)} training samples, {budget.steps} steps of {budget.batch_size}")

@@ -7,6 +7,7 @@ Euclidean distance (m²).
 
 from __future__ import annotations
 
+import functools
 from enum import Enum
 
 import torch
@@ -24,11 +25,12 @@ def pair_costs(pred: torch.Tensor, futures: torch.Tensor) -> torch.Tensor:
     return diff.square().sum(-1).mean(-1)
 
 
-def greedy_assignment(costs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def greedy_assignment(costs: torch.Tensor, mask: torch.Tensor, leftover: str = "nearest") -> torch.Tensor:
     """The paper's matching: future index for each prediction, (B, K) long.
 
     Repeatedly take the cheapest remaining (prediction, future) pair and remove both, until predictions or
-    real futures run out; predictions left over (K > number of futures) go to their closest future.
+    real futures run out. Predictions left over (K > number of futures) go to their closest future
+    (`leftover="nearest"`, the paper) or get -1 (`"none"`: they are not trained on this sample).
     Vectorised over the batch: at most min(K, F) rounds, each an argmin over (K·F) per sample.
     """
     b, k, f = costs.shape
@@ -46,14 +48,23 @@ def greedy_assignment(costs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         assign[rows[active], pi[active]] = fi[active]
         c[rows[active], pi[active], :] = inf  # remove the prediction
         c[rows[active], :, fi[active]] = inf  # remove the future
+    if leftover == "none":
+        return assign
     return torch.where(assign >= 0, assign, nearest)
 
 
-def multimodality_loss(pred: torch.Tensor, futures: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean cost of every prediction against the future the greedy matching gives it (scalar, m²)."""
+def multimodality_loss(pred: torch.Tensor, futures: torch.Tensor, mask: torch.Tensor,
+                       leftover: str = "nearest") -> torch.Tensor:
+    """Mean cost of the predictions against the futures the greedy matching gives them (scalar, m²).
+
+    leftover "nearest" (the paper): every prediction is trained, the left-over ones towards their closest
+    future, so with one ground truth all K collapse onto it. "none" (ours): only matched predictions are
+    trained, so with one ground truth this is the Variety loss and the other K - 1 keep their own modes."""
     costs = pair_costs(pred, futures)  # (B, K, F)
-    assign = greedy_assignment(costs, mask)  # (B, K)
-    return costs.gather(2, assign.unsqueeze(2)).mean()
+    assign = greedy_assignment(costs, mask, leftover)  # (B, K), -1 = not trained
+    matched = (assign >= 0).to(costs.dtype)
+    picked = costs.gather(2, assign.clamp(min=0).unsqueeze(2)).squeeze(2)  # (B, K)
+    return (picked * matched).sum() / matched.sum()
 
 
 def variety_loss(pred: torch.Tensor, futures: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -71,8 +82,14 @@ def mse_loss(pred: torch.Tensor, futures: torch.Tensor, mask: torch.Tensor) -> t
 
 
 LOSSES = {Loss.multimodality: multimodality_loss, Loss.variety: variety_loss, Loss.mse: mse_loss}
+LEFTOVER = ("nearest", "none")
 
 
-def loss_fn(name: str | Loss):
-    """The loss function called `name` (multimodality, variety or mse)."""
-    return LOSSES[Loss(name)]
+def loss_fn(name: str | Loss, leftover: str = "nearest"):
+    """The loss function called `name` (multimodality, variety or mse); `leftover` applies to multimodality."""
+    if leftover not in LEFTOVER:
+        raise ValueError(f"leftover must be one of {LEFTOVER}, got {leftover!r}")
+    fn = LOSSES[Loss(name)]
+    if fn is multimodality_loss and leftover != "nearest":
+        return functools.partial(multimodality_loss, leftover=leftover)
+    return fn

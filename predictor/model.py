@@ -6,6 +6,9 @@ controller GRU cell (W): h₀ = context, input = past code, run K times; σ(W·h
 decoder GRU 3×W (dropout 0.2) over 40 steps, the K codes batched as B·K sequences ──linear──▶ offsets ──cumsum──▶
 positions (B, K, 40, 2), metres, canonical frame. With `velocity_prior` (ours, default) the offsets are
 residuals over the last observed step, so an untrained model starts at the constant-velocity baseline.
+With `anchors` (ours, default) future k is also offset by a fixed anchor trajectory (K, 40, 2), the k-th
+k-means centre of the training futures around that baseline (`fit_anchors`, set by `predictor.train`): the K
+heads start apart (slower, faster, left, right, ...) instead of as K copies of one guess.
 
 The three crops (left, straight, right, in front of the vehicle) are cut by `predictor.data.cut_crops` from the
 geometry in `ModelConfig`; the model receives them as uint8 labels and one-hots them itself.
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -32,6 +36,7 @@ class ModelConfig:
     dropout: float = 0.2  # between decoder GRU layers
     attention: bool = True  # False: the controller state is the code itself (the paper's ablation)
     velocity_prior: bool = True  # decoded offsets are residuals over the last observed step (ours)
+    anchors: bool = True  # future k starts from anchor k: k-means of the training futures (ours, `fit_anchors`)
     classes: int = 3  # map labels 0 background, 1 road, 2 sidewalk
     crop: int = 120  # side of each square crop, pixels (0.5 m/px: 60 m, 4 s at 54 km/h) (ours)
     crop_shift: int = 40  # lateral offset of the left/right crops from the straight one, px (ours)
@@ -134,6 +139,7 @@ class Predictor(nn.Module):
         self.code = nn.Sequential(nn.Linear(2 * w, w), nn.Tanh())  # [past code, attended context] -> W
         self.decoder = Decoder(cfg)
         self.out = nn.Linear(w, 2)
+        self.register_buffer("anchors", torch.zeros(cfg.k, cfg.future_len, 2))  # (K, 40, 2) m; zeros: none
 
     def forward(self, past: torch.Tensor, crops: torch.Tensor) -> torch.Tensor:
         cfg = self.cfg
@@ -152,7 +158,36 @@ class Predictor(nn.Module):
             offsets = self.out(y.float()).reshape(b, cfg.k, cfg.future_len, 2)  # metres per step, float32
             if cfg.velocity_prior:  # start from constant velocity: the net learns the change
                 offsets = offsets + (past[:, -1] - past[:, -2]).float()[:, None, None, :]
-        return offsets.cumsum(dim=2)
+            positions = offsets.cumsum(dim=2)  # (B, K, 40, 2)
+            return positions + self.anchors if cfg.anchors else positions
+
+
+def base_path(past: np.ndarray, steps: int, velocity_prior: bool) -> np.ndarray:
+    """What the model predicts before it learns anything: past (N, P, 2) -> (N, steps, 2) metres, constant
+    velocity from the last observed step (`velocity_prior`) or standing still."""
+    v = past[:, -1] - past[:, -2] if velocity_prior else np.zeros_like(past[:, -1])
+    return past[:, -1:] + v[:, None] * np.arange(1, steps + 1, dtype=past.dtype)[None, :, None]
+
+
+def fit_anchors(past: np.ndarray, futures: np.ndarray, cfg: ModelConfig, seed: int = 0,
+                max_samples: int = 20000) -> np.ndarray:
+    """The K anchors: k-means centres of the futures' deviations from `base_path` -> (K, 40, 2) metres.
+
+    past (N, 20, 2), futures (N, 40, 2), metres. Windows whose past is all zero (MANTRA's zeroed KITTI
+    windows) carry no motion and are left out. Sorted by final lateral then forward position, so a seed
+    gives the same anchors in every process."""
+    from sklearn.cluster import KMeans
+
+    moving = np.abs(past).reshape(len(past), -1).sum(1) > 0
+    dev = (futures - base_path(past, futures.shape[1], cfg.velocity_prior))[moving]
+    if len(dev) < cfg.k:
+        raise ValueError(f"fit_anchors: {len(dev)} moving windows, fewer than K = {cfg.k}")
+    if len(dev) > max_samples:
+        dev = dev[np.random.default_rng(seed).choice(len(dev), max_samples, replace=False)]
+    km = KMeans(cfg.k, n_init=4, random_state=seed).fit(dev.reshape(len(dev), -1).astype(np.float64))
+    centres = km.cluster_centers_.reshape(cfg.k, -1, 2)
+    order = np.lexsort((centres[:, -1, 1], centres[:, -1, 0]))
+    return centres[order].astype(np.float32)
 
 
 def count_flops(cfg: ModelConfig) -> int:

@@ -25,10 +25,10 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 
 from predictor.cli import Command, PredictorError, Progress, pick_device, set_threads, use_bf16
-from predictor.data import BalancedBatchSampler, ShardDataset, collate
+from predictor.data import BalancedBatchSampler, ShardDataset, collate, mirror
 from predictor.evaluate import evaluate_model, load_checkpoint
-from predictor.losses import Loss, loss_fn
-from predictor.model import ModelConfig, Predictor
+from predictor.losses import LEFTOVER, Loss, loss_fn
+from predictor.model import ModelConfig, Predictor, fit_anchors
 
 
 @dataclass
@@ -45,6 +45,7 @@ class TrainConfig:
     synthetic_per_epoch: int = 16000  # generated samples per epoch, all processes (paper: ≈16k synthetic)
     batch_size: int = 64  # per process
     lr: float = 1e-3  # Adam (ours)
+    schedule: str = "cosine"  # "cosine": lr decays to 0 over the run (max_steps or epochs), "constant" (ours)
     grad_clip: float = 1.0  # max gradient norm (ours)
     seed: int = 0
     max_steps: int | None = None  # stop after this many optimiser steps in total (short runs)
@@ -56,6 +57,8 @@ class TrainConfig:
     threads: int | None = None
     resume: bool = False
     single_future: bool = False  # train on the first ground truth only (the paper's MSE and Variety rows)
+    mirror: bool = True  # left-right mirror half the training samples at random (ours)
+    leftover: str = "none"  # multimodality: predictions left unmatched: "nearest" (paper) or "none" (ours)
     dump_rank_weights: bool = False  # write rank{r}.pt at the end (the distributed test compares them)
 
     def validate(self) -> None:
@@ -72,9 +75,13 @@ class TrainConfig:
             raise PredictorError(f"--mix must be none or balanced, got {self.mix!r}")
         if self.max_steps is not None and self.max_steps < 1:
             raise PredictorError(f"--max-steps must be >= 1, got {self.max_steps}")
+        if self.schedule not in ("cosine", "constant"):
+            raise PredictorError(f"--schedule must be cosine or constant, got {self.schedule!r}")
         if not self.lr > 0:
             raise PredictorError(f"--lr must be > 0, got {self.lr}")
         Loss(self.loss)
+        if self.leftover not in LEFTOVER:
+            raise PredictorError(f"--leftover must be one of {', '.join(LEFTOVER)}, got {self.leftover!r}")
 
 
 def _atomic_save(obj: dict, path: Path) -> None:
@@ -87,6 +94,22 @@ def _distributed() -> tuple[int, int, int]:
     """(rank, world size, local world size) from torchrun's environment; (0, 1, 1) when run plainly."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     return int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_WORLD_SIZE", str(world)))
+
+
+def _anchor_trajectories(cfg: TrainConfig, model_cfg: ModelConfig, n: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+    """Past (N, 20, 2) and first future (N, 40, 2) of up to n training samples, metres, to fit the anchors on:
+    evenly spread over the training shards, or the stream's first samples when training on-the-fly only."""
+    if cfg.shards:
+        ds = ShardDataset(cfg.shards, model_cfg, limit=cfg.limit)
+    else:
+        from predictor.stream import GeneratedSamples
+
+        ds = GeneratedSamples(min(n, 2000), model_cfg, seed=cfg.seed)
+        ds.prefetch(list(range(len(ds))))
+    idx = np.unique(np.linspace(0, len(ds) - 1, min(n, len(ds))).astype(int))
+    samples = [ds.sample(int(i)) for i in idx]
+    return (np.stack([s.past for s in samples]).astype(np.float32),
+            np.stack([s.futures[0] for s in samples]).astype(np.float32))
 
 
 def train(cfg: TrainConfig, model_cfg: ModelConfig, log=print) -> dict:
@@ -153,9 +176,12 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
                                      drop_last=True)
         loader = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=sampler, drop_last=True,
                             num_workers=cfg.workers, collate_fn=collate, persistent_workers=cfg.workers > 0)
+    if ckpt is None and model_cfg.anchors:  # before DDP, which broadcasts rank 0's buffers
+        past, fut = _anchor_trajectories(cfg, model_cfg)
+        model.anchors.copy_(torch.from_numpy(fit_anchors(past, fut, model_cfg, seed=cfg.seed)))
     net = DistributedDataParallel(model) if world > 1 else model
     bf16 = use_bf16(cfg.precision, device)
-    criterion = loss_fn(cfg.loss)
+    criterion = loss_fn(cfg.loss, cfg.leftover)
     if main_rank:
         out.mkdir(parents=True, exist_ok=True)
         n_params = sum(p.numel() for p in model.parameters())
@@ -166,7 +192,9 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
             f"{'bf16 autocast' if bf16 else 'fp32'}, {torch.get_num_threads()} threads")
 
     record: dict = {}
+    total_steps = min(cfg.epochs * len(loader), cfg.max_steps or math.inf)
     for epoch in range(start_epoch, cfg.epochs):
+        flips = torch.Generator().manual_seed((cfg.seed * 100_003 + epoch) * 1024 + rank)  # resumes alike
         sampler.set_epoch(epoch)
         model.train()
         t0, seen, loss_sum, n_batches = time.perf_counter(), 0, 0.0, 0
@@ -176,9 +204,15 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
             futures, mask = batch["futures"].to(device), batch["mask"].to(device)
             if cfg.single_future:
                 mask = mask & (torch.arange(mask.shape[1], device=device) == 0)
+            if cfg.mirror:
+                flip = torch.rand(len(past), generator=flips) < 0.5
+                past, crops, futures = mirror(past, crops, futures, flip.to(device))
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                 pred = net(past, crops)
             loss = criterion(pred.float(), futures, mask)
+            for g in opt.param_groups:  # from the step count alone, so a resumed run continues alike
+                g["lr"] = cfg.lr * (0.5 + 0.5 * math.cos(math.pi * min(step / total_steps, 1.0))
+                                    if cfg.schedule == "cosine" else 1.0)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -242,6 +276,8 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
               help="--synthetic on-the-fly: generated samples per epoch (all processes).")
 @click.option("--batch-size", default=64, show_default=True, type=int, help="Per process.")
 @click.option("--lr", default=1e-3, show_default=True, type=float)
+@click.option("--schedule", type=click.Choice(["cosine", "constant"]), default="cosine", show_default=True,
+              help="Learning rate: cosine decay to 0 over the run (--max-steps or --epochs), or constant.")
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--max-steps", type=int, help="Stop after this many optimiser steps.")
 @click.option("--limit", type=click.IntRange(min=1), help="First N samples of each training directory.")
@@ -259,18 +295,26 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 @click.option("--resume", is_flag=True, help="Continue from OUT/last.pt.")
 @click.option("--single-future", is_flag=True,
               help="Train on the first ground truth of each sample only (the paper's MSE and Variety rows).")
+@click.option("--mirror/--no-mirror", default=True, show_default=True,
+              help="Augment: mirror half the training samples left-right at random.")
+@click.option("--leftover", type=click.Choice(LEFTOVER), default="none", show_default=True,
+              help="Multimodality loss: predictions left unmatched go to their nearest future (the paper) or "
+              "are not trained (none: with one ground truth, only the best prediction learns).")
+@click.option("--no-anchors", is_flag=True, help="Start the K futures from one baseline, not from K k-means "
+              "anchors of the training futures.")
 @click.option("--dump-rank-weights", is_flag=True, hidden=True)
-def main(shards, eval_shards, out, epochs, loss, mix, synthetic, synthetic_per_epoch, batch_size, lr, seed,
+def main(shards, eval_shards, out, epochs, loss, mix, synthetic, synthetic_per_epoch, batch_size, lr, schedule, seed,
          max_steps, limit, eval_limit, width, no_attention, no_velocity_prior, workers, device, precision, threads,
-         resume, single_future, dump_rank_weights) -> None:
+         resume, single_future, mirror, leftover, no_anchors, dump_rank_weights) -> None:
     """Train the paper's multi-future predictor on shard directories."""
     cfg = TrainConfig(shards=[str(s) for s in shards], eval_shards=[str(s) for s in eval_shards], out=str(out),
                       epochs=epochs, loss=loss, mix=mix, synthetic=synthetic,
-                      synthetic_per_epoch=synthetic_per_epoch, batch_size=batch_size, lr=lr, seed=seed,
+                      synthetic_per_epoch=synthetic_per_epoch, batch_size=batch_size, lr=lr, schedule=schedule, seed=seed,
                       max_steps=max_steps, limit=limit, eval_limit=eval_limit, workers=workers, device=device,
                       precision=precision, threads=threads, resume=resume, single_future=single_future,
-                      dump_rank_weights=dump_rank_weights)
-    model_cfg = ModelConfig(width=width, attention=not no_attention, velocity_prior=not no_velocity_prior)
+                      mirror=mirror, leftover=leftover, dump_rank_weights=dump_rank_weights)
+    model_cfg = ModelConfig(width=width, attention=not no_attention, velocity_prior=not no_velocity_prior,
+                            anchors=not no_anchors)
     train(cfg, model_cfg, log=lambda s: print(s, flush=True))
 
 

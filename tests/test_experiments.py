@@ -33,10 +33,10 @@ def test_main_family_runs_resumes_and_reports(tmp_path, monkeypatch):
     assert trained[0]["train_samples"] == 10 and trained[2]["train_samples"] == 22  # real; real + synthetic
 
     # A second call reuses the finished runs (same numbers, no retraining).
-    mtime = (work / "runs" / "tiny-w8-s3-n12" / experiments.MIXED.key() / "last.pt").stat().st_mtime
+    mtime = (experiments.run_folder(experiments.MIXED, TINY, work, 0) / "last.pt").stat().st_mtime
     again = experiments.run_family("main", TINY, tmp_path, work, out, seed=0)
     assert [r["metrics"] for r in again] == [r["metrics"] for r in saved["rows"]]
-    assert (work / "runs" / "tiny-w8-s3-n12" / experiments.MIXED.key() / "last.pt").stat().st_mtime == mtime
+    assert (experiments.run_folder(experiments.MIXED, TINY, work, 0) / "last.pt").stat().st_mtime == mtime
     # Losses' multimodality row is main's mixed run under another name.
     row = experiments.run_family("losses", TINY, tmp_path, work, out, seed=0, only=("multimodality",))[0]
     assert row["name"] == "multimodality" and row["metrics"] == saved["rows"][-1]["metrics"]

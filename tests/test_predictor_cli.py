@@ -8,12 +8,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
 from test_predictor_data import make_shards
 
 from predictor import evaluate, train
+from predictor.data import ShardDataset
+from predictor.model import ModelConfig, fit_anchors
 
 FAST = ["--width", "8", "--batch-size", "4", "--workers", "0", "--precision", "fp32", "--threads", "1"]
 
@@ -43,6 +46,12 @@ def test_train_then_evaluate(shards, tmp_path):
     ckpt = torch.load(out / "last.pt", weights_only=True)
     assert {"model", "optimizer", "config", "epoch", "best_metric"} <= set(ckpt) and ckpt["epoch"] == 1
     assert ckpt["config"]["width"] == 8
+    # the anchors were fitted on the training samples (the first 8 of syn) and travel in the checkpoint
+    ds = ShardDataset([shards["syn"]], limit=8)
+    past = np.stack([ds.sample(i).past for i in range(8)]).astype(np.float32)
+    fut = np.stack([ds.sample(i).futures[0] for i in range(8)]).astype(np.float32)
+    cfg = ModelConfig.from_dict(ckpt["config"])
+    np.testing.assert_allclose(ckpt["model"]["anchors"].numpy(), fit_anchors(past, fut, cfg), rtol=1e-5)
     best = torch.load(out / "best.pt", weights_only=True)
     assert best["best_metric"] == min(x["eval_fde_4s"] for x in lines)
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from predictor.data import BalancedBatchSampler, ShardDataset, collate, crop_boxes, cut_crops
+from predictor.data import BalancedBatchSampler, ShardDataset, collate, crop_boxes, cut_crops, mirror
 from predictor.model import ModelConfig
 from synthtraj.errors import ShardError
 from synthtraj.samples import Sample
@@ -131,3 +131,18 @@ def test_balanced_sampler_splits_batches_between_ranks():
     assert len(set(flat)) == len(flat) == 60  # disjoint: together one pass over every sample
     with pytest.raises(ShardError, match="both real"):
         BalancedBatchSampler(np.ones(5, bool), 4)
+
+
+def test_mirror_equals_cropping_the_mirrored_map():
+    cfg = ModelConfig()
+    rng = np.random.default_rng(0)
+    full = rng.integers(0, 3, (2, 360, 360), dtype=np.uint8)
+    crops = torch.from_numpy(np.stack([cut_crops(m, cfg) for m in full]))
+    past = torch.from_numpy(rng.normal(size=(2, 20, 2)).astype(np.float32))
+    fut = torch.from_numpy(rng.normal(size=(2, 5, 40, 2)).astype(np.float32))
+    flip = torch.tensor([True, False])
+    p, c, f = mirror(past, crops, fut, flip)
+    assert torch.equal(c[0], torch.from_numpy(cut_crops(full[0][:, ::-1].copy(), cfg)))
+    assert torch.equal(c[1], crops[1])
+    assert torch.equal(p[0, :, 0], -past[0, :, 0]) and torch.equal(p[0, :, 1], past[0, :, 1])
+    assert torch.equal(f[0, ..., 0], -fut[0, ..., 0]) and torch.equal(p[1], past[1]) and torch.equal(f[1], fut[1])

@@ -110,3 +110,26 @@ def test_loss_fn_by_name():
     assert loss_fn("variety") is variety_loss
     with pytest.raises(ValueError):
         loss_fn("huber")
+
+
+def test_leftover_none_trains_only_matched_predictions():
+    # one ground truth, three predictions: with leftover "none" only the closest one is trained, which is
+    # the Variety loss; the paper's "nearest" pulls all three onto the ground truth
+    futures = torch.zeros(2, 5, 40, 2)
+    futures[:, 0] = line(0, 1)
+    mask = torch.tensor([[True] + [False] * 4] * 2)
+    pred = torch.stack([line(0, 1) + 0.5, line(1, 0), line(-1, 0)])[None].repeat(2, 1, 1, 1).requires_grad_()
+    none = multimodality_loss(pred, futures, mask, leftover="none")
+    assert none.item() == pytest.approx(variety_loss(pred, futures, mask).item())
+    none.backward()
+    assert pred.grad[:, 1:].abs().sum() == 0 and pred.grad[:, 0].abs().sum() > 0
+    nearest = multimodality_loss(pred, futures, mask, leftover="nearest")
+    assert nearest.item() > none.item()
+    assert greedy_assignment(pair_costs(pred, futures), mask, "none").tolist() == [[0, -1, -1]] * 2
+
+
+def test_leftover_is_checked():
+    with pytest.raises(ValueError):
+        loss_fn("multimodality", "all")
+    assert loss_fn("multimodality") is multimodality_loss
+    assert loss_fn("multimodality", "none").keywords == {"leftover": "none"}

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
 from predictor.metrics import constant_velocity
-from predictor.model import ModelConfig, Predictor, count_flops
+from predictor.model import ModelConfig, Predictor, base_path, count_flops, fit_anchors
 
 SMALL = ModelConfig(width=32, crop=32, crop_shift=16, cnn_channels=(4, 8, 8, 8))
 
@@ -50,6 +51,35 @@ def test_velocity_prior_starts_at_constant_velocity():
     past = past - past[:, -1:]  # canonical frame: the present at the origin
     cv = torch.from_numpy(constant_velocity(past.numpy()))  # (3, 1, 40, 2)
     torch.testing.assert_close(model(past, crops), cv.expand(3, 5, 40, 2))
+
+
+def test_anchors_offset_each_future_and_are_fitted_around_the_baseline():
+    torch.manual_seed(0)
+    model = Predictor(SMALL).eval()
+    with torch.no_grad():
+        model.out.weight.zero_()
+        model.out.bias.zero_()
+    past, crops = inputs(3, SMALL)
+    past = past - past[:, -1:]
+    cv = torch.from_numpy(constant_velocity(past.numpy()))  # (3, 1, 40, 2)
+    # four kinds of future around constant velocity (slower, faster, left, right) and zeroed windows
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(400, 20, 2)).cumsum(1).astype(np.float32)
+    p -= p[:, -1:]
+    t = np.arange(1, 41, dtype=np.float32)[None, :, None]
+    kinds = np.array([[-0.2, 0], [0.2, 0], [0, -0.3], [0, 0.3], [0, 0]], np.float32)  # per step, m
+    f = base_path(p, 40, True) + kinds[np.arange(400) % 5][:, None] * t + rng.normal(0, 0.05, (400, 40, 2))
+    p[::7], f[::7] = 0, 0  # MANTRA's zeroed windows: left out of the fit
+    anchors = fit_anchors(p, f.astype(np.float32), SMALL)
+    assert anchors.shape == (5, 40, 2)
+    np.testing.assert_allclose(np.sort(anchors[:, -1, 0]), np.sort(kinds[:, 0] * 40), atol=0.5)
+    assert np.array_equal(anchors, fit_anchors(p, f.astype(np.float32), SMALL))  # same seed, same anchors
+    with torch.no_grad():
+        model.anchors.copy_(torch.from_numpy(anchors))
+    torch.testing.assert_close(model(past, crops), cv + model.anchors)  # future k = baseline + anchor k
+    off = Predictor(ModelConfig(**{**SMALL.to_dict(), "anchors": False})).eval()
+    off.load_state_dict(model.state_dict())
+    torch.testing.assert_close(off(past, crops), cv.expand(3, 5, 40, 2))
 
 
 def test_eval_is_deterministic_and_dropout_only_in_training():
