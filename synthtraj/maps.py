@@ -198,14 +198,18 @@ def noise_keep(u: np.ndarray, near: float, far: float, block: int) -> np.ndarray
 
 
 def apply_noise(canvas: np.ndarray, keep: np.ndarray, block: int) -> None:
-    """Zero the (block x block px) cells of canvas (..., 360, 360) where keep (..., cells, cells) is 0, in
-    place (a batch of maps in one operation)."""
-    cols = np.repeat(keep, block, axis=-1)[..., :MAP_SIZE]  # (..., cells, 360)
+    """Zero the (block x block px) cells of canvas (360, 360) where keep (cells, cells) is 0, in place.
+    With 8 px cells one row of a cell is one 64-bit word, so the noise is one AND per word."""
+    if block == 8 and canvas.flags.c_contiguous:
+        words = canvas.view(np.uint64).reshape(MAP_SIZE // 8, 8, MAP_SIZE // 8)  # (cells, 8, cells)
+        words &= (keep.astype(np.uint64) * np.uint64(0xFFFF_FFFF_FFFF_FFFF))[:, None, :]
+        return
+    cols = np.repeat(keep, block, axis=-1)[:, :MAP_SIZE]  # (cells, 360)
     if MAP_SIZE % block == 0 and canvas.flags.c_contiguous:
-        rows = canvas.reshape(*canvas.shape[:-2], -1, block, MAP_SIZE)  # a view: rows of cells
-        rows *= cols[..., None, :]
+        rows = canvas.reshape(-1, block, MAP_SIZE)  # a view: rows of cells
+        rows *= cols[:, None, :]
     else:
-        canvas *= np.repeat(cols, block, axis=-2)[..., :MAP_SIZE, :]
+        canvas *= np.repeat(cols, block, axis=0)[:MAP_SIZE]
 
 
 def lidar_noise(canvas: np.ndarray, rng: np.random.Generator, near: float, far: float, block: int) -> None:

@@ -76,7 +76,8 @@ class GeneratorConfig:
     lidar_noise: bool = True  # drop road/sidewalk pixels, more far from the centre (paper)
     noise_near: float = 0.0  # drop probability at the centre (ours)
     noise_far: float = 0.5  # drop probability 90 m from the centre and beyond, quadratic in between (ours)
-    noise_block: int = 6  # px, side of the square cells dropped together: 3 m (ours; keeps <= 4 KB/sample)
+    noise_block: int = 8  # px, side of the square cells dropped together: 4 m (ours; <= 4 KB/sample, and a
+    # cell's row is one 64-bit word, so the noise is one AND per word)
     shift: bool = True  # shift the trajectory orthogonally to its road (paper)
     shift_mean: float = 0.25  # mean lateral offset as a share of the road width, > 0 = right (ours)
     shift_std: float = 0.15  # std of the lateral offset, share of the road width (ours)
@@ -467,10 +468,11 @@ def build_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, indice
     q_past = _quantize(traj_past)
     q_main = _quantize(traj_main)
     q_cand = _quantize(traj_cand)
-    maps = [draw(plan) for plan in plans]  # one array per map: a batch array would be fresh pages every batch
-    if config.lidar_noise:
-        for label_map, k in zip(maps, keep):
-            apply_noise(label_map, k, config.noise_block)
+    maps = []  # one array per map (a batch array would be fresh pages every batch), noised while in cache
+    for r, plan in enumerate(plans):
+        maps.append(draw(plan))
+        if config.lidar_noise:
+            apply_noise(maps[-1], keep[r], config.noise_block)
     q_fut = np.concatenate([q_main[:, None], q_cand], axis=1)  # (n, 1 + NC, 40, 2)
     chosen_f = np.concatenate([np.ones((n, 1), bool), accepted], axis=1)
     tags = zip(nb.tolist(), n_unreach.tolist(), np.rint(width0 / lane).astype(np.int64).tolist())

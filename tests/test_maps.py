@@ -9,6 +9,7 @@ from synthtraj.maps import (
     PALETTE,
     ROAD,
     SIDEWALK,
+    apply_noise,
     draw,
     lidar_noise,
     noise_threshold,
@@ -73,6 +74,16 @@ def test_lidar_noise_grows_with_distance():
     np.testing.assert_array_equal(a, b)
     t = noise_threshold(0.0, 1.0, 4)
     assert t.shape == (90, 90) and t[45, 45] < 5 and t[0, 0] == 256
+
+
+def test_noise_cells_of_8_px_take_the_word_path():
+    """8 px cells (the default) are zeroed a 64-bit word at a time: the same as repeating the cells."""
+    rng = np.random.default_rng(1)
+    m = rng.integers(0, 3, (360, 360)).astype(np.uint8)
+    keep = (rng.random((45, 45)) > 0.3).astype(np.uint8)
+    a = m.copy()
+    apply_noise(a, keep, 8)
+    np.testing.assert_array_equal(a, m * np.kron(keep, np.ones((8, 8), np.uint8)))
 
 
 def test_render_grid_colours(tmp_path):
