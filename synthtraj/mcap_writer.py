@@ -29,7 +29,6 @@ from mcap.records import (
     Header,
     Metadata,
     MetadataIndex,
-    MessageIndex,
     Schema,
     Statistics,
     SummaryOffset,
