@@ -60,3 +60,10 @@ def test_report_tables_come_from_the_json(tmp_path):
     assert (tmp_path / "README.md").read_text() == text
     top = readme.read_text()
     assert "old" not in top and "| ours: mixed | 1.00" in top and top.endswith("<!-- /results:main -->\nend\n")
+    assert "over seeds" not in text  # one seed: no summary
+    other = row | {"seed": 1, "metrics": metrics | {"fde_4s": 6.0, "ade_4s": 2.0}}
+    (tmp_path / "main-cpu-seed1.json").write_text(json.dumps({"family": "main", "budget": "cpu", "seed": 1,
+                                                              "rows": [other]}))
+    text = experiments.report(tmp_path, readme)
+    assert "| ours: mixed | 0, 1 | 5.00 (4.00–6.00) | 3.00 (2.00–4.00) |" in text
+    assert "| ours: mixed | 0, 1 | 5.00 (4.00–6.00)" in readme.read_text()
