@@ -54,16 +54,12 @@ def load_checkpoint(path: str | os.PathLike, device: torch.device | str = "cpu")
     return model.to(device).eval(), ckpt
 
 
-def trajectories(ds: ShardDataset) -> tuple[np.ndarray, np.ndarray]:
-    """Past (N, 20, 2) and first ground-truth future (N, 40, 2) of every item, read sequentially (no maps
-    are cropped)."""
-    past, future = [], []
-    for r, n in zip(ds.readers, ds.sizes):
-        for i in range(n):
-            s = r[i]
-            past.append(s.past)
-            future.append(s.futures[0])
-    return np.stack(past).astype(np.float32), np.stack(future).astype(np.float32)
+def trajectories(ds: ShardDataset, indices=None) -> tuple[np.ndarray, np.ndarray]:
+    """Past (N, 20, 2) and first ground-truth future (N, 40, 2) of items `indices` (default: all, in order)
+    of ds, read sequentially (no maps are cropped)."""
+    samples = [ds.sample(int(i)) for i in (range(len(ds)) if indices is None else indices)]
+    return (np.stack([s.past for s in samples]).astype(np.float32),
+            np.stack([s.futures[0] for s in samples]).astype(np.float32))
 
 
 @torch.inference_mode()

@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from predictor.metrics import constant_velocity
+
 
 @dataclass
 class ModelConfig:
@@ -165,8 +167,9 @@ class Predictor(nn.Module):
 def base_path(past: np.ndarray, steps: int, velocity_prior: bool) -> np.ndarray:
     """What the model predicts before it learns anything: past (N, P, 2) -> (N, steps, 2) metres, constant
     velocity from the last observed step (`velocity_prior`) or standing still."""
-    v = past[:, -1] - past[:, -2] if velocity_prior else np.zeros_like(past[:, -1])
-    return past[:, -1:] + v[:, None] * np.arange(1, steps + 1, dtype=past.dtype)[None, :, None]
+    if velocity_prior:
+        return constant_velocity(past, steps)[:, 0]
+    return np.repeat(past[:, -1:], steps, axis=1)
 
 
 def fit_anchors(past: np.ndarray, futures: np.ndarray, cfg: ModelConfig, seed: int = 0,

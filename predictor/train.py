@@ -26,7 +26,7 @@ from torch.utils.data import DataLoader, DistributedSampler
 
 from predictor.cli import Command, PredictorError, Progress, pick_device, set_threads, use_bf16
 from predictor.data import BalancedBatchSampler, ShardDataset, collate, mirror
-from predictor.evaluate import evaluate_model, load_checkpoint
+from predictor.evaluate import evaluate_model, load_checkpoint, trajectories
 from predictor.losses import LEFTOVER, Loss, loss_fn
 from predictor.model import ModelConfig, Predictor, fit_anchors
 
@@ -106,10 +106,7 @@ def _anchor_trajectories(cfg: TrainConfig, model_cfg: ModelConfig, n: int = 2000
 
         ds = GeneratedSamples(min(n, 2000), model_cfg, seed=cfg.seed)
         ds.prefetch(list(range(len(ds))))
-    idx = np.unique(np.linspace(0, len(ds) - 1, min(n, len(ds))).astype(int))
-    samples = [ds.sample(int(i)) for i in idx]
-    return (np.stack([s.past for s in samples]).astype(np.float32),
-            np.stack([s.futures[0] for s in samples]).astype(np.float32))
+    return trajectories(ds, np.unique(np.linspace(0, len(ds) - 1, min(n, len(ds))).astype(int)))
 
 
 def train(cfg: TrainConfig, model_cfg: ModelConfig, log=print) -> dict:

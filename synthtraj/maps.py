@@ -153,10 +153,11 @@ def plan_maps(roads: np.ndarray, counts: np.ndarray, widths: np.ndarray, owner: 
     return plans
 
 
-def _group(plans: list[MapPlan], label: int, owner: np.ndarray, thick: np.ndarray, polys: np.ndarray) -> None:
-    """Add polylines (n, k, 2) to their maps' plans, one stroke array per (map, thickness)."""
-    if len(polys) == 0:
-        return
+def group_rows(owner: np.ndarray, thick: np.ndarray) -> tuple[np.ndarray, list[tuple[int, int, slice]]]:
+    """Rows (R,) grouped by (owner, thickness): the stable order that sorts them, and (owner, thickness,
+    slice of that order) per group. One sort (a radix sort for 16-bit keys), not one mask per group."""
+    if len(owner) == 0:
+        return np.zeros(0, np.int64), []
     span = int(thick.max()) + 1
     key = owner * span + thick
     if int(key.max()) < 1 << 16:
@@ -164,9 +165,16 @@ def _group(plans: list[MapPlan], label: int, owner: np.ndarray, thick: np.ndarra
     order = np.argsort(key, kind="stable")
     key = key[order]
     starts = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
+    ends = [*starts[1:].tolist(), len(order)]
+    return order, [(v // span, v % span, slice(a, b)) for v, a, b in zip(key[starts].tolist(), starts.tolist(), ends)]
+
+
+def _group(plans: list[MapPlan], label: int, owner: np.ndarray, thick: np.ndarray, polys: np.ndarray) -> None:
+    """Add polylines (n, k, 2) to their maps' plans, one stroke array per (map, thickness)."""
+    order, groups = group_rows(owner, thick)
     polys = polys[order]
-    for v, a, b in zip(key[starts].tolist(), starts.tolist(), [*starts[1:].tolist(), len(order)]):
-        plans[v // span].strokes[(label, v % span)] = [polys[a:b]]
+    for o, t, rows in groups:
+        plans[o].strokes[(label, t)] = [polys[rows]]
 
 
 def draw(plan: MapPlan) -> np.ndarray:

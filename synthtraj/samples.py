@@ -39,6 +39,7 @@ from synthtraj.maps import (
     MapPlan,
     apply_noise,
     draw,
+    group_rows,
     noise_keep,
     plan_maps,
     resample_rows,
@@ -486,12 +487,10 @@ def _draw_mask(taken: np.ndarray, pts: np.ndarray, owner: np.ndarray, width: np.
     masks taken[owner] (n, COARSE_SIZE, COARSE_SIZE), one cv2 call per (mask, width)."""
     px = np.rint((pts / COARSE_CELL + COARSE_SIZE / 2) * 4).astype(np.int32)  # 1/4 cells
     thick = np.maximum(np.rint(width / COARSE_CELL).astype(np.int64), 1)
-    key = owner * 4096 + thick
-    order = np.argsort(key, kind="stable")
-    key = key[order]
-    starts = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
-    for v, a, b in zip(key[starts].tolist(), starts.tolist(), [*starts[1:].tolist(), len(order)]):
-        cv2.polylines(taken[v // 4096], px[order[a:b]], False, 1, v % 4096, cv2.LINE_8, 2)
+    order, groups = group_rows(owner, thick)
+    px = px[order]
+    for o, t, rows in groups:
+        cv2.polylines(taken[o], px[rows], False, 1, t, cv2.LINE_8, 2)
 
 
 def _pad_to(roads: np.ndarray, k: int) -> np.ndarray:
