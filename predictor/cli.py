@@ -1,5 +1,5 @@
-"""What `predictor.train` and `predictor.evaluate` share: the error type, the click command class that turns
-bad input into one line `error: …` and exit code 2 (like synthtraj's CLI), device/precision choice, progress."""
+"""What the predictor CLIs share: the click command class that turns bad input (PredictorError and synthtraj's
+errors) into one line `error: …` and exit code 2 (like synthtraj's CLI), device/precision choice, progress."""
 
 from __future__ import annotations
 
@@ -10,12 +10,10 @@ import time
 import click
 import torch
 
+from predictor.errors import PredictorError
 from synthtraj.cli import OneLineErrors
-from synthtraj.errors import SynthtrajError
 
-
-class PredictorError(SynthtrajError):
-    """Bad predictor input: a checkpoint of another config, a bad option value; the message names it."""
+__all__ = ["Command", "PredictorError", "Progress", "pick_device", "set_threads", "use_bf16"]
 
 
 class Command(OneLineErrors, click.Command):

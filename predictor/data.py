@@ -93,13 +93,27 @@ class ShardDataset(Dataset):
     def __getitem__(self, i: int) -> dict:
         if not 0 <= i < len(self):
             raise IndexError(i)
-        s = self.sample(i)
-        n = len(s.futures)
-        futures = np.zeros((MAX_FUTURES, s.futures.shape[1], 2), np.float32)
-        futures[:n] = s.futures[:MAX_FUTURES]
-        mask = np.arange(MAX_FUTURES) < n
-        return {"crops": cut_crops(s.map, self.cfg), "past": s.past.astype(np.float32), "futures": futures,
-                "mask": mask, "real": bool(s.source == "kitti"), "index": int(i)}
+        return make_item(self.sample(i), self.cfg, i)
+
+
+def make_item(s, cfg: ModelConfig, index: int) -> dict:
+    """A synthtraj Sample as a training item (the format of `ShardDataset`'s items, for any sample source):
+    crops (3, S, S) uint8, past (20, 2) float32 m, futures (5, 40, 2) float32 m zero padded, mask (5,) bool,
+    real bool, index int."""
+    n = min(len(s.futures), MAX_FUTURES)
+    futures = np.zeros((MAX_FUTURES, s.futures.shape[1], 2), np.float32)
+    futures[:n] = s.futures[:MAX_FUTURES]
+    mask = np.arange(MAX_FUTURES) < n
+    return {"crops": cut_crops(s.map, cfg), "past": s.past.astype(np.float32), "futures": futures,
+            "mask": mask, "real": bool(s.source == "kitti"), "index": int(index)}
+
+
+def trajectories(ds, indices=None) -> tuple[np.ndarray, np.ndarray]:
+    """Past (N, 20, 2) and first ground-truth future (N, 40, 2) of items `indices` (default: all, in order)
+    of ds (anything with `sample(i)` and len), read sequentially (no maps are cropped)."""
+    samples = [ds.sample(int(i)) for i in (range(len(ds)) if indices is None else indices)]
+    return (np.stack([s.past for s in samples]).astype(np.float32),
+            np.stack([s.futures[0] for s in samples]).astype(np.float32))
 
 
 def collate(items: list[dict]) -> dict[str, torch.Tensor]:

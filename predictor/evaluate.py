@@ -2,7 +2,7 @@
 
 python -m predictor.evaluate --checkpoint runs/NAME/best.pt --shards kitti-test/ [--json m.json] [--png figs/]
 python -m predictor.evaluate --baseline cv --shards kitti-test/
-python -m predictor.evaluate --baseline linear --train-shards kitti-train/ --shards kitti-test/
+python -m predictor.evaluate --baseline linear|kalman|mlp --train-shards kitti-train/ --shards kitti-test/
 """
 
 from __future__ import annotations
@@ -18,49 +18,13 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from predictor.cli import Command, PredictorError, Progress, pick_device, set_threads, use_bf16
-from predictor.data import ShardDataset, collate, crop_boxes
-from predictor.metrics import (
-    LinearRegressor,
-    MetricAccumulator,
-    constant_velocity,
-    format_markdown,
-    format_table,
-)
+from predictor.baselines import BASELINES, NAMES, fit_baseline
+from predictor.checkpoint import load_checkpoint
+from predictor.cli import Command, Progress, pick_device, set_threads, use_bf16
+from predictor.data import ShardDataset, collate, crop_boxes, trajectories
+from predictor.errors import PredictorError
+from predictor.metrics import MetricAccumulator, format_markdown, format_table
 from predictor.model import ModelConfig, Predictor
-
-CHECKPOINT_KEYS = ("model", "optimizer", "config", "epoch", "best_metric")
-
-
-def load_checkpoint(path: str | os.PathLike, device: torch.device | str = "cpu") -> tuple[Predictor, dict]:
-    """Model (eval mode, on device) and the raw checkpoint dict; PredictorError naming the file if it is
-    missing, not a predictor checkpoint, or its weights do not fit its config."""
-    path = Path(path)
-    if not path.is_file():
-        raise PredictorError(f"{path}: no such checkpoint")
-    try:
-        ckpt = torch.load(path, map_location=device, weights_only=True)
-    except Exception as e:  # noqa: BLE001 (any unpickling failure means "not a checkpoint")
-        raise PredictorError(f"{path}: not a readable checkpoint ({type(e).__name__})") from None
-    if not isinstance(ckpt, dict) or any(k not in ckpt for k in CHECKPOINT_KEYS):
-        raise PredictorError(f"{path}: not a predictor checkpoint (needs keys {', '.join(CHECKPOINT_KEYS)})")
-    try:
-        cfg = ModelConfig.from_dict(ckpt["config"])
-        model = Predictor(cfg)
-        model.load_state_dict(ckpt["model"])
-    except (ValueError, TypeError, RuntimeError) as e:
-        first = str(e).strip().splitlines()[0]
-        raise PredictorError(f"{path}: weights do not match the checkpoint's model config ({first})") from None
-    return model.to(device).eval(), ckpt
-
-
-def trajectories(ds: ShardDataset, indices=None) -> tuple[np.ndarray, np.ndarray]:
-    """Past (N, 20, 2) and first ground-truth future (N, 40, 2) of items `indices` (default: all, in order)
-    of ds, read sequentially (no maps are cropped)."""
-    samples = [ds.sample(int(i)) for i in (range(len(ds)) if indices is None else indices)]
-    return (np.stack([s.past for s in samples]).astype(np.float32),
-            np.stack([s.futures[0] for s in samples]).astype(np.float32))
-
 
 @torch.inference_mode()
 def predict(model: Predictor, ds: ShardDataset, batch_size: int = 256, device: torch.device | str = "cpu",
@@ -147,11 +111,14 @@ def write_text_atomic(path: Path, text: str) -> None:
 # ------------------------------------------------------------------------------------------------- CLI
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--checkpoint", type=click.Path(path_type=Path), help="A checkpoint written by predictor.train.")
-@click.option("--baseline", type=click.Choice(["cv", "linear"]), help="Evaluate a baseline instead.")
+@click.option("--baseline", type=click.Choice(BASELINES), help="Evaluate a baseline instead: constant velocity, "
+              "least squares, a constant-velocity Kalman filter (noise fitted on --train-shards) or an MLP to K "
+              "futures (trained on --train-shards).")
 @click.option("--shards", "shards", multiple=True, required=True, type=click.Path(path_type=Path),
               help="Test shard directory (repeatable), e.g. kitti-test/.")
 @click.option("--train-shards", multiple=True, type=click.Path(path_type=Path),
-              help="Train shards to fit the linear baseline on (kitti-train/).")
+              help="Train shards to fit the linear, kalman and mlp baselines on (kitti-train/).")
+@click.option("--seed", default=0, show_default=True, type=int, help="--baseline mlp: weights and batch order.")
 @click.option("--batch-size", default=256, show_default=True, type=click.IntRange(min=1))
 @click.option("--limit", type=click.IntRange(min=1), help="Only the first N samples of each directory.")
 @click.option("--json", "json_path", type=click.Path(path_type=Path), help="Also write the metrics as JSON.")
@@ -163,13 +130,13 @@ def write_text_atomic(path: Path, text: str) -> None:
               help="auto: bf16 autocast on CPUs with AMX and on CUDA, else fp32.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(min=0))
 @click.option("--threads", type=click.IntRange(min=1), help="Torch CPU threads (default: all cores).")
-def main(checkpoint, baseline, shards, train_shards, batch_size, limit, json_path, markdown, png, png_count,
-         device, precision, workers, threads) -> None:
+def main(checkpoint, baseline, shards, train_shards, seed, batch_size, limit, json_path, markdown, png,
+         png_count, device, precision, workers, threads) -> None:
     """ADE/FDE at 1-4 s of a checkpoint or baseline on test shards (MANTRA's best-of-K protocol)."""
     if (checkpoint is None) == (baseline is None):
         raise PredictorError("give exactly one of --checkpoint or --baseline")
-    if baseline == "linear" and not train_shards:
-        raise PredictorError("--baseline linear needs --train-shards (the split it is fitted on)")
+    if baseline not in (None, "cv") and not train_shards:
+        raise PredictorError(f"--baseline {baseline} needs --train-shards (the split it is fitted on)")
     set_threads(threads)
     dev = pick_device(device)
     model, ckpt = (load_checkpoint(checkpoint, dev) if checkpoint else (None, None))
@@ -178,12 +145,9 @@ def main(checkpoint, baseline, shards, train_shards, batch_size, limit, json_pat
     protocols = ds.protocols()
     if baseline:
         past, future = trajectories(ds)
-        if baseline == "cv":
-            pred = constant_velocity(past)
-        else:
-            train = ShardDataset(list(train_shards), cfg)
-            pred = LinearRegressor().fit(*trajectories(train)).predict(past)
-        name = {"cv": "constant velocity", "linear": "linear (least squares)"}[baseline]
+        train = trajectories(ShardDataset(list(train_shards), cfg)) if train_shards else (None, None)
+        pred = fit_baseline(baseline, *train, k=cfg.k, seed=seed).predict(past)
+        name = NAMES[baseline]
     else:
         pred, future = predict(model, ds, batch_size, dev, use_bf16(precision, dev), workers,
                                progress=sys.stderr.isatty())

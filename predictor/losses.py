@@ -3,6 +3,12 @@
 Shapes: pred (B, K, T, 2) and futures (B, F, T, 2) in metres, mask (B, F) bool (True = a real future; every
 sample has at least one). The cost of a prediction/future pair is the mean over the T steps of the squared
 Euclidean distance (m²).
+
+Weighting of the trained terms: `pair` (the paper; our default) averages over every trained (prediction,
+future) pair of the batch, so a sample with more futures (or more matched predictions) weighs more; `sample`
+averages within each sample first, then over the samples, so every sample weighs the same whatever its
+number of futures (with `leftover="none"`, a synthetic sample with 1.9 futures would otherwise count 1.9
+times a one-future KITTI sample).
 """
 
 from __future__ import annotations
@@ -17,6 +23,17 @@ class Loss(str, Enum):
     multimodality = "multimodality"
     variety = "variety"
     mse = "mse"
+
+
+WEIGHTS = ("pair", "sample")
+
+
+def reduce_terms(cost: torch.Tensor, weight: torch.Tensor, weighting: str = "pair") -> torch.Tensor:
+    """Weighted mean of the loss terms cost (B, ...) with 0/1 weights of the same shape (every sample has at
+    least one term): over all terms (`pair`) or per sample, then over samples (`sample`). Scalar, m²."""
+    if weighting == "pair":
+        return (cost * weight).sum() / weight.sum()
+    return ((cost * weight).flatten(1).sum(1) / weight.flatten(1).sum(1)).mean()
 
 
 def pair_costs(pred: torch.Tensor, futures: torch.Tensor) -> torch.Tensor:
@@ -54,7 +71,7 @@ def greedy_assignment(costs: torch.Tensor, mask: torch.Tensor, leftover: str = "
 
 
 def multimodality_loss(pred: torch.Tensor, futures: torch.Tensor, mask: torch.Tensor,
-                       leftover: str = "nearest") -> torch.Tensor:
+                       leftover: str = "nearest", weighting: str = "pair") -> torch.Tensor:
     """Mean cost of the predictions against the futures the greedy matching gives them (scalar, m²).
 
     leftover "nearest" (the paper): every prediction is trained, the left-over ones towards their closest
@@ -64,32 +81,36 @@ def multimodality_loss(pred: torch.Tensor, futures: torch.Tensor, mask: torch.Te
     assign = greedy_assignment(costs, mask, leftover)  # (B, K), -1 = not trained
     matched = (assign >= 0).to(costs.dtype)
     picked = costs.gather(2, assign.clamp(min=0).unsqueeze(2)).squeeze(2)  # (B, K)
-    return (picked * matched).sum() / matched.sum()
+    return reduce_terms(picked, matched, weighting)
 
 
-def variety_loss(pred: torch.Tensor, futures: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def variety_loss(pred: torch.Tensor, futures: torch.Tensor, mask: torch.Tensor,
+                 weighting: str = "pair") -> torch.Tensor:
     """Best of K: for every real future the cost of its closest prediction, averaged (scalar, m²)."""
     best = pair_costs(pred, futures).min(dim=1).values  # (B, F)
-    m = mask.to(best.dtype)
-    return (best * m).sum() / m.sum()
+    return reduce_terms(best, mask.to(best.dtype), weighting)
 
 
-def mse_loss(pred: torch.Tensor, futures: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def mse_loss(pred: torch.Tensor, futures: torch.Tensor, mask: torch.Tensor,
+             weighting: str = "pair") -> torch.Tensor:
     """Every prediction against every real future (no multimodality: all K collapse to the mean)."""
     costs = pair_costs(pred, futures)  # (B, K, F)
-    m = mask.unsqueeze(1).to(costs.dtype).expand_as(costs)
-    return (costs * m).sum() / m.sum()
+    return reduce_terms(costs, mask.unsqueeze(1).to(costs.dtype).expand_as(costs), weighting)
 
 
 LOSSES = {Loss.multimodality: multimodality_loss, Loss.variety: variety_loss, Loss.mse: mse_loss}
 LEFTOVER = ("nearest", "none")
 
 
-def loss_fn(name: str | Loss, leftover: str = "nearest"):
-    """The loss function called `name` (multimodality, variety or mse); `leftover` applies to multimodality."""
+def loss_fn(name: str | Loss, leftover: str = "nearest", weighting: str = "pair"):
+    """The loss function called `name` (multimodality, variety or mse); `leftover` applies to multimodality,
+    `weighting` (pair or sample) to all three."""
     if leftover not in LEFTOVER:
         raise ValueError(f"leftover must be one of {LEFTOVER}, got {leftover!r}")
+    if weighting not in WEIGHTS:
+        raise ValueError(f"weighting must be one of {WEIGHTS}, got {weighting!r}")
     fn = LOSSES[Loss(name)]
+    kw = {"weighting": weighting} if weighting != "pair" else {}
     if fn is multimodality_loss and leftover != "nearest":
-        return functools.partial(multimodality_loss, leftover=leftover)
-    return fn
+        kw["leftover"] = leftover
+    return functools.partial(fn, **kw) if kw else fn

@@ -2,9 +2,9 @@
 
 Epoch e of a stream seeded S draws samples 0..per_epoch-1 of the generator run `run_seed(S, e)` (with its
 own trajectory bank), so epoch 0 holds exactly the samples `synthtraj generate --seed S` writes, and every
-later epoch is a fresh run: the training set is as large as the epochs make it. Items are
-`predictor.data.ShardDataset` items (crops, past, futures, mask, real, index), and the stream mixes with
-real shard directories: `mix="balanced"` gives every batch half real, half synthetic (BalancedBatchSampler,
+later epoch is a fresh run: the training set is as large as the epochs make it. Items are built by
+`predictor.data.make_item`, as ShardDataset's (crops, past, futures, mask, real, index), and the stream mixes
+with real shard directories: `mix="balanced"` gives every batch half real, half synthetic (BalancedBatchSampler,
 the same batches as `--mix balanced` over shards), `mix="none"` shuffles shard and generated items together.
 
 Which items a process generates depends only on (seed, epoch, rank, worker): the epoch's batches are fixed by
@@ -22,10 +22,10 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import numpy as np
-from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_info
 
-from predictor.cli import PredictorError
-from predictor.data import BalancedBatchSampler, ShardDataset, collate
+from predictor.errors import PredictorError
+from predictor.data import BalancedBatchSampler, ShardDataset, collate, make_item
 from predictor.model import ModelConfig
 from synthtraj.chain import MarkovChain, default_chain
 from synthtraj.samples import GeneratorConfig, build_samples, generate_sample
@@ -38,22 +38,22 @@ def run_seed(seed: int, epoch: int) -> int:
     return seed + epoch * EPOCH_STRIDE
 
 
-class GeneratedSamples(ShardDataset):
-    """Samples 0..n-1 of generator run `seed`, generated on access; item i is ShardDataset's item format
-    (its __getitem__ is reused; only where a Sample comes from differs). `prefetch(indices)` builds a batch
-    of samples in one vectorised call (2-3x cheaper per sample); the next accesses take them from there."""
+class GeneratedSamples(Dataset):
+    """Samples 0..n-1 of generator run `seed`, generated on access; item i is `make_item`'s format (the same as
+    a ShardDataset item). `prefetch(indices)` builds a batch of samples in one vectorised call (2-3x cheaper
+    per sample); the next accesses take them from there."""
 
     def __init__(self, n: int, cfg: ModelConfig | None = None, seed: int = 0, config: GeneratorConfig | None = None,
                  chain: MarkovChain | None = None):
+        self.n, self.seed = n, seed
+        self.real = np.zeros(n, bool)  # (n,) bool, as ShardDataset.real: none is a KITTI sample
         self.cfg = cfg or ModelConfig()
         self.config = config or GeneratorConfig()
         self.chain = chain or default_chain()
-        self.seed = seed
-        self.dirs, self.readers, self.sources = ["on-the-fly"], [], ["synthetic"]
-        self.sizes = [n]
-        self.offsets = np.array([0, n])
-        self.real = np.zeros(n, bool)
         self.ready: dict = {}  # index -> Sample built by prefetch, taken by the next access
+
+    def __len__(self) -> int:
+        return self.n
 
     def prefetch(self, indices: list[int]) -> None:
         """Build samples `indices` together (the same samples as one by one)."""
@@ -66,6 +66,11 @@ class GeneratedSamples(ShardDataset):
     def sample(self, i: int):
         s = self.ready.pop(int(i), None)
         return s if s is not None else generate_sample(self.config, self.chain, self.seed, int(i))
+
+    def __getitem__(self, i: int) -> dict:
+        if not 0 <= i < self.n:
+            raise IndexError(i)
+        return make_item(self.sample(i), self.cfg, i)
 
 
 class SyntheticStream(IterableDataset):
@@ -92,6 +97,7 @@ class SyntheticStream(IterableDataset):
         self.config.validate()
         self.chain = chain or default_chain()
         self.shards, self.rank, self.world, self.epoch = shards, rank, world, 0
+        self.skip = 0  # this rank's first batches of the epoch left out (a mid-epoch resume)
         self.n_shards = len(shards) if shards is not None else 0
         self.real = np.concatenate([shards.real if shards is not None else np.zeros(0, bool),
                                     np.zeros(per_epoch, bool)])  # (R + per_epoch,) bool
@@ -112,13 +118,13 @@ class SyntheticStream(IterableDataset):
         return self.n_batches * self.batch_size
 
     def batches(self) -> list[list[int]]:
-        """This rank's batches of the current epoch, as lists of epoch indices."""
+        """This rank's batches of the current epoch, as lists of epoch indices, less the first `skip`."""
         if self.mix == "balanced":
             self.sampler.set_epoch(self.epoch)
-            return list(self.sampler)
+            return list(self.sampler)[self.skip:]
         order = np.random.default_rng([self.seed, self.epoch]).permutation(len(self.real))
         batches = order[: self.n_batches * self.world * self.batch_size].reshape(-1, self.batch_size)
-        return batches[self.rank :: self.world].tolist()
+        return batches[self.rank :: self.world].tolist()[self.skip:]
 
     def __iter__(self) -> Iterator[dict]:
         info = get_worker_info()

@@ -1,11 +1,15 @@
-"""Train the predictor on shards; evaluate on test shards every epoch; checkpoints last.pt and best.pt.
+"""Train the predictor on shards; checkpoints last.pt (and best.pt, chosen on validation shards).
 
-python -m predictor.train --shards kitti-train/ [--shards syn/ --mix balanced] --eval-shards kitti-test/ \\
-    --epochs 10 --loss multimodality -o runs/NAME/
+python -m predictor.train --shards kitti-train/ [--shards syn/ --mix balanced] --val-shards kitti-val/ \\
+    [--eval-shards kitti-test/] --epochs 10 --loss multimodality -o runs/NAME/
 torchrun --nproc_per_node=2 -m predictor.train ...   (the same, data-parallel: gloo on CPU, NCCL on GPU)
 
-Files in the output folder: metrics.jsonl (one JSON line per epoch), last.pt, best.pt (flat dicts: model,
-optimizer, config, train_config, epoch, step, best_metric, metric). `--resume` continues from last.pt.
+After every epoch the model is evaluated on `--val-shards` (best.pt: the lowest validation FDE@4s) and on
+`--eval-shards` (reported only, never used for a choice). Without validation shards there is no best.pt, only
+last.pt: pick a model on data you do not test on. Files in the output folder: metrics.jsonl (one JSON line
+per epoch), last.pt, best.pt (flat dicts: model, optimizer, config, train_config, epoch, step, best_metric,
+metric; see predictor.checkpoint). last.pt is also written every `--checkpoint-every` steps; `--resume`
+continues from it, mid-epoch ones included, with the same batches, flips and dropout as an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -22,12 +26,14 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
-from torch.utils.data import DataLoader, DistributedSampler
+from torch.utils.data import BatchSampler, DataLoader, DistributedSampler, Sampler
 
-from predictor.cli import Command, PredictorError, Progress, pick_device, set_threads, use_bf16
-from predictor.data import BalancedBatchSampler, ShardDataset, collate, mirror
-from predictor.evaluate import evaluate_model, load_checkpoint, trajectories
-from predictor.losses import LEFTOVER, Loss, loss_fn
+from predictor.checkpoint import load_checkpoint, save_checkpoint
+from predictor.cli import Command, Progress, pick_device, set_threads, use_bf16
+from predictor.data import BalancedBatchSampler, ShardDataset, collate, mirror, trajectories
+from predictor.errors import PredictorError
+from predictor.evaluate import evaluate_model
+from predictor.losses import LEFTOVER, WEIGHTS, Loss, loss_fn
 from predictor.model import ModelConfig, Predictor, fit_anchors
 
 
@@ -36,7 +42,8 @@ class TrainConfig:
     """Training options (the CLI's flags). Optimiser settings are ours: the paper does not give them."""
 
     shards: list[str] = field(default_factory=list)  # training shard directories
-    eval_shards: list[str] = field(default_factory=list)  # evaluated after every epoch (best.pt by FDE@4s)
+    val_shards: list[str] = field(default_factory=list)  # evaluated after every epoch; best.pt by their FDE@4s
+    eval_shards: list[str] = field(default_factory=list)  # evaluated after every epoch, reported only
     out: str = "runs/default"
     epochs: int = 10
     loss: str = Loss.multimodality.value
@@ -50,7 +57,7 @@ class TrainConfig:
     seed: int = 0
     max_steps: int | None = None  # stop after this many optimiser steps in total (short runs)
     limit: int | None = None  # first N samples of each training directory
-    eval_limit: int | None = None  # first N samples of each eval directory
+    eval_limit: int | None = None  # first N samples of each val and eval directory
     workers: int = 1  # DataLoader worker processes per training process
     device: str = "auto"
     precision: str = "auto"  # auto | bf16 | fp32 (autocast; weights and optimiser stay fp32)
@@ -59,6 +66,8 @@ class TrainConfig:
     single_future: bool = False  # train on the first ground truth only (the paper's MSE and Variety rows)
     mirror: bool = True  # left-right mirror half the training samples at random (ours)
     leftover: str = "none"  # multimodality: predictions left unmatched: "nearest" (paper) or "none" (ours)
+    weighting: str = "pair"  # loss terms averaged over all (prediction, future) pairs, or per "sample" first
+    checkpoint_every: int | None = None  # also write last.pt every N optimiser steps (mid-epoch, resumable)
     dump_rank_weights: bool = False  # write rank{r}.pt at the end (the distributed test compares them)
 
     def validate(self) -> None:
@@ -82,12 +91,10 @@ class TrainConfig:
         Loss(self.loss)
         if self.leftover not in LEFTOVER:
             raise PredictorError(f"--leftover must be one of {', '.join(LEFTOVER)}, got {self.leftover!r}")
-
-
-def _atomic_save(obj: dict, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+        if self.weighting not in WEIGHTS:
+            raise PredictorError(f"--weighting must be one of {', '.join(WEIGHTS)}, got {self.weighting!r}")
+        if self.checkpoint_every is not None and self.checkpoint_every < 1:
+            raise PredictorError(f"--checkpoint-every must be >= 1, got {self.checkpoint_every}")
 
 
 def _distributed() -> tuple[int, int, int]:
@@ -127,76 +134,146 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, log=print) -> dict:
             dist.destroy_process_group()
 
 
-def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, device: torch.device, log) -> dict:
-    out = Path(cfg.out)
-    main_rank = rank == 0
-    last, best = out / "last.pt", out / "best.pt"
-    if not cfg.resume and last.exists():
-        raise PredictorError(f"{last} exists: pass --resume to continue it, or choose another -o")
-    if cfg.resume and not last.exists():
-        raise PredictorError(f"--resume: {last} does not exist")
+class SkipBatches(Sampler[list[int]]):
+    """A batch sampler without its first `skip` batches of the current epoch (a mid-epoch resume), which are
+    never loaded; `set_epoch` passes through. skip applies to one epoch: set it to 0 for the next."""
 
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed)
-    ckpt = None
-    if cfg.resume:
-        _, ckpt = load_checkpoint(last)
-        if ckpt["config"] != model_cfg.to_dict():
-            diff = sorted(k for k, v in ckpt["config"].items() if model_cfg.to_dict().get(k) != v)
-            raise PredictorError(f"{last}: checkpoint of another model config (differs in {', '.join(diff)})")
-    model = Predictor(model_cfg).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    start_epoch, step, best_metric = 0, 0, math.inf
-    if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        start_epoch, step, best_metric = ckpt["epoch"] + 1, ckpt.get("step", 0), ckpt["best_metric"]
-        if start_epoch >= cfg.epochs:
-            raise PredictorError(f"{last}: already trained {start_epoch} epochs; raise --epochs to continue")
+    def __init__(self, batches, skip: int = 0):
+        self.batches, self.skip = batches, skip
 
-    train_ds = ShardDataset(cfg.shards, model_cfg, limit=cfg.limit) if cfg.shards else None
-    eval_ds = ShardDataset(cfg.eval_shards, model_cfg, limit=cfg.eval_limit) if cfg.eval_shards else None
+    def set_epoch(self, epoch: int) -> None:
+        if hasattr(self.batches, "set_epoch"):
+            self.batches.set_epoch(epoch)
+        else:
+            self.batches.sampler.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return len(self.batches)  # the epoch's full length: progress and the schedule count skipped batches
+
+    def __iter__(self):
+        for j, b in enumerate(self.batches):
+            if j >= self.skip:
+                yield b
+
+
+def build_loader(cfg: TrainConfig, model_cfg: ModelConfig, train_ds: ShardDataset | None, rank: int, world: int):
+    """The training (sampler, loader) for cfg: balanced or shuffled batches over the shard directories, or
+    the on-the-fly stream. sampler has `set_epoch` and `skip` (batches of the epoch not loaded);
+    len(loader) is the batches of a whole epoch."""
     if cfg.synthetic == "on-the-fly":  # generated in the loader workers; --mix as over shard directories
         from predictor.stream import stream_loader
 
-        sampler, loader = stream_loader(cfg, model_cfg, train_ds, rank, world)
-        train_ds = sampler
-    elif cfg.mix == "balanced":
-        sampler = BalancedBatchSampler(train_ds.real, cfg.batch_size, cfg.seed, rank, world)
-        loader = DataLoader(train_ds, batch_sampler=sampler, num_workers=cfg.workers, collate_fn=collate,
-                            persistent_workers=cfg.workers > 0)
+        return stream_loader(cfg, model_cfg, train_ds, rank, world)
+    if cfg.mix == "balanced":
+        batches = BalancedBatchSampler(train_ds.real, cfg.batch_size, cfg.seed, rank, world)
     else:
         if len(train_ds) < cfg.batch_size * world:
             raise PredictorError(f"--shards: {len(train_ds)} samples, fewer than one batch of "
                                  f"{cfg.batch_size} per process ({world} processes); lower --batch-size")
-        sampler = DistributedSampler(train_ds, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed,
-                                     drop_last=True)
-        loader = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=sampler, drop_last=True,
-                            num_workers=cfg.workers, collate_fn=collate, persistent_workers=cfg.workers > 0)
+        batches = BatchSampler(DistributedSampler(train_ds, num_replicas=world, rank=rank, shuffle=True,
+                                                  seed=cfg.seed, drop_last=True), cfg.batch_size, drop_last=True)
+    sampler = SkipBatches(batches)
+    loader = DataLoader(train_ds, batch_sampler=sampler, num_workers=cfg.workers, collate_fn=collate,
+                        persistent_workers=cfg.workers > 0)
+    return sampler, loader
+
+
+def _open_run(cfg: TrainConfig, model_cfg: ModelConfig, last: Path) -> dict | None:
+    """The checkpoint to resume from (None for a fresh run); PredictorError for a run that cannot go on."""
+    if not cfg.resume and last.exists():
+        raise PredictorError(f"{last} exists: pass --resume to continue it, or choose another -o")
+    if cfg.resume and not last.exists():
+        raise PredictorError(f"--resume: {last} does not exist")
+    if not cfg.resume:
+        return None
+    _, ckpt = load_checkpoint(last)
+    if ckpt["config"] != model_cfg.to_dict():
+        diff = sorted(k for k, v in ckpt["config"].items() if model_cfg.to_dict().get(k) != v)
+        raise PredictorError(f"{last}: checkpoint of another model config (differs in {', '.join(diff)})")
+    return ckpt
+
+
+def _evaluate(record: dict, prefix: str, model: Predictor, ds: ShardDataset | None, device, bf16) -> float:
+    """Evaluate on ds into record (prefix_ade_1s, ..., prefix_seconds); FDE@4s, or inf without ds."""
+    if ds is None:
+        return math.inf
+    t = time.perf_counter()
+    metrics = evaluate_model(model, ds, batch_size=256, device=device, bf16=bf16)
+    record |= {f"{prefix}_{k}": v for k, v in metrics.items()}
+    record[f"{prefix}_seconds"] = round(time.perf_counter() - t, 2)
+    return metrics["fde_4s"]
+
+
+def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, device: torch.device, log) -> dict:
+    out = Path(cfg.out)
+    main_rank = rank == 0
+    last, best = out / "last.pt", out / "best.pt"
+    ckpt = _open_run(cfg, model_cfg, last)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    model = Predictor(model_cfg).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    start_epoch, skip, step, best_metric, partial, rng_after_iter = 0, 0, 0, math.inf, {}, None
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        step, best_metric = ckpt.get("step", 0), ckpt["best_metric"]
+        if ckpt.get("batch") is not None:  # written mid-epoch: go on inside that epoch
+            start_epoch, skip, partial = ckpt["epoch"], ckpt["batch"], ckpt.get("partial", {})
+            rng_after_iter = ckpt.get("rng")  # the epoch's loader iterator had drawn its seed before it
+        else:
+            start_epoch = ckpt["epoch"] + 1
+            if "rng" in ckpt:  # dropout (and loader seeds) continue as if never interrupted
+                torch.set_rng_state(ckpt["rng"])
+        if start_epoch >= cfg.epochs or (cfg.max_steps is not None and step >= cfg.max_steps):
+            raise PredictorError(f"{last}: already trained {start_epoch} epochs ({step} steps); raise --epochs "
+                                 "or --max-steps to continue")
+
+    train_ds = ShardDataset(cfg.shards, model_cfg, limit=cfg.limit) if cfg.shards else None
+    val_ds = ShardDataset(cfg.val_shards, model_cfg, limit=cfg.eval_limit) if cfg.val_shards else None
+    eval_ds = ShardDataset(cfg.eval_shards, model_cfg, limit=cfg.eval_limit) if cfg.eval_shards else None
+    sampler, loader = build_loader(cfg, model_cfg, train_ds, rank, world)
+    if cfg.synthetic == "on-the-fly":
+        train_ds = sampler
     if ckpt is None and model_cfg.anchors:  # before DDP, which broadcasts rank 0's buffers
         past, fut = _anchor_trajectories(cfg, model_cfg)
         model.anchors.copy_(torch.from_numpy(fit_anchors(past, fut, model_cfg, seed=cfg.seed)))
     net = DistributedDataParallel(model) if world > 1 else model
     bf16 = use_bf16(cfg.precision, device)
-    criterion = loss_fn(cfg.loss, cfg.leftover)
+    criterion = loss_fn(cfg.loss, cfg.leftover, cfg.weighting)
     if main_rank:
         out.mkdir(parents=True, exist_ok=True)
         n_params = sum(p.numel() for p in model.parameters())
         log(f"train {len(train_ds)} samples ({int(train_ds.real.sum())} real) from {', '.join(cfg.shards) or '-'}"
             f"{' + on-the-fly synthetic' if cfg.synthetic != 'none' else ''}; "
-            f"eval {len(eval_ds) if eval_ds else 0}; model {n_params / 1e6:.2f}M params, width "
-            f"{model_cfg.width}; {world} process(es) x batch {cfg.batch_size}; {device}, "
-            f"{'bf16 autocast' if bf16 else 'fp32'}, {torch.get_num_threads()} threads")
+            f"val {len(val_ds) if val_ds else 0}; eval {len(eval_ds) if eval_ds else 0}; model "
+            f"{n_params / 1e6:.2f}M params, width {model_cfg.width}; {world} process(es) x batch {cfg.batch_size}; "
+            f"{device}, {'bf16 autocast' if bf16 else 'fp32'}, {torch.get_num_threads()} threads"
+            f"{f'; resumed at epoch {start_epoch + 1}, step {step}' if ckpt is not None else ''}")
+
+    def state(epoch: int, batch: int | None = None, **extra) -> dict:
+        return {"model": model.state_dict(), "optimizer": opt.state_dict(), "config": model_cfg.to_dict(),
+                "train_config": asdict(cfg), "epoch": epoch, "batch": batch, "step": step,
+                "best_metric": best_metric, "metric": "val_fde_4s" if val_ds is not None else None,
+                "rng": torch.get_rng_state(), **extra}
 
     record: dict = {}
     total_steps = min(cfg.epochs * len(loader), cfg.max_steps or math.inf)
     for epoch in range(start_epoch, cfg.epochs):
         flips = torch.Generator().manual_seed((cfg.seed * 100_003 + epoch) * 1024 + rank)  # resumes alike
+        for _ in range(skip if cfg.mirror else 0):  # the flips of the batches done before the resume
+            torch.rand(cfg.batch_size, generator=flips)
         sampler.set_epoch(epoch)
+        sampler.skip = skip
         model.train()
-        t0, seen, loss_sum, n_batches = time.perf_counter(), 0, 0.0, 0
+        t0 = time.perf_counter() - partial.get("seconds", 0.0)
+        seen, loss_sum, n_batches = partial.get("seen", 0), partial.get("loss_sum", 0.0), partial.get("batches", 0)
         bar = Progress(len(loader), f"epoch {epoch + 1}/{cfg.epochs}", main_rank)
-        for j, batch in enumerate(loader):
+        batches = iter(loader)
+        if rng_after_iter is not None:
+            torch.set_rng_state(rng_after_iter)
+            rng_after_iter = None
+        for j, batch in enumerate(batches, start=skip):
             past, crops = batch["past"].to(device), batch["crops"].to(device)
             futures, mask = batch["futures"].to(device), batch["mask"].to(device)
             if cfg.single_future:
@@ -222,30 +299,27 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
             bar.update(j + 1, f"loss {loss_sum / n_batches:.3f} {rate:.0f} samples/s")
             if cfg.max_steps is not None and step >= cfg.max_steps:
                 break
+            if (main_rank and cfg.checkpoint_every and step % cfg.checkpoint_every == 0
+                    and j + 1 < len(loader)):
+                partial = {"seen": seen, "loss_sum": loss_sum, "batches": n_batches,
+                           "seconds": time.perf_counter() - t0}
+                save_checkpoint(state(epoch, j + 1, partial=partial), last)
+        skip, partial = 0, {}
         train_time = time.perf_counter() - t0
         record = {"epoch": epoch, "step": step, "train_loss": loss_sum / max(n_batches, 1), "loss": cfg.loss,
                   "train_samples": seen * world, "train_seconds": round(train_time, 2),
                   "samples_per_s": round(seen * world / train_time, 1)}
         if main_rank:
-            if eval_ds is not None:
-                t1 = time.perf_counter()
-                metrics = evaluate_model(model, eval_ds, batch_size=256, device=device, bf16=bf16)
-                record |= {f"eval_{k}": v for k, v in metrics.items()}
-                record["eval_seconds"] = round(time.perf_counter() - t1, 2)
-                metric = metrics["fde_4s"]
-            else:
-                metric = record["train_loss"]
+            metric = _evaluate(record, "val", model, val_ds, device, bf16)
+            _evaluate(record, "eval", model, eval_ds, device, bf16)
             improved = metric < best_metric
             best_metric = min(best_metric, metric)
             record["best_metric"] = best_metric
-            state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "config": model_cfg.to_dict(),
-                     "train_config": asdict(cfg), "epoch": epoch, "step": step, "best_metric": best_metric,
-                     "metric": "eval_fde_4s" if eval_ds is not None else "train_loss"}
             with open(out / "metrics.jsonl", "a") as f:
                 f.write(json.dumps(record) + "\n")
-            _atomic_save(state, last)
+            save_checkpoint(state(epoch), last)
             if improved:
-                _atomic_save(state, best)
+                save_checkpoint(state(epoch), best)
             shown = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in record.items()}
             log(json.dumps(shown))
         if world > 1:
@@ -253,15 +327,18 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
         if cfg.max_steps is not None and step >= cfg.max_steps:
             break
     if cfg.dump_rank_weights:
-        _atomic_save({k: v.cpu() for k, v in model.state_dict().items()}, out / f"rank{rank}.pt")
+        save_checkpoint({k: v.cpu() for k, v in model.state_dict().items()}, out / f"rank{rank}.pt")
     return record
 
 
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--shards", multiple=True, type=click.Path(path_type=Path), help="Training shard directory "
               "(repeatable: real and synthetic).")
-@click.option("--eval-shards", multiple=True, type=click.Path(path_type=Path), help="Test shards, "
-              "evaluated every epoch (repeatable).")
+@click.option("--val-shards", multiple=True, type=click.Path(path_type=Path), help="Validation shards "
+              "(e.g. from `synthtraj convert --split val`), evaluated every epoch; best.pt is the epoch with their "
+              "lowest FDE@4s. Without them there is no best.pt (repeatable).")
+@click.option("--eval-shards", multiple=True, type=click.Path(path_type=Path), help="Test shards, evaluated "
+              "every epoch and reported in metrics.jsonl only: never used to pick a model (repeatable).")
 @click.option("-o", "--out", required=True, type=click.Path(path_type=Path), help="Run folder.")
 @click.option("--epochs", default=10, show_default=True, type=int)
 @click.option("--loss", type=click.Choice([m.value for m in Loss]), default="multimodality", show_default=True)
@@ -278,7 +355,7 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--max-steps", type=int, help="Stop after this many optimiser steps.")
 @click.option("--limit", type=click.IntRange(min=1), help="First N samples of each training directory.")
-@click.option("--eval-limit", type=click.IntRange(min=1), help="First N samples of each eval directory.")
+@click.option("--eval-limit", type=click.IntRange(min=1), help="First N samples of each val and eval directory.")
 @click.option("--width", default=256, show_default=True, type=click.IntRange(min=4),
               help="Hidden size of every GRU and code; 256 = the paper, 64 = a quick CPU model.")
 @click.option("--no-attention", is_flag=True, help="Ablation: the controller state is the code itself.")
@@ -297,19 +374,27 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 @click.option("--leftover", type=click.Choice(LEFTOVER), default="none", show_default=True,
               help="Multimodality loss: predictions left unmatched go to their nearest future (the paper) or "
               "are not trained (none: with one ground truth, only the best prediction learns).")
+@click.option("--weighting", type=click.Choice(WEIGHTS), default="pair", show_default=True,
+              help="Loss terms averaged over all trained (prediction, future) pairs of the batch, or per sample "
+              "first (every sample weighs the same whatever its number of futures).")
+@click.option("--checkpoint-every", type=click.IntRange(min=1), help="Also write last.pt every N steps "
+              "(mid-epoch; --resume continues from there).")
 @click.option("--no-anchors", is_flag=True, help="Start the K futures from one baseline, not from K k-means "
               "anchors of the training futures.")
 @click.option("--dump-rank-weights", is_flag=True, hidden=True)
-def main(shards, eval_shards, out, epochs, loss, mix, synthetic, synthetic_per_epoch, batch_size, lr, schedule, seed,
-         max_steps, limit, eval_limit, width, no_attention, no_velocity_prior, workers, device, precision, threads,
-         resume, single_future, mirror, leftover, no_anchors, dump_rank_weights) -> None:
+def main(shards, val_shards, eval_shards, out, epochs, loss, mix, synthetic, synthetic_per_epoch, batch_size, lr,
+         schedule, seed, max_steps, limit, eval_limit, width, no_attention, no_velocity_prior, workers, device,
+         precision, threads, resume, single_future, mirror, leftover, weighting, checkpoint_every, no_anchors,
+         dump_rank_weights) -> None:
     """Train the paper's multi-future predictor on shard directories."""
-    cfg = TrainConfig(shards=[str(s) for s in shards], eval_shards=[str(s) for s in eval_shards], out=str(out),
+    cfg = TrainConfig(shards=[str(s) for s in shards], val_shards=[str(s) for s in val_shards],
+                      eval_shards=[str(s) for s in eval_shards], out=str(out),
                       epochs=epochs, loss=loss, mix=mix, synthetic=synthetic,
                       synthetic_per_epoch=synthetic_per_epoch, batch_size=batch_size, lr=lr, schedule=schedule, seed=seed,
                       max_steps=max_steps, limit=limit, eval_limit=eval_limit, workers=workers, device=device,
                       precision=precision, threads=threads, resume=resume, single_future=single_future,
-                      mirror=mirror, leftover=leftover, dump_rank_weights=dump_rank_weights)
+                      mirror=mirror, leftover=leftover, weighting=weighting, checkpoint_every=checkpoint_every,
+                      dump_rank_weights=dump_rank_weights)
     model_cfg = ModelConfig(width=width, attention=not no_attention, velocity_prior=not no_velocity_prior,
                             anchors=not no_anchors)
     train(cfg, model_cfg, log=lambda s: print(s, flush=True))

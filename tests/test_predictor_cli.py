@@ -15,6 +15,7 @@ from click.testing import CliRunner
 from test_predictor_data import make_shards
 
 from predictor import evaluate, train
+from predictor.checkpoint import save_checkpoint
 from predictor.data import ShardDataset
 from predictor.model import ModelConfig, fit_anchors
 
@@ -38,11 +39,11 @@ def train_args(shards, out, *extra) -> list:
 
 def test_train_then_evaluate(shards, tmp_path):
     out = tmp_path / "run"
-    r = run(train.main, train_args(shards, out, "--epochs", "2", "--limit", "8"))
+    r = run(train.main, train_args(shards, out, "--epochs", "2", "--limit", "8", "--val-shards", shards["real"]))
     assert r.exit_code == 0, r.output
     lines = [json.loads(s) for s in (out / "metrics.jsonl").read_text().splitlines()]
     assert [x["epoch"] for x in lines] == [0, 1] and lines[1]["step"] == 4  # 8 samples / batch 4, 2 epochs
-    assert {"train_loss", "eval_fde_4s", "eval_ade_1s", "samples_per_s"} <= set(lines[0])
+    assert {"train_loss", "eval_fde_4s", "eval_ade_1s", "val_fde_4s", "samples_per_s"} <= set(lines[0])
     ckpt = torch.load(out / "last.pt", weights_only=True)
     assert {"model", "optimizer", "config", "epoch", "best_metric"} <= set(ckpt) and ckpt["epoch"] == 1
     assert ckpt["config"]["width"] == 8
@@ -52,8 +53,9 @@ def test_train_then_evaluate(shards, tmp_path):
     fut = np.stack([ds.sample(i).futures[0] for i in range(8)]).astype(np.float32)
     cfg = ModelConfig.from_dict(ckpt["config"])
     np.testing.assert_allclose(ckpt["model"]["anchors"].numpy(), fit_anchors(past, fut, cfg), rtol=1e-5)
-    best = torch.load(out / "best.pt", weights_only=True)
-    assert best["best_metric"] == min(x["eval_fde_4s"] for x in lines)
+    best = torch.load(out / "best.pt", weights_only=True)  # chosen on validation, not on the test shards
+    assert best["metric"] == "val_fde_4s" and best["best_metric"] == min(x["val_fde_4s"] for x in lines)
+    assert best["epoch"] == min(lines, key=lambda x: x["val_fde_4s"])["epoch"]
 
     js, md, png = tmp_path / "m.json", tmp_path / "m.md", tmp_path / "png"
     r = run(evaluate.main, ["--checkpoint", out / "best.pt", "--shards", shards["test"], "--json", js,
@@ -62,9 +64,51 @@ def test_train_then_evaluate(shards, tmp_path):
     assert "protocol mantra" in r.output and "FDE 4s" in r.output
     m = json.loads(js.read_text())
     assert m["n"] == 9 and m["k"] == 5 and m["protocol"] == ["mantra"]
-    assert m["fde_4s"] == pytest.approx(best["best_metric"], rel=1e-4)  # same numbers as training's eval
+    assert m["fde_4s"] == pytest.approx(lines[best["epoch"]]["eval_fde_4s"], rel=1e-4)  # as training's eval
     assert "| method |" in md.read_text()
     assert len(list(png.glob("sample_*.png"))) == 2
+
+
+def test_without_val_shards_there_is_no_best(shards, tmp_path):
+    out = tmp_path / "run"
+    r = run(train.main, train_args(shards, out, "--epochs", "2", "--limit", "8"))  # test shards: report only
+    assert r.exit_code == 0, r.output
+    assert (out / "last.pt").exists() and not (out / "best.pt").exists()
+    assert torch.load(out / "last.pt", weights_only=True)["metric"] is None
+
+
+@pytest.mark.parametrize("crash_at", [2, 4])
+def test_mid_epoch_resume_equals_an_uninterrupted_run(shards, tmp_path, monkeypatch, crash_at):
+    """Killed right after a mid-epoch checkpoint (epoch 0 at step 4, or epoch 1 at step 8), a resumed run
+    ends with the weights of one never stopped: the same batches, mirror flips, dropout and learning rates."""
+    def cfg(name: str, resume: bool = False) -> train.TrainConfig:
+        # 12 synthetic + 10 real, balanced batches of 4: 6 steps an epoch; last.pt at steps 2, 4, 6 (epoch end)
+        return train.TrainConfig(shards=[str(shards["syn"]), str(shards["real"])], mix="balanced", epochs=2,
+                                 batch_size=4, workers=0, precision="fp32", threads=1, checkpoint_every=2,
+                                 out=str(tmp_path / name), resume=resume)
+
+    model_cfg = ModelConfig(width=8)
+    train.train(cfg("whole"), model_cfg, log=lambda s: None)
+    saved = []
+
+    def save_then_crash(state, path):
+        save_checkpoint(state, path)
+        saved.append((state["step"], state["batch"]))
+        if len(saved) == crash_at:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(train, "save_checkpoint", save_then_crash)
+    with pytest.raises(KeyboardInterrupt):
+        train.train(cfg("cut"), model_cfg, log=lambda s: None)
+    monkeypatch.undo()
+    assert saved[-1] == ((4, 4) if crash_at == 2 else (8, 2))  # (step, batches done in its epoch)
+    train.train(cfg("cut", resume=True), model_cfg, log=lambda s: None)
+    whole = torch.load(tmp_path / "whole" / "last.pt", weights_only=True)
+    cut = torch.load(tmp_path / "cut" / "last.pt", weights_only=True)
+    assert cut["step"] == whole["step"] == 12
+    assert all(torch.equal(whole["model"][k], cut["model"][k]) for k in whole["model"])
+    lines = [json.loads(s) for s in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
+    assert [x["epoch"] for x in lines] == [0, 1] and lines[-1]["train_samples"] == 24  # the whole epoch
 
 
 def test_baselines(shards, tmp_path):
