@@ -1,17 +1,23 @@
 """The paper's experiments on KITTI, one command per family; each generates its data, trains, evaluates.
 
-python -m predictor.experiments main      --budget cpu -o results/   # Table 2: real / synthetic / mixed + baselines
+python -m predictor.experiments main      --budget cpu -o results/   # Table 2: real / synthetic / mixed, the paper
+                                                                     # recipe + CV, linear, Kalman, MLP baselines
 python -m predictor.experiments losses    --budget cpu -o results/   # Table 3: MSE / Variety / Multimodality, mixed
 python -m predictor.experiments ablations --budget cpu -o results/   # Table 4: no noise / shift / unreachable, N=1, no attention
 python -m predictor.experiments clusters  --budget cpu -o results/   # Fig. 4: C = 20, 40, 60, 80
+python -m predictor.experiments mixing    --budget cpu -o results/   # fair mixing: per-sample weight, clean train, 2x steps
 python -m predictor.experiments report -o results/                   # results/README.md (+ README headline) from the JSON
 
-Every run of a family trains for the same number of optimiser steps (the budget), on the KITTI train split
-converted once, synthetic data generated once per generator setting, and is evaluated once at its end on the
-2907 KITTI test windows (`mantra` protocol): the model of the last step, never one picked on the test set.
-Everything lands under --work (data, run folders with checkpoints every epoch); a family that is run again
-skips finished runs and resumes an interrupted one from its last checkpoint. Raw numbers go to
-results/<family>.json with protocol, budget, seed, hardware, wall time and git commit.
+`--seed 0 --seed 1 --seed 2` runs a family for each seed in turn (its own synthetic set and training run);
+the report gives every row's mean and min–max over the seeds found in results/, the paper's number beside it.
+
+Every run of a family trains for the same number of optimiser steps (the budget; rows marked 2x get twice as
+many), on the KITTI train split converted once, synthetic data generated once per generator setting, and is
+evaluated once at its end on the 2907 KITTI test windows (`mantra` protocol): the model of the last step, never
+one picked on the test set. Everything lands under --work (data, run folders with a checkpoint every epoch and
+every `checkpoint_every` steps); a family that is run again skips finished runs and resumes an interrupted one
+from its last checkpoint, mid-epoch included. Raw numbers go to results/<family>-<budget>[-seedN].json with
+protocol, budget, seed, hardware, load average, wall time and git commit.
 """
 
 from __future__ import annotations
@@ -27,24 +33,60 @@ from pathlib import Path
 import click
 import torch
 
-from predictor.cli import Command, PredictorError, set_threads
-from predictor.data import ShardDataset
-from predictor.evaluate import evaluate_model, load_checkpoint, trajectories, write_text_atomic
-from predictor.metrics import LinearRegressor, constant_velocity, evaluate_arrays
+from predictor.baselines import NAMES, fit_baseline
+from predictor.checkpoint import load_checkpoint
+from predictor.cli import Command, set_threads
+from predictor.data import ShardDataset, trajectories
+from predictor.errors import PredictorError
+from predictor.evaluate import evaluate_model, write_text_atomic
+from predictor.metrics import evaluate_arrays
 from predictor.model import ModelConfig
 from predictor.train import TrainConfig, train
 
-# Paper, Tables 2-4 (KITTI, K = 5, metres): ADE and FDE at 1-4 s where the paper gives them.
+# The paper's numbers (KITTI, K = 5, metres), per family: the table they come from, its rows (ADE and FDE at
+# 1-4 s where given) and which of our rows each stands beside.
+def _m(*v: float) -> dict[str, float]:
+    keys = [f"ade_{i}s" for i in range(1, 5)] + [f"fde_{i}s" for i in range(1, 5)]
+    return dict(zip(keys, v)) if len(v) == 8 else {"ade_4s": v[0], "fde_4s": v[1]}
+
+
+PAPER_MIXED = _m(0.22, 0.38, 0.59, 0.89, 0.35, 0.73, 1.29, 2.27)
+PAPER_REAL = _m(0.31, 0.53, 0.78, 1.24, 0.51, 0.95, 1.63, 2.95)
 PAPER = {
-    "main": {
-        "Kalman": {"ade_4s": 3.03, "fde_4s": 7.41},
-        "Linear": {"ade_4s": 1.64, "fde_4s": 4.73},
-        "MLP": {"ade_4s": 1.53, "fde_4s": 4.12},
-        "MANTRA": {"ade_4s": 0.94, "fde_4s": 2.48},
-        "ours synthetic": {"ade_4s": 1.31, "fde_4s": 3.44},
-        "ours real": {"ade_4s": 1.24, "fde_4s": 2.95},
-        "ours mixed": {"ade_4s": 0.89, "fde_4s": 2.27},
-    },
+    "main": {"table": "Table 2", "rows": {
+        "Kalman": _m(0.51, 1.14, 1.99, 3.03, 0.97, 2.54, 4.71, 7.41),
+        "Linear": _m(0.20, 0.49, 0.96, 1.64, 0.40, 1.18, 2.56, 4.73),
+        "MLP": _m(0.20, 0.49, 0.93, 1.53, 0.40, 1.17, 2.39, 4.12),
+        "MANTRA": _m(0.17, 0.36, 0.61, 0.94, 0.30, 0.75, 1.43, 2.48),
+        "ours synthetic": _m(0.32, 0.54, 0.85, 1.31, 0.52, 1.01, 1.90, 3.44),
+        "ours real": PAPER_REAL,
+        "ours mixed": PAPER_MIXED},
+        "match": {"Kalman": "Kalman", "linear": "Linear", "MLP": "MLP", "synthetic": "ours synthetic",
+                  "real": "ours real", "mixed": "ours mixed", "paper recipe (real)": "ours real",
+                  "paper recipe (mixed)": "ours mixed"}},
+    "losses": {"table": "Table 3", "rows": {
+        "MSE": _m(0.35, 0.68, 1.16, 1.81, 0.59, 1.42, 2.75, 4.68),
+        "Variety Loss": _m(0.34, 0.54, 0.80, 1.19, 0.53, 0.94, 1.70, 3.03),
+        "Multimodality Loss": PAPER_MIXED},
+        "match": {"mse": "MSE", "variety": "Variety Loss", "multimodality": "Multimodality Loss"}},
+    "ablations": {"table": "Table 4", "rows": {
+        "Ours": PAPER_MIXED,
+        "No LiDAR noise": _m(0.23, 0.40, 0.62, 0.92, 0.37, 0.75, 1.34, 2.35),
+        "No trajectory shift": _m(0.26, 0.45, 0.68, 0.99, 0.43, 0.83, 1.42, 2.40),
+        "No unreachable roads": _m(0.29, 0.48, 0.72, 1.06, 0.47, 0.87, 1.50, 2.62),
+        "Single chain states": _m(0.37, 0.55, 0.81, 1.18, 0.54, 0.97, 1.68, 2.91),
+        "No attention": _m(0.42, 0.80, 1.31, 2.02, 0.70, 1.61, 3.03, 5.15)},
+        "match": {"full model": "Ours", "no lidar noise": "No LiDAR noise", "no shift": "No trajectory shift",
+                  "no unreachable roads": "No unreachable roads", "single chain states (N=1)": "Single chain states",
+                  "no attention": "No attention"}},
+    # Fig. 4 is a plot: its text gives only C = 40 (the model of Table 2) as the best and "FDE under 3 m for
+    # every C"; the other points are not in the text.
+    "clusters": {"table": "Fig. 4", "rows": {"C=40 (Tables 2-4)": PAPER_MIXED},
+                 "match": {"C=40": "C=40 (Tables 2-4)"},
+                 "note": "Fig. 4 gives C = 20, 60, 80 only as a plot (FDE@4s under 3 m for every C, best at 40)."},
+    "mixing": {"table": "Table 2", "rows": {"ours real": PAPER_REAL, "ours mixed": PAPER_MIXED},
+               "match": {"real": "ours real", "mixed": "ours mixed"},
+               "note": "The paper does not measure these; its mixed (2.27) and real (2.95) rows for reference."},
 }
 
 
@@ -66,11 +108,13 @@ class Budget:
     workers: int = 1  # DataLoader worker processes
     precision: str = "auto"  # bf16 autocast where the hardware runs it fast (AMX CPUs, CUDA), else fp32
     threads: int | None = None  # torch CPU threads (None: every core; 1 is far faster on a busy machine)
+    checkpoint_every: int = 250  # last.pt every N steps as well as every epoch (an interrupted run loses little)
 
 
 BUDGETS = {
     "cpu": Budget("cpu", width=128, steps=1500, batch_size=32, synthetic=16000, workers=0),
-    "full": Budget("full", width=256, steps=20000, batch_size=64, synthetic=16000),
+    "long": Budget("long", width=128, steps=6000, batch_size=32, synthetic=16000, workers=0),
+    "full": Budget("full", width=256, steps=20000, batch_size=64, synthetic=16000, checkpoint_every=1000),
 }
 
 
@@ -89,13 +133,25 @@ class Run:
     attention: bool = True
     anchors: bool = True  # K k-means anchors of the training futures (ours; False: the paper's head)
     leftover: str = "none"  # multimodality's unmatched predictions: "none" (ours) or "nearest" (the paper)
+    velocity_prior: bool = True  # decode residuals over constant velocity (ours; False: the paper)
+    mirror: bool = True  # mirror half the training samples (ours; False: the paper)
+    schedule: str = "cosine"  # learning rate (ours; "constant": the paper, which gives none)
+    weighting: str = "pair"  # loss over all matched pairs (the paper) or per "sample" first
+    train_protocol: str = "mantra"  # KITTI train split protocol; "clean" keeps MANTRA's zeroed windows real
+    steps_scale: int = 1  # times the budget's steps (2 with mixed data: as many real samples as real-only)
 
     def key(self) -> str:
         """Folder name of the run: its settings, not its name, so equal rows of two families share one run
-        (main's mixed is losses' multimodality and ablations' full model)."""
+        (main's mixed is losses' multimodality and ablations' full model). Settings at their defaults add
+        nothing, so the folders of runs made before a setting existed stay valid."""
         parts = [self.data_key() if self.synthetic else "nosyn", "real" if self.real else "noreal", self.loss]
         parts += ["single"] * self.single_future + ["noattn"] * (not self.attention)
         parts += ["noanchors"] * (not self.anchors) + [f"left-{self.leftover}"] * (self.leftover != "none")
+        parts += ["novel"] * (not self.velocity_prior) + ["nomirror"] * (not self.mirror)
+        parts += [f"lr-{self.schedule}"] * (self.schedule != "cosine") + ["wsample"] * (self.weighting != "pair")
+        if self.real:
+            parts += [f"train-{self.train_protocol}"] * (self.train_protocol != "mantra")
+        parts += [f"x{self.steps_scale}"] * (self.steps_scale != 1)
         return "_".join(parts).replace("=", "-")
 
     def data_key(self) -> str:
@@ -107,8 +163,15 @@ class Run:
 
 
 MIXED = Run("mixed", real=True, synthetic=True)
+REAL = Run("real", real=True)
+# The paper's own recipe: its head (no anchors, leftovers to the nearest future), no velocity prior, no mirror,
+# a constant learning rate (the paper gives no schedule).
+PAPER_RECIPE = dict(anchors=False, leftover="nearest", velocity_prior=False, mirror=False, schedule="constant")
+FAIR = dict(weighting="sample", train_protocol="clean")
 FAMILIES: dict[str, list[Run]] = {
-    "main": [Run("real", real=True), Run("synthetic", real=False, synthetic=True), MIXED],
+    "main": [REAL, Run("synthetic", real=False, synthetic=True), MIXED,
+             replace(REAL, name="paper recipe (real)", **PAPER_RECIPE),
+             replace(MIXED, name="paper recipe (mixed)", **PAPER_RECIPE)],
     "losses": [
         replace(MIXED, name="mse", loss="mse", single_future=True),
         replace(MIXED, name="variety", loss="variety", single_future=True),
@@ -125,6 +188,18 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="full model"),
     ],
     "clusters": [replace(MIXED, name=f"C={c}", chain_clusters=c) for c in (20, 40, 60, 80)],
+    # Is mixing weighed fairly? Each switch alone, then all together; "real" and "mixed" are main's runs.
+    "mixing": [
+        REAL,
+        MIXED,
+        replace(MIXED, name="mixed, per-sample weight", weighting="sample"),
+        replace(REAL, name="real, clean train", train_protocol="clean"),
+        replace(MIXED, name="mixed, clean train", train_protocol="clean"),
+        replace(REAL, name="real, 2x steps", steps_scale=2),
+        replace(MIXED, name="mixed, 2x steps (real exposure of real)", steps_scale=2),
+        replace(REAL, name="real, fair (clean train, 2x steps)", train_protocol="clean", steps_scale=2),
+        replace(MIXED, name="mixed, fair (per-sample, clean train, 2x steps)", steps_scale=2, **FAIR),
+    ],
 }
 
 
@@ -149,14 +224,14 @@ def git_commit() -> str | None:
 
 
 # ------------------------------------------------------------------------------------------------ data
-def kitti_shards(kitti: Path, work: Path, split: str) -> Path:
-    """The KITTI split converted once (mantra protocol) under work/."""
+def kitti_shards(kitti: Path, work: Path, split: str, protocol: str = "mantra") -> Path:
+    """The KITTI split converted once under work/ (kitti-<split>, or kitti-<split>-clean)."""
     from synthtraj.samples import convert_kitti
     from synthtraj.shards import check_dir
 
-    out = work / f"kitti-{split}"
+    out = work / (f"kitti-{split}" + (f"-{protocol}" if protocol != "mantra" else ""))
     if not (out / "manifest.json").exists() or check_dir(out):
-        convert_kitti(kitti, out, split=split, protocol="mantra", overwrite=True)
+        convert_kitti(kitti, out, split=split, protocol=protocol, overwrite=True)
     return out
 
 
@@ -199,66 +274,86 @@ def run_folder(run: Run, budget: Budget, work: Path, seed: int) -> Path:
 
 def run_one(run: Run, family: str, budget: Budget, kitti: Path, work: Path, seed: int,
             test: ShardDataset, log=click.echo) -> dict:
-    """Train one row (resuming its folder) and evaluate its last model on the test split."""
+    """Train one row (resuming its folder, mid-epoch included) and evaluate its last model on the test split."""
     folder = run_folder(run, budget, work, seed)
     done = folder / "result.json"
     if done.exists():  # this run, or the same settings under another family's name, is finished
         return json.loads(done.read_text()) | {"name": run.name, "family": family}
-    shards = ([str(kitti_shards(kitti, work, "train"))] if run.real else []) + (
+    shards = ([str(kitti_shards(kitti, work, "train", run.train_protocol))] if run.real else []) + (
         [str(synthetic_shards(run, budget, kitti, work, seed))] if run.synthetic else [])
-    model_cfg = ModelConfig(width=budget.width, attention=run.attention, anchors=run.anchors)
+    model_cfg = ModelConfig(width=budget.width, attention=run.attention, anchors=run.anchors,
+                            velocity_prior=run.velocity_prior)
     probe = ShardDataset(shards, model_cfg)
+    steps = budget.steps * run.steps_scale
     steps_per_epoch = max(1, len(probe) // budget.batch_size)
-    epochs = -(-budget.steps // steps_per_epoch)
+    epochs = -(-steps // steps_per_epoch)
+    last = folder / "last.pt"
     cfg = TrainConfig(shards=shards, out=str(folder), epochs=epochs, loss=run.loss,
                       mix="balanced" if run.real and run.synthetic else "none",
-                      batch_size=budget.batch_size, lr=budget.lr, seed=seed, max_steps=budget.steps,
-                      single_future=run.single_future, leftover=run.leftover, workers=budget.workers,
-                      precision=budget.precision,
-                      threads=budget.threads,
-                      resume=(folder / "last.pt").exists())
-    log(f"[{family}] {run.name}: {len(probe)} training samples, {budget.steps} steps of {budget.batch_size}")
-    t0 = time.perf_counter()
-    previous = _elapsed(folder)
-    train(cfg, model_cfg, log=log)
-    train_s = previous + time.perf_counter() - t0
-    (folder / "elapsed.txt").write_text(f"{train_s:.1f}\n")
-    model, ckpt = load_checkpoint(folder / "last.pt")
+                      batch_size=budget.batch_size, lr=budget.lr, schedule=run.schedule, seed=seed, max_steps=steps,
+                      single_future=run.single_future, mirror=run.mirror, leftover=run.leftover,
+                      weighting=run.weighting, workers=budget.workers, precision=budget.precision,
+                      threads=budget.threads, checkpoint_every=budget.checkpoint_every, resume=last.exists())
+    log(f"[{family}] {run.name}: {len(probe)} training samples, {steps} steps of {budget.batch_size}")
+    if not (last.exists() and load_checkpoint(last)[1].get("step", 0) >= steps):  # else: killed after training
+        train(cfg, model_cfg, log=log)
+    train_s = _train_seconds(folder)
+    model, ckpt = load_checkpoint(last)
     t1 = time.perf_counter()
     metrics = evaluate_model(model, test, batch_size=256)
     result = {"name": run.name, "family": family, "run": asdict(run), "metrics": metrics,
               "protocol": "mantra", "budget": asdict(budget), "seed": seed, "steps": ckpt["step"],
               "train_samples": len(probe), "train_seconds": round(train_s, 1),
               "eval_seconds": round(time.perf_counter() - t1, 1), "hardware": hardware(),
-              "commit": git_commit()}
+              "load_avg": [round(x, 2) for x in os.getloadavg()], "commit": git_commit()}
     write_text_atomic(done, json.dumps(result, indent=2) + "\n")
     log(f"[{family}] {run.name}: FDE@4s {metrics['fde_4s']:.2f} m, ADE@4s {metrics['ade_4s']:.2f} m "
         f"({train_s / 60:.1f} min training)")
     return result
 
 
-def _elapsed(folder: Path) -> float:
-    """Training seconds spent by earlier, interrupted attempts of a run."""
-    try:
-        return float((folder / "elapsed.txt").read_text())
-    except (OSError, ValueError):
-        return 0.0
+def _train_seconds(folder: Path) -> float:
+    """Training seconds of a run, over its attempts: the epochs' train_seconds in metrics.jsonl (an epoch
+    resumed mid-way counts its time before the interruption too; work redone after a kill counts once)."""
+    lines = (folder / "metrics.jsonl").read_text().splitlines()
+    return sum(json.loads(line)["train_seconds"] for line in lines if line.strip())
 
 
-def baselines(kitti: Path, work: Path, test: ShardDataset) -> list[dict]:
-    """Constant velocity and least-squares linear on the same test split, by the same metric code."""
-    past, future = trajectories(test)
-    train_ds = ShardDataset([kitti_shards(kitti, work, "train")])
-    rows = {"constant velocity": constant_velocity(past),
-            "linear": LinearRegressor().fit(*trajectories(train_ds)).predict(past)}
-    return [{"name": name, "family": "main", "baseline": True, "metrics": evaluate_arrays(pred, future),
-             "protocol": "mantra", "hardware": hardware(), "commit": git_commit()} for name, pred in rows.items()]
+BASELINE_ROWS = ("cv", "linear", "kalman", "mlp")  # main's untrained or quickly fitted rows, in this order
+
+
+def baselines(kitti: Path, work: Path, test: ShardDataset, seed: int = 0, log=click.echo) -> list[dict]:
+    """Constant velocity, least squares, the Kalman filter (noise fitted on train) and the MLP (trained on
+    train, seeded) on the same test split, by the same metric code; each cached under work/baselines/."""
+    rows, data = [], None
+    for name in BASELINE_ROWS:
+        path = work / "baselines" / (name + (f"-seed{seed}" if name == "mlp" else "") + ".json")
+        if path.exists():
+            rows.append(json.loads(path.read_text()))
+            continue
+        if data is None:
+            data = trajectories(test), trajectories(ShardDataset([kitti_shards(kitti, work, "train")]))
+        (past, future), train_xy = data
+        t0 = time.perf_counter()
+        model = fit_baseline(name, *train_xy, seed=seed)
+        row = {"name": NAMES[name], "family": "main", "baseline": True,
+               "metrics": evaluate_arrays(model.predict(past), future), "protocol": "mantra",
+               "fit_seconds": round(time.perf_counter() - t0, 1), "hardware": hardware(), "commit": git_commit()}
+        if name == "mlp":
+            row |= {"seed": seed, "seeded": True}
+        if name == "kalman":
+            row["fitted"] = model.fitted
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(path, json.dumps(row, indent=2) + "\n")
+        log(f"[main] {row['name']}: FDE@4s {row['metrics']['fde_4s']:.2f} m ({row['fit_seconds']} s to fit)")
+        rows.append(row)
+    return rows
 
 
 def run_family(family: str, budget: Budget, kitti: Path, work: Path, out: Path, seed: int,
                only: tuple[str, ...] = (), readme: Path | None = None) -> list[dict]:
     test = ShardDataset([kitti_shards(kitti, work, "test")], ModelConfig(width=budget.width))
-    results = baselines(kitti, work, test) if family == "main" else []
+    results = baselines(kitti, work, test, seed) if family == "main" else []
     for run in FAMILIES[family]:
         if only and run.name not in only:
             continue
@@ -277,7 +372,7 @@ def _write_results(out: Path, family: str, budget: Budget, results: list[dict], 
         new = {r["name"] for r in results}
         kept = [r for r in json.loads(path.read_text())["rows"] if r["name"] not in new]
         order = {name: i for i, name in enumerate(
-            ["constant velocity", "linear"] + [r.name for r in FAMILIES[family]])}
+            [NAMES[b] for b in BASELINE_ROWS] + [r.name for r in FAMILIES[family]])}
         results = sorted(kept + results, key=lambda r: order.get(r["name"], len(order)))
     write_text_atomic(path, json.dumps({"family": family, "budget": budget.name, "seed": seed, "rows": results},
                                        indent=2) + "\n")
@@ -293,7 +388,7 @@ def _row(name: str, m: dict, extra: str = "") -> str:
 
 
 def family_table(data: dict) -> str:
-    """One family's results as a markdown table in the paper's layout, the paper's numbers beside ours."""
+    """One family's results (one seed) as a markdown table in the paper's layout, the paper's rows below ours."""
     head = "| method | " + " | ".join(f"{c[:3].upper()} {c[4:]}" for c in COLS) + " | budget, wall time |"
     lines = [head, "|---" * (len(COLS) + 2) + "|"]
     for r in data["rows"]:
@@ -301,55 +396,81 @@ def family_table(data: dict) -> str:
             f"{r['budget']['name']}: width {r['budget']['width']}, {r['steps']} steps × "
             f"{r['budget']['batch_size']}, {r['train_seconds'] / 60:.1f} min")
         lines.append(_row(f"ours: {r['name']}", r["metrics"], extra))
-    for name, m in PAPER.get(data["family"], {}).items():
-        lines.append(_row(f"paper: {name}", m, "paper, Table 2 (its full training)"))
+    paper = PAPER.get(data["family"], {})
+    for name, m in paper.get("rows", {}).items():
+        lines.append(_row(f"paper: {name}", m, f"paper, {paper['table']} (its full training)"))
     return "\n".join(lines)
 
 
-def seed_table(out: Path, family: str = "main", budget: str = "cpu") -> str:
-    """Trained rows of one family and budget over every seed in out/ (`<family>-<budget>[-seedN].json`):
-    FDE@4s and ADE@4s as mean and range; '' when no row was run with more than one seed."""
-    runs: dict[str, list[dict]] = {}
-    for path in sorted(out.glob(f"{family}-{budget}*.json")):
+def _results_files(out: Path) -> list[tuple[Path, dict]]:
+    """Every results JSON in out/ with rows, ordered by family (FAMILIES order), budget (BUDGETS order), seed.
+    Files of older versions (no seed key: seed 0) load as they are."""
+    found = []
+    for path in out.glob("*.json"):
         data = json.loads(path.read_text())
-        if data.get("family") != family or data.get("budget") != budget:
+        if data.get("rows") and "family" in data:
+            found.append((path, data))
+    fam, bud = list(FAMILIES), list(BUDGETS)
+
+    def order(item):
+        d = item[1]
+        return (fam.index(d["family"]) if d["family"] in fam else len(fam),
+                bud.index(d.get("budget")) if d.get("budget") in bud else len(bud), d.get("seed", 0), item[0].name)
+    return sorted(found, key=order)
+
+
+def _spread(v: list[float]) -> str:
+    return f"{sum(v) / len(v):.2f} ({min(v):.2f}–{max(v):.2f})" if len(v) > 1 else f"{v[0]:.2f}"
+
+
+def seed_table(out: Path, family: str = "main", budget: str = "cpu") -> str:
+    """Trained (and seeded) rows of one family and budget over every seed in out/: FDE@4s and ADE@4s as mean
+    (min–max), the paper's number beside; '' when no row was run with more than one seed."""
+    runs: dict[str, list[dict]] = {}
+    for _, data in _results_files(out):
+        if data["family"] != family or data.get("budget") != budget:
             continue
         for r in data["rows"]:
-            if not r.get("baseline"):
-                runs.setdefault(r["name"], []).append(r)
+            if not r.get("baseline") or r.get("seeded"):
+                runs.setdefault(r["name"], []).append(r | {"seed": r.get("seed", data.get("seed", 0))})
     if not any(len(v) > 1 for v in runs.values()):
         return ""
-    lines = ["| method | seeds | FDE 4s mean (min–max) | ADE 4s mean (min–max) |", "|---|---|---|---|"]
+    paper = PAPER.get(family, {})
+    lines = [f"| method | seeds | FDE 4s mean (min–max) | ADE 4s mean (min–max) | paper ({paper.get('table', '-')}): "
+             "FDE / ADE 4s |", "|---|---|---|---|---|"]
     for name, rows in runs.items():
-        rows = sorted(rows, key=lambda r: r.get("seed", 0))
-        cells = []
-        for col in ("fde_4s", "ade_4s"):
-            v = [r["metrics"][col] for r in rows]
-            cells.append(f"{sum(v) / len(v):.2f} ({min(v):.2f}–{max(v):.2f})")
-        seeds = ", ".join(str(r.get("seed", 0)) for r in rows)
-        lines.append(f"| ours: {name} | {seeds} | {cells[0]} | {cells[1]} |")
+        rows = sorted(rows, key=lambda r: r["seed"])
+        cells = [_spread([r["metrics"][col] for r in rows]) for col in ("fde_4s", "ade_4s")]
+        p = paper.get("rows", {}).get(paper.get("match", {}).get(name, ""), {})
+        ref = f"{p['fde_4s']:.2f} / {p['ade_4s']:.2f}" if p else "–"
+        seeds = ", ".join(str(r["seed"]) for r in rows)
+        lines.append(f"| ours: {name} | {seeds} | {cells[0]} | {cells[1]} | {ref} |")
+    if paper.get("note"):
+        lines.append(f"\n{paper['note']}")
     return "\n".join(lines)
 
 
 def report(out: Path, readme: Path | None = None) -> str:
-    """Write out/README.md from every out/*.json; with `readme`, refresh its headline table (the main family
-    at the cpu budget) between the markers `<!-- results:main -->` and `<!-- /results:main -->`."""
-    sections = []
-    for path in sorted(out.glob("*.json")):
-        data = json.loads(path.read_text())
-        if not data.get("rows"):
-            continue
+    """Write out/README.md from every out/*.json: per family and budget the rows over seeds (mean, min–max,
+    the paper's number beside), then every file's table. With `readme`, refresh its headline table (the main
+    family at the cpu budget) between the markers `<!-- results:main -->` and `<!-- /results:main -->`."""
+    files = _results_files(out)
+    summaries, sections = [], []
+    for family, budget in dict.fromkeys((d["family"], d.get("budget")) for _, d in files):
+        seeds = seed_table(out, family, budget)
+        if seeds:
+            summaries.append(f"## {family} ({budget} budget), over seeds\n\n{seeds}\n")
+    for path, data in files:
         hw = next((r["hardware"] for r in data["rows"] if "hardware" in r), {})
+        load = next((r["load_avg"] for r in data["rows"] if "load_avg" in r), None)
         sections.append(f"## {data['family']} ({data['budget']} budget, seed {data.get('seed', 0)})\n\n"
                         f"KITTI test split, {data['rows'][0]['metrics']['n']} samples, protocol "
                         f"`{data['rows'][0]['protocol']}`, K = 5, metres. Hardware: {hw.get('cpu')}, "
-                        f"{hw.get('cores')} cores, GPU {hw.get('gpu')}, torch {hw.get('torch')}. From "
+                        f"{hw.get('cores')} cores, GPU {hw.get('gpu')}, torch {hw.get('torch')}"
+                        f"{f', load average {load[0]:.1f} at the end of a run' if load else ''}. From "
                         f"`{path.name}`.\n\n{family_table(data)}\n")
-    seeds = seed_table(out)
-    if seeds:
-        sections.insert(0, f"## main (cpu budget), over seeds\n\n{seeds}\n")
     text = ("# Results\n\nGenerated by `python -m predictor.experiments report -o results/` from the JSON files "
-            "beside this page; do not edit by hand.\n\n" + "\n".join(sections))
+            "beside this page; do not edit by hand.\n\n" + "\n".join(summaries + sections))
     write_text_atomic(out / "README.md", text)
     main = out / "main-cpu.json"
     if readme is not None and readme.exists() and main.exists():
@@ -357,6 +478,7 @@ def report(out: Path, readme: Path | None = None) -> str:
         body = readme.read_text()
         if start in body and end in body:
             table = family_table(json.loads(main.read_text()))
+            seeds = seed_table(out, "main", "cpu")
             if seeds:
                 table += "\n\nOver seeds (the same budget, each seed its own synthetic set and training run):\n\n" + seeds
             body = body[: body.index(start) + len(start)] + "\n" + table + "\n" + body[body.index(end):]
@@ -368,21 +490,23 @@ def report(out: Path, readme: Path | None = None) -> str:
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("family", type=click.Choice([*FAMILIES, "report"]))
 @click.option("--budget", type=click.Choice(list(BUDGETS)), default="cpu", show_default=True,
-              help="cpu: reduced width and steps for a 2-core machine; full: paper-size, for a GPU.")
+              help="cpu: width 128, 1500 steps (~8.5 min a run on one core); long: width 128, 4x the steps, for "
+              "a 2-core machine; full: paper-size, for a GPU.")
 @click.option("-o", "--out", type=click.Path(path_type=Path), default=Path("results"), show_default=True,
               help="Where <family>-<budget>.json and README.md go.")
 @click.option("--work", type=click.Path(path_type=Path), default=Path("work"), show_default=True,
               help="Data and run folders (large; not for git).")
 @click.option("--kitti", type=click.Path(path_type=Path), envvar="SYNTHTRAJ_KITTI",
               help="MANTRA-format KITTI folder [env SYNTHTRAJ_KITTI].")
-@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--seed", "seeds", multiple=True, type=int, help="Seed of the runs and their synthetic data "
+              "(repeatable: the family is run for each in turn) [default: 0].")
 @click.option("--only", multiple=True, help="Run only the rows with this name (repeatable).")
 @click.option("--steps", type=click.IntRange(min=1), help="Override the budget's optimiser steps per run.")
 @click.option("--synthetic", type=click.IntRange(min=1), help="Override the budget's synthetic samples.")
 @click.option("--threads", type=click.IntRange(min=1), help="Torch CPU threads (default: all cores).")
 @click.option("--readme", type=click.Path(path_type=Path), default=Path("README.md"), show_default=True,
               help="README whose headline table (between <!-- results:main --> markers) is refreshed.")
-def main(family, budget, out, work, kitti, seed, only, steps, synthetic, threads, readme) -> None:
+def main(family, budget, out, work, kitti, seeds, only, steps, synthetic, threads, readme) -> None:
     """Run one experiment family of the paper on KITTI (resumable), or rebuild the report."""
     if family == "report":
         report(out, readme)
@@ -392,8 +516,13 @@ def main(family, budget, out, work, kitti, seed, only, steps, synthetic, threads
         raise PredictorError("--kitti: give the MANTRA-format KITTI folder (or set SYNTHTRAJ_KITTI)")
     b = replace(BUDGETS[budget], steps=steps or BUDGETS[budget].steps,
                 synthetic=synthetic or BUDGETS[budget].synthetic, threads=threads or BUDGETS[budget].threads)
+    unknown = sorted(set(only) - {r.name for r in FAMILIES[family]})
+    if unknown:
+        raise PredictorError(f"--only {unknown[0]!r}: no such row in {family} (rows: "
+                             f"{', '.join(r.name for r in FAMILIES[family])})")
     set_threads(b.threads)
-    run_family(family, b, Path(kitti), work, out, seed, only, readme)
+    for seed in dict.fromkeys(seeds or (0,)):
+        run_family(family, b, Path(kitti), work, out, seed, only, readme)
 
 
 if __name__ == "__main__":

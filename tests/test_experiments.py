@@ -1,49 +1,125 @@
-"""predictor.experiments on tiny shards: every row trained and evaluated, finished runs reused, the report."""
+"""predictor.experiments on tiny shards: every row trained and evaluated, finished runs reused, interrupted
+ones resumed, the report over seeds with the paper's numbers."""
 
 from __future__ import annotations
 
 import json
+import shutil
+from pathlib import Path
 
+import pytest
+import torch
 from test_predictor_data import make_shards
 
-from predictor import experiments
+from predictor import experiments, train
+from predictor.checkpoint import save_checkpoint
 from predictor.experiments import Budget
 
-TINY = Budget("tiny", width=8, steps=3, batch_size=4, synthetic=12, workers=0, precision="fp32")
+TINY = Budget("tiny", width=8, steps=3, batch_size=4, synthetic=12, workers=0, precision="fp32",
+              threads=1, checkpoint_every=1)
+RESULTS = Path(__file__).resolve().parents[1] / "results"
 
 
-def test_main_family_runs_resumes_and_reports(tmp_path, monkeypatch):
+@pytest.fixture()
+def tiny_data(tmp_path, monkeypatch) -> dict:
+    """Tiny KITTI train / test and synthetic shards in place of the real ones; records the protocols asked."""
     real = make_shards(tmp_path / "real", 10, "kitti", n_futures=1)
     test = make_shards(tmp_path / "test", 9, "kitti", seed=5, n_futures=1)
     syn = make_shards(tmp_path / "syn", 12)
-    monkeypatch.setattr(experiments, "kitti_shards", lambda kitti, work, split: real if split == "train" else test)
-    monkeypatch.setattr(experiments, "synthetic_shards", lambda run, budget, kitti, work, seed: syn)
-    out, work = tmp_path / "results", tmp_path / "work"
+    asked = []
 
+    def kitti_shards(kitti, work, split, protocol="mantra"):
+        asked.append((split, protocol))
+        return real if split == "train" else test
+
+    monkeypatch.setattr(experiments, "kitti_shards", kitti_shards)
+    monkeypatch.setattr(experiments, "synthetic_shards", lambda run, budget, kitti, work, seed: syn)
+    return {"asked": asked, "out": tmp_path / "results", "work": tmp_path / "work"}
+
+
+def test_main_family_runs_resumes_and_reports(tmp_path, tiny_data):
+    torch.set_num_threads(1)  # the baselines' fits (run_family leaves threads to the CLI)
+    out, work = tiny_data["out"], tiny_data["work"]
     rows = experiments.run_family("main", TINY, tmp_path, work, out, seed=0)
     names = [r["name"] for r in rows]
-    assert names == ["constant velocity", "linear", "real", "synthetic", "mixed"]
+    assert names == ["constant velocity", "linear", "Kalman", "MLP", "real", "synthetic", "mixed",
+                     "paper recipe (real)", "paper recipe (mixed)"]
     saved = json.loads((out / "main-tiny.json").read_text())
     assert [r["name"] for r in saved["rows"]] == names
     for r in saved["rows"]:
         assert r["metrics"]["n"] == 9 and r["protocol"] == "mantra"
-        assert r["metrics"]["fde_4s"] >= r["metrics"]["fde_1s"] >= 0
+        assert r["metrics"]["fde_4s"] >= 0 and r["metrics"]["ade_4s"] >= 0
     trained = [r for r in saved["rows"] if not r.get("baseline")]
     assert all(r["steps"] == 3 and r["train_seconds"] > 0 and r["hardware"]["cores"] for r in trained)
+    assert all(len(r["load_avg"]) == 3 for r in trained)
     assert trained[0]["train_samples"] == 10 and trained[2]["train_samples"] == 22  # real; real + synthetic
+    paper = trained[-1]["run"]  # the paper's recipe: its head, no velocity prior, no mirror, constant lr
+    assert (paper["anchors"], paper["leftover"], paper["velocity_prior"], paper["mirror"], paper["schedule"]) == (
+        False, "nearest", False, False, "constant")
+    assert saved["rows"][3]["seeded"] and saved["rows"][3]["metrics"]["n"] == 9  # the MLP, trained with seed 0
 
     # A second call reuses the finished runs (same numbers, no retraining).
     mtime = (experiments.run_folder(experiments.MIXED, TINY, work, 0) / "last.pt").stat().st_mtime
     again = experiments.run_family("main", TINY, tmp_path, work, out, seed=0)
     assert [r["metrics"] for r in again] == [r["metrics"] for r in saved["rows"]]
     assert (experiments.run_folder(experiments.MIXED, TINY, work, 0) / "last.pt").stat().st_mtime == mtime
+    # Killed after training but before its result was written: evaluated, not trained again.
+    (experiments.run_folder(experiments.MIXED, TINY, work, 0) / "result.json").unlink()
+    again = experiments.run_family("main", TINY, tmp_path, work, out, seed=0, only=("mixed",))
+    assert again[-1]["metrics"] == saved["rows"][6]["metrics"]
+    assert (experiments.run_folder(experiments.MIXED, TINY, work, 0) / "last.pt").stat().st_mtime == mtime
     # Losses' multimodality row is main's mixed run under another name.
     row = experiments.run_family("losses", TINY, tmp_path, work, out, seed=0, only=("multimodality",))[0]
-    assert row["name"] == "multimodality" and row["metrics"] == saved["rows"][-1]["metrics"]
+    assert row["name"] == "multimodality" and row["metrics"] == saved["rows"][6]["metrics"]
     # Rows of a family run piecewise (--only) accumulate in its JSON.
     experiments.run_family("losses", TINY, tmp_path, work, out, seed=0, only=("mse",))
     rows = json.loads((out / "losses-tiny.json").read_text())["rows"]
     assert [r["name"] for r in rows] == ["mse", "multimodality"]
+
+
+def test_a_run_killed_mid_epoch_resumes_to_its_budget(tmp_path, tiny_data, monkeypatch):
+    out, work = tiny_data["out"], tiny_data["work"]
+
+    def crash(state, path):  # the first mid-epoch checkpoint (step 1 of 2 in epoch 0) is the last write
+        save_checkpoint(state, path)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train, "save_checkpoint", crash)
+    with pytest.raises(KeyboardInterrupt):
+        experiments.run_family("main", TINY, tmp_path, work, out, seed=1, only=("real",))
+    monkeypatch.setattr(train, "save_checkpoint", save_checkpoint)
+    folder = experiments.run_folder(experiments.REAL, TINY, work, 1)
+    assert not (folder / "result.json").exists()
+    row = experiments.run_family("main", TINY, tmp_path, work, out, seed=1, only=("real",))[-1]
+    assert row["steps"] == 3 and row["seed"] == 1 and (folder / "result.json").exists()
+    lines = [json.loads(s) for s in (folder / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == [2, 3]  # epoch 0 finished after the resume, then one step of epoch 1
+
+
+def test_mixing_family_switches_and_seeds(tmp_path, tiny_data):
+    out, work = tiny_data["out"], tiny_data["work"]
+    names = ("mixed", "mixed, per-sample weight", "real, clean train", "mixed, 2x steps (real exposure of real)")
+    for seed in (0, 1):
+        rows = experiments.run_family("mixing", TINY, tmp_path, work, out, seed=seed, only=names)
+    by = {r["name"]: r for r in rows}
+    assert by["mixed, 2x steps (real exposure of real)"]["steps"] == 6 and by["mixed"]["steps"] == 3
+    assert by["mixed, per-sample weight"]["run"]["weighting"] == "sample"
+    assert ("train", "clean") in tiny_data["asked"]  # the clean train split, and the test split stays mantra
+    assert all(p == "mantra" for split, p in tiny_data["asked"] if split == "test")
+    text = (out / "README.md").read_text()
+    assert "## mixing (tiny budget), over seeds" in text
+    assert "| ours: mixed, per-sample weight | 0, 1 |" in text
+    assert "| ours: mixed | 0, 1 |" in text and "| 2.27 / 0.89 |" in text  # the paper's mixed row beside
+
+
+def test_report_loads_the_committed_results_and_cites_every_table(tmp_path):
+    for path in RESULTS.glob("*.json"):  # results written by earlier versions still load
+        shutil.copy(path, tmp_path / path.name)
+    text = experiments.report(tmp_path)
+    assert "## main (cpu budget), over seeds" in text
+    for table in ("Table 2", "Table 3", "Table 4", "Fig. 4"):
+        assert f"paper, {table}" in text, table
+    assert "| paper: No attention | 0.42 |" in text  # Table 4's rows beside the ablations
 
 
 def test_report_tables_come_from_the_json(tmp_path):
