@@ -255,21 +255,28 @@ def generate(output: Path, n: int, branching: int, max_futures: int, chain_path:
 @click.argument("kitti_dir", type=click.Path(path_type=Path))
 @click.option("-o", "--output", required=True, type=click.Path(path_type=Path, file_okay=False),
               help="Shard directory to write (created; must be empty unless --overwrite).")
-@click.option("--split", default="test", show_default=True, type=click.Choice(["train", "test"]),
-              help="KITTI drives (DESIRE split): 8613 train / 2907 test windows.")
+@click.option("--split", default="test", show_default=True, type=click.Choice(["train", "test", "val"]),
+              help="KITTI drives (DESIRE split): 8613 train / 2907 test windows; val: the --val-drives alone.")
+@click.option("--val-drives", default="", help="Train drives held out for validation, e.g. 14,91 (837 "
+              "windows): --split train leaves them out, --split val writes them alone.")
 @click.option("--protocol", default="mantra", show_default=True, type=click.Choice(["mantra", "clean"]),
               help="mantra zeroes stationary pasts and their futures like MANTRA's loader; clean keeps them.")
 @click.option("--shard-size", default=1000, show_default=True, type=click.IntRange(min=1),
               help="Samples per shard file.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing shard directory.")
-def convert(kitti_dir: Path, output: Path, split: str, protocol: str, shard_size: int, overwrite: bool) -> None:
+def convert(kitti_dir: Path, output: Path, split: str, val_drives: str, protocol: str, shard_size: int,
+            overwrite: bool) -> None:
     """Write the real KITTI windows of KITTI_DIR (MANTRA format) into shards, one future each."""
     from synthtraj import kitti
     from synthtraj.samples import convert_kitti
 
-    progress = _Progress(kitti.count_windows(kitti_dir, split), f"convert {split}")
+    try:
+        held = tuple(int(d) for d in val_drives.split(",") if d.strip())
+    except ValueError:
+        raise click.UsageError(f"--val-drives {val_drives}: give drive numbers, e.g. 14,91") from None
+    progress = _Progress(kitti.count_windows(kitti_dir, split, held), f"convert {split}")
     manifest = convert_kitti(kitti_dir, output, split=split, protocol=protocol, shard_size=shard_size,
-                             overwrite=overwrite, on_shard=progress)
+                             overwrite=overwrite, on_shard=progress, val_drives=held)
     progress.finish(manifest)
 
 

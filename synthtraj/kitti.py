@@ -78,10 +78,20 @@ def _check_root(root: str | Path, with_maps: bool) -> Path:
     return root
 
 
-def _drives(split: str) -> tuple[int, ...]:
-    if split not in SPLITS:
-        raise KittiError(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")
-    return SPLITS[split]
+def _drives(split: str, val_drives: tuple[int, ...] = ()) -> tuple[int, ...]:
+    """Drives of a split; `val_drives` (train drives) are held out of "train" and make up "val"."""
+    if split == "val" and not val_drives:
+        raise KittiError("--split val needs --val-drives (the train drives to hold out)")
+    if split not in (*SPLITS, "val"):
+        raise KittiError(f"--split must be one of {', '.join(SPLITS)}, val, got {split!r}")
+    if val_drives and split not in ("train", "val"):
+        raise KittiError(f"--val-drives applies to --split train or val, not {split}")
+    bad = sorted(set(val_drives) - set(TRAIN_DRIVES))
+    if bad:
+        raise KittiError(f"--val-drives {bad[0]}: not a train drive ({', '.join(map(str, TRAIN_DRIVES))})")
+    if split == "val":
+        return tuple(d for d in TRAIN_DRIVES if d in val_drives)
+    return tuple(d for d in SPLITS[split] if d not in val_drives)
 
 
 def _read_json(path: Path) -> dict:
@@ -133,14 +143,17 @@ def resolve_classes(spec: str | tuple[str, ...] | None) -> tuple[str, ...] | Non
 
 
 def load_tracks(
-    root: str | Path, split: str = "train", classes: tuple[str, ...] | None = None
+    root: str | Path, split: str = "train", classes: tuple[str, ...] | None = None,
+    val_drives: tuple[int, ...] = (),
 ) -> list[Track]:
-    """Every track of the split's drives, in file order; classes=None keeps every class."""
+    """Every track of the split's drives, in file order; classes=None keeps every class. With `val_drives`,
+    "train" leaves those drives out and "val" is those drives alone (a validation set carved from train)."""
+    drives = _drives(split, val_drives)
     root = _check_root(root, with_maps=False)
     path = root / JSON_NAME
     data = _read_json(path)
     out = []
-    for drive in _drives(split):
+    for drive in drives:
         vkey = video_key(drive)
         if vkey not in data:
             raise KittiError(f"{path}: drive {drive:04d} of the {split} split is missing ({vkey})")
@@ -179,9 +192,9 @@ def load_map(root: str | Path, drive: int) -> np.ndarray:
     return lut[img]
 
 
-def count_windows(root: str | Path, split: str) -> int:
+def count_windows(root: str | Path, split: str, val_drives: tuple[int, ...] = ()) -> int:
     """Number of windows of a split (8613 train, 2907 test for the real data)."""
-    return sum(window_count(len(t.xy)) for t in load_tracks(root, split))
+    return sum(window_count(len(t.xy)) for t in load_tracks(root, split, val_drives=val_drives))
 
 
 def make_window(track: Track, start: int, world_map: np.ndarray | None, protocol: str) -> Window:
@@ -213,21 +226,22 @@ def make_window(track: Track, start: int, world_map: np.ndarray | None, protocol
 
 
 def iter_windows(
-    root: str | Path, split: str, protocol: str = "mantra", with_maps: bool = True
+    root: str | Path, split: str, protocol: str = "mantra", with_maps: bool = True,
+    val_drives: tuple[int, ...] = (),
 ) -> Iterator[Window]:
     """Stream the split's windows in DESIGN order (drive, track in file order, start). KittiError if the
     folder is incomplete or no track is long enough for a window (more than 60 points)."""
     if protocol not in PROTOCOLS:
         raise KittiError(f"--protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
     root = _check_root(root, with_maps)
-    tracks = load_tracks(root, split)
+    tracks = load_tracks(root, split, val_drives=val_drives)
     if sum(window_count(len(t.xy)) for t in tracks) == 0:
         raise KittiError(
             f"{root / JSON_NAME}: no track of the {split} split is long enough for a window "
             f"(needs more than {PAST_LEN + FUTURE_LEN} points)"
         )
     if with_maps:
-        for drive in _drives(split):  # fail before the first window rather than half-way
+        for drive in _drives(split, val_drives):  # fail before the first window rather than half-way
             if not map_path(root, drive).is_file():
                 raise KittiError(f"{map_path(root, drive)}: map file missing")
     return _windows(root, split, tracks, protocol, with_maps)

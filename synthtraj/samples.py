@@ -664,18 +664,21 @@ def kitti_sample(index: int, window, split: str, protocol: str) -> Sample:
 
 
 def convert_kitti(root: str | os.PathLike, out: str | os.PathLike, split: str = "test", protocol: str = "mantra",
-                  shard_size: int = 1000, overwrite: bool = False, on_shard: Callable[[dict], None] | None = None
-                  ) -> dict:
+                  shard_size: int = 1000, overwrite: bool = False, on_shard: Callable[[dict], None] | None = None,
+                  val_drives: tuple[int, ...] = ()) -> dict:
     """Write the real windows of a KITTI split (MANTRA format) into shards, one future each; returns the
-    manifest (2907 test / 8613 train samples for the real data)."""
+    manifest (2907 test / 8613 train samples for the real data). With `val_drives`, split "train" leaves
+    those train drives out and "val" writes them alone."""
     from synthtraj import __version__, kitti
     from synthtraj.shards import ShardWriter, prepare_output
 
     if shard_size < 1:
         raise SynthtrajError(f"--shard-size must be >= 1, got {shard_size}")
-    windows = kitti.iter_windows(root, split, protocol)  # checks the folder before anything is written
+    windows = kitti.iter_windows(root, split, protocol, val_drives=val_drives)  # checks before writing
     metadata = {"source": "kitti", "split": split, "protocol": protocol,
                 "kitti_sha256": kitti.source_hashes(root), "synthtraj_version": __version__}
+    if val_drives:
+        metadata["val_drives"] = sorted(val_drives)
     d = prepare_output(out, overwrite=overwrite)
     with ShardWriter(d, shard_size=shard_size, metadata=metadata, on_shard=on_shard) as w:
         for i, win in enumerate(windows):

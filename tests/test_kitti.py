@@ -284,3 +284,29 @@ def test_shipped_default_chain_matches_a_refit(kitti_root):
         np.testing.assert_array_equal(a.states, b.states)
         np.testing.assert_array_equal(a.counts, b.counts)
     assert shipped.summary()["sources"] == kitti.source_hashes(kitti_root)
+
+
+def test_val_drives_are_carved_out_of_train(folder, tmp_path):
+    train = kitti.count_windows(folder, "train")
+    fit = list(kitti.iter_windows(folder, "train", val_drives=(14, 91), with_maps=False))
+    val = list(kitti.iter_windows(folder, "val", val_drives=(91, 14), with_maps=False))
+    assert {w.video for w in val} == {"0014", "0091"} and not {w.video for w in fit} & {"0014", "0091"}
+    assert len(fit) + len(val) == train and len(val) == 2 * 15
+    with pytest.raises(KittiError, match="--val-drives 1: not a train drive"):
+        kitti.load_tracks(folder, "train", val_drives=(1,))
+    with pytest.raises(KittiError, match="--val-drives applies"):
+        kitti.load_tracks(folder, "test", val_drives=(14,))
+    with pytest.raises(KittiError, match="--split val needs --val-drives"):
+        kitti.load_tracks(folder, "val")
+    from click.testing import CliRunner
+
+    from synthtraj.cli import cli
+
+    r = CliRunner().invoke(cli, ["convert", str(folder), "--split", "val", "--val-drives", "14,91", "-o",
+                                 str(tmp_path / "val")])
+    assert r.exit_code == 0, r.output
+    m = json.loads((tmp_path / "val" / "manifest.json").read_text())
+    assert m["metadata"]["split"] == "val" and m["metadata"]["val_drives"] == [14, 91]
+    r = CliRunner().invoke(cli, ["convert", str(folder), "--split", "train", "--val-drives", "14,x", "-o",
+                                 str(tmp_path / "bad")])
+    assert r.exit_code == 2 and r.output.startswith("error: --val-drives") and not (tmp_path / "bad").exists()

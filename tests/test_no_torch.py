@@ -1,0 +1,23 @@
+"""synthtraj never imports torch (the dataset builder stays light): every module, its CLI included."""
+
+from __future__ import annotations
+
+import os
+import pkgutil
+import subprocess
+import sys
+from pathlib import Path
+
+import synthtraj
+
+
+def test_importing_synthtraj_never_imports_torch():
+    modules = sorted(f"synthtraj.{m.name}" for m in pkgutil.iter_modules(synthtraj.__path__))
+    assert "synthtraj.cli" in modules and "synthtraj.samples" in modules
+    code = (f"import sys; import {', '.join(modules)}; "
+            "bad = sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.')); print(bad)")
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": f"{root}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout.strip() == "[]", p.stdout
