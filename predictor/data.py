@@ -3,7 +3,10 @@
 The model's three input crops are cut here (`cut_crops`), once, from the geometry in `ModelConfig`:
 square crops of `crop` px in front of the vehicle (rows from 180 - crop_back, increasing rows = forward),
 centred on the vehicle's column (straight) and shifted by -crop_shift (left, towards -x) and +crop_shift
-(right). Items stay uint8 so workers ship 27 KB per sample instead of a float one-hot map.
+(right). Each crop carries one spare column on its right (S + 1 wide; the model reads the first S) so that
+a left-right mirror stays exact: x -> -x maps map column c to 360 - c (pixel centres at 180 + 2x), which
+needs the column just right of each box. Items stay uint8 so workers ship 29 KB per sample instead of a float
+one-hot map.
 """
 
 from __future__ import annotations
@@ -32,12 +35,14 @@ def crop_boxes(cfg: ModelConfig) -> list[tuple[int, int, int, int]]:
 
 
 def cut_crops(labels: np.ndarray, cfg: ModelConfig) -> np.ndarray:
-    """Map (360, 360) uint8 -> crops (3, S, S) uint8 (left, straight, right); outside the map is 0."""
+    """Map (360, 360) uint8 -> crops (3, S, S + 1) uint8 (left, straight, right; each box of `crop_boxes`
+    plus the spare column right of it, for `mirror`); outside the map is 0."""
     s = cfg.crop
-    pad = max(0, s + cfg.crop_shift)  # enough for any box that leaves the map
-    out = np.empty((3, s, s), np.uint8)
+    pad = max(0, s + cfg.crop_shift + 1)  # enough for any box that leaves the map
+    out = np.empty((3, s, s + 1), np.uint8)
     padded = None
     for i, (r0, r1, c0, c1) in enumerate(crop_boxes(cfg)):
+        c1 += 1  # the spare column
         if r0 >= 0 and c0 >= 0 and r1 <= labels.shape[0] and c1 <= labels.shape[1]:
             out[i] = labels[r0:r1, c0:c1]
         else:
@@ -50,7 +55,7 @@ def cut_crops(labels: np.ndarray, cfg: ModelConfig) -> np.ndarray:
 class ShardDataset(Dataset):
     """Samples of one or more shard directories, in order; item i is a dict of numpy arrays:
 
-    crops (3, S, S) uint8, past (20, 2) float32 m, futures (5, 40, 2) float32 m (zero padded),
+    crops (3, S, S + 1) uint8 (see `cut_crops`), past (20, 2) float32 m, futures (5, 40, 2) float32 m (zero padded),
     mask (5,) bool (real futures), real bool (a KITTI sample), index int (position in this dataset).
     Each directory is one source (all synthetic or all KITTI); `limit` keeps the first samples of each.
     Safe with DataLoader workers: each process opens its own shard files (ShardReader is fork-aware).
@@ -148,8 +153,11 @@ class BalancedBatchSampler(Sampler[list[int]]):
 
 def mirror(past: torch.Tensor, crops: torch.Tensor, futures: torch.Tensor, flip: torch.Tensor):
     """Left-right mirror the samples where `flip` (B,) bool is set: x -> -x for past (B, 20, 2) and futures
-    (B, F, 40, 2), metres; crops (B, 3, S, S) flipped column-wise, the left and right crops swapping places
-    (the mirrored right crop is the left crop of the mirrored map, as `crop_boxes` are symmetric)."""
+    (B, F, 40, 2), metres; crops (B, 3, S, S + 1) flipped column-wise, the left and right crops swapping places.
+
+    x -> -x maps map column c to 360 - c. Box [a, a + S) of the mirrored map is columns a + S .. a + 1 of the
+    original, reversed: the first S columns of the flipped S + 1 wide crop of the mirror box (the left and
+    right boxes mirror onto each other, the straight one onto itself)."""
     sign = torch.where(flip, -1.0, 1.0).to(past.dtype)
     past = torch.stack([past[..., 0] * sign[:, None], past[..., 1]], dim=-1)
     futures = torch.stack([futures[..., 0] * sign[:, None, None], futures[..., 1]], dim=-1)

@@ -48,9 +48,9 @@ PAPER = {
 }
 
 
-RECIPE = 2  # the training recipe's version (model head, loss rule, augmentation, schedule): in run folder names,
+RECIPE = 3  # the training recipe's version (model head, loss rule, augmentation, schedule): in run folder names,
 # so runs of an older recipe are never mistaken for finished runs of this one. 2: anchors, leftover none,
-# mirror, cosine schedule.
+# mirror, cosine schedule. 3: the mirror is exact (column c -> 360 - c; 2 put the map 0.5 m off the track).
 
 
 @dataclass(frozen=True)

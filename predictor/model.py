@@ -80,8 +80,10 @@ class ContextEncoder(nn.Module):
         self.blend = nn.Sequential(nn.Linear(3 * cfg.width, cfg.width), nn.ELU())
 
     def forward(self, crops: torch.Tensor) -> torch.Tensor:
-        """crops (B, 3, S, S) uint8 labels -> context code (B, W)."""
+        """crops (B, 3, S, S) uint8 labels -> context code (B, W); wider crops (the spare column that
+        `predictor.data.cut_crops` adds for mirroring) are cut to their first S columns."""
         b, n, s, _ = crops.shape
+        crops = crops[..., :s]
         labels = torch.arange(self.classes, device=crops.device, dtype=crops.dtype).view(1, -1, 1, 1)
         x = (crops.reshape(b * n, 1, s, s) == labels).float()  # (B·3, C, S, S) one-hot
         x = self.cnn(x).flatten(1)  # (B·3, c·s'·s')

@@ -55,12 +55,12 @@ def test_crops_are_left_straight_right_in_front():
     labels[200, 130] = 2  # 10 m ahead, 25 m to the left (-x)
     labels[170, 180] = 1  # 5 m behind: outside every crop
     crops = cut_crops(labels, cfg)
-    assert crops.shape == (3, cfg.crop, cfg.crop) and crops.dtype == np.uint8
+    assert crops.shape == (3, cfg.crop, cfg.crop + 1) and crops.dtype == np.uint8
     (r0, _, lc0, _), (_, _, sc0, _), (_, _, rc0, _) = crop_boxes(cfg)
     assert crops[1, 200 - r0, 180 - sc0] == 1  # straight sees the point ahead
     assert crops[0, 200 - r0, 130 - lc0] == 2  # left sees the left point
     assert (crops[2] == 2).sum() == 0  # right does not
-    assert crops.sum() == 1 + 1 + 2  # straight and left both see (200,180); nothing from behind
+    assert crops[..., :cfg.crop].sum() == 1 + 1 + 2  # straight and left both see (200,180); nothing from behind
     assert lc0 < sc0 < rc0
 
 
@@ -85,7 +85,7 @@ def test_dataset_items_collate_and_workers(tmp_path):
         assert a.keys() == b.keys()
         for k in a:
             assert torch.equal(a[k], b[k]), k
-    assert serial[0]["crops"].shape == (8, 3, 120, 120) and serial[0]["crops"].dtype == torch.uint8
+    assert serial[0]["crops"].shape == (8, 3, 120, 121) and serial[0]["crops"].dtype == torch.uint8
 
 
 def test_several_dirs_and_limit(tmp_path):
@@ -142,7 +142,37 @@ def test_mirror_equals_cropping_the_mirrored_map():
     fut = torch.from_numpy(rng.normal(size=(2, 5, 40, 2)).astype(np.float32))
     flip = torch.tensor([True, False])
     p, c, f = mirror(past, crops, fut, flip)
-    assert torch.equal(c[0], torch.from_numpy(cut_crops(full[0][:, ::-1].copy(), cfg)))
+    mirrored = np.zeros_like(full[0])
+    mirrored[:, 1:] = full[0][:, :0:-1]  # x -> -x: column c <- column 360 - c (column 0 <- outside)
+    s = cfg.crop
+    assert torch.equal(c[0, ..., :s], torch.from_numpy(cut_crops(mirrored, cfg))[..., :s])
     assert torch.equal(c[1], crops[1])
     assert torch.equal(p[0, :, 0], -past[0, :, 0]) and torch.equal(p[0, :, 1], past[0, :, 1])
     assert torch.equal(f[0, ..., 0], -fut[0, ..., 0]) and torch.equal(p[1], past[1]) and torch.equal(f[1], fut[1])
+
+
+@pytest.mark.parametrize("x", [3.0, -3.0, 12.5, -20.0, 25.0])
+def test_mirror_keeps_map_and_trajectory_in_line_in_every_crop(x):
+    """A road column and a trajectory at x metres are both at -x after mirroring, in each crop that sees them."""
+    cfg = ModelConfig()
+    labels = np.zeros((360, 360), np.uint8)
+    col = 180 + round(2 * x)  # the pixel whose centre is x (canonical frame: column 180 + 2x)
+    labels[:, col] = 1
+    crops = torch.from_numpy(cut_crops(labels, cfg))[None]
+    past = torch.zeros(1, 20, 2)
+    past[..., 0] = x
+    fut = torch.zeros(1, 5, 40, 2)
+    fut[..., 0] = x
+    p, c, f = mirror(past, crops, fut, torch.tensor([True]))
+    assert torch.all(p[..., 0] == -x) and torch.all(f[..., 0] == -x)
+    s = cfg.crop
+    seen = 0
+    for (r0, r1, c0, c1), crop in zip(crop_boxes(cfg), c[0, ..., :s]):
+        cols = torch.nonzero(crop.any(0)).flatten().numpy() + c0  # map columns of the road in this crop
+        want = 180 + round(-2 * x)
+        if c0 <= want < c1:
+            assert cols.tolist() == [want], (x, c0, cols)
+            seen += 1
+        else:
+            assert cols.size == 0
+    assert seen >= 1
