@@ -29,6 +29,7 @@ import numpy as np
 
 from synthtraj import kitti
 from synthtraj.chain import ChainConfig, MarkovChain, default_chain
+from synthtraj.files import write_atomic
 from synthtraj.geometry import FPS, FUTURE_LEN, PAST_LEN
 
 WINDOW = PAST_LEN + FUTURE_LEN  # 60 points = 6 s
@@ -155,9 +156,7 @@ def main() -> None:
         "too: KITTI's tracks come from a tracker, and the chain re-orders their real steps.\n"
     )
     out = Path(args.out)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(md)
-    os.replace(tmp, out)
+    write_atomic(out, md)
     print(f"wrote {out}", file=sys.stderr)
 
 

@@ -28,6 +28,7 @@ from predictor.metrics import (
     format_table,
 )
 from predictor.model import ModelConfig, Predictor
+from synthtraj.files import write_atomic
 
 CHECKPOINT_KEYS = ("model", "optimizer", "config", "epoch", "best_metric")
 
@@ -130,18 +131,14 @@ def write_pngs(directory: Path, ds: ShardDataset, pred: np.ndarray, count: int, 
         s = ds.sample(int(i))
         _, data = cv2.imencode(".png", draw_sample(s.map, s.past, s.futures, pred[i], cfg))
         path = directory / f"sample_{i:05d}.png"
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_bytes(data.tobytes())
-        os.replace(tmp, path)
+        write_atomic(path, data.tobytes())
         out.append(path)
     return out
 
 
 def write_text_atomic(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_atomic(path, text)
 
 
 # ------------------------------------------------------------------------------------------------- CLI

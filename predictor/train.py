@@ -29,6 +29,7 @@ from predictor.data import BalancedBatchSampler, ShardDataset, collate, mirror
 from predictor.evaluate import evaluate_model, load_checkpoint, trajectories
 from predictor.losses import LEFTOVER, Loss, loss_fn
 from predictor.model import ModelConfig, Predictor, fit_anchors
+from synthtraj.files import atomic_write
 
 
 @dataclass
@@ -85,9 +86,8 @@ class TrainConfig:
 
 
 def _atomic_save(obj: dict, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_write(path) as f:
+        torch.save(obj, f)
 
 
 def _distributed() -> tuple[int, int, int]:

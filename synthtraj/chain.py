@@ -14,7 +14,6 @@ import hashlib
 import itertools
 import json
 import os
-import tempfile
 import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -25,6 +24,7 @@ from sklearn.cluster import KMeans
 
 from synthtraj import __version__
 from synthtraj.errors import ChainError
+from synthtraj.files import atomic_write
 from synthtraj.geometry import from_offsets, to_offsets
 
 FORMAT_VERSION = 1  # version of the .npz layout written by MarkovChain.save
@@ -299,22 +299,13 @@ class MarkovChain:
         return h.hexdigest()
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write one versioned .npz (atomic: a temp file in the same folder, then os.replace)."""
+        """Write one versioned .npz (atomic: files.atomic_write)."""
         path = Path(path)
         if not path.parent.is_dir():
             raise ChainError(f"{path}: folder {path.parent} does not exist")
         meta = dict(self.meta, sha256=self.sha256)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez_compressed(
-                    f, version=np.int64(FORMAT_VERSION), meta=np.array(json.dumps(meta)), **self._arrays()
-                )
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        with atomic_write(path) as f:
+            np.savez_compressed(f, version=np.int64(FORMAT_VERSION), meta=np.array(json.dumps(meta)), **self._arrays())
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> MarkovChain:

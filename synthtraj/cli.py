@@ -274,17 +274,15 @@ def convert(kitti_dir: Path, output: Path, split: str, protocol: str, shard_size
 
 
 def _write_png(path: Path, image) -> None:
-    """Atomic PNG write (temp name in the same folder, then os.replace)."""
-    import os
-
+    """Atomic PNG write (files.write_atomic)."""
     import cv2
+
+    from synthtraj.files import write_atomic
 
     ok, buf = cv2.imencode(".png", image)
     if not ok:
         raise click.UsageError(f"--png {path}: could not encode the image")
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(buf.tobytes())
-    os.replace(tmp, path)
+    write_atomic(path, buf.tobytes())
 
 
 def main() -> None:

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from synthtraj.errors import SynthtrajError
+from synthtraj.files import write_atomic
 from synthtraj.geometry import MAP_RES, MAP_SIZE
 
 BACKGROUND, ROAD, SIDEWALK = 0, 1, 2
@@ -263,8 +264,8 @@ def render_grid(samples, path: str | Path, cols: int = 4, size: int = 240) -> Pa
         y, x = 4 + r * (size + 4), 4 + c * (size + 4)
         grid[y : y + size, x : x + size] = render_sample(s, size)
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp.png")
-    if not cv2.imwrite(str(tmp), grid):
-        raise SynthtrajError(f"{path}: cannot write the PNG")
-    tmp.replace(path)
+    ok, buf = cv2.imencode(".png", grid)
+    if not ok:
+        raise SynthtrajError(f"{path}: cannot encode the PNG")
+    write_atomic(path, buf.tobytes())
     return path

@@ -579,6 +579,7 @@ def generate_dataset(out: str | os.PathLike, n: int, config: GeneratorConfig, ch
         PLAN,
         make_manifest,
         prepare_output,
+        remove_temps,
         shard_entry,
         shard_metadata,
         write_json_atomic,
@@ -644,6 +645,7 @@ def generate_dataset(out: str | os.PathLike, n: int, config: GeneratorConfig, ch
         if pool is not None:
             pool.terminate()
             pool.join()
+        remove_temps(d)  # no writer runs now: the temps of killed (and retried) writers go
     manifest = make_manifest([entries[k] for k in range(n_shards)], metadata, shard_size)
     write_json_atomic(d / "manifest.json", manifest)
     plan_path.unlink(missing_ok=True)

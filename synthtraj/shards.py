@@ -5,7 +5,7 @@ registered in the file as a serialized FileDescriptorSet, so any MCAP reader wit
 without this package. Chunks are zstd-compressed (~1 MiB uncompressed, 8 maps). A message's log time is the
 sample's index in the dataset, so the chunk index of the file gives random access by index.
 
-Writes are atomic (`*.tmp`, then `os.replace`) and deterministic: the same samples give the same bytes, so a
+Writes are atomic (files.atomic_write) and deterministic: the same samples give the same bytes, so a
 resumed run matches an uninterrupted one. The reader checks each shard's size and sha256 against the manifest
 the first time a process opens it, and raises ShardError naming the file on any mismatch or decode failure.
 """
@@ -34,6 +34,7 @@ from mcap.records import Channel, Schema
 
 from synthtraj import __version__
 from synthtraj.errors import ShardError
+from synthtraj.files import TMP_SUFFIX, atomic_write, write_atomic
 from synthtraj.geometry import FUTURE_LEN, MAP_RES, PAST_LEN
 from synthtraj.mcap_writer import McapWriter
 from synthtraj.samples import Sample
@@ -303,53 +304,41 @@ def _sha256(path: Path) -> str:
 
 
 def write_shard(directory: str | os.PathLike, shard: int, samples: Iterable[Sample], metadata: dict) -> dict:
-    """Write one shard atomically (shard-NNNNNN.mcap.tmp, then rename). Returns its manifest entry
+    """Write one shard atomically (files.atomic_write). Returns its manifest entry
     {file, first_index, count, bytes, sha256}. `metadata` (JSON-able) goes into the file's metadata record."""
     directory = Path(directory)
     final = directory / shard_name(shard)
-    tmp = final.with_name(final.name + ".tmp")
     first, count = None, 0
-    try:
-        with open(tmp, "wb") as f:
-            schema = Schema(id=1, name=SCHEMA_NAME, encoding="protobuf", data=SCHEMA_DATA)
-            channel = Channel(id=1, topic=TOPIC, message_encoding="protobuf", schema_id=1,
-                              metadata={"schema_version": str(SCHEMA_VERSION)})
-            w = McapWriter(f, schema, channel, library=f"synthtraj/{__version__}", chunk_size=CHUNK_SIZE)
-            for s in samples:
-                if first is None:
-                    first = int(s.index)
-                elif s.index != first + count:
-                    raise ShardError(f"{final}: sample indices must be consecutive ({s.index} after "
-                                     f"{first + count - 1})")
-                w.add(int(s.index), *encode_parts(s))
-                count += 1
-            w.add_metadata("synthtraj", {
-                "format": FORMAT,
-                "schema_version": str(SCHEMA_VERSION),
-                "synthtraj_version": __version__,
-                "shard": str(shard),
-                "first_index": str(first if first is not None else 0),
-                "count": str(count),
-                "metadata": json.dumps(metadata, sort_keys=True),
-            })
-            w.finish()
-        os.replace(tmp, final)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_write(final) as f:
+        schema = Schema(id=1, name=SCHEMA_NAME, encoding="protobuf", data=SCHEMA_DATA)
+        channel = Channel(id=1, topic=TOPIC, message_encoding="protobuf", schema_id=1,
+                          metadata={"schema_version": str(SCHEMA_VERSION)})
+        w = McapWriter(f, schema, channel, library=f"synthtraj/{__version__}", chunk_size=CHUNK_SIZE)
+        for s in samples:
+            if first is None:
+                first = int(s.index)
+            elif s.index != first + count:
+                raise ShardError(f"{final}: sample indices must be consecutive ({s.index} after "
+                                 f"{first + count - 1})")
+            w.add(int(s.index), *encode_parts(s))
+            count += 1
+        w.add_metadata("synthtraj", {
+            "format": FORMAT,
+            "schema_version": str(SCHEMA_VERSION),
+            "synthtraj_version": __version__,
+            "shard": str(shard),
+            "first_index": str(first if first is not None else 0),
+            "count": str(count),
+            "metadata": json.dumps(metadata, sort_keys=True),
+        })
+        w.finish()
     return {"file": final.name, "first_index": first if first is not None else 0, "count": count,
             "bytes": final.stat().st_size, "sha256": _sha256(final)}
 
 
 def write_json_atomic(path: Path, obj: dict) -> None:
-    """Write JSON deterministically (sorted keys) via path.tmp + os.replace."""
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        tmp.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    """Write JSON deterministically (sorted keys), atomically."""
+    write_atomic(path, json.dumps(obj, indent=1, sort_keys=True) + "\n")
 
 
 def make_manifest(entries: list[dict], metadata: dict, shard_size: int) -> dict:
@@ -667,7 +656,7 @@ def check_dir(path: str | os.PathLike) -> list[str]:
         return [str(e)]
     problems = []
     listed = {e["file"] for e in manifest["shards"]}
-    for extra in sorted(path.glob("shard-*")):
+    for extra in sorted(p for p in path.iterdir() if _ours(p.name) and p.name not in (MANIFEST, PLAN)):
         if extra.name not in listed:
             problems.append(f"{extra}: not listed in the manifest (left over from an interrupted run?)")
     for e in manifest["shards"]:
@@ -759,8 +748,10 @@ def inspect_dir(path: str | os.PathLike, max_samples: int = 5000) -> dict:
 
 # ------------------------------------------------------------------------------------------------- output dirs
 def _ours(name: str) -> bool:
-    return (name.startswith("shard-") and (name.endswith((".mcap", ".mcap.tmp")))) or name in (
-        MANIFEST, MANIFEST + ".tmp", PLAN, PLAN + ".tmp")
+    """A file this package writes into a shard directory, or the temp name of one."""
+    if name.endswith(TMP_SUFFIX) and name.startswith("."):
+        name = name[1:].rsplit(".", 3)[0]  # .NAME.PID.RANDOM.tmp -> NAME
+    return (name.startswith("shard-") and name.endswith(".mcap")) or name in (MANIFEST, PLAN)
 
 
 def prepare_output(directory: str | os.PathLike, resume: bool = False, overwrite: bool = False,
@@ -792,10 +783,16 @@ def prepare_output(directory: str | os.PathLike, resume: bool = False, overwrite
     if overwrite:
         for n in names:
             (d / n).unlink()
-    for n in names:
-        if n.endswith(".tmp") and (d / n).exists():
-            (d / n).unlink()
+    remove_temps(d)
     return d
+
+
+def remove_temps(directory: Path) -> None:
+    """Delete the temp files of this package's writers in `directory` (left by killed writers; call it only
+    while no writer of this directory runs)."""
+    for p in directory.iterdir():
+        if p.name.endswith(TMP_SUFFIX) and _ours(p.name):
+            p.unlink(missing_ok=True)
 
 
 def shard_metadata(path: str | os.PathLike) -> dict | None:

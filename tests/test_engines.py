@@ -151,7 +151,7 @@ def test_ray_worker_killed_mid_shard_is_retried(ray_session, reference, tmp_path
         generate_dataset(tmp_path / "no-retry", N, GeneratorConfig(), default_chain(), seed=SEED,
                          shard_size=SHARD, engine=engine)
     assert not (tmp_path / "no-retry" / MANIFEST).exists()
-    assert (tmp_path / "no-retry" / "shard-000003.mcap.tmp").exists()  # it died mid-write, never renamed
+    assert not [p for p in (tmp_path / "no-retry").iterdir() if p.name.endswith(".tmp")]  # its temp went too
     generate_dataset(tmp_path / "no-retry", N, GeneratorConfig(), default_chain(), seed=SEED, shard_size=SHARD,
                      workers=1, resume=True)
     assert files(tmp_path / "no-retry") == reference

@@ -10,6 +10,7 @@ import pytest
 
 from synthtraj.chain import default_chain
 from synthtraj.errors import SynthtrajError
+from synthtraj.files import temp_name
 from synthtraj.maps import draw
 from synthtraj.samples import GeneratorConfig, build_sample, convert_kitti, generate_dataset, generate_sample
 from synthtraj.shards import MANIFEST, ShardReader, check_dir, shard_name
@@ -130,7 +131,7 @@ def test_dataset_workers_resume_and_output_rules(tmp_path, chain):
     # an interrupted run: one shard lost, a temp file left; --resume rewrites only what is missing
     (b / shard_name(1)).unlink()
     (b / MANIFEST).unlink()
-    (b / (shard_name(2) + ".tmp")).write_bytes(b"partial")
+    temp_name(b / shard_name(2)).write_bytes(b"partial")
     kept = (b / shard_name(0)).stat().st_mtime_ns
     with pytest.raises(SynthtrajError, match="not empty"):
         generate_dataset(b, 50, SMALL, chain, seed=3, shard_size=20)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from synthtraj.errors import ShardError
+from synthtraj.files import temp_name
 from synthtraj.samples import Sample
 from synthtraj.shards import MANIFEST, ShardReader, ShardWriter, check_dir, inspect_dir, shard_name
 
@@ -102,7 +103,7 @@ def test_check_and_inspect(tmp_path):
     assert info["samples"] == 25 and info["futures_per_sample"] == {str(k): 5 for k in range(1, 6)}
     assert info["map_share"]["road"] > 0.05 and info["metadata"] == {"seed": 1}
     # a stray temp file and a missing manifest are both reported
-    (d / (shard_name(3) + ".tmp")).write_bytes(b"x")
+    temp_name(d / shard_name(3)).write_bytes(b"x")
     assert any("not listed" in p for p in check_dir(d))
     os.remove(d / MANIFEST)
     problems = check_dir(d)
