@@ -10,15 +10,15 @@ import torch
 
 from predictor.errors import PredictorError
 from predictor.model import ModelConfig, Predictor
+from synthtraj.files import atomic_write
 
 CHECKPOINT_KEYS = ("model", "optimizer", "config", "epoch", "best_metric")
 
 
 def save_checkpoint(state: dict, path: Path) -> None:
-    """torch.save to a temporary name, then rename: a reader never sees half a checkpoint."""
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    """torch.save through `atomic_write`: a reader never sees half a checkpoint."""
+    with atomic_write(path) as f:
+        torch.save(state, f)
 
 
 def load_checkpoint(path: str | os.PathLike, device: torch.device | str = "cpu") -> tuple[Predictor, dict]:

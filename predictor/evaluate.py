@@ -8,7 +8,6 @@ python -m predictor.evaluate --baseline linear|kalman|mlp --train-shards kitti-t
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -25,6 +24,8 @@ from predictor.data import ShardDataset, collate, crop_boxes, trajectories
 from predictor.errors import PredictorError
 from predictor.metrics import MetricAccumulator, format_markdown, format_table
 from predictor.model import ModelConfig, Predictor
+from synthtraj.files import write_atomic
+
 
 @torch.inference_mode()
 def predict(model: Predictor, ds: ShardDataset, batch_size: int = 256, device: torch.device | str = "cpu",
@@ -94,18 +95,14 @@ def write_pngs(directory: Path, ds: ShardDataset, pred: np.ndarray, count: int, 
         s = ds.sample(int(i))
         _, data = cv2.imencode(".png", draw_sample(s.map, s.past, s.futures, pred[i], cfg))
         path = directory / f"sample_{i:05d}.png"
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_bytes(data.tobytes())
-        os.replace(tmp, path)
+        write_atomic(path, data.tobytes())
         out.append(path)
     return out
 
 
 def write_text_atomic(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_atomic(path, text)
 
 
 # ------------------------------------------------------------------------------------------------- CLI

@@ -43,6 +43,7 @@ from predictor.metrics import evaluate_arrays
 from predictor.model import ModelConfig
 from predictor.train import TrainConfig, train
 
+
 # The paper's numbers (KITTI, K = 5, metres), per family: the table they come from, its rows (ADE and FDE at
 # 1-4 s where given) and which of our rows each stands beside.
 def _m(*v: float) -> dict[str, float]:
@@ -90,9 +91,9 @@ PAPER = {
 }
 
 
-RECIPE = 2  # the training recipe's version (model head, loss rule, augmentation, schedule): in run folder names,
+RECIPE = 3  # the training recipe's version (model head, loss rule, augmentation, schedule): in run folder names,
 # so runs of an older recipe are never mistaken for finished runs of this one. 2: anchors, leftover none,
-# mirror, cosine schedule.
+# mirror, cosine schedule. 3: the mirror is exact (column c -> 360 - c; 2 put the map 0.5 m off the track).
 
 
 @dataclass(frozen=True)
@@ -166,8 +167,9 @@ MIXED = Run("mixed", real=True, synthetic=True)
 REAL = Run("real", real=True)
 # The paper's own recipe: its head (no anchors, leftovers to the nearest future), no velocity prior, no mirror,
 # a constant learning rate (the paper gives no schedule).
-PAPER_RECIPE = dict(anchors=False, leftover="nearest", velocity_prior=False, mirror=False, schedule="constant")
-FAIR = dict(weighting="sample", train_protocol="clean")
+PAPER_RECIPE = {"anchors": False, "leftover": "nearest", "velocity_prior": False, "mirror": False,
+                "schedule": "constant"}
+FAIR = {"weighting": "sample", "train_protocol": "clean"}
 FAMILIES: dict[str, list[Run]] = {
     "main": [REAL, Run("synthetic", real=False, synthetic=True), MIXED,
              replace(REAL, name="paper recipe (real)", **PAPER_RECIPE),
@@ -436,8 +438,9 @@ def seed_table(out: Path, family: str = "main", budget: str = "cpu") -> str:
     if not any(len(v) > 1 for v in runs.values()):
         return ""
     paper = PAPER.get(family, {})
-    lines = [f"| method | seeds | FDE 4s mean (min–max) | ADE 4s mean (min–max) | paper ({paper.get('table', '-')}): "
-             "FDE / ADE 4s |", "|---|---|---|---|---|"]
+    head = (f"| method | seeds | FDE 4s mean (min–max) | ADE 4s mean (min–max) | paper ({paper.get('table', '-')}): "
+            "FDE / ADE 4s |")
+    lines = [head, "|---|---|---|---|---|"]
     for name, rows in runs.items():
         rows = sorted(rows, key=lambda r: r["seed"])
         cells = [_spread([r["metrics"][col] for r in rows]) for col in ("fde_4s", "ade_4s")]

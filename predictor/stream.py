@@ -24,8 +24,8 @@ from collections.abc import Iterator
 import numpy as np
 from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_info
 
-from predictor.errors import PredictorError
 from predictor.data import BalancedBatchSampler, ShardDataset, collate, make_item
+from predictor.errors import PredictorError
 from predictor.model import ModelConfig
 from synthtraj.chain import MarkovChain, default_chain
 from synthtraj.samples import GeneratorConfig, build_samples, generate_sample
