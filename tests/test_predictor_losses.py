@@ -133,3 +133,24 @@ def test_leftover_is_checked():
         loss_fn("multimodality", "all")
     assert loss_fn("multimodality") is multimodality_loss
     assert loss_fn("multimodality", "none").keywords == {"leftover": "none"}
+
+
+def test_per_sample_weighting_gives_every_sample_the_same_weight():
+    """Sample 0 has three futures all predicted 1 m off (cost 1 each), sample 1 one future 3 m off (cost 9).
+    Over pairs: (3·1 + 9) / 4 = 3; per sample: (1 + 9) / 2 = 5, whatever the number of futures."""
+    pred = torch.zeros(2, 5, 40, 2)
+    fut = torch.zeros(2, 5, 40, 2)
+    mask = torch.tensor([[True, True, True, False, False], [True, False, False, False, False]])
+    pred[0, :3, :, 0] = torch.tensor([-10.0, 0.0, 10.0])[:, None]  # three well separated modes
+    fut[0, :3, :, 0] = torch.tensor([-10.0, 0.0, 10.0])[:, None] + 1.0
+    pred[1, :, :, 0] = 3.0 + 20.0 * torch.arange(5.0)[:, None]  # only the first is near the future
+    for name, pair, sample in [("multimodality", 3.0, 5.0), ("variety", 3.0, 5.0)]:
+        assert loss_fn(name, "none")(pred, fut, mask).item() == pytest.approx(pair)
+        assert loss_fn(name, "none", "sample")(pred, fut, mask).item() == pytest.approx(sample)
+    one = mask & (torch.arange(5) == 0)  # one future each: the two weightings agree
+    m = loss_fn("multimodality", "none")
+    assert m(pred, fut, one).item() == pytest.approx(loss_fn("multimodality", "none", "sample")(pred, fut, one).item())
+    mse_pair, mse_sample = loss_fn("mse")(pred, fut, mask), loss_fn("mse", weighting="sample")(pred, fut, mask)
+    assert mse_pair.item() != pytest.approx(mse_sample.item())
+    with pytest.raises(ValueError, match="weighting"):
+        loss_fn("mse", weighting="future")
