@@ -57,6 +57,7 @@ def cli() -> None:
     synthtraj generate -o shards/                synthetic samples into MCAP shards
     synthtraj convert KITTI_DIR -o kitti-test/   real KITTI windows into the same format
     synthtraj inspect PATH                       summarise a chain file or a shard directory
+    synthtraj compare REAL/ SYNTHETIC/           realism report: statistics, W1, real-vs-real reference
     """
 
 
@@ -271,6 +272,44 @@ def convert(kitti_dir: Path, output: Path, split: str, protocol: str, shard_size
     manifest = convert_kitti(kitti_dir, output, split=split, protocol=protocol, shard_size=shard_size,
                              overwrite=overwrite, on_shard=progress)
     progress.finish(manifest)
+
+
+@cli.command("compare")
+@click.argument("real", type=click.Path(path_type=Path))
+@click.argument("synthetic", type=click.Path(path_type=Path))
+@click.option("--png", type=click.Path(path_type=Path, dir_okay=False),
+              help="Draw each statistic's two distributions overlaid (real blue, synthetic orange) into this PNG.")
+@click.option("--json", "json_path", type=click.Path(path_type=Path, dir_okay=False),
+              help="Write the full report (every statistic, the reference split) as JSON. Written atomically.")
+def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | None) -> None:
+    """Realism report of the SYNTHETIC shard directory against the REAL one.
+
+    Per statistic (motion, maps, futures; definitions in synthtraj/compare.py and the README): median
+    [p5, p95] of both sets and their Wasserstein-1 distance, or for shares the two values and their difference;
+    beside it the same distance between two halves of REAL (split by drive), what real data is to itself.
+    """
+    from synthtraj import compare as cmp
+    from synthtraj.shards import write_json_atomic
+
+    for flag, path in (("--png", png), ("--json", json_path)):
+        if path is not None and not path.parent.is_dir():
+            raise click.UsageError(f"{flag} {path}: folder {path.parent} does not exist")
+    t0 = time.perf_counter()
+    report, real_m, syn_m = cmp.compare(real, synthetic)
+    dt = time.perf_counter() - t0
+    ref = report["reference"]
+    click.echo(f"real {real}: {report['real']['samples']} samples ({report['real']['zeroed']} zeroed by the "
+               f"mantra protocol, left out of the 6 s motion statistics); synthetic {synthetic}: "
+               f"{report['synthetic']['samples']} samples; reference: {ref['split']} halves of real "
+               f"({ref['samples'][0]} / {ref['samples'][1]} samples)")
+    click.echo(cmp.table(report))
+    click.echo(f"measured in {dt:.1f} s")
+    if json_path is not None:
+        write_json_atomic(json_path, report)
+        click.echo(f"wrote {json_path}")
+    if png is not None:
+        _write_png(png, cmp.render_png(report, real_m, syn_m))
+        click.echo(f"wrote {png}")
 
 
 def _write_png(path: Path, image) -> None:
