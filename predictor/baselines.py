@@ -18,8 +18,8 @@ from torch import nn
 from predictor.errors import PredictorError
 from predictor.metrics import LinearRegressor, best_of_k_errors, constant_velocity
 
-BASELINES = ("cv", "linear", "kalman", "mlp")
-NAMES = {"cv": "constant velocity", "linear": "linear", "kalman": "Kalman", "mlp": "MLP"}
+BASELINES = ("cv", "linear", "kalman", "mlp", "mlp1")  # mlp: K futures (best of K); mlp1: one future (MSE)
+NAMES = {"cv": "constant velocity", "linear": "linear", "kalman": "Kalman", "mlp": "MLP", "mlp1": "MLP (K=1)"}
 
 
 @dataclass
@@ -125,8 +125,9 @@ class MLPBaseline(nn.Module):
 
 def fit_baseline(name: str, past: np.ndarray | None = None, future: np.ndarray | None = None, k: int = 5,
                  seed: int = 0):
-    """The baseline `name` (cv, linear, kalman, mlp) fitted on train past (N, 20, 2) / future (N, 40, 2);
-    cv needs no training data. Returns an object with `predict(past) -> (N, K', 40, 2)`."""
+    """The baseline `name` (cv, linear, kalman, mlp with k futures, mlp1 with one) fitted on train past
+    (N, 20, 2) / future (N, 40, 2); cv needs no training data. Returns an object with
+    `predict(past) -> (N, K', 40, 2)`."""
     if name not in BASELINES:
         raise PredictorError(f"--baseline must be one of {', '.join(BASELINES)}, got {name!r}")
     if name == "cv":
@@ -137,7 +138,7 @@ def fit_baseline(name: str, past: np.ndarray | None = None, future: np.ndarray |
         return LinearRegressor().fit(past, future)
     if name == "kalman":
         return KalmanFilter().fit(past, future)
-    return MLPBaseline(past.shape[1], future.shape[1], k).fit(past, future, seed=seed)
+    return MLPBaseline(past.shape[1], future.shape[1], 1 if name == "mlp1" else k).fit(past, future, seed=seed)
 
 
 class _ConstantVelocity:

@@ -2,7 +2,7 @@
 
 python -m predictor.evaluate --checkpoint runs/NAME/best.pt --shards kitti-test/ [--json m.json] [--png figs/]
 python -m predictor.evaluate --baseline cv --shards kitti-test/
-python -m predictor.evaluate --baseline linear|kalman|mlp --train-shards kitti-train/ --shards kitti-test/
+python -m predictor.evaluate --baseline linear|kalman|mlp|mlp1 --train-shards kitti-train/ --shards kitti-test/
 """
 
 from __future__ import annotations
@@ -109,8 +109,8 @@ def write_text_atomic(path: Path, text: str) -> None:
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--checkpoint", type=click.Path(path_type=Path), help="A checkpoint written by predictor.train.")
 @click.option("--baseline", type=click.Choice(BASELINES), help="Evaluate a baseline instead: constant velocity, "
-              "least squares, a constant-velocity Kalman filter (noise fitted on --train-shards) or an MLP to K "
-              "futures (trained on --train-shards).")
+              "least squares, a constant-velocity Kalman filter (noise fitted on --train-shards), an MLP to K "
+              "futures (trained on --train-shards with the best-of-K loss) or one to a single future (mlp1).")
 @click.option("--shards", "shards", multiple=True, required=True, type=click.Path(path_type=Path),
               help="Test shard directory (repeatable), e.g. kitti-test/.")
 @click.option("--train-shards", multiple=True, type=click.Path(path_type=Path),

@@ -62,7 +62,7 @@ PAPER = {
         "ours synthetic": _m(0.32, 0.54, 0.85, 1.31, 0.52, 1.01, 1.90, 3.44),
         "ours real": PAPER_REAL,
         "ours mixed": PAPER_MIXED},
-        "match": {"Kalman": "Kalman", "linear": "Linear", "MLP": "MLP", "synthetic": "ours synthetic",
+        "match": {"Kalman": "Kalman", "linear": "Linear", "MLP": "MLP", "MLP (K=1)": "MLP", "synthetic": "ours synthetic",
                   "real": "ours real", "mixed": "ours mixed", "paper recipe (real)": "ours real",
                   "paper recipe (mixed)": "ours mixed"}},
     "losses": {"table": "Table 3", "rows": {
@@ -321,7 +321,7 @@ def _train_seconds(folder: Path) -> float:
     return sum(json.loads(line)["train_seconds"] for line in lines if line.strip())
 
 
-BASELINE_ROWS = ("cv", "linear", "kalman", "mlp")  # main's untrained or quickly fitted rows, in this order
+BASELINE_ROWS = ("cv", "linear", "kalman", "mlp", "mlp1")  # main's untrained or quickly fitted rows, in order
 
 
 def baselines(kitti: Path, work: Path, test: ShardDataset, seed: int = 0, log=click.echo) -> list[dict]:
@@ -329,7 +329,8 @@ def baselines(kitti: Path, work: Path, test: ShardDataset, seed: int = 0, log=cl
     train, seeded) on the same test split, by the same metric code; each cached under work/baselines/."""
     rows, data = [], None
     for name in BASELINE_ROWS:
-        path = work / "baselines" / (name + (f"-seed{seed}" if name == "mlp" else "") + ".json")
+        seeded = name.startswith("mlp")
+        path = work / "baselines" / (name + (f"-seed{seed}" if seeded else "") + ".json")
         if path.exists():
             rows.append(json.loads(path.read_text()))
             continue
@@ -341,7 +342,7 @@ def baselines(kitti: Path, work: Path, test: ShardDataset, seed: int = 0, log=cl
         row = {"name": NAMES[name], "family": "main", "baseline": True,
                "metrics": evaluate_arrays(model.predict(past), future), "protocol": "mantra",
                "fit_seconds": round(time.perf_counter() - t0, 1), "hardware": hardware(), "commit": git_commit()}
-        if name == "mlp":
+        if seeded:
             row |= {"seed": seed, "seeded": True}
         if name == "kalman":
             row["fitted"] = model.fitted

@@ -42,7 +42,7 @@ def test_main_family_runs_resumes_and_reports(tmp_path, tiny_data):
     out, work = tiny_data["out"], tiny_data["work"]
     rows = experiments.run_family("main", TINY, tmp_path, work, out, seed=0)
     names = [r["name"] for r in rows]
-    assert names == ["constant velocity", "linear", "Kalman", "MLP", "real", "synthetic", "mixed",
+    assert names == ["constant velocity", "linear", "Kalman", "MLP", "MLP (K=1)", "real", "synthetic", "mixed",
                      "paper recipe (real)", "paper recipe (mixed)"]
     saved = json.loads((out / "main-tiny.json").read_text())
     assert [r["name"] for r in saved["rows"]] == names
@@ -66,11 +66,11 @@ def test_main_family_runs_resumes_and_reports(tmp_path, tiny_data):
     # Killed after training but before its result was written: evaluated, not trained again.
     (experiments.run_folder(experiments.MIXED, TINY, work, 0) / "result.json").unlink()
     again = experiments.run_family("main", TINY, tmp_path, work, out, seed=0, only=("mixed",))
-    assert again[-1]["metrics"] == saved["rows"][6]["metrics"]
+    assert again[-1]["metrics"] == saved["rows"][7]["metrics"]
     assert (experiments.run_folder(experiments.MIXED, TINY, work, 0) / "last.pt").stat().st_mtime == mtime
     # Losses' multimodality row is main's mixed run under another name.
     row = experiments.run_family("losses", TINY, tmp_path, work, out, seed=0, only=("multimodality",))[0]
-    assert row["name"] == "multimodality" and row["metrics"] == saved["rows"][6]["metrics"]
+    assert row["name"] == "multimodality" and row["metrics"] == saved["rows"][7]["metrics"]
     # Rows of a family run piecewise (--only) accumulate in its JSON.
     experiments.run_family("losses", TINY, tmp_path, work, out, seed=0, only=("mse",))
     rows = json.loads((out / "losses-tiny.json").read_text())["rows"]
