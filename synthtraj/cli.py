@@ -281,7 +281,9 @@ def convert(kitti_dir: Path, output: Path, split: str, protocol: str, shard_size
               help="Draw each statistic's two distributions overlaid (real blue, synthetic orange) into this PNG.")
 @click.option("--json", "json_path", type=click.Path(path_type=Path, dir_okay=False),
               help="Write the full report (every statistic, the reference split) as JSON. Written atomically.")
-def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | None) -> None:
+@click.option("--workers", default="auto", show_default=True,
+              help="Processes that read and measure (auto = CPU cores); any number gives the same report.")
+def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | None, workers: str) -> None:
     """Realism report of the SYNTHETIC shard directory against the REAL one.
 
     Per statistic (motion, maps, futures; definitions in synthtraj/compare.py and the README): median
@@ -291,11 +293,12 @@ def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | Non
     from synthtraj import compare as cmp
     from synthtraj.shards import write_json_atomic
 
+    n_workers = _workers(workers)
     for flag, path in (("--png", png), ("--json", json_path)):
         if path is not None and not path.parent.is_dir():
             raise click.UsageError(f"{flag} {path}: folder {path.parent} does not exist")
     t0 = time.perf_counter()
-    report, real_m, syn_m = cmp.compare(real, synthetic)
+    report, real_m, syn_m = cmp.compare(real, synthetic, workers=n_workers)
     dt = time.perf_counter() - t0
     ref = report["reference"]
     click.echo(f"real {real}: {report['real']['samples']} samples ({report['real']['zeroed']} zeroed by the "

@@ -52,6 +52,7 @@ Real KITTI samples have one future: the spread and other-road statistics are n/a
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 from dataclasses import asdict, dataclass, field
 
@@ -59,7 +60,7 @@ import cv2
 import numpy as np
 
 from synthtraj.errors import SynthtrajError
-from synthtraj.geometry import FPS, MAP_RES, MAP_SIZE, PAST_LEN, wrap_degrees
+from synthtraj.geometry import FPS, FUTURE_LEN, MAP_RES, MAP_SIZE, PAST_LEN, wrap_degrees
 
 REPORT_FORMAT = "synthtraj-compare"
 REPORT_VERSION = 1
@@ -228,42 +229,56 @@ def future_measures(futures: list[np.ndarray], cfg: CompareConfig) -> dict[str, 
             "other_road": (dist > cfg.other_road_m).astype(np.float64), "other_road_row": multi[extra_row]}
 
 
+def _put(m: Measures, name: str, v: np.ndarray, rows: np.ndarray) -> None:
+    """Store values (n,) or (n, 2) of samples rows (n,), leaving out rows with a NaN."""
+    keep = ~np.isnan(v).reshape(len(v), -1).any(1) if len(v) else np.zeros(0, bool)
+    m.values[name], m.owner[name] = v[keep], rows[keep]
+
+
+def _put_motion(m: Measures, tracks: np.ndarray, rows: np.ndarray, past: np.ndarray, past_rows: np.ndarray,
+                cfg: CompareConfig) -> None:
+    """The motion statistics of trajectories (T, 60, 2) of samples rows (T,) and pasts (P, 20, 2) of samples
+    past_rows (P,)."""
+    for name, v in motion(tracks, cfg).items():  # (T,), (T, steps) or (T, 3, 2): flatten to rows
+        per = v.shape[1] if v.ndim > 1 else 1
+        _put(m, name, v.reshape(len(v) * per, *v.shape[2:]), np.repeat(rows, per))
+    pace = np.linalg.norm(np.diff(past, axis=1), axis=-1).sum(1) / ((PAST_LEN - 1) / FPS)  # (P,) m/s
+    _put(m, "slow_past", (pace < cfg.slow_past).astype(np.float64), past_rows)
+
+
+def measure_tracks(tracks: np.ndarray, groups: list[str], cfg: CompareConfig | None = None) -> Measures:
+    """The motion statistics alone of 6 s trajectories (T, 60, 2) metres at 10 Hz (any frame), one per sample,
+    with their drives (T,) ("" when unknown); for chain output and raw tracks (bench/kinematics.py)."""
+    cfg = cfg or CompareConfig()
+    m = Measures(groups=list(groups))
+    rows = np.arange(len(tracks))
+    _put_motion(m, np.asarray(tracks, np.float64), rows, np.asarray(tracks, np.float64)[:, :PAST_LEN], rows, cfg)
+    return m
+
+
 def measure_samples(samples: list, cfg: CompareConfig, first: int = 0) -> Measures:
     """Every statistic's raw values for a batch of Samples; `first` is the batch's position in the set."""
-    B = len(samples)
-    rows = np.arange(B)
+    rows = first + np.arange(len(samples))
     out = Measures(groups=[s.tags.get("video", "") for s in samples])
-    vals, own = out.values, out.owner
-
-    def put(name: str, v: np.ndarray, r: np.ndarray) -> None:
-        keep = ~np.isnan(v).reshape(len(v), -1).any(1) if len(v) else np.zeros(0, bool)
-        vals[name], own[name] = v[keep], r[keep] + first
-
     zeroed = np.array([s.tags.get("zeroed") == "true" for s in samples])
     out.zeroed = int(zeroed.sum())
     past = np.stack([s.past for s in samples]).astype(np.float64)  # (B, 20, 2)
-    pace = np.linalg.norm(np.diff(past, axis=1), axis=-1).sum(1) / ((PAST_LEN - 1) / FPS)  # (B,) m/s
-    put("slow_past", (pace < cfg.slow_past).astype(np.float64), rows)
-    live = [b for b in range(B) if not zeroed[b]]
-    if live:
-        tracks = np.concatenate([np.concatenate([np.broadcast_to(past[b], (len(samples[b].futures), PAST_LEN, 2)),
-                                                 samples[b].futures.astype(np.float64)], axis=1) for b in live])
-        t_row = np.concatenate([np.full(len(samples[b].futures), b) for b in live])  # (T,)
-        for name, v in motion(tracks, cfg).items():  # (T,), (T, steps) or (T, 3, 2): flatten to rows
-            per = v.shape[1] if v.ndim > 1 else 1
-            put(name, v.reshape(len(v) * per, *v.shape[2:]), np.repeat(t_row, per))
-    else:
-        for name in ("speed", "acceleration", "yaw_rate", "net_turn", "stop_and_go"):
-            vals[name], own[name] = np.zeros(0), np.zeros(0, np.int64)
-        vals["turn_persistence"], own["turn_persistence"] = np.zeros((0, 2)), np.zeros(0, np.int64)
+    live = np.flatnonzero(~zeroed)
+    nf = np.array([len(samples[b].futures) for b in live], dtype=np.int64)
+    tracks = np.zeros((0, PAST_LEN + FUTURE_LEN, 2))
+    if len(live):
+        tracks = np.concatenate([np.concatenate([np.broadcast_to(past[b], (f, PAST_LEN, 2)),
+                                                 samples[b].futures.astype(np.float64)], axis=1)
+                                 for b, f in zip(live, nf)])  # (T, 60, 2): the past, then each future
+    _put_motion(out, tracks, np.repeat(rows[live], nf), past, rows, cfg)
     per_map, hole_sizes, hole_rows = map_measures(np.stack([s.map for s in samples]), cfg)
     for name, v in per_map.items():
-        put(name, v, rows)
-    put("hole_size", hole_sizes, hole_rows)
+        _put(out, name, v, rows)
+    _put(out, "hole_size", hole_sizes, first + hole_rows)
     fut = future_measures([s.futures for s in samples], cfg)
-    put("futures", fut["futures"], rows)
-    put("endpoint_spread", fut["endpoint_spread"], rows)
-    put("other_road", fut["other_road"], fut["other_road_row"])
+    _put(out, "futures", fut["futures"], rows)
+    _put(out, "endpoint_spread", fut["endpoint_spread"], rows)
+    _put(out, "other_road", fut["other_road"], first + fut["other_road_row"])
     return out
 
 
@@ -276,9 +291,15 @@ def concat(parts: list[Measures]) -> Measures:
     return out
 
 
-def measure_dir(path: str | os.PathLike, cfg: CompareConfig | None = None) -> Measures:
-    """Read a shard directory in batches (the shard reader, every file checked) and measure it.
-    SynthtrajError naming the directory when it is missing, not a shard set, corrupt or empty."""
+def _measure_range(args: tuple) -> Measures:
+    reader, a, b, cfg = args
+    return measure_samples([reader[i] for i in range(a, b)], cfg, a)
+
+
+def measure_dir(path: str | os.PathLike, cfg: CompareConfig | None = None, workers: int | None = 1) -> Measures:
+    """Read a shard directory in batches (the shard reader, every file checked against its manifest) and
+    measure it, on `workers` processes (None: every core). SynthtrajError naming the directory when it is
+    missing, not a shard set, corrupt or empty."""
     from synthtraj.shards import ShardReader
 
     cfg = cfg or CompareConfig()
@@ -286,9 +307,16 @@ def measure_dir(path: str | os.PathLike, cfg: CompareConfig | None = None) -> Me
     n = len(reader)
     if n == 0:
         raise SynthtrajError(f"{path}: the shard set holds no samples")
+    jobs = [(reader, a, min(a + cfg.batch, n), cfg) for a in range(0, n, cfg.batch)]
+    workers = min(workers or os.cpu_count() or 1, len(jobs))
     try:
-        parts = [measure_samples([reader[i] for i in range(a, min(a + cfg.batch, n))], cfg, a)
-                 for a in range(0, n, cfg.batch)]
+        if workers == 1:
+            parts = [_measure_range(j) for j in jobs]
+        else:  # the reader reopens its files in each process; batches come back in order
+            ctx = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods()
+                                              else "spawn")
+            with ctx.Pool(workers) as pool:
+                parts = pool.map(_measure_range, jobs, chunksize=1)
     finally:
         reader.close()
     return concat(parts)
@@ -361,7 +389,7 @@ def report(real: Measures, syn: Measures, cfg: CompareConfig, real_path: str = "
     first, how, drives = halves(real, cfg.seed)
     ha, hb = real.subset(first), real.subset(~first)
     stats = []
-    for st in STATISTICS:
+    for st in (st for st in STATISTICS if st.name in real.values and st.name in syn.values):
         r, s, a, b = real.values[st.name], syn.values[st.name], ha.values[st.name], hb.values[st.name]
         if st.kind == "distribution":  # sorted once: quantiles by index, W1 merges sorted runs
             r, s, a, b = np.sort(r), np.sort(s), np.sort(a), np.sort(b)
@@ -385,13 +413,13 @@ def report(real: Measures, syn: Measures, cfg: CompareConfig, real_path: str = "
     }
 
 
-def compare(real_dir: str | os.PathLike, synthetic_dir: str | os.PathLike, cfg: CompareConfig | None = None
-            ) -> tuple[dict, Measures, Measures]:
-    """Measure both shard directories and build the report. Returns (report, real measures, synthetic
-    measures); the measures feed `render_png`."""
+def compare(real_dir: str | os.PathLike, synthetic_dir: str | os.PathLike, cfg: CompareConfig | None = None,
+            workers: int | None = 1) -> tuple[dict, Measures, Measures]:
+    """Measure both shard directories (on `workers` processes, None: every core) and build the report.
+    Returns (report, real measures, synthetic measures); the measures feed `render_png`."""
     cfg = cfg or CompareConfig()
-    real = measure_dir(real_dir, cfg)
-    syn = measure_dir(synthetic_dir, cfg)
+    real = measure_dir(real_dir, cfg, workers)
+    syn = measure_dir(synthetic_dir, cfg, workers)
     return report(real, syn, cfg, str(real_dir), str(synthetic_dir)), real, syn
 
 

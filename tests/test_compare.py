@@ -216,3 +216,14 @@ def test_bad_input(tmp_path, case):
     assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in res.output
     assert ("nope" if case == "json_folder" else "other") in lines[0]
     assert not out.exists()
+
+
+def test_workers_give_the_same_measures(tmp_path):
+    d = write(tmp_path, "set", make_samples(tracks(40), videos=[f"{i % 3:04d}" for i in range(40)]))
+    cfg = cmp.CompareConfig(batch=7)
+    one, two = cmp.measure_dir(d, cfg, workers=1), cmp.measure_dir(d, cfg, workers=2)
+    assert one.groups == two.groups and one.values.keys() == two.values.keys()
+    for k in one.values:
+        assert np.array_equal(one.values[k], two.values[k]) and np.array_equal(one.owner[k], two.owner[k]), k
+    whole = cmp.measure_samples(make_samples(tracks(40), videos=[f"{i % 3:04d}" for i in range(40)]), CFG)
+    assert np.allclose(np.sort(whole.values["speed"]), np.sort(one.values["speed"]), atol=1e-4)
