@@ -91,6 +91,7 @@ class Statistic:
     unit: str
     kind: str
     title: str
+    log: bool = False  # PNG: histogram over log10 of the values
 
 
 STATISTICS = [
@@ -107,7 +108,7 @@ STATISTICS = [
     Statistic("hole_share_0_30", "maps", "share", "share", "holes 0-30 m"),
     Statistic("hole_share_30_60", "maps", "share", "share", "holes 30-60 m"),
     Statistic("hole_share_60_90", "maps", "share", "share", "holes 60-90 m"),
-    Statistic("hole_size", "maps", "m^2", "distribution", "hole size"),
+    Statistic("hole_size", "maps", "m^2", "distribution", "hole size", log=True),
     Statistic("futures", "futures", "count", "distribution", "futures per sample"),
     Statistic("endpoint_spread", "futures", "m", "distribution", "end-point spread"),
     Statistic("other_road", "futures", "share", "share", "extra futures on another road"),
@@ -424,14 +425,16 @@ def compare(real_dir: str | os.PathLike, synthetic_dir: str | os.PathLike, cfg: 
 
 
 # ------------------------------------------------------------------------------------------------ showing
-def _fmt(v: float | None, unit: str) -> str:
+def fmt(v: float | None, unit: str) -> str:
+    """A value for the table: 3 decimals for shares and small values, "n/a" for None."""
     if v is None:
         return "n/a"
     return f"{v:.3f}" if unit in ("share", "corr") or abs(v) < 10 else f"{v:.1f}"
 
 
-def _dist(d: dict | None, unit: str) -> str:
-    return "n/a" if d is None else f"{_fmt(d['median'], unit)} [{_fmt(d['p5'], unit)}, {_fmt(d['p95'], unit)}]"
+def fmt_summary(d: dict | None, unit: str) -> str:
+    """"median [p5, p95]" of a summary."""
+    return "n/a" if d is None else f"{fmt(d['median'], unit)} [{fmt(d['p5'], unit)}, {fmt(d['p95'], unit)}]"
 
 
 def table(rep: dict) -> str:
@@ -442,11 +445,11 @@ def table(rep: dict) -> str:
     for e in rep["statistics"]:
         u = e["unit"]
         if e["kind"] == "distribution":
-            cells = [_dist(e["real"], u), _dist(e["synthetic"], u), _fmt(e["w1"], u), _fmt(e["reference_w1"], u)]
+            cells = [fmt_summary(e["real"], u), fmt_summary(e["synthetic"], u), fmt(e["w1"], u), fmt(e["reference_w1"], u)]
         else:
             d = e["difference"]
-            cells = [_fmt(e["real"], u), _fmt(e["synthetic"], u), "n/a" if d is None else f"{d:+.3f}",
-                     _fmt(e["reference_difference"], u)]
+            cells = [fmt(e["real"], u), fmt(e["synthetic"], u), "n/a" if d is None else f"{d:+.3f}",
+                     fmt(e["reference_difference"], u)]
         lines.append(f"| {e['title']} | {u} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -463,7 +466,9 @@ def _panel(st: Statistic, entry: dict, real: np.ndarray, syn: np.ndarray, w: int
     cv2.rectangle(img, (left, top), (right, bottom), (200, 200, 200), 1)
     if st.kind == "distribution":
         d, ref = entry["w1"], entry["reference_w1"]
-        label = f"W1 {_fmt(d, st.unit)} (ref {_fmt(ref, st.unit)})"
+        label = f"W1 {fmt(d, st.unit)} (ref {fmt(ref, st.unit)})"
+        if st.log:
+            real, syn = np.log10(np.maximum(real, 1e-9)), np.log10(np.maximum(syn, 1e-9))
         both = np.concatenate([real, syn]) if len(real) + len(syn) else np.zeros(1)
         lo, hi = np.percentile(both, [1, 99])
         hi = hi if hi > lo else lo + 1.0
@@ -471,16 +476,18 @@ def _panel(st: Statistic, entry: dict, real: np.ndarray, syn: np.ndarray, w: int
         hists = [np.histogram(np.clip(v, lo, hi), edges)[0] / max(len(v), 1) for v in (real, syn)]
         peak = max(float(np.max(hh)) for hh in hists) or 1.0
         xs = np.linspace(left, right, 51)
-        for hh, colour in zip(hists, (REAL_BGR, SYN_BGR)):
+        for hh, v, colour in zip(hists, (real, syn), (REAL_BGR, SYN_BGR)):
+            if len(v) == 0:
+                continue
             ys = bottom - hh / peak * (bottom - top - 4)
             pts = np.stack([np.repeat(xs, 2)[1:-1], np.repeat(ys, 2)], axis=1).astype(np.int32)  # steps
             cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
         for x, v in ((left, lo), (right - 60, hi)):
-            cv2.putText(img, _fmt(float(v), st.unit), (x, h - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (80, 80, 80), 1,
+            cv2.putText(img, fmt(float(10**v if st.log else v), st.unit), (x, h - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (80, 80, 80), 1,
                         cv2.LINE_AA)
     else:
         d, ref = entry["difference"], entry["reference_difference"]
-        label = f"diff {'n/a' if d is None else f'{d:+.3f}'} (ref {_fmt(ref, st.unit)})"
+        label = f"diff {'n/a' if d is None else f'{d:+.3f}'} (ref {fmt(ref, st.unit)})"
         vals = [entry["real"], entry["synthetic"]]
         scale = max([abs(v) for v in vals if v is not None] + [1e-9])
         for k, (v, colour) in enumerate(zip(vals, (REAL_BGR, SYN_BGR))):
@@ -488,7 +495,7 @@ def _panel(st: Statistic, entry: dict, real: np.ndarray, syn: np.ndarray, w: int
             if v is not None:
                 y = int(bottom - abs(v) / scale * (bottom - top - 20))
                 cv2.rectangle(img, (x0, y), (x0 + 60, bottom), colour, -1)
-            cv2.putText(img, _fmt(v, st.unit), (x0, bottom - 4 if v is None else max(y - 4, top + 12)),
+            cv2.putText(img, fmt(v, st.unit), (x0, bottom - 4 if v is None else max(y - 4, top + 12)),
                         cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, f"{st.title} ({st.unit})", (left, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1,
                 cv2.LINE_AA)
