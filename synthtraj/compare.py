@@ -19,7 +19,7 @@ future, `convert --protocol mantra`) give none: their trajectories are not measu
   `moving` (2 m/s) fast (a still vehicle's heading is tracking noise).
 - `net_turn` deg: |wrapped heading of the last moving step - that of the first|, per trajectory with two or
   more moving steps.
-- `turn_persistence` (share): Pearson correlation of the heading change of one second and the next. Points
+- `turn_persistence` (a correlation, shown like a share): Pearson correlation of the heading change of one second and the next. Points
   p[9], p[19], ..., p[59] cut a trajectory into five 1 s chords; the heading change between consecutive chords
   gives four changes per trajectory and three (change, next change) pairs, kept where the three chords are each
   at least `moving` * 1 s long. 1 = a turn goes on, 0 = no memory.
