@@ -19,10 +19,10 @@ future, `convert --protocol mantra`) give none: their trajectories are not measu
   `moving` (2 m/s) fast (a still vehicle's heading is tracking noise).
 - `net_turn` deg: |wrapped heading of the last moving step - that of the first|, per trajectory with two or
   more moving steps.
-- `turn_persistence` (a correlation, shown like a share): Pearson correlation of the heading change of one second and the next. Points
-  p[9], p[19], ..., p[59] cut a trajectory into five 1 s chords; the heading change between consecutive chords
-  gives four changes per trajectory and three (change, next change) pairs, kept where the three chords are each
-  at least `moving` * 1 s long. 1 = a turn goes on, 0 = no memory.
+- `turn_persistence` (a correlation, reported like a share): Pearson correlation of the heading change of
+  one second and the next. Points p[9], p[19], ..., p[59] cut a trajectory into five 1 s chords; the heading
+  change between consecutive chords gives four changes per trajectory and three (change, next change) pairs,
+  kept where the three chords are each at least `moving` * 1 s long. 1 = a turn goes on, 0 = no memory.
 - `stop_and_go` (share): trajectories with two moving steps that have a step slower than `still` (0.5 m/s)
   between their first and last moving step.
 - `slow_past` (share): samples whose past is slower than `slow_past` (1 m/s) on average (path length / 1.9 s).
@@ -189,7 +189,8 @@ def map_measures(maps: np.ndarray, cfg: CompareConfig) -> tuple[dict[str, np.nda
         area = cv2.morphologyEx(cv2.compare(m, 0, cv2.CMP_GT), cv2.MORPH_CLOSE, kernel)  # 0/255
         hole = cv2.bitwise_and(area, cv2.compare(m, 0, cv2.CMP_EQ))
         for k, mask in enumerate(bands):
-            counts[b, k] = cv2.countNonZero(cv2.bitwise_and(hole, mask)), cv2.countNonZero(cv2.bitwise_and(area, mask))
+            counts[b, k] = (cv2.countNonZero(cv2.bitwise_and(hole, mask)),
+                            cv2.countNonZero(cv2.bitwise_and(area, mask)))
         n, labels = cv2.connectedComponents(hole, connectivity=4)
         sizes.append(np.bincount(labels[hole > 0], minlength=n)[1:])
         rows.append(np.full(n - 1, b))
@@ -445,7 +446,8 @@ def table(rep: dict) -> str:
     for e in rep["statistics"]:
         u = e["unit"]
         if e["kind"] == "distribution":
-            cells = [fmt_summary(e["real"], u), fmt_summary(e["synthetic"], u), fmt(e["w1"], u), fmt(e["reference_w1"], u)]
+            cells = [fmt_summary(e["real"], u), fmt_summary(e["synthetic"], u), fmt(e["w1"], u),
+                     fmt(e["reference_w1"], u)]
         else:
             d = e["difference"]
             cells = [fmt(e["real"], u), fmt(e["synthetic"], u), "n/a" if d is None else f"{d:+.3f}",
@@ -483,8 +485,8 @@ def _panel(st: Statistic, entry: dict, real: np.ndarray, syn: np.ndarray, w: int
             pts = np.stack([np.repeat(xs, 2)[1:-1], np.repeat(ys, 2)], axis=1).astype(np.int32)  # steps
             cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
         for x, v in ((left, lo), (right - 60, hi)):
-            cv2.putText(img, fmt(float(10**v if st.log else v), st.unit), (x, h - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (80, 80, 80), 1,
-                        cv2.LINE_AA)
+            text = fmt(float(10**v if st.log else v), st.unit)
+            cv2.putText(img, text, (x, h - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (80, 80, 80), 1, cv2.LINE_AA)
     else:
         d, ref = entry["difference"], entry["reference_difference"]
         label = f"diff {'n/a' if d is None else f'{d:+.3f}'} (ref {fmt(ref, st.unit)})"
