@@ -301,8 +301,9 @@ def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | Non
     report, real_m, syn_m = cmp.compare(real, synthetic, workers=n_workers)
     dt = time.perf_counter() - t0
     ref = report["reference"]
-    click.echo(f"real {real}: {report['real']['samples']} samples ({report['real']['zeroed']} zeroed by the "
-               f"mantra protocol, left out of the 6 s motion statistics); synthetic {synthetic}: "
+    zeroed = report["real"]["zeroed"]
+    note = f" ({zeroed} zeroed by the mantra protocol: no 6 s motion)" if zeroed else ""
+    click.echo(f"real {real}: {report['real']['samples']} samples{note}; synthetic {synthetic}: "
                f"{report['synthetic']['samples']} samples; reference: {ref['split']} halves of real "
                f"({ref['samples'][0]} / {ref['samples'][1]} samples)")
     click.echo(cmp.table(report))
