@@ -293,6 +293,14 @@ def concat(parts: list[Measures]) -> Measures:
     return out
 
 
+def check_set(path: str | os.PathLike) -> None:
+    """SynthtrajError naming `path` unless it is a shard directory with samples (reads the manifest only)."""
+    from synthtraj.shards import load_manifest
+
+    if load_manifest(path)["count"] == 0:
+        raise SynthtrajError(f"{path}: the shard set holds no samples")
+
+
 def _measure_range(args: tuple) -> Measures:
     reader, a, b, cfg = args
     return measure_samples([reader[i] for i in range(a, b)], cfg, a)
@@ -305,10 +313,9 @@ def measure_dir(path: str | os.PathLike, cfg: CompareConfig | None = None, worke
     from synthtraj.shards import ShardReader
 
     cfg = cfg or CompareConfig()
+    check_set(path)
     reader = ShardReader(path)
     n = len(reader)
-    if n == 0:
-        raise SynthtrajError(f"{path}: the shard set holds no samples")
     jobs = [(reader, a, min(a + cfg.batch, n), cfg) for a in range(0, n, cfg.batch)]
     workers = min(workers or os.cpu_count() or 1, len(jobs))
     try:
@@ -420,6 +427,8 @@ def compare(real_dir: str | os.PathLike, synthetic_dir: str | os.PathLike, cfg: 
     """Measure both shard directories (on `workers` processes, None: every core) and build the report.
     Returns (report, real measures, synthetic measures); the measures feed `render_png`."""
     cfg = cfg or CompareConfig()
+    check_set(real_dir)
+    check_set(synthetic_dir)  # both checked before minutes of measuring
     real = measure_dir(real_dir, cfg, workers)
     syn = measure_dir(synthetic_dir, cfg, workers)
     return report(real, syn, cfg, str(real_dir), str(synthetic_dir)), real, syn

@@ -210,12 +210,13 @@ def test_bad_input(tmp_path, case):
         ShardWriter(other).close()
     elif case == "json_folder":
         other, out = good, tmp_path / "nope" / "r.json"
-    res = run(good, other, "--json", out)
-    assert res.exit_code == 2, res.output
-    lines = res.output.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in res.output
-    assert ("nope" if case == "json_folder" else "other") in lines[0]
-    assert not out.exists()
+    for args in ((good, other), (other, good)):  # either side
+        res = run(*args, "--json", out)
+        assert res.exit_code == 2, res.output
+        lines = res.output.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in res.output
+        assert ("nope" if case == "json_folder" else "other") in lines[0]
+        assert not out.exists()
 
 
 def test_workers_give_the_same_measures(tmp_path):
