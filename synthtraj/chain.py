@@ -1,10 +1,14 @@
 """The Markov chain of polar offsets: fit on real tracks, vectorised sampling, one versioned .npz file.
 
-Each step of a track is a polar offset [rho m, theta deg] (`geometry.to_offsets`). K-means groups the offsets
-into C clusters; a state is the tuple of the last N cluster ids; transition probabilities are the counts of
-observed (N+1)-grams within each track, normalised per state. Sampling draws the next cluster from the row of
-the current state (backing off to shorter histories for states never left) and then an offset from that
-cluster's real members, so synthetic steps are real steps re-ordered.
+Each step of a track is a polar offset [rho m, theta deg] (`track_offsets`): rho the step's length, theta the
+change of heading, with headings taken from the track smoothed over `smooth` points and held where the vehicle
+is still (a stopped vehicle does not spin; its tracker jitter is smoothed away). K-means groups the offsets into
+C clusters, on (sqrt rho, theta, the speed averaged over `regime` points), so a state knows how fast the vehicle
+has been going for a few seconds; a state is the tuple of the last N cluster ids; transition probabilities are
+the counts of observed (N+1)-grams within each track, normalised per state. Sampling starts from the states at
+which real 6 s windows start, draws the next cluster from the row of the current state (backing off to shorter
+histories for states never left) and then an offset from that cluster's real members, so synthetic steps are
+real steps re-ordered. data/README.md gives the numbers behind each departure from the paper.
 """
 
 from __future__ import annotations
@@ -25,23 +29,27 @@ from sklearn.cluster import KMeans
 
 from synthtraj import __version__
 from synthtraj.errors import ChainError
-from synthtraj.geometry import from_offsets, to_offsets
+from synthtraj.geometry import FUTURE_LEN, PAST_LEN, from_offsets, wrap_degrees
 
-FORMAT_VERSION = 1  # version of the .npz layout written by MarkovChain.save
+FORMAT_VERSION = 2  # version of the .npz layout written by MarkovChain.save (2: initial-state weights)
+WINDOW = PAST_LEN + FUTURE_LEN  # points of a sample; chain walks start where real windows of this length start
 DEFAULT_CHAIN_PATH = Path(__file__).parent / "data" / "default_chain.npz"
 
 
 @dataclass
 class ChainConfig:
-    """Fit parameters; defaults are the paper's (C = 40, N = 2) and DESIGN.md's noise filter."""
+    """Fit parameters: C = 40 and N = 2 are the paper's; smooth, still, regime and sqrt_rho are ours
+    (data/README.md; smooth=1, still=0, regime=0, sqrt_rho=False cluster raw offsets as the paper does)."""
 
     clusters: int = 40  # K-means clusters C
     order: int = 2  # states of N consecutive clusters, 1..3
     seed: int = 0  # K-means seed
-    rho_min: float = 0.005  # drop still-vehicle noise: rho < rho_min (m) AND |theta| > theta_max
-    theta_max: float = 0.5  # degrees
+    smooth: int = 9  # points (odd) of the moving average of positions that gives headings; 1 = raw headings
+    still: float = 0.1  # m/step: smoothed steps shorter than this are still: heading held, smoothed length
+    regime: int = 41  # points (odd) of the moving average of step lengths clustered with each step; 0 = none
+    sqrt_rho: bool = True  # K-means on sqrt(rho): finer clusters at low speed, where tracker noise is
     n_init: int = 4  # K-means restarts (the best inertia wins)
-    standardize: bool = True  # K-means on (rho, theta) divided by their standard deviations
+    standardize: bool = True  # K-means coordinates divided by their standard deviations
 
     def validate(self) -> None:
         """Raise ChainError naming the option for values outside their range."""
@@ -49,8 +57,12 @@ class ChainConfig:
             raise ChainError(f"--clusters must be >= 1, got {self.clusters}")
         if not 1 <= self.order <= 3:
             raise ChainError(f"--order must be 1, 2 or 3, got {self.order}")
-        if self.rho_min < 0 or self.theta_max < 0:
-            raise ChainError("rho_min and theta_max must be >= 0")
+        if self.smooth < 1 or self.smooth % 2 == 0:
+            raise ChainError(f"smooth must be an odd number of points >= 1, got {self.smooth}")
+        if self.regime < 0 or (self.regime and self.regime % 2 == 0):
+            raise ChainError(f"regime must be 0 or an odd number of points, got {self.regime}")
+        if self.still < 0:
+            raise ChainError(f"still must be >= 0 (m/step), got {self.still}")
 
 
 @dataclass
@@ -84,6 +96,50 @@ def _encode(states: np.ndarray, c: int) -> np.ndarray:
     return code
 
 
+def _moving_average(a: np.ndarray, w: int, mode: str) -> np.ndarray:
+    """Centred moving average of w points along axis 0 of a (T, ...), w cut to the largest odd <= T; the ends
+    are padded by np.pad `mode` ("reflect" with reflect_type odd extrapolates positions, "edge" holds speeds)."""
+    w = min(w, len(a) - (1 - len(a) % 2))
+    if w <= 1:
+        return a
+    pad = [(w // 2, w // 2)] + [(0, 0)] * (a.ndim - 1)
+    p = np.pad(a, pad, mode="reflect", reflect_type="odd") if mode == "reflect" else np.pad(a, pad, mode=mode)
+    c = np.cumsum(np.concatenate([np.zeros((1, *a.shape[1:])), p]), axis=0)
+    return (c[w:] - c[:-w]) / w
+
+
+def track_offsets(xy: np.ndarray, smooth: int = 9, still: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Polar offsets of steps 1..T-2 of a track (T, 2) metres at 10 Hz -> (T-2, 2) [rho m, theta deg], and
+    (T-2,) bool: which of those steps are still.
+
+    Headings are those of the track smoothed by a moving average of `smooth` points; a step whose smoothed
+    length is below `still` m keeps the heading of the last moving step (theta = 0) and takes its smoothed
+    length as rho (the tracker's jitter of a standing vehicle, removed); other steps keep their real length.
+    smooth=1, still=0 give `geometry.to_offsets` (the paper's offsets)."""
+    xy = np.asarray(xy, dtype=np.float64)
+    d = np.diff(xy, axis=0)  # (T-1, 2)
+    s = np.diff(_moving_average(xy, smooth, "reflect"), axis=0)
+    s_len = np.hypot(s[:, 0], s[:, 1])
+    rho = np.where(s_len < still, s_len, np.hypot(d[:, 0], d[:, 1]))
+    moving = s_len >= still
+    last = np.where(moving, np.arange(len(s)), -1)
+    np.maximum.accumulate(last, out=last)  # index of the last moving step (-1 before the first)
+    first = np.flatnonzero(moving)[0] if moving.any() else 0
+    h = np.arctan2(s[:, 1], s[:, 0])[np.where(last >= 0, last, first)]
+    theta = wrap_degrees(np.rad2deg(np.diff(h)))
+    return np.stack([rho[1:], theta], axis=1), ~moving[1:]
+
+
+def _features(off: np.ndarray, config: ChainConfig) -> np.ndarray:
+    """K-means coordinates of a track's offsets (M, 2) [rho m, theta deg] -> (M, 2 or 3): rho (its square root
+    with sqrt_rho), theta, and with `regime` the step length averaged over that many points (m/step)."""
+    rho = np.sqrt(off[:, 0]) if config.sqrt_rho else off[:, 0]
+    cols = [rho, off[:, 1]]
+    if config.regime:
+        cols.append(_moving_average(off[:, 0], config.regime, "edge"))
+    return np.stack(cols, axis=1)
+
+
 def _draw(cdf: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Inverse-CDF draw per row: cdf (m, C), u (m,) in [0, 1) -> (m,) column ids."""
     return np.minimum((cdf <= u[:, None]).sum(axis=1), cdf.shape[1] - 1)
@@ -100,6 +156,7 @@ class MarkovChain:
         member_start: np.ndarray,
         tables: list[_Table],
         unigram: np.ndarray,
+        initial: np.ndarray,
         meta: dict,
     ) -> None:
         self.config = config
@@ -108,6 +165,7 @@ class MarkovChain:
         self.member_start = member_start  # (C+1,) int64: cluster c owns members[start[c]:start[c+1]]
         self.tables = tables  # tables[k-1] holds the transitions of order k, k = 1..N
         self.unigram = unigram  # (C,) int64 cluster frequencies, the last back-off
+        self.initial = initial  # (S,) int64 weight of each order-N state as a walk's start (real window starts)
         self.meta = meta  # provenance: sources, counts, package version
         self.sha256 = self._digest()
 
@@ -125,7 +183,7 @@ class MarkovChain:
         are recorded in the file. Raises ChainError on bad input."""
         config = config or ChainConfig()
         config.validate()
-        seqs, n_dropped, n_skipped = [], 0, 0
+        seqs, feats, n_skipped, n_still = [], [], 0, 0
         for i, xy in enumerate(tracks):
             xy = np.asarray(xy, dtype=np.float64)
             if xy.ndim != 2 or xy.shape[1] != 2:
@@ -135,33 +193,31 @@ class MarkovChain:
             if len(xy) < 3:
                 n_skipped += 1
                 continue
-            off = to_offsets(xy)
-            noise = (off[:, 0] < config.rho_min) & (np.abs(off[:, 1]) > config.theta_max)
-            n_dropped += int(noise.sum())
-            if (~noise).any():
-                seqs.append(off[~noise])
-        offsets = np.concatenate(seqs) if seqs else np.zeros((0, 2))
-        if len(offsets) == 0:
-            raise ChainError(
-                "no offsets to fit: every track is shorter than 3 points or is still-vehicle noise"
-            )
-        n_distinct = len(np.unique(offsets, axis=0))
+            off, still = track_offsets(xy, config.smooth, config.still)
+            n_still += int(still.sum())
+            seqs.append(off)
+            feats.append(_features(off, config))
+        if not seqs:
+            raise ChainError("no offsets to fit: every track is shorter than 3 points")
+        offsets = np.concatenate(seqs)  # (M, 2) [rho m, theta deg]
+        feat = np.concatenate(feats)  # (M, F) K-means coordinates
+        n_distinct = len(np.unique(feat, axis=0))
         if config.clusters > n_distinct:
             raise ChainError(
                 f"--clusters {config.clusters} is larger than the {n_distinct} distinct offsets available"
             )
         km = KMeans(n_clusters=config.clusters, n_init=config.n_init, random_state=config.seed)
-        scale = offsets.std(axis=0) if config.standardize else np.ones(2)
-        scale = np.where(scale > 0, scale, 1.0)
-        labels = km.fit_predict(offsets / scale)
-        centers = km.cluster_centers_ * scale  # (C, 2) [rho m, theta deg]
+        scale = feat.std(axis=0) if config.standardize else np.ones(feat.shape[1])
+        labels = km.fit_predict(feat / np.where(scale > 0, scale, 1.0))
+        c = config.clusters
+        sizes = np.bincount(labels, minlength=c)
+        centers = np.stack([np.bincount(labels, offsets[:, j], minlength=c) for j in (0, 1)], 1) / sizes[:, None]
         # Relabel clusters by increasing centroid rho, then theta, so ids are stable and readable.
         order = np.lexsort((centers[:, 1], centers[:, 0]))
         rank = np.empty_like(order)
         rank[order] = np.arange(len(order))
         labels = rank[labels]
-        centroids = centers[order].astype(np.float64)
-        c = config.clusters
+        centroids = centers[order].astype(np.float64)  # (C, 2) mean member [rho m, theta deg]
 
         by_cluster = np.argsort(labels, kind="stable")
         members = offsets[by_cluster].astype(np.float32)
@@ -186,6 +242,15 @@ class MarkovChain:
         seen = [np.lib.stride_tricks.sliding_window_view(s, n) for s in label_seqs if len(s) >= n]
         seen = np.unique(_encode(np.concatenate(seen), c))
         dead_ends = int(len(seen) - np.isin(seen, tables[-1].codes).sum())
+        # Walks start where real windows start: the state of offsets s..s+N-1 for every window start s (a track
+        # of T points has T - WINDOW of them, as kitti.window_count; offset s is the window's second step);
+        # without any window, where states were left.
+        starts = [np.lib.stride_tricks.sliding_window_view(q, n)[: max(len(q) + 2 - WINDOW, 0)]
+                  for q in label_seqs if len(q) >= n]
+        starts = np.concatenate(starts) if starts else np.zeros((0, n), dtype=np.int64)
+        initial = np.bincount(np.searchsorted(tables[-1].codes, _encode(starts, c)), minlength=len(tables[-1].codes))
+        if initial.sum() == 0:
+            initial = tables[-1].counts.sum(axis=1)
 
         meta = {
             "format_version": FORMAT_VERSION,
@@ -196,12 +261,13 @@ class MarkovChain:
             "tracks": len(tracks),
             "tracks_used": len(seqs),
             "tracks_skipped_short": n_skipped,
-            "offsets_kept": len(offsets),
-            "offsets_dropped": n_dropped,
+            "offsets": len(offsets),
+            "offsets_still": n_still,
+            "window_starts": len(starts),
             "inertia": float(km.inertia_),
             "dead_end_states": dead_ends,
         }
-        return cls(config, centroids, members, member_start, tables, unigram, meta)
+        return cls(config, centroids, members, member_start, tables, unigram, initial.astype(np.int64), meta)
 
     # ---------------------------------------------------------------- sample
     def sample(
@@ -250,12 +316,13 @@ class MarkovChain:
         return from_offsets(offsets, xy0, h0)
 
     def _initial_states(self, n: int, rng: np.random.Generator, start_rho: np.ndarray | None) -> np.ndarray:
-        """(n, N) initial histories drawn from the order-N states, weighted by how often each was left."""
+        """(n, N) initial histories: without start_rho, states drawn by how often real windows start in them;
+        with it, states ending in a cluster of about that speed, weighted by how often each was left."""
         top = self.tables[-1]
-        weight = top.counts.sum(axis=1).astype(np.float64)  # (S,)
         if start_rho is None:
-            cdf = np.cumsum(weight) / weight.sum()
+            cdf = np.cumsum(self.initial) / self.initial.sum()
             return top.states[np.minimum(np.searchsorted(cdf, rng.random(n), side="right"), len(cdf) - 1)]
+        weight = top.counts.sum(axis=1).astype(np.float64)  # (S,)
         start_rho = np.broadcast_to(np.asarray(start_rho, dtype=np.float64), (n,))
         if not np.isfinite(start_rho).all() or (start_rho < 0).any():
             raise ChainError("start_rho must be finite and >= 0 (metres per step)")
@@ -283,6 +350,7 @@ class MarkovChain:
             "members": self.members.astype(np.float32),
             "member_start": self.member_start.astype(np.int64),
             "unigram": self.unigram.astype(np.int64),
+            "initial": self.initial.astype(np.int64),
         }
         for k, table in enumerate(self.tables, start=1):
             rows, cols = np.nonzero(table.counts)
@@ -350,13 +418,15 @@ class MarkovChain:
                 data["member_start"].astype(np.int64),
                 tables,
                 data["unigram"].astype(np.int64),
+                data["initial"].astype(np.int64),
                 {k: v for k, v in meta.items() if k != "sha256"},
             )
         except ChainError:
             raise
         except (OSError, ValueError, KeyError, IndexError, TypeError, EOFError, zipfile.BadZipFile) as e:
             raise ChainError(f"{path}: truncated or corrupt chain file ({type(e).__name__}: {e})") from None
-        if chain.centroids.shape != (c, 2) or chain.member_start.shape != (c + 1,):
+        if (chain.centroids.shape != (c, 2) or chain.member_start.shape != (c + 1,)
+                or chain.initial.shape != (len(tables[-1].codes),)):
             raise ChainError(f"{path}: corrupt chain file (array shapes do not match {c} clusters)")
         if "sha256" in meta and meta["sha256"] != chain.sha256:
             raise ChainError(f"{path}: corrupt chain file (content does not match its recorded sha256)")
@@ -370,8 +440,9 @@ class MarkovChain:
         return {
             "tracks": self.meta.get("tracks"),
             "tracks_used": self.meta.get("tracks_used"),
-            "offsets_kept": self.meta.get("offsets_kept"),
-            "offsets_dropped": self.meta.get("offsets_dropped"),
+            "offsets": self.meta.get("offsets"),
+            "offsets_still": self.meta.get("offsets_still"),  # heading held, smoothed length
+            "window_starts": self.meta.get("window_starts"),  # where walks start
             "clusters": self.config.clusters,
             "order": self.config.order,
             "states": len(top.codes),

@@ -8,9 +8,11 @@ import zipfile
 import numpy as np
 import pytest
 
-from synthtraj.chain import DEFAULT_CHAIN_PATH, ChainConfig, MarkovChain, default_chain
+from synthtraj.chain import DEFAULT_CHAIN_PATH, ChainConfig, MarkovChain, default_chain, track_offsets
 from synthtraj.errors import ChainError
 from synthtraj.geometry import from_offsets, to_offsets
+
+PAPER = {"smooth": 1, "still": 0.0, "regime": 0, "sqrt_rho": False}  # raw offsets clustered as the paper does
 
 
 def _track(rho: np.ndarray, theta_deg: np.ndarray, start=(0.0, 0.0), h0: float = 0.0) -> np.ndarray:
@@ -42,7 +44,7 @@ def test_alternating_offsets_give_alternating_chain():
     n = 40
     rho = np.where(np.arange(n) % 2 == 0, 1.0, 2.0)
     theta = np.where(np.arange(1, n) % 2 == 0, 0.0, 10.0)
-    ch = MarkovChain.fit([_track(rho, theta)], ChainConfig(clusters=2, order=1))
+    ch = MarkovChain.fit([_track(rho, theta)], ChainConfig(clusters=2, order=1, **PAPER))
     np.testing.assert_allclose(ch.centroids, [[1.0, 0.0], [2.0, 10.0]], atol=1e-9)
     counts = ch.tables[0].counts
     assert counts[0, 0] == 0 and counts[1, 1] == 0 and counts[0, 1] > 0 and counts[1, 0] > 0
@@ -51,24 +53,101 @@ def test_alternating_offsets_give_alternating_chain():
     np.testing.assert_allclose(np.abs(np.diff(off[:, :, 0], axis=1)), 1.0, atol=1e-5)  # strictly alternating
 
 
-def test_noise_filter_counts():
-    # 20 moving steps, then 10 still-vehicle jitters: rho 1 mm with a 30 degree heading change each.
-    rho = np.r_[np.ones(21), np.full(10, 0.001)]
-    theta = np.r_[np.zeros(20), np.full(10, 30.0)]
-    ch = MarkovChain.fit([_track(rho, theta)], ChainConfig(clusters=1, order=1))
-    s = ch.summary()
-    assert s["offsets_dropped"] == 10 and s["offsets_kept"] == 20
-    assert np.all(ch.members[:, 0] == 1.0)
+def _persistence(xy: np.ndarray) -> float:
+    """Correlation of one second's heading change with the next's, from step headings every 10 steps."""
+    d = np.diff(xy, axis=1)
+    h = np.arctan2(d[..., 1], d[..., 0])[:, ::10]
+    dh = np.angle(np.exp(1j * np.diff(h, axis=1)))
+    return float(np.corrcoef(dh[:, :-1].ravel(), dh[:, 1:].ravel())[0, 1])
+
+
+def _w1(a: np.ndarray, b: np.ndarray, n: int = 1000) -> float:
+    q = (np.arange(n) + 0.5) / n
+    return float(np.mean(np.abs(np.quantile(a, q) - np.quantile(b, q))))
+
+
+def _parked_and_moving(n: int = 24, seed: int = 0) -> list[np.ndarray]:
+    """Every third track a parked vehicle (3 cm tracker jitter in any direction), the others cruising at
+    0.3..1.6 m/step with small heading changes."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        t = int(rng.integers(80, 160))
+        if i % 3 == 0:
+            out.append(rng.uniform(-50, 50, 2) + rng.normal(0, 0.03, (t, 2)))
+        else:
+            rho = np.clip(rng.uniform(0.3, 1.6) + np.cumsum(rng.normal(0, 0.01, t)), 0.2, 2)
+            out.append(_track(rho, rng.normal(0, 0.3, t - 1), rng.uniform(-50, 50, 2), rng.uniform(-np.pi, np.pi)))
+    return out
+
+
+def test_track_offsets_raw_is_to_offsets_and_still_steps_hold_heading():
+    xy = _random_tracks(1)[0]
+    off, still = track_offsets(xy, smooth=1, still=0.0)
+    np.testing.assert_allclose(off, to_offsets(xy), atol=1e-9)
+    assert not still.any()
+    # 20 m along +x at 1 m/step, a 3 s stop with 3 cm tracker jitter, then on along +x
+    jitter = np.random.default_rng(0).normal(0, 0.03, (30, 2)) + [20.0, 0.0]
+    xy = np.concatenate([np.c_[np.arange(21.0), np.zeros(21)], jitter, np.c_[np.arange(21.0, 41), np.zeros(20)]])
+    off, still = track_offsets(xy)
+    assert 20 <= still.sum() <= 32 and np.all(off[still, 1] == 0) and np.all(off[still, 0] < 0.1)
+    assert abs(off[:, 1].sum()) < 1e-6 and np.abs(off[:, 1]).sum() < 20  # no spin, on along +x
+    raw = to_offsets(xy)
+    assert np.mean(np.abs(raw[still, 1]) > 10) > 0.5 and np.abs(raw[:, 1]).sum() > 1000  # raw jitter spins
+
+
+def test_still_steps_carry_no_heading_change():
+    tracks = _parked_and_moving()
+    ch = MarkovChain.fit(tracks, ChainConfig(clusters=8))
+    slow = ch.members[:, 0] < ch.config.still
+    assert slow.sum() > 100 and np.all(ch.members[slow, 1] == 0)
+    xy = ch.sample(300, 59, np.random.default_rng(0))
+    off = to_offsets(xy).reshape(-1, 2)
+    assert (off[:, 0] < 0.05).sum() > 1000 and np.abs(off[off[:, 0] < 0.05, 1]).max() < 1e-6
+    raw = MarkovChain.fit(tracks, ChainConfig(clusters=8, **PAPER))  # the paper's offsets: still steps spin
+    off = to_offsets(raw.sample(300, 59, np.random.default_rng(0))).reshape(-1, 2)
+    assert np.mean(np.abs(off[off[:, 0] < 0.05, 1]) > 10) > 0.5
+
+
+def test_sampled_turns_persist():
+    # Vehicles at ~1 m/step holding a turn of -3, 0 or +3 degrees per step for 3 s at a time, 2 cm noise.
+    rng = np.random.default_rng(0)
+    tracks = []
+    for _ in range(24):
+        omega = np.repeat(rng.choice([-3.0, 0.0, 3.0], 4), 30)
+        xy = _track(np.full(len(omega), rng.uniform(0.8, 1.2)), omega[1:])
+        tracks.append(xy + rng.normal(0, 0.02, xy.shape))
+    real = np.stack([x[s : s + 60] for x in tracks for s in range(0, len(x) - 60, 10)])
+    assert _persistence(real) > 0.6
+    for order, bound in ((2, 0.6), (1, 0.5)):
+        ch = MarkovChain.fit(tracks, ChainConfig(clusters=12, order=order))
+        assert _persistence(ch.sample(400, 59, np.random.default_rng(0))) > bound
+    raw = MarkovChain.fit(tracks, ChainConfig(clusters=12, **PAPER))  # raw heading noise: a random walk
+    assert _persistence(raw.sample(400, 59, np.random.default_rng(0))) < 0.4
+
+
+def test_sampled_speeds_follow_the_fitting_data():
+    tracks = _parked_and_moving()
+    real = np.stack([x[s : s + 60] for x in tracks for s in range(len(x) - 60)])  # the real 6 s windows
+    ch = MarkovChain.fit(tracks, ChainConfig(clusters=12))
+    assert ch.summary()["window_starts"] == len(real)
+    syn = ch.sample(len(real), 59, np.random.default_rng(0))
+    speed = [np.linalg.norm(np.diff(x, axis=1), axis=-1) for x in (real, syn)]  # m/step
+    assert _w1(speed[0].ravel(), speed[1].ravel()) < 0.05
+    slow = [np.mean(v[:, :19].mean(axis=1) < 0.1) for v in speed]  # pasts slower than 1 m/s
+    assert 0.2 < slow[0] < 0.5 and abs(slow[0] - slow[1]) < 0.05
 
 
 def test_summary_and_transition_rows(chain):
     s = chain.summary()
     assert s["clusters"] == 12 and s["order"] == 2 and s["tracks"] == 30 and s["tracks_used"] == 30
+    assert s["offsets"] == sum(len(t) - 2 for t in _random_tracks()) and s["window_starts"] > 0
     assert s["states"] == len(chain.tables[-1].states) and s["nonzero_transitions"] > s["states"]
     for table in chain.tables:
         assert np.all(table.counts.sum(1) > 0)
         np.testing.assert_allclose(table.cdf[:, -1], 1.0)
-    assert chain.members.dtype == np.float32 and len(chain.members) == s["offsets_kept"]
+    assert chain.members.dtype == np.float32 and len(chain.members) == s["offsets"]
+    assert chain.initial.shape == (s["states"],) and chain.initial.sum() == s["window_starts"]
     assert np.all(np.diff(chain.member_start) > 0)
 
 
@@ -147,6 +226,9 @@ def test_bad_tracks_and_options():
         MarkovChain.fit(good, ChainConfig(clusters=0))
     with pytest.raises(ChainError, match="--order must be 1, 2 or 3"):
         MarkovChain.fit(good, ChainConfig(order=4))
+    for bad, match in (({"smooth": 4}, "smooth"), ({"regime": 20}, "regime"), ({"still": -1.0}, "still")):
+        with pytest.raises(ChainError, match=match):
+            MarkovChain.fit(good, ChainConfig(**bad))
 
 
 def test_single_point_tracks_are_skipped():
@@ -202,10 +284,10 @@ def test_load_errors_name_the_file(chain, tmp_path):
         MarkovChain.load(junk)
     with np.load(good) as z:
         arrays = {k: z[k] for k in z.files}
-    v2 = tmp_path / "v2.npz"
-    np.savez(v2, **{**arrays, "version": np.int64(2)})
-    with pytest.raises(ChainError, match="v2.npz: chain file version 2"):
-        MarkovChain.load(v2)
+    v1 = tmp_path / "v1.npz"
+    np.savez(v1, **{**arrays, "version": np.int64(1)})
+    with pytest.raises(ChainError, match="v1.npz: chain file version 1; this synthtraj reads version 2"):
+        MarkovChain.load(v1)
     tampered = tmp_path / "tampered.npz"
     np.savez(tampered, **{**arrays, "centroids": arrays["centroids"] + 1})
     with pytest.raises(ChainError, match="tampered.npz: corrupt"):

@@ -200,6 +200,6 @@ def test_fit_chain_on_real_kitti(kitti_root, tmp_path):
     res = run("fit-chain", kitti_root, "-o", out, "--classes", "all")
     assert res.exit_code == 0 and "tracks:               518" in res.output
     assert (
-        MarkovChain.load(out).summary()["offsets_kept"] + MarkovChain.load(out).summary()["offsets_dropped"]
+        MarkovChain.load(out).summary()["offsets"]
         > 20000
     )
