@@ -128,7 +128,7 @@ def main() -> None:
             t0 = time.perf_counter()
             chains[f"N={order}, {label}"] = MarkovChain.fit(xy, ChainConfig(order=order, seed=0))
             print(f"fit N={order} {label}: {time.perf_counter() - t0:.2f} s", file=sys.stderr)
-    chains["N=2, all classes, K-means on unscaled (rho, theta)"] = MarkovChain.fit(
+    chains["N=2, all classes, K-means on unscaled coordinates"] = MarkovChain.fit(
         fits["all classes"], ChainConfig(order=2, seed=0, standardize=False)
     )
     chains["default chain (embedded: N=2, vehicles)"] = default_chain()
@@ -151,9 +151,11 @@ def main() -> None:
         f"{every}\n\n"
         "## Against the vehicle windows (Car, Van, Truck)\n\n"
         f"{veh}\n\n"
-        "The embedded default chain is fitted on vehicles with K-means on standardised (rho, theta) "
-        "(`ChainConfig.standardize`); data/README.md records why. Real accelerations and yaw rates are noisy "
-        "too: KITTI's tracks come from a tracker, and the chain re-orders their real steps.\n"
+        "Every chain here uses the `ChainConfig` defaults but for the named option: headings smoothed over 9 "
+        "points and held on still steps, K-means on standardised (sqrt rho, theta, 41-point mean speed), walks "
+        "from real window starts; data/README.md gives each departure from the paper with its numbers. Real "
+        "accelerations and yaw rates are noisy too: KITTI's tracks come from a tracker, and the chain re-orders "
+        "their real steps.\n"
     )
     out = Path(args.out)
     write_atomic(out, md)
