@@ -19,10 +19,10 @@ future, `convert --protocol mantra`) give none: their trajectories are not measu
   `moving` (2 m/s) fast (a still vehicle's heading is tracking noise).
 - `net_turn` deg: |wrapped heading of the last moving step - that of the first|, per trajectory with two or
   more moving steps.
-- `turn_persistence` (share): Pearson correlation of the heading change of one second and the next. Points
-  p[9], p[19], ..., p[59] cut a trajectory into five 1 s chords; the heading change between consecutive chords
-  gives four changes per trajectory and three (change, next change) pairs, kept where the three chords are each
-  at least `moving` * 1 s long. 1 = a turn goes on, 0 = no memory.
+- `turn_persistence` (a correlation, reported like a share): Pearson correlation of the heading change of
+  one second and the next. Points p[9], p[19], ..., p[59] cut a trajectory into five 1 s chords; the heading
+  change between consecutive chords gives four changes per trajectory and three (change, next change) pairs,
+  kept where the three chords are each at least `moving` * 1 s long. 1 = a turn goes on, 0 = no memory.
 - `stop_and_go` (share): trajectories with two moving steps that have a step slower than `still` (0.5 m/s)
   between their first and last moving step.
 - `slow_past` (share): samples whose past is slower than `slow_past` (1 m/s) on average (path length / 1.9 s).
@@ -52,6 +52,7 @@ Real KITTI samples have one future: the spread and other-road statistics are n/a
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 from dataclasses import asdict, dataclass, field
 
@@ -59,7 +60,7 @@ import cv2
 import numpy as np
 
 from synthtraj.errors import SynthtrajError
-from synthtraj.geometry import FPS, MAP_RES, MAP_SIZE, PAST_LEN, wrap_degrees
+from synthtraj.geometry import FPS, FUTURE_LEN, MAP_RES, MAP_SIZE, PAST_LEN, wrap_degrees
 
 REPORT_FORMAT = "synthtraj-compare"
 REPORT_VERSION = 1
@@ -90,6 +91,7 @@ class Statistic:
     unit: str
     kind: str
     title: str
+    log: bool = False  # PNG: histogram over log10 of the values
 
 
 STATISTICS = [
@@ -106,7 +108,7 @@ STATISTICS = [
     Statistic("hole_share_0_30", "maps", "share", "share", "holes 0-30 m"),
     Statistic("hole_share_30_60", "maps", "share", "share", "holes 30-60 m"),
     Statistic("hole_share_60_90", "maps", "share", "share", "holes 60-90 m"),
-    Statistic("hole_size", "maps", "m^2", "distribution", "hole size"),
+    Statistic("hole_size", "maps", "m^2", "distribution", "hole size", log=True),
     Statistic("futures", "futures", "count", "distribution", "futures per sample"),
     Statistic("endpoint_spread", "futures", "m", "distribution", "end-point spread"),
     Statistic("other_road", "futures", "share", "share", "extra futures on another road"),
@@ -187,7 +189,8 @@ def map_measures(maps: np.ndarray, cfg: CompareConfig) -> tuple[dict[str, np.nda
         area = cv2.morphologyEx(cv2.compare(m, 0, cv2.CMP_GT), cv2.MORPH_CLOSE, kernel)  # 0/255
         hole = cv2.bitwise_and(area, cv2.compare(m, 0, cv2.CMP_EQ))
         for k, mask in enumerate(bands):
-            counts[b, k] = cv2.countNonZero(cv2.bitwise_and(hole, mask)), cv2.countNonZero(cv2.bitwise_and(area, mask))
+            counts[b, k] = (cv2.countNonZero(cv2.bitwise_and(hole, mask)),
+                            cv2.countNonZero(cv2.bitwise_and(area, mask)))
         n, labels = cv2.connectedComponents(hole, connectivity=4)
         sizes.append(np.bincount(labels[hole > 0], minlength=n)[1:])
         rows.append(np.full(n - 1, b))
@@ -228,42 +231,56 @@ def future_measures(futures: list[np.ndarray], cfg: CompareConfig) -> dict[str, 
             "other_road": (dist > cfg.other_road_m).astype(np.float64), "other_road_row": multi[extra_row]}
 
 
+def _put(m: Measures, name: str, v: np.ndarray, rows: np.ndarray) -> None:
+    """Store values (n,) or (n, 2) of samples rows (n,), leaving out rows with a NaN."""
+    keep = ~np.isnan(v).reshape(len(v), -1).any(1) if len(v) else np.zeros(0, bool)
+    m.values[name], m.owner[name] = v[keep], rows[keep]
+
+
+def _put_motion(m: Measures, tracks: np.ndarray, rows: np.ndarray, past: np.ndarray, past_rows: np.ndarray,
+                cfg: CompareConfig) -> None:
+    """The motion statistics of trajectories (T, 60, 2) of samples rows (T,) and pasts (P, 20, 2) of samples
+    past_rows (P,)."""
+    for name, v in motion(tracks, cfg).items():  # (T,), (T, steps) or (T, 3, 2): flatten to rows
+        per = v.shape[1] if v.ndim > 1 else 1
+        _put(m, name, v.reshape(len(v) * per, *v.shape[2:]), np.repeat(rows, per))
+    pace = np.linalg.norm(np.diff(past, axis=1), axis=-1).sum(1) / ((PAST_LEN - 1) / FPS)  # (P,) m/s
+    _put(m, "slow_past", (pace < cfg.slow_past).astype(np.float64), past_rows)
+
+
+def measure_tracks(tracks: np.ndarray, groups: list[str], cfg: CompareConfig | None = None) -> Measures:
+    """The motion statistics alone of 6 s trajectories (T, 60, 2) metres at 10 Hz (any frame), one per sample,
+    with their drives (T,) ("" when unknown); for chain output and raw tracks (bench/kinematics.py)."""
+    cfg = cfg or CompareConfig()
+    m = Measures(groups=list(groups))
+    rows = np.arange(len(tracks))
+    _put_motion(m, np.asarray(tracks, np.float64), rows, np.asarray(tracks, np.float64)[:, :PAST_LEN], rows, cfg)
+    return m
+
+
 def measure_samples(samples: list, cfg: CompareConfig, first: int = 0) -> Measures:
     """Every statistic's raw values for a batch of Samples; `first` is the batch's position in the set."""
-    B = len(samples)
-    rows = np.arange(B)
+    rows = first + np.arange(len(samples))
     out = Measures(groups=[s.tags.get("video", "") for s in samples])
-    vals, own = out.values, out.owner
-
-    def put(name: str, v: np.ndarray, r: np.ndarray) -> None:
-        keep = ~np.isnan(v).reshape(len(v), -1).any(1) if len(v) else np.zeros(0, bool)
-        vals[name], own[name] = v[keep], r[keep] + first
-
     zeroed = np.array([s.tags.get("zeroed") == "true" for s in samples])
     out.zeroed = int(zeroed.sum())
     past = np.stack([s.past for s in samples]).astype(np.float64)  # (B, 20, 2)
-    pace = np.linalg.norm(np.diff(past, axis=1), axis=-1).sum(1) / ((PAST_LEN - 1) / FPS)  # (B,) m/s
-    put("slow_past", (pace < cfg.slow_past).astype(np.float64), rows)
-    live = [b for b in range(B) if not zeroed[b]]
-    if live:
-        tracks = np.concatenate([np.concatenate([np.broadcast_to(past[b], (len(samples[b].futures), PAST_LEN, 2)),
-                                                 samples[b].futures.astype(np.float64)], axis=1) for b in live])
-        t_row = np.concatenate([np.full(len(samples[b].futures), b) for b in live])  # (T,)
-        for name, v in motion(tracks, cfg).items():  # (T,), (T, steps) or (T, 3, 2): flatten to rows
-            per = v.shape[1] if v.ndim > 1 else 1
-            put(name, v.reshape(len(v) * per, *v.shape[2:]), np.repeat(t_row, per))
-    else:
-        for name in ("speed", "acceleration", "yaw_rate", "net_turn", "stop_and_go"):
-            vals[name], own[name] = np.zeros(0), np.zeros(0, np.int64)
-        vals["turn_persistence"], own["turn_persistence"] = np.zeros((0, 2)), np.zeros(0, np.int64)
+    live = np.flatnonzero(~zeroed)
+    nf = np.array([len(samples[b].futures) for b in live], dtype=np.int64)
+    tracks = np.zeros((0, PAST_LEN + FUTURE_LEN, 2))
+    if len(live):
+        tracks = np.concatenate([np.concatenate([np.broadcast_to(past[b], (f, PAST_LEN, 2)),
+                                                 samples[b].futures.astype(np.float64)], axis=1)
+                                 for b, f in zip(live, nf)])  # (T, 60, 2): the past, then each future
+    _put_motion(out, tracks, np.repeat(rows[live], nf), past, rows, cfg)
     per_map, hole_sizes, hole_rows = map_measures(np.stack([s.map for s in samples]), cfg)
     for name, v in per_map.items():
-        put(name, v, rows)
-    put("hole_size", hole_sizes, hole_rows)
+        _put(out, name, v, rows)
+    _put(out, "hole_size", hole_sizes, first + hole_rows)
     fut = future_measures([s.futures for s in samples], cfg)
-    put("futures", fut["futures"], rows)
-    put("endpoint_spread", fut["endpoint_spread"], rows)
-    put("other_road", fut["other_road"], fut["other_road_row"])
+    _put(out, "futures", fut["futures"], rows)
+    _put(out, "endpoint_spread", fut["endpoint_spread"], rows)
+    _put(out, "other_road", fut["other_road"], first + fut["other_road_row"])
     return out
 
 
@@ -276,19 +293,39 @@ def concat(parts: list[Measures]) -> Measures:
     return out
 
 
-def measure_dir(path: str | os.PathLike, cfg: CompareConfig | None = None) -> Measures:
-    """Read a shard directory in batches (the shard reader, every file checked) and measure it.
-    SynthtrajError naming the directory when it is missing, not a shard set, corrupt or empty."""
+def check_set(path: str | os.PathLike) -> None:
+    """SynthtrajError naming `path` unless it is a shard directory with samples (reads the manifest only)."""
+    from synthtraj.shards import load_manifest
+
+    if load_manifest(path)["count"] == 0:
+        raise SynthtrajError(f"{path}: the shard set holds no samples")
+
+
+def _measure_range(args: tuple) -> Measures:
+    reader, a, b, cfg = args
+    return measure_samples([reader[i] for i in range(a, b)], cfg, a)
+
+
+def measure_dir(path: str | os.PathLike, cfg: CompareConfig | None = None, workers: int | None = 1) -> Measures:
+    """Read a shard directory in batches (the shard reader, every file checked against its manifest) and
+    measure it, on `workers` processes (None: every core). SynthtrajError naming the directory when it is
+    missing, not a shard set, corrupt or empty."""
     from synthtraj.shards import ShardReader
 
     cfg = cfg or CompareConfig()
+    check_set(path)
     reader = ShardReader(path)
     n = len(reader)
-    if n == 0:
-        raise SynthtrajError(f"{path}: the shard set holds no samples")
+    jobs = [(reader, a, min(a + cfg.batch, n), cfg) for a in range(0, n, cfg.batch)]
+    workers = min(workers or os.cpu_count() or 1, len(jobs))
     try:
-        parts = [measure_samples([reader[i] for i in range(a, min(a + cfg.batch, n))], cfg, a)
-                 for a in range(0, n, cfg.batch)]
+        if workers == 1:
+            parts = [_measure_range(j) for j in jobs]
+        else:  # the reader reopens its files in each process; batches come back in order
+            ctx = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods()
+                                              else "spawn")
+            with ctx.Pool(workers) as pool:
+                parts = pool.map(_measure_range, jobs, chunksize=1)
     finally:
         reader.close()
     return concat(parts)
@@ -361,7 +398,7 @@ def report(real: Measures, syn: Measures, cfg: CompareConfig, real_path: str = "
     first, how, drives = halves(real, cfg.seed)
     ha, hb = real.subset(first), real.subset(~first)
     stats = []
-    for st in STATISTICS:
+    for st in (st for st in STATISTICS if st.name in real.values and st.name in syn.values):
         r, s, a, b = real.values[st.name], syn.values[st.name], ha.values[st.name], hb.values[st.name]
         if st.kind == "distribution":  # sorted once: quantiles by index, W1 merges sorted runs
             r, s, a, b = np.sort(r), np.sort(s), np.sort(a), np.sort(b)
@@ -385,25 +422,29 @@ def report(real: Measures, syn: Measures, cfg: CompareConfig, real_path: str = "
     }
 
 
-def compare(real_dir: str | os.PathLike, synthetic_dir: str | os.PathLike, cfg: CompareConfig | None = None
-            ) -> tuple[dict, Measures, Measures]:
-    """Measure both shard directories and build the report. Returns (report, real measures, synthetic
-    measures); the measures feed `render_png`."""
+def compare(real_dir: str | os.PathLike, synthetic_dir: str | os.PathLike, cfg: CompareConfig | None = None,
+            workers: int | None = 1) -> tuple[dict, Measures, Measures]:
+    """Measure both shard directories (on `workers` processes, None: every core) and build the report.
+    Returns (report, real measures, synthetic measures); the measures feed `render_png`."""
     cfg = cfg or CompareConfig()
-    real = measure_dir(real_dir, cfg)
-    syn = measure_dir(synthetic_dir, cfg)
+    check_set(real_dir)
+    check_set(synthetic_dir)  # both checked before minutes of measuring
+    real = measure_dir(real_dir, cfg, workers)
+    syn = measure_dir(synthetic_dir, cfg, workers)
     return report(real, syn, cfg, str(real_dir), str(synthetic_dir)), real, syn
 
 
 # ------------------------------------------------------------------------------------------------ showing
-def _fmt(v: float | None, unit: str) -> str:
+def fmt(v: float | None, unit: str) -> str:
+    """A value for the table: 3 decimals for shares and small values, "n/a" for None."""
     if v is None:
         return "n/a"
     return f"{v:.3f}" if unit in ("share", "corr") or abs(v) < 10 else f"{v:.1f}"
 
 
-def _dist(d: dict | None, unit: str) -> str:
-    return "n/a" if d is None else f"{_fmt(d['median'], unit)} [{_fmt(d['p5'], unit)}, {_fmt(d['p95'], unit)}]"
+def fmt_summary(d: dict | None, unit: str) -> str:
+    """"median [p5, p95]" of a summary."""
+    return "n/a" if d is None else f"{fmt(d['median'], unit)} [{fmt(d['p5'], unit)}, {fmt(d['p95'], unit)}]"
 
 
 def table(rep: dict) -> str:
@@ -414,11 +455,12 @@ def table(rep: dict) -> str:
     for e in rep["statistics"]:
         u = e["unit"]
         if e["kind"] == "distribution":
-            cells = [_dist(e["real"], u), _dist(e["synthetic"], u), _fmt(e["w1"], u), _fmt(e["reference_w1"], u)]
+            cells = [fmt_summary(e["real"], u), fmt_summary(e["synthetic"], u), fmt(e["w1"], u),
+                     fmt(e["reference_w1"], u)]
         else:
             d = e["difference"]
-            cells = [_fmt(e["real"], u), _fmt(e["synthetic"], u), "n/a" if d is None else f"{d:+.3f}",
-                     _fmt(e["reference_difference"], u)]
+            cells = [fmt(e["real"], u), fmt(e["synthetic"], u), "n/a" if d is None else f"{d:+.3f}",
+                     fmt(e["reference_difference"], u)]
         lines.append(f"| {e['title']} | {u} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -435,7 +477,9 @@ def _panel(st: Statistic, entry: dict, real: np.ndarray, syn: np.ndarray, w: int
     cv2.rectangle(img, (left, top), (right, bottom), (200, 200, 200), 1)
     if st.kind == "distribution":
         d, ref = entry["w1"], entry["reference_w1"]
-        label = f"W1 {_fmt(d, st.unit)} (ref {_fmt(ref, st.unit)})"
+        label = f"W1 {fmt(d, st.unit)} (ref {fmt(ref, st.unit)})"
+        if st.log:
+            real, syn = np.log10(np.maximum(real, 1e-9)), np.log10(np.maximum(syn, 1e-9))
         both = np.concatenate([real, syn]) if len(real) + len(syn) else np.zeros(1)
         lo, hi = np.percentile(both, [1, 99])
         hi = hi if hi > lo else lo + 1.0
@@ -443,16 +487,18 @@ def _panel(st: Statistic, entry: dict, real: np.ndarray, syn: np.ndarray, w: int
         hists = [np.histogram(np.clip(v, lo, hi), edges)[0] / max(len(v), 1) for v in (real, syn)]
         peak = max(float(np.max(hh)) for hh in hists) or 1.0
         xs = np.linspace(left, right, 51)
-        for hh, colour in zip(hists, (REAL_BGR, SYN_BGR)):
+        for hh, v, colour in zip(hists, (real, syn), (REAL_BGR, SYN_BGR)):
+            if len(v) == 0:
+                continue
             ys = bottom - hh / peak * (bottom - top - 4)
             pts = np.stack([np.repeat(xs, 2)[1:-1], np.repeat(ys, 2)], axis=1).astype(np.int32)  # steps
             cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
         for x, v in ((left, lo), (right - 60, hi)):
-            cv2.putText(img, _fmt(float(v), st.unit), (x, h - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (80, 80, 80), 1,
-                        cv2.LINE_AA)
+            text = fmt(float(10**v if st.log else v), st.unit)
+            cv2.putText(img, text, (x, h - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (80, 80, 80), 1, cv2.LINE_AA)
     else:
         d, ref = entry["difference"], entry["reference_difference"]
-        label = f"diff {'n/a' if d is None else f'{d:+.3f}'} (ref {_fmt(ref, st.unit)})"
+        label = f"diff {'n/a' if d is None else f'{d:+.3f}'} (ref {fmt(ref, st.unit)})"
         vals = [entry["real"], entry["synthetic"]]
         scale = max([abs(v) for v in vals if v is not None] + [1e-9])
         for k, (v, colour) in enumerate(zip(vals, (REAL_BGR, SYN_BGR))):
@@ -460,7 +506,7 @@ def _panel(st: Statistic, entry: dict, real: np.ndarray, syn: np.ndarray, w: int
             if v is not None:
                 y = int(bottom - abs(v) / scale * (bottom - top - 20))
                 cv2.rectangle(img, (x0, y), (x0 + 60, bottom), colour, -1)
-            cv2.putText(img, _fmt(v, st.unit), (x0, bottom - 4 if v is None else max(y - 4, top + 12)),
+            cv2.putText(img, fmt(v, st.unit), (x0, bottom - 4 if v is None else max(y - 4, top + 12)),
                         cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, f"{st.title} ({st.unit})", (left, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1,
                 cv2.LINE_AA)
