@@ -33,8 +33,9 @@ import numpy as np
 import zstandard
 
 from synthtraj.chain import default_chain
+from synthtraj.engines import generate_dataset
 from synthtraj.maps import draw
-from synthtraj.samples import GeneratorConfig, build_samples, generate_dataset, make_bank
+from synthtraj.samples import GeneratorConfig, build_samples, make_bank
 from synthtraj.shards import ShardReader
 
 CONFIG = GeneratorConfig(branching=5)
@@ -65,7 +66,8 @@ def cpu_per_sample(n: int, out: Path, seed: int = 1) -> tuple[float, float]:
     """CPU microseconds per sample in this process (time.process_time: robust to other load, unlike wall
     time): the whole pipeline into one shard (generate, encode, MCAP + zstd, write) and the raster floor on
     the same samples' strokes (planned beforehand, untimed). Rounds alternate so both see the same load."""
-    from synthtraj.samples import generate_samples, run_metadata
+    from synthtraj.engines import run_metadata
+    from synthtraj.samples import generate_samples
     from synthtraj.shards import write_shard
 
     chain = default_chain()

@@ -1,4 +1,6 @@
-"""Shards as a map-style torch Dataset, the padding collate and the balanced real:synthetic batch sampler.
+"""Shards as a map-style torch Dataset, the padding collate, the chunk-aware shuffle (the training order:
+each compressed chunk is decoded once per epoch, so shuffled reading runs at sequential speed) and the
+balanced real:synthetic batch sampler.
 
 The model's three input crops are cut here (`cut_crops`), once, from the geometry in `ModelConfig`:
 square crops of `crop` px in front of the vehicle (rows from 180 - crop_back, increasing rows = forward),
@@ -54,10 +56,12 @@ class ShardDataset(Dataset):
     mask (5,) bool (real futures), real bool (a KITTI sample), index int (position in this dataset).
     Each directory is one source (all synthetic or all KITTI); `limit` keeps the first samples of each.
     Safe with DataLoader workers: each process opens its own shard files (ShardReader is fork-aware).
+    Every shard is checked against its manifest's sha256 on first open; `verify=False` skips that check
+    (the chunks' zstd checksums are still checked on every decode).
     """
 
     def __init__(self, dirs: str | os.PathLike | Sequence[str | os.PathLike], cfg: ModelConfig | None = None,
-                 limit: int | None = None, verify: bool = False):
+                 limit: int | None = None, verify: bool = True):
         dirs = [dirs] if isinstance(dirs, (str, os.PathLike)) else list(dirs)
         if not dirs:
             raise ShardError("no shard directory given")
@@ -85,6 +89,13 @@ class ShardDataset(Dataset):
             out.append(str(proto) if proto else src)
         return out
 
+    def chunk_starts(self) -> np.ndarray:
+        """Item positions where each compressed chunk of the shards begins (ascending, first 0)."""
+        out = [self.offsets[d] + np.asarray(r.chunk_starts(), np.int64) for d, r in enumerate(self.readers)]
+        starts = np.concatenate(out)
+        size_end = np.repeat(self.offsets[1:], [len(o) for o in out])
+        return starts[starts < size_end]  # chunks past a directory's `limit` go
+
     def sample(self, i: int):
         """The synthtraj Sample behind item i (with its full map, for drawing)."""
         d = int(np.searchsorted(self.offsets, i, side="right")) - 1
@@ -105,6 +116,45 @@ class ShardDataset(Dataset):
 def collate(items: list[dict]) -> dict[str, torch.Tensor]:
     """Stack items (already padded to 5 futures) into a batch of tensors, one np.stack per field."""
     return {k: torch.from_numpy(np.stack([it[k] for it in items])) for k in items[0]}
+
+
+class ChunkShuffleSampler(Sampler[int]):
+    """Shuffled order that reads like a sequential one: the chunks are shuffled, then the samples inside a
+    window of `buffer_chunks` chunks' worth of samples (the reader keeps that many decoded chunks).
+
+    `starts`: item positions where chunks begin (ShardDataset.chunk_starts), `n` items in all. The chunk order
+    is seeded by (seed, epoch), so every rank agrees on it; with `world` > 1, rank r takes the r-th of `world`
+    equal contiguous stretches of it (wrapping around to fill the last, like DistributedSampler), and the
+    in-window shuffle is seeded by (seed, epoch, rank). Call `set_epoch` before each epoch.
+    """
+
+    def __init__(self, starts: np.ndarray, n: int, buffer_chunks: int = 4, seed: int = 0, rank: int = 0,
+                 world: int = 1):
+        starts = np.asarray(starts, np.int64)
+        if n < 1 or len(starts) == 0 or starts[0] != 0 or np.any(np.diff(starts) <= 0) or starts[-1] >= n:
+            raise ShardError("chunk shuffle needs ascending chunk starts from 0 inside the dataset")
+        if buffer_chunks < 1:
+            raise ShardError(f"buffer_chunks must be >= 1, got {buffer_chunks}")
+        self.starts, self.lengths = starts, np.diff(np.append(starts, n))
+        self.n, self.seed, self.rank, self.world, self.epoch = n, seed, rank, world, 0
+        self.window = buffer_chunks * max(1, round(n / len(starts)))  # samples shuffled together
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return math.ceil(self.n / self.world)
+
+    def __iter__(self) -> Iterator[int]:
+        order = np.random.default_rng([self.seed, self.epoch]).permutation(len(self.starts))
+        lengths = self.lengths[order]
+        first = np.repeat(self.starts[order] - (np.cumsum(lengths) - lengths), lengths)
+        items = first + np.arange(self.n)  # the chunks' items, chunk after chunk in shuffled order
+        per = len(self)
+        mine = np.resize(items, per * self.world)[self.rank * per : (self.rank + 1) * per]
+        rng = np.random.default_rng([self.seed, self.epoch, self.rank])
+        for w in range(0, per, self.window):
+            yield from rng.permutation(mine[w : w + self.window]).tolist()
 
 
 class BalancedBatchSampler(Sampler[list[int]]):

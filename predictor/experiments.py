@@ -151,8 +151,8 @@ def git_commit() -> str | None:
 # ------------------------------------------------------------------------------------------------ data
 def kitti_shards(kitti: Path, work: Path, split: str) -> Path:
     """The KITTI split converted once (mantra protocol) under work/."""
+    from synthtraj.inspection import check_dir
     from synthtraj.samples import convert_kitti
-    from synthtraj.shards import check_dir
 
     out = work / f"kitti-{split}"
     if not (out / "manifest.json").exists() or check_dir(out):
@@ -180,7 +180,8 @@ def chain_for(run: Run, kitti: Path, work: Path):
 
 def synthetic_shards(run: Run, budget: Budget, kitti: Path, work: Path, seed: int) -> Path:
     """The run's synthetic dataset, generated once (resumed if interrupted)."""
-    from synthtraj.samples import GeneratorConfig, generate_dataset
+    from synthtraj.engines import generate_dataset
+    from synthtraj.samples import GeneratorConfig
 
     out = work / f"{run.data_key()}-n{budget.synthetic}-s{seed}"
     if not (out / "manifest.json").exists():

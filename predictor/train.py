@@ -25,7 +25,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 
 from predictor.cli import Command, PredictorError, Progress, pick_device, set_threads, use_bf16
-from predictor.data import BalancedBatchSampler, ShardDataset, collate, mirror
+from predictor.data import BalancedBatchSampler, ChunkShuffleSampler, ShardDataset, collate, mirror
 from predictor.evaluate import evaluate_model, load_checkpoint, trajectories
 from predictor.losses import LEFTOVER, Loss, loss_fn
 from predictor.model import ModelConfig, Predictor, fit_anchors
@@ -42,6 +42,7 @@ class TrainConfig:
     epochs: int = 10
     loss: str = Loss.multimodality.value
     mix: str = "none"  # "balanced": half real, half synthetic in every batch
+    order: str = "chunks"  # --mix none: "chunks" (chunk-aware shuffle, sequential read speed) or "random"
     synthetic: str = "none"  # "on-the-fly": fresh generated samples every epoch (predictor.stream)
     synthetic_per_epoch: int = 16000  # generated samples per epoch, all processes (paper: ≈16k synthetic)
     batch_size: int = 64  # per process
@@ -66,6 +67,8 @@ class TrainConfig:
         if not self.shards and self.synthetic == "none":
             raise PredictorError("--shards: give at least one training shard directory (or --synthetic "
                                  "on-the-fly)")
+        if self.order not in ("chunks", "random"):
+            raise PredictorError(f"--order must be chunks or random, got {self.order!r}")
         if self.synthetic not in ("none", "on-the-fly"):
             raise PredictorError(f"--synthetic must be none or on-the-fly, got {self.synthetic!r}")
         if self.epochs < 1:
@@ -169,8 +172,12 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
         if len(train_ds) < cfg.batch_size * world:
             raise PredictorError(f"--shards: {len(train_ds)} samples, fewer than one batch of "
                                  f"{cfg.batch_size} per process ({world} processes); lower --batch-size")
-        sampler = DistributedSampler(train_ds, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed,
-                                     drop_last=True)
+        if cfg.order == "chunks":
+            sampler = ChunkShuffleSampler(train_ds.chunk_starts(), len(train_ds), seed=cfg.seed, rank=rank,
+                                          world=world)
+        else:
+            sampler = DistributedSampler(train_ds, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed,
+                                         drop_last=True)
         loader = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=sampler, drop_last=True,
                             num_workers=cfg.workers, collate_fn=collate, persistent_workers=cfg.workers > 0)
     if ckpt is None and model_cfg.anchors:  # before DDP, which broadcasts rank 0's buffers
@@ -267,6 +274,9 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 @click.option("--loss", type=click.Choice([m.value for m in Loss]), default="multimodality", show_default=True)
 @click.option("--mix", type=click.Choice(["none", "balanced"]), default="none", show_default=True,
               help="balanced: every batch half real (kitti), half synthetic.")
+@click.option("--order", type=click.Choice(["chunks", "random"]), default="chunks", show_default=True,
+              help="--mix none: chunks shuffles the compressed chunks, then the samples within a few chunks "
+              "(each chunk decoded once per epoch); random: plain random access (a chunk decoded per sample).")
 @click.option("--synthetic", type=click.Choice(["none", "on-the-fly"]), default="none", show_default=True,
               help="on-the-fly: add fresh synthetic samples every epoch, generated in the loader workers.")
 @click.option("--synthetic-per-epoch", default=16000, show_default=True, type=click.IntRange(min=1),
@@ -300,12 +310,12 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 @click.option("--no-anchors", is_flag=True, help="Start the K futures from one baseline, not from K k-means "
               "anchors of the training futures.")
 @click.option("--dump-rank-weights", is_flag=True, hidden=True)
-def main(shards, eval_shards, out, epochs, loss, mix, synthetic, synthetic_per_epoch, batch_size, lr, schedule, seed,
+def main(shards, eval_shards, out, epochs, loss, mix, order, synthetic, synthetic_per_epoch, batch_size, lr, schedule, seed,
          max_steps, limit, eval_limit, width, no_attention, no_velocity_prior, workers, device, precision, threads,
          resume, single_future, mirror, leftover, no_anchors, dump_rank_weights) -> None:
     """Train the paper's multi-future predictor on shard directories."""
     cfg = TrainConfig(shards=[str(s) for s in shards], eval_shards=[str(s) for s in eval_shards], out=str(out),
-                      epochs=epochs, loss=loss, mix=mix, synthetic=synthetic,
+                      epochs=epochs, loss=loss, mix=mix, order=order, synthetic=synthetic,
                       synthetic_per_epoch=synthetic_per_epoch, batch_size=batch_size, lr=lr, schedule=schedule, seed=seed,
                       max_steps=max_steps, limit=limit, eval_limit=eval_limit, workers=workers, device=device,
                       precision=precision, threads=threads, resume=resume, single_future=single_future,

@@ -137,8 +137,9 @@ def _inspect_shards(path: Path, png: Path | None, n_png: int, check: bool) -> No
     """The shard-directory branch of `inspect`: summary, optional full check, optional grid PNG."""
     import json
 
+    from synthtraj.inspection import check_dir, inspect_dir
     from synthtraj.maps import render_grid
-    from synthtraj.shards import ShardReader, check_dir, inspect_dir
+    from synthtraj.shards import ShardReader
 
     if png is not None and not png.parent.is_dir():
         raise click.UsageError(f"--png {png}: folder {png.parent} does not exist")
@@ -177,18 +178,23 @@ def _workers(value: str) -> int | None:
 
 
 class _Progress:
-    """Shard-level progress on stderr and the closing figures."""
+    """Shard-level progress on stderr and the closing figures. The bar starts with the first shard, so a run
+    refused before it writes anything prints only its error line."""
 
     def __init__(self, total: int, label: str) -> None:
         self.bar = click.progressbar(length=total, label=label, file=sys.stderr, show_pos=True)
-        self.bar.__enter__()
+        self.started = False
         self.t0 = time.perf_counter()
 
     def __call__(self, entry: dict) -> None:
+        if not self.started:
+            self.bar.__enter__()
+            self.started = True
         self.bar.update(entry["count"])
 
     def finish(self, manifest: dict) -> None:
-        self.bar.__exit__(None, None, None)
+        if self.started:
+            self.bar.__exit__(None, None, None)
         n, dt = manifest["count"], time.perf_counter() - self.t0
         click.echo(f"{n} samples, {len(manifest['shards'])} shards, {manifest['bytes'] / max(n, 1):.0f} "
                    f"bytes/sample, {n / max(dt, 1e-9):.0f} samples/s")

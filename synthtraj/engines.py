@@ -1,8 +1,13 @@
-"""Where `generate` runs its shards: the local process pool (synthtraj.samples) or a Ray cluster.
+"""How `generate` runs: the output folder's lock and plan, resume, and the engine that writes the shards (a
+local process pool or a Ray cluster).
 
-The Ray engine submits one task per shard; each task calls `samples.write_shard_task`, the same per-shard
-function the local pool runs, so both engines write the same bytes for the same seed. Tasks write their shard
-atomically (`*.tmp`, then rename) straight into the output directory, which must be a path every node sees
+`generate_dataset` locks the output folder, checks it, records the plan, then has every shard not yet
+finished written by one task each, `write_shard_task`; the Ray engine submits that same function, so both
+engines write the same bytes for the same seed. Each finished shard's manifest entry (with the sha256 of the
+bytes written) goes into the run's journal as it lands; `--resume` keeps a shard only if its file still has
+exactly those bytes, so a resumed run is byte-identical to an uninterrupted one.
+
+Tasks write their shard atomically (files.atomic_write) straight into the output directory, which must be a path every node sees
 (NFS, a mounted bucket); the driver only collects the manifest entries and writes the manifest. A task whose
 worker dies (killed, out of memory, node lost) is resubmitted up to `max_retries` times. Ray is imported
 lazily: `pip install synthtraj` stays light and only `--engine ray` needs `synthtraj[ray]`.
@@ -11,12 +16,13 @@ lazily: `pip install synthtraj` stays light and only `--engine ray` needs `synth
 from __future__ import annotations
 
 import logging
+import multiprocessing
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from synthtraj.errors import SynthtrajError
+from synthtraj.errors import ShardError, SynthtrajError
 
 ENGINES = ("local", "ray")
 RAY_MISSING = "--engine ray needs Ray: pip install 'synthtraj[ray]'"
@@ -43,13 +49,11 @@ class RayEngine:
     address: str | None = None
     num_cpus: int | None = None  # only for a local Ray started here
     max_retries: int = 3  # resubmissions of a task whose worker died
-    task: Callable[[tuple, int], dict] | None = None  # default samples.write_shard_task (tests inject faults)
+    task: Callable[[tuple, int], dict] | None = None  # default write_shard_task (tests inject faults)
 
     def __call__(self, args: tuple, shards: list[int]) -> Iterator[dict]:
         ray = import_ray()
         started = self._connect(ray)
-        from synthtraj.samples import write_shard_task
-
         remote = ray.remote(num_cpus=1, max_retries=self.max_retries)(self.task or write_shard_task)
         pending: dict = {}
         try:
@@ -120,14 +124,16 @@ def check(engine: str, address: str | None) -> str | None:
     return parse_address(address)
 
 
+MAX_SHARDS = 1_000_000  # shard-NNNNNN.mcap: six digits
+MAX_SAMPLES = 1 << 63  # sample indices are MCAP log times (uint64) and protobuf uint64s
+
+
 def generate(out: str | os.PathLike, n: int, config, chain, seed: int = 0, shard_size: int = 1000,
              workers: int | None = None, resume: bool = False, overwrite: bool = False, on_shard=None,
              engine: str = "local", address: str | None = None, max_retries: int = 3) -> dict:
-    """`samples.generate_dataset` on the chosen engine; returns the manifest. The output, resume and
-    overwrite rules are the local engine's, and so are the bytes. With `engine="ray"`, `workers` is the
-    CPU count of a local Ray started here (ignored when joining a cluster with `address`)."""
-    from synthtraj.samples import generate_dataset
-
+    """`generate_dataset` on the chosen engine; returns the manifest. The output, resume and overwrite rules
+    are the same for both engines, and so are the bytes. With `engine="ray"`, `workers` is the CPU count of a
+    local Ray started here (ignored when joining a cluster with `address`)."""
     address = check(engine, address)  # fails before anything is written
     if engine == "local":
         return generate_dataset(out, n, config, chain, seed=seed, shard_size=shard_size, workers=workers,
@@ -138,3 +144,167 @@ def generate(out: str | os.PathLike, n: int, config, chain, seed: int = 0, shard
     # absolute: Ray workers on other nodes (or in other working directories) write to the same path
     return generate_dataset(Path(out).absolute(), n, config, chain, seed=seed, shard_size=shard_size,
                             resume=resume, overwrite=overwrite, on_shard=on_shard, engine=ray_engine)
+
+
+# ------------------------------------------------------------------------------------------------- shard tasks
+_WORKER: dict = {}
+
+
+def _init_worker(config, chain, seed: int, out: str, metadata: dict, n: int, shard_size: int) -> None:
+    _WORKER.update(config=config, chain=chain, seed=seed, out=out, metadata=metadata, n=n,
+                   shard_size=shard_size)
+
+
+def _write_one(shard: int) -> dict:
+    """Generate and write one shard (a pool task); returns its manifest entry."""
+    from synthtraj.samples import generate_samples
+    from synthtraj.shards import write_shard
+
+    w = _WORKER
+    lo, hi = shard * w["shard_size"], min(w["n"], (shard + 1) * w["shard_size"])
+    samples = generate_samples(w["config"], w["chain"], w["seed"], lo, hi)
+    return write_shard(w["out"], shard, samples, w["metadata"])
+
+
+def write_shard_task(args: tuple, shard: int) -> dict:
+    """One shard from the pool's arguments in a single call (what a Ray task runs): the same bytes as
+    the local pool's task."""
+    _init_worker(*args)
+    return _write_one(shard)
+
+
+def run_metadata(config, chain, seed: int, n: int, shard_size: int) -> dict:
+    """What a synthetic run is a function of: recorded in every shard and in the manifest."""
+    from synthtraj import __version__
+
+    return {"source": "synthetic", "generator_config": config.to_dict(), "chain_sha256": chain.sha256,
+            "seed": seed, "n": n, "shard_size": shard_size, "synthtraj_version": __version__}
+
+
+def _check_size(n: int, shard_size: int, workers: int | None, seed: int) -> int:
+    """Validate the run's size options (ints, in range) without building anything; returns the shard count."""
+    for name, v in (("--n", n), ("--shard-size", shard_size), ("--seed", seed)):
+        if not isinstance(v, int) or isinstance(v, bool):
+            raise SynthtrajError(f"{name} must be an integer, got {v!r}")
+    if not 1 <= n <= MAX_SAMPLES:
+        raise SynthtrajError(f"--n must be in 1..2**63 (sample indices are uint64), got {n}")
+    if shard_size < 1:
+        raise SynthtrajError(f"--shard-size must be >= 1, got {shard_size}")
+    if workers is not None and workers < 1:
+        raise SynthtrajError(f"--workers must be >= 1, got {workers}")
+    if seed < 0:
+        raise SynthtrajError(f"--seed must be >= 0, got {seed}")
+    shards = -(-n // shard_size)
+    if shards > MAX_SHARDS:
+        raise SynthtrajError(f"--n {n} with --shard-size {shard_size} makes {shards} shard files; at most "
+                             f"{MAX_SHARDS:,} (raise --shard-size to at least {-(-n // MAX_SHARDS)})")
+    return shards
+
+
+def _resume_check(metadata: dict):
+    """The `prepare_output` check of --resume: the folder was written by a run with these options."""
+    from synthtraj.outdir import read_plan
+    from synthtraj.shards import MANIFEST, load_manifest, shard_metadata
+
+    def check(d: Path) -> None:
+        if not any(p.name != ".lock" for p in d.iterdir()):
+            return
+        plan = read_plan(d)
+        if plan is not None:
+            old = plan["metadata"]
+        elif (d / MANIFEST).is_file():
+            old = load_manifest(d)["metadata"]
+        else:  # no plan left: the options recorded in the finished shards
+            found = [m for m in map(shard_metadata, sorted(d.glob("shard-*.mcap"))) if m is not None]
+            old = found[0] if found else None
+        if old != metadata:
+            diff = sorted(k for k in set(metadata) | set(old or {}) if (old or {}).get(k) != metadata.get(k))
+            raise ShardError(f"--resume: {d} was generated with other options (differs in "
+                             f"{', '.join(diff) or 'everything'}); use --overwrite")
+
+    return check
+
+
+def _finished(d: Path, n_shards: int) -> dict[int, dict]:
+    """Shards of an interrupted (or complete) run that --resume keeps: those recorded in the journal (or the
+    manifest) whose file on disk still has exactly the recorded size and sha256."""
+    from synthtraj.outdir import read_journal, read_plan
+    from synthtraj.shards import MANIFEST, kept_entry, load_manifest, shard_name
+
+    if read_plan(d) is not None:
+        recorded = read_journal(d)
+    elif (d / MANIFEST).is_file():
+        recorded = load_manifest(d)["shards"]
+    else:
+        recorded = []
+    kept = {}
+    for e in recorded:
+        k = int(e["file"][6:12])
+        if k < n_shards and e["file"] == shard_name(k) and kept_entry(d, e) is not None:
+            kept[k] = e
+    return kept
+
+
+def generate_dataset(out: str | os.PathLike, n: int, config, chain, seed: int = 0, shard_size: int = 1000,
+                     workers: int | None = None, resume: bool = False, overwrite: bool = False,
+                     on_shard: Callable[[dict], None] | None = None,
+                     engine: Callable[[tuple, list[int]], Iterator[dict]] | None = None) -> dict:
+    """Generate samples 0..n-1 of run `seed` into shards under `out`, one task per shard; returns the
+    manifest. The same arguments give the same bytes for any `workers`; `resume` keeps the finished shards
+    of an interrupted run with the same arguments (exactly as written) and writes the rest. The folder is
+    locked for the run: a second run on it fails at once. `on_shard(entry)` per shard done.
+    `engine(args, shards)`, if given, runs `write_shard_task(args, k)` for each shard k elsewhere (Ray) and
+    yields the manifest entries as they finish, instead of the local pool."""
+    from synthtraj.outdir import (
+        OutputLock,
+        append_journal,
+        finish_plan,
+        prepare_output,
+        remove_temps,
+        write_plan,
+    )
+    from synthtraj.shards import MANIFEST, make_manifest, write_json_atomic
+
+    n_shards = _check_size(n, shard_size, workers, seed)
+    config.validate()
+    metadata = run_metadata(config, chain, seed, n, shard_size)
+    with OutputLock(out):
+        d = prepare_output(out, resume=resume, overwrite=overwrite,
+                           check=_resume_check(metadata) if resume else None)
+        entries = _finished(d, n_shards) if resume else {}
+        write_plan(d, metadata, n_shards)
+        for k in sorted(entries):
+            append_journal(d, entries[k])
+            if on_shard:
+                on_shard(entries[k])
+        (d / MANIFEST).unlink(missing_ok=True)  # a resumed complete run is rewritten as planned
+        todo = [k for k in range(n_shards) if k not in entries]
+        workers = min(workers or os.cpu_count() or 1, max(len(todo), 1))
+        args = (config, chain, seed, str(d), metadata, n, shard_size)
+        if engine is not None:
+            results, pool = engine(args, todo), None
+        elif workers == 1:
+            _init_worker(*args)
+            results, pool = map(_write_one, todo), None
+        else:
+            methods = multiprocessing.get_all_start_methods()
+            ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+            pool = ctx.Pool(workers, initializer=_init_worker, initargs=args)
+            results = pool.imap_unordered(_write_one, todo)
+        try:
+            for e in results:
+                append_journal(d, e)
+                entries[int(e["file"][6:12])] = e
+                if on_shard:
+                    on_shard(e)
+        finally:
+            if hasattr(results, "close"):  # an engine's generator: cancels its unfinished tasks
+                results.close()
+            if pool is not None:
+                pool.terminate()
+                pool.join()
+            remove_temps(d)  # no writer runs now: the temps of killed (and retried) writers go
+        manifest = make_manifest([entries[k] for k in range(n_shards)], metadata, shard_size)
+        write_json_atomic(d / MANIFEST, manifest)
+        finish_plan(d)
+    return manifest

@@ -6,8 +6,11 @@ and summary offsets (header, chunks each followed by their message index, metada
 schemas, channels, statistics, chunk indexes, metadata indexes and summary offsets, footer), so any MCAP reader
 reads it. The non-message records are written with the `mcap` package's record classes. Chunks are zstd level 3
 with parameters for the size of one message (a map: ~128 KiB), which is both faster and a little smaller than
-the defaults for a 1 MiB input; chunk CRCs are left at 0 ("not computed" in the MCAP spec): the shards' sha256
-in the manifest, checked on first open, covers the files.
+the defaults for a 1 MiB input. Each chunk's zstd frame carries a content checksum (xxhash64 of the chunk's
+records), which every zstd decoder, and so every MCAP reader, checks when it decompresses the chunk: a changed
+byte in a chunk fails to decompress instead of decoding silently wrong. The MCAP chunk CRC (CRC32 of the same
+records) is left at 0 ("not computed" in the spec): zlib's CRC32 costs as much as the compression itself
+(bench/generate.py measures both), and the zstd checksum already covers those bytes.
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ class McapWriter:
         self.stream = stream
         self.schema, self.channel = schema, channel
         self.chunk_size = chunk_size
-        params = zstandard.ZstdCompressionParameters.from_level(3, source_size=message_size)
+        params = zstandard.ZstdCompressionParameters.from_level(3, source_size=message_size, write_checksum=True)
         self._zstd = zstandard.ZstdCompressor(compression_params=params)
         self._chunk_indexes: list[ChunkIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []

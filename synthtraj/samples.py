@@ -21,8 +21,6 @@ of workers, and an interrupted run can resume.
 
 from __future__ import annotations
 
-import json
-import multiprocessing
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
@@ -531,127 +529,7 @@ def generate_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, lo:
             yield sample
 
 
-# ------------------------------------------------------------------------------------------------- datasets
-_WORKER: dict = {}
-
-
-def _init_worker(config: GeneratorConfig, chain: MarkovChain, seed: int, out: str, metadata: dict,
-                 n: int, shard_size: int) -> None:
-    _WORKER.update(config=config, chain=chain, seed=seed, out=out, metadata=metadata, n=n,
-                   shard_size=shard_size)
-
-
-def _write_one(shard: int) -> dict:
-    """Generate and write one shard (a pool task); returns its manifest entry."""
-    from synthtraj.shards import write_shard
-
-    w = _WORKER
-    lo, hi = shard * w["shard_size"], min(w["n"], (shard + 1) * w["shard_size"])
-    samples = generate_samples(w["config"], w["chain"], w["seed"], lo, hi)
-    return write_shard(w["out"], shard, samples, w["metadata"])
-
-
-def write_shard_task(args: tuple, shard: int) -> dict:
-    """One shard from the pool's arguments in a single call (what a Ray task runs): the same bytes as
-    the local pool's task."""
-    _init_worker(*args)
-    return _write_one(shard)
-
-
-def run_metadata(config: GeneratorConfig, chain: MarkovChain, seed: int, n: int, shard_size: int) -> dict:
-    """What a synthetic run is a function of: recorded in every shard and in the manifest."""
-    from synthtraj import __version__
-
-    return {"source": "synthetic", "generator_config": config.to_dict(), "chain_sha256": chain.sha256,
-            "seed": seed, "n": n, "shard_size": shard_size, "synthtraj_version": __version__}
-
-
-def generate_dataset(out: str | os.PathLike, n: int, config: GeneratorConfig, chain: MarkovChain, seed: int = 0,
-                     shard_size: int = 1000, workers: int | None = None, resume: bool = False,
-                     overwrite: bool = False, on_shard: Callable[[dict], None] | None = None,
-                     engine: Callable[[tuple, list[int]], Iterator[dict]] | None = None) -> dict:
-    """Generate samples 0..n-1 of run `seed` into shards under `out`, one pool task per shard; returns the
-    manifest. The same arguments give the same bytes for any `workers`; `resume` keeps the finished shards
-    of an interrupted run with the same arguments and writes the rest. `on_shard(entry)` per shard done.
-    `engine(args, shards)`, if given, runs `write_shard_task(args, k)` for each shard k elsewhere (Ray:
-    synthtraj.engines) and yields the manifest entries as they finish, instead of the local pool."""
-    from synthtraj.shards import (
-        PLAN,
-        make_manifest,
-        prepare_output,
-        remove_temps,
-        shard_entry,
-        shard_metadata,
-        write_json_atomic,
-    )
-
-    if n < 1:
-        raise SynthtrajError(f"--n must be >= 1, got {n}")
-    if shard_size < 1:
-        raise SynthtrajError(f"--shard-size must be >= 1, got {shard_size}")
-    if workers is not None and workers < 1:
-        raise SynthtrajError(f"--workers must be >= 1, got {workers}")
-    if seed < 0:
-        raise SynthtrajError(f"--seed must be >= 0, got {seed}")
-    config.validate()
-    metadata = run_metadata(config, chain, seed, n, shard_size)
-    d = prepare_output(out, resume=resume, overwrite=overwrite)
-    plan_path = d / PLAN
-    if resume and any(d.iterdir()):
-        old = None
-        if plan_path.is_file():
-            old = json.loads(plan_path.read_text()).get("metadata")
-        elif (d / "manifest.json").is_file():
-            old = json.loads((d / "manifest.json").read_text()).get("metadata")
-        if old is None:  # no plan left: the options recorded in the finished shards
-            found = [m for m in map(shard_metadata, sorted(d.glob("shard-*.mcap"))) if m is not None]
-            old = found[0] if found else None
-        if old != metadata:
-            diff = sorted(k for k in set(metadata) | set(old or {}) if (old or {}).get(k) != metadata.get(k))
-            raise SynthtrajError(f"--resume: {d} was generated with other options (differs in "
-                                 f"{', '.join(diff) or 'everything'}); use --overwrite")
-    n_shards = -(-n // shard_size)
-    write_json_atomic(plan_path, {"metadata": metadata, "shards": n_shards})
-    entries: dict[int, dict] = {}
-    if resume:
-        for k in range(n_shards):
-            e = shard_entry(d, k, metadata)
-            if e is not None:
-                entries[k] = e
-                if on_shard:
-                    on_shard(e)
-    todo = [k for k in range(n_shards) if k not in entries]
-    workers = min(workers or os.cpu_count() or 1, max(len(todo), 1))
-    args = (config, chain, seed, str(d), metadata, n, shard_size)
-    if engine is not None:
-        results, pool = engine(args, todo), None
-    elif workers == 1:
-        _init_worker(*args)
-        results = map(_write_one, todo)
-        pool = None
-    else:
-        methods = multiprocessing.get_all_start_methods()
-        ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-        pool = ctx.Pool(workers, initializer=_init_worker, initargs=args)
-        results = pool.imap_unordered(_write_one, todo)
-    try:
-        for e in results:
-            entries[int(e["file"][6:12])] = e
-            if on_shard:
-                on_shard(e)
-    finally:
-        if hasattr(results, "close"):  # an engine's generator: cancels its unfinished tasks
-            results.close()
-        if pool is not None:
-            pool.terminate()
-            pool.join()
-        remove_temps(d)  # no writer runs now: the temps of killed (and retried) writers go
-    manifest = make_manifest([entries[k] for k in range(n_shards)], metadata, shard_size)
-    write_json_atomic(d / "manifest.json", manifest)
-    plan_path.unlink(missing_ok=True)
-    return manifest
-
-
+# ------------------------------------------------------------------------------------------------- KITTI
 def kitti_sample(index: int, window, split: str, protocol: str) -> Sample:
     """A real KITTI window (synthtraj.kitti.Window) as a Sample with one future."""
     return Sample(
@@ -671,15 +549,17 @@ def convert_kitti(root: str | os.PathLike, out: str | os.PathLike, split: str = 
     """Write the real windows of a KITTI split (MANTRA format) into shards, one future each; returns the
     manifest (2907 test / 8613 train samples for the real data)."""
     from synthtraj import __version__, kitti
-    from synthtraj.shards import ShardWriter, prepare_output
+    from synthtraj.outdir import OutputLock, prepare_output
+    from synthtraj.shards import ShardWriter
 
     if shard_size < 1:
         raise SynthtrajError(f"--shard-size must be >= 1, got {shard_size}")
     windows = kitti.iter_windows(root, split, protocol)  # checks the folder before anything is written
     metadata = {"source": "kitti", "split": split, "protocol": protocol,
                 "kitti_sha256": kitti.source_hashes(root), "synthtraj_version": __version__}
-    d = prepare_output(out, overwrite=overwrite)
-    with ShardWriter(d, shard_size=shard_size, metadata=metadata, on_shard=on_shard) as w:
-        for i, win in enumerate(windows):
-            w.write(kitti_sample(i, win, split, protocol))
+    with OutputLock(out):
+        d = prepare_output(out, overwrite=overwrite)
+        with ShardWriter(d, shard_size=shard_size, metadata=metadata, on_shard=on_shard) as w:
+            for i, win in enumerate(windows):
+                w.write(kitti_sample(i, win, split, protocol))
     return w.manifest

@@ -13,8 +13,9 @@ from click.testing import CliRunner
 from synthtraj import engines
 from synthtraj.chain import default_chain
 from synthtraj.cli import cli
+from synthtraj.engines import generate_dataset
 from synthtraj.errors import SynthtrajError
-from synthtraj.samples import GeneratorConfig, generate_dataset
+from synthtraj.samples import GeneratorConfig
 from synthtraj.shards import MANIFEST, PLAN
 
 N, SHARD = 80, 10  # 8 shards: enough that an interrupt leaves work to resume
@@ -113,7 +114,7 @@ def _dies_once(marker: str, shard_to_kill: int, after: int = 5):
     `shard_to_kill`, once per marker file: the shard's .tmp file is half written when it dies."""
 
     def task(args: tuple, shard: int) -> dict:
-        import synthtraj.samples
+        import synthtraj.engines
         import synthtraj.shards
 
         real = synthtraj.shards.write_shard
@@ -130,7 +131,7 @@ def _dies_once(marker: str, shard_to_kill: int, after: int = 5):
 
         synthtraj.shards.write_shard = dying
         try:
-            return synthtraj.samples.write_shard_task(args, shard)
+            return synthtraj.engines.write_shard_task(args, shard)
         finally:
             synthtraj.shards.write_shard = real
 

@@ -9,11 +9,13 @@ import numpy as np
 import pytest
 
 from synthtraj.chain import default_chain
+from synthtraj.engines import generate_dataset
 from synthtraj.errors import SynthtrajError
 from synthtraj.files import temp_name
+from synthtraj.inspection import check_dir
 from synthtraj.maps import draw
-from synthtraj.samples import GeneratorConfig, build_sample, convert_kitti, generate_dataset, generate_sample
-from synthtraj.shards import MANIFEST, ShardReader, check_dir, shard_name
+from synthtraj.samples import GeneratorConfig, build_sample, convert_kitti, generate_sample
+from synthtraj.shards import MANIFEST, ShardReader, shard_name
 
 SMALL = GeneratorConfig(bank_size=256, bank_steps=300)  # a small bank keeps the tests fast
 
@@ -128,9 +130,8 @@ def test_dataset_workers_resume_and_output_rules(tmp_path, chain):
     assert listing(a) == listing(b) and sorted(listing(a)) == [MANIFEST] + [shard_name(i) for i in range(3)]
     assert ma["count"] == 50 and check_dir(a) == []
     assert [s.index for s in ShardReader(a)] == list(range(50))
-    # an interrupted run: one shard lost, a temp file left; --resume rewrites only what is missing
+    # one shard lost, a temp file left; --resume rewrites only what is missing from the manifest's record
     (b / shard_name(1)).unlink()
-    (b / MANIFEST).unlink()
     temp_name(b / shard_name(2)).write_bytes(b"partial")
     kept = (b / shard_name(0)).stat().st_mtime_ns
     with pytest.raises(SynthtrajError, match="not empty"):
@@ -166,8 +167,8 @@ def test_convert_test_split(tmp_path, kitti_root):
 def test_batch_equals_single(chain):
     """build_samples computes a batch with array operations; every sample equals the one built alone, and the
     shard writer's batched generator gives the same samples."""
+    from synthtraj.codec import encode
     from synthtraj.samples import build_samples, generate_samples
-    from synthtraj.shards import encode
 
     batch = build_samples(SMALL, chain, 4, range(30, 70))
     for k in (0, 7, 23, 39):

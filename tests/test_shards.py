@@ -13,8 +13,9 @@ import pytest
 
 from synthtraj.errors import ShardError
 from synthtraj.files import temp_name
+from synthtraj.inspection import check_dir, inspect_dir
 from synthtraj.samples import Sample
-from synthtraj.shards import MANIFEST, ShardReader, ShardWriter, check_dir, inspect_dir, shard_name
+from synthtraj.shards import MANIFEST, ShardReader, ShardWriter, shard_name
 
 
 def make_sample(i: int, n_futures: int | None = None) -> Sample:
@@ -176,7 +177,7 @@ def test_fuzz_truncation_and_bit_flips(tmp_path):
 
 def test_fast_encode_decode_match_protobuf_runtime():
     """The hand-written wire format equals the protobuf runtime's deterministic bytes, and both parsers agree."""
-    from synthtraj.shards import _decode_upb, _encode_upb, decode, encode
+    from synthtraj.codec import _decode_upb, _encode_upb, decode, encode
 
     for i in range(12):
         s = make_sample(i)

@@ -16,7 +16,8 @@ from predictor.data import ShardDataset, collate
 from predictor.model import ModelConfig
 from predictor.stream import GeneratedSamples, SyntheticStream, run_seed
 from synthtraj.chain import default_chain
-from synthtraj.samples import GeneratorConfig, generate_dataset
+from synthtraj.engines import generate_dataset
+from synthtraj.samples import GeneratorConfig
 
 CFG = ModelConfig(width=8)
 

@@ -1,0 +1,260 @@
+"""The Sample message: its protobuf schema (built in code, no protoc step) and the codec.
+
+`encode_parts` writes the wire format directly (the same bytes as the protobuf runtime's deterministic output,
+which `_encode_upb` is kept as the reference for); `decode` parses that layout with views of the buffer
+(`_decode_fast`, about half the CPU of the protobuf runtime's parse) and leaves any other layout to the runtime.
+"""
+
+from __future__ import annotations
+
+import functools
+import struct
+
+import numpy as np
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from google.protobuf.message import DecodeError
+
+from synthtraj.errors import ShardError
+from synthtraj.geometry import FUTURE_LEN, MAP_RES, PAST_LEN
+from synthtraj.samples import Sample
+
+SCHEMA_VERSION = 1  # bump when the message layout changes; readers refuse other versions
+SCHEMA_NAME = "synthtraj.Sample"
+
+def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
+    """The protobuf schema, built in code (no protoc step)."""
+    f = descriptor_pb2.FieldDescriptorProto
+    fdp = descriptor_pb2.FileDescriptorProto(name="synthtraj/sample.proto", package="synthtraj", syntax="proto3")
+    traj = fdp.message_type.add(name="Trajectory")  # points as x0, y0, x1, y1, ... (metres, canonical frame)
+    traj.field.add(name="xy", number=1, type=f.TYPE_FLOAT, label=f.LABEL_REPEATED)
+    msg = fdp.message_type.add(name="Sample")
+    entry = msg.nested_type.add(name="TagsEntry")
+    entry.options.map_entry = True
+    entry.field.add(name="key", number=1, type=f.TYPE_STRING, label=f.LABEL_OPTIONAL)
+    entry.field.add(name="value", number=2, type=f.TYPE_STRING, label=f.LABEL_OPTIONAL)
+    fields = [
+        ("index", 1, f.TYPE_UINT64, f.LABEL_OPTIONAL, None),  # sample index in the dataset (= log time)
+        ("source", 2, f.TYPE_STRING, f.LABEL_OPTIONAL, None),  # "synthetic" | "kitti"
+        ("height", 3, f.TYPE_UINT32, f.LABEL_OPTIONAL, None),  # map rows (360)
+        ("width", 4, f.TYPE_UINT32, f.LABEL_OPTIONAL, None),  # map columns (360)
+        ("resolution", 5, f.TYPE_FLOAT, f.LABEL_OPTIONAL, None),  # metres per pixel (0.5)
+        ("map", 6, f.TYPE_BYTES, f.LABEL_OPTIONAL, None),  # row-major uint8 labels 0 bg, 1 road, 2 sidewalk
+        ("past", 7, f.TYPE_MESSAGE, f.LABEL_OPTIONAL, ".synthtraj.Trajectory"),  # 20 points
+        ("futures", 8, f.TYPE_MESSAGE, f.LABEL_REPEATED, ".synthtraj.Trajectory"),  # 1..5 x 40 points
+        ("tags", 9, f.TYPE_MESSAGE, f.LABEL_REPEATED, ".synthtraj.Sample.TagsEntry"),
+    ]
+    for name, number, typ, label, type_name in fields:
+        fd = msg.field.add(name=name, number=number, type=typ, label=label)
+        if type_name:
+            fd.type_name = type_name
+    return fdp
+
+
+_FDP = _file_descriptor()
+_POOL = descriptor_pool.DescriptorPool()
+_POOL.Add(_FDP)
+SampleProto = message_factory.GetMessageClass(_POOL.FindMessageTypeByName(SCHEMA_NAME))
+SCHEMA_DATA = descriptor_pb2.FileDescriptorSet(file=[_FDP]).SerializeToString()
+
+
+def _varint(v: int) -> bytes:
+    """Protobuf base-128 varint of a non-negative int."""
+    if v < len(_SMALL_VARINTS):
+        return _SMALL_VARINTS[v]
+    return _make_varint(v)
+
+
+def _make_varint(v: int) -> bytes:
+    out = bytearray()
+    while v > 0x7F:
+        out.append((v & 0x7F) | 0x80)
+        v >>= 7
+    out.append(v)
+    return bytes(out)
+
+
+_SMALL_VARINTS = [_make_varint(v) for v in range(1 << 14)]  # every length below 16 KiB: one lookup
+_RESOLUTION = b"\x2d" + struct.pack("<f", MAP_RES)  # field 5, fixed32
+
+
+def _encode_upb(sample: Sample) -> bytes:
+    """Serialize through the protobuf runtime (the reference the fast path must equal byte for byte)."""
+    m = np.ascontiguousarray(sample.map, dtype=np.uint8)
+    msg = SampleProto(index=int(sample.index), source=sample.source, height=m.shape[0], width=m.shape[1],
+                      resolution=MAP_RES, map=m.tobytes(), tags=dict(sample.tags))
+    msg.past.xy.extend(np.asarray(sample.past, dtype=np.float32).ravel().tolist())
+    for fut in np.asarray(sample.futures, dtype=np.float32):
+        msg.futures.add().xy.extend(fut.ravel().tolist())
+    return msg.SerializeToString(deterministic=True)
+
+
+def encode(sample: Sample) -> bytes:
+    """Serialize a Sample (deterministic bytes, equal to the protobuf runtime's deterministic output)."""
+    return b"".join(encode_parts(sample)[0])
+
+
+def encode_parts(sample: Sample) -> tuple[list, int]:
+    """The bytes of `encode(sample)` as a list of buffers (the map array itself among them, not copied) and
+    their total length.
+
+    Writes the wire format directly: field order, packed little-endian float32 trajectories, map entries
+    sorted by key. Unusual samples (empty strings, empty arrays) go through the protobuf runtime instead."""
+    m = np.ascontiguousarray(sample.map, dtype=np.uint8)
+    past = np.ascontiguousarray(sample.past, dtype="<f4")
+    futures = np.ascontiguousarray(sample.futures, dtype="<f4")
+    tags = sorted((k.encode(), v.encode()) for k, v in sample.tags.items())
+    if m.ndim != 2 or m.size == 0 or past.size == 0 or futures.ndim < 2 or futures[0].size == 0 or not all(
+            k and v for k, v in tags) or not sample.source:
+        data = _encode_upb(sample)
+        return [data], len(data)
+    index = int(sample.index)
+    head = (b"\x08" + _varint(index) if index else b"") + _map_head(sample.source, m.shape[0], m.shape[1])
+    tail = [_traj_head(b"\x3a", past.size), past.tobytes()]
+    fut_head = _traj_head(b"\x42", futures[0].size)
+    for f in futures:
+        tail += [fut_head, f.tobytes()]
+    tail += [_tag_entry(k, v) for k, v in tags]
+    tail = b"".join(tail)
+    return [head, m, tail], len(head) + m.size + len(tail)
+
+
+@functools.lru_cache(maxsize=64)
+def _map_head(source: str, h: int, w: int) -> bytes:
+    """Fields 2-5 and the key and length of field 6 (the map) of a Sample message."""
+    src = source.encode()
+    return b"".join([b"\x12", _varint(len(src)), src, b"\x18", _varint(h), b"\x20", _varint(w), _RESOLUTION,
+                     b"\x32", _varint(h * w)])
+
+
+@functools.lru_cache(maxsize=64)
+def _traj_head(tag: bytes, floats: int) -> bytes:
+    """Key and lengths before the packed floats of a Trajectory field (past 0x3a, futures 0x42)."""
+    inner = b"\x0a" + _varint(4 * floats)
+    return tag + _varint(len(inner) + 4 * floats) + inner
+
+
+@functools.lru_cache(maxsize=4096)
+def _tag_entry(k: bytes, v: bytes) -> bytes:
+    """One map<string, string> entry of field 9."""
+    entry = b"\x0a" + _varint(len(k)) + k + b"\x12" + _varint(len(v)) + v
+    return b"\x4a" + _varint(len(entry)) + entry
+
+
+def _read_varint(buf: bytes | memoryview, pos: int) -> tuple[int, int]:
+    """(value, next position) of the varint at pos; ValueError when truncated or longer than 10 bytes."""
+    value, shift = 0, 0
+    while True:
+        b = buf[pos]
+        pos += 1
+        value |= (b & 0x7F) << shift
+        if b < 0x80:
+            return value, pos
+        shift += 7
+        if shift > 63:
+            raise ValueError("varint too long")
+
+
+def _decode_fast(data: bytes | memoryview) -> tuple | None:
+    """Parse the layout `encode` writes (fields in order, packed trajectories); None for any other layout,
+    which the protobuf runtime then parses. Returns (index, source, h, w, map view, past view, future views,
+    tags)."""
+    pos, end = 0, len(data)
+    index, source, h, w, m, past, futures, tags = 0, "", 0, 0, b"", None, [], {}
+    last = 0
+    while pos < end:
+        key = data[pos]  # every key of this schema is one byte
+        if key > 0x7F:
+            return None
+        pos += 1
+        field, wire = key >> 3, key & 7
+        if field < last or (field == last and field not in (8, 9)):
+            return None  # out of order or repeated: let the runtime apply protobuf's merge rules
+        last = field
+        if wire == 0 and field in (1, 3, 4):
+            v, pos = _read_varint(data, pos)
+            if field == 1:
+                index = v
+            elif field == 3:
+                h = v
+            else:
+                w = v
+        elif wire == 5 and field == 5:
+            pos += 4
+        elif wire == 2 and field in (2, 6, 7, 8, 9):
+            n, pos = _read_varint(data, pos)
+            stop = pos + n
+            if stop > end:
+                raise ValueError("length beyond the message")
+            if field == 2:
+                source = str(data[pos:stop], "utf-8")
+            elif field == 6:
+                m = data[pos:stop] if isinstance(data, memoryview) else memoryview(data)[pos:stop]
+            elif field in (7, 8):
+                if n == 0:
+                    return None
+                if data[pos] != 0x0A:
+                    return None
+                k, p = _read_varint(data, pos + 1)
+                if p + k != stop or k % 4:
+                    return None
+                view = np.frombuffer(data, dtype="<f4", count=k // 4, offset=p)
+                if field == 7:
+                    past = view
+                else:
+                    futures.append(view)
+            else:
+                if data[pos] != 0x0A:
+                    return None
+                k, p = _read_varint(data, pos + 1)
+                if p + k > stop or data[p + k] != 0x12:
+                    return None
+                key_s = str(data[p : p + k], "utf-8")
+                k2, p2 = _read_varint(data, p + k + 1)
+                if p2 + k2 != stop:
+                    return None
+                tags[key_s] = str(data[p2:stop], "utf-8")
+            pos = stop
+        else:
+            return None
+    if pos != end:
+        raise ValueError("field beyond the message")
+    return index, source, h, w, m, past, futures, tags
+
+
+def _decode_upb(data: bytes) -> tuple:
+    msg = SampleProto.FromString(data)
+    past = np.array(msg.past.xy, dtype=np.float32) if msg.HasField("past") else None
+    futures = [np.array(f.xy, dtype=np.float32) for f in msg.futures]
+    return msg.index, msg.source, msg.height, msg.width, msg.map, past, futures, dict(msg.tags)
+
+
+def decode(data: bytes | memoryview, where: str = "message") -> Sample:
+    """Parse one message (bytes or a view of them) into a Sample; ShardError naming `where` if it is
+    malformed."""
+    try:
+        fields = _decode_fast(data)
+    except (ValueError, IndexError, UnicodeDecodeError):
+        fields = None  # malformed for the fast path: the runtime decides (and names the problem)
+    if fields is None:
+        try:
+            fields = _decode_upb(bytes(data))
+        except DecodeError as e:
+            raise ShardError(f"{where}: corrupt sample message ({e})") from None
+    index, source, h, w, m, past, futures, tags = fields
+    if len(m) != h * w or h == 0:
+        raise ShardError(f"{where}: map holds {len(m)} bytes, expected {h} x {w}")
+    n_fut = len(futures)
+    if past is None or past.size != 2 * PAST_LEN or not 1 <= n_fut <= 5:
+        size = 0 if past is None else past.size
+        raise ShardError(f"{where}: bad trajectory sizes (past {size // 2} points, {n_fut} futures)")
+    for k, fut in enumerate(futures):
+        if fut.size != 2 * FUTURE_LEN:
+            raise ShardError(f"{where}: future {k} holds {fut.size // 2} points, expected {FUTURE_LEN}")
+    return Sample(
+        index=int(index),
+        source=source,
+        map=np.frombuffer(m, dtype=np.uint8).reshape(h, w).copy(),
+        past=past.astype(np.float32).reshape(PAST_LEN, 2),
+        futures=np.array(futures, dtype=np.float32).reshape(n_fut, FUTURE_LEN, 2),
+        tags=tags,
+    )

@@ -1,0 +1,208 @@
+"""Integrity end to end: bit flips caught by any MCAP reader, readers verify by default, --resume keeps only
+shards with the bytes the run wrote, one run per output folder, the state files validated, the chunk shuffle."""
+
+from __future__ import annotations
+
+import io
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from predictor.data import ChunkShuffleSampler, ShardDataset
+from synthtraj.chain import default_chain
+from synthtraj.engines import generate_dataset
+from synthtraj.errors import ShardError, SynthtrajError
+from synthtraj.inspection import check_dir
+from synthtraj.outdir import JOURNAL, LOCK, PLAN, OutputLock
+from synthtraj.samples import GeneratorConfig
+from synthtraj.shards import MANIFEST, ShardReader, ShardWriter, shard_name
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from test_shards import make_sample  # noqa: E402
+
+SMALL = GeneratorConfig(branching=2)
+
+
+def listing(d) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(d.iterdir())}
+
+
+def test_bit_flips_in_chunks_detected_by_plain_mcap_reader(tmp_path):
+    d = tmp_path / "ds"
+    d.mkdir()
+    with ShardWriter(d, shard_size=16) as w:
+        for i in range(16):
+            w.write(make_sample(i))
+    data = (d / shard_name(0)).read_bytes()
+    chunks = make_reader(io.BytesIO(data)).get_summary().chunk_indexes
+    ref = [m.data for _, _, m in make_reader(io.BytesIO(data), validate_crcs=True).iter_messages()]
+    rng = np.random.default_rng(0)
+    detected = silent = 0
+    flips = 300
+    for _ in range(flips):
+        c = chunks[rng.integers(len(chunks))]
+        end = c.chunk_start_offset + c.chunk_length
+        pos = int(rng.integers(end - c.compressed_size, end))  # a byte of the chunk's compressed data
+        b = bytearray(data)
+        b[pos] ^= 1 << int(rng.integers(8))
+        try:
+            out = [m.data for _, _, m in make_reader(io.BytesIO(bytes(b)), validate_crcs=True).iter_messages()]
+        except Exception:  # noqa: BLE001 (any error of the plain reader counts as detected)
+            detected += 1
+            continue
+        silent += out != ref
+    assert silent == 0 and detected >= 0.99 * flips
+
+
+def test_readers_verify_by_default(tmp_path):
+    d = tmp_path / "ds"
+    d.mkdir()
+    with ShardWriter(d, shard_size=10) as w:
+        for i in range(10):
+            w.write(make_sample(i))
+    f = d / shard_name(0)
+    b = bytearray(f.read_bytes())
+    b[len(b) // 2] ^= 0x10  # a byte of the map chunk
+    f.write_bytes(bytes(b))
+    with pytest.raises(ShardError, match="sha256"):
+        ShardReader(d)[0]
+    with pytest.raises(ShardError, match="sha256"):
+        ShardDataset(d)
+    ShardReader(d, verify=False)  # an explicit opt-out opens; the zstd checksum still guards each chunk
+    with pytest.raises(ShardError, match="corrupt"):
+        list(ShardReader(d, verify=False))
+
+
+def test_resume_rewrites_a_corrupted_finished_shard(tmp_path):
+    chain = default_chain()
+    a, b = tmp_path / "a", tmp_path / "b"
+    generate_dataset(a, 40, SMALL, chain, seed=5, shard_size=10, workers=1)
+    generate_dataset(b, 40, SMALL, chain, seed=5, shard_size=10, workers=1)
+    # an interrupted run: plan and journal as they were after every shard landed, manifest not yet written
+    manifest = json.loads((b / MANIFEST).read_text())
+    (b / MANIFEST).unlink()
+    (b / PLAN).write_text(json.dumps({"metadata": manifest["metadata"], "shards": 4}))
+    (b / JOURNAL).write_text("".join(json.dumps(e) + "\n" for e in manifest["shards"]) + '{"torn')
+    f = b / shard_name(2)
+    data = bytearray(f.read_bytes())
+    data[len(data) // 3] ^= 0x04  # one bit of a finished shard
+    f.write_bytes(bytes(data))
+    kept = (b / shard_name(0)).stat().st_mtime_ns
+    generate_dataset(b, 40, SMALL, chain, seed=5, shard_size=10, workers=1, resume=True)
+    assert listing(a) == listing(b) and check_dir(b) == []
+    assert (b / shard_name(0)).stat().st_mtime_ns == kept  # intact shards are kept
+    # the same on a complete run: the manifest's sha256 is the record
+    f.write_bytes(bytes(data))
+    generate_dataset(b, 40, SMALL, chain, seed=5, shard_size=10, workers=1, resume=True)
+    assert listing(a) == listing(b)
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "synthtraj.cli", *args]
+
+
+def test_concurrent_runs_on_one_folder(tmp_path):
+    out, ref = tmp_path / "out", tmp_path / "ref"
+    gen = ["generate", "--n", "120", "--shard-size", "10", "--seed", "2", "--workers", "1", "--branching", "2"]
+    first = subprocess.Popen(_cli(*gen, "-o", str(out)), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 60
+    while not (out / LOCK).exists() and time.time() < deadline:
+        time.sleep(0.01)
+    first.send_signal(signal.SIGSTOP)  # keep it mid-run (holding the lock) while the others try
+    for extra in (["--resume"], ["--overwrite"], ["--seed", "3", "--resume"]):
+        second = subprocess.run(_cli(*gen, "-o", str(out), *extra), capture_output=True, text=True)
+        lines = second.stderr.strip().splitlines()
+        assert second.returncode == 2 and len(lines) == 1 and "another synthtraj run" in lines[0], second.stderr
+    first.send_signal(signal.SIGCONT)
+    assert first.wait(timeout=300) == 0, first.stderr.read()
+    subprocess.run(_cli(*gen, "-o", str(ref)), check=True, capture_output=True)
+    assert listing(out) == listing(ref) and check_dir(out) == []
+
+
+def test_lock_is_exclusive_and_released(tmp_path):
+    with OutputLock(tmp_path / "o"), pytest.raises(ShardError, match="another synthtraj run"):
+        with OutputLock(tmp_path / "o"):
+            pass
+    assert not (tmp_path / "o" / LOCK).exists()
+    with OutputLock(tmp_path / "o"):
+        pass
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda m: m["shards"][0].update(first_index=0.0), "inconsistent shard entry"),
+    (lambda m: m["shards"][0].update(count=10.0), "inconsistent shard entry"),
+    (lambda m: m["shards"][0].update(count=True), "inconsistent shard entry"),
+    (lambda m: m.update(count=20.5), "corrupt manifest"),
+    (lambda m: m.update(shards={}), "corrupt manifest"),
+    (lambda m: m["shards"].append("x"), "inconsistent shard entry"),
+])
+def test_manifest_types_are_checked(tmp_path, edit, match):
+    d = tmp_path / "ds"
+    d.mkdir()
+    with ShardWriter(d, shard_size=10) as w:
+        for i in range(20):
+            w.write(make_sample(i))
+    m = json.loads((d / MANIFEST).read_text())
+    edit(m)
+    (d / MANIFEST).write_text(json.dumps(m))
+    with pytest.raises(ShardError, match=match):
+        ShardReader(d)
+    res = subprocess.run(_cli("inspect", str(d)), capture_output=True, text=True)
+    assert res.returncode == 2 and res.stderr.count("\n") == 1 and res.stderr.startswith("error: ")
+
+
+@pytest.mark.parametrize("text", ["{not json", "[]", '{"metadata": {}, "shards": 1.0}', '{"shards": 2}'])
+def test_corrupt_plan_is_one_line(tmp_path, text):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / PLAN).write_text(text)
+    before = listing(out)
+    res = subprocess.run(_cli("generate", "-o", str(out), "--n", "4", "--resume"), capture_output=True, text=True)
+    assert res.returncode == 2 and res.stderr.count("\n") == 1 and ".plan.json" in res.stderr, res.stderr
+    assert listing(out) == before
+
+
+@pytest.mark.parametrize("n, shard_size, match", [(10**12, 1000, "shard files"), (10**30, 1000, "2\\*\\*63")])
+def test_impossible_sizes_refused_at_once(tmp_path, n, shard_size, match):
+    with pytest.raises(SynthtrajError, match=match):
+        generate_dataset(tmp_path / "o", n, SMALL, default_chain(), shard_size=shard_size)
+    assert not (tmp_path / "o").exists()
+
+
+def test_chunk_shuffle_sampler():
+    starts = np.array([0, 8, 16, 24, 30, 38, 46])  # chunks of 8, 8, 8, 6, 8, 8, 4 items
+    n = 50
+    s = ChunkShuffleSampler(starts, n, buffer_chunks=2, seed=1)
+    s.set_epoch(0)
+    e0 = list(s)
+    assert sorted(e0) == list(range(n)) and e0 == list(s)  # every item once; deterministic
+    s.set_epoch(1)
+    e1 = list(s)
+    assert sorted(e1) == list(range(n)) and e1 != e0
+    assert e0 != list(range(n))
+    # a window of the order touches only a few chunks
+    chunk = np.searchsorted(starts, e0, side="right") - 1
+    assert max(len(set(chunk[w : w + 16])) for w in range(0, n, 16)) <= 4
+    ranks = []
+    for r in range(3):
+        t = ChunkShuffleSampler(starts, n, buffer_chunks=2, seed=1, rank=r, world=3)
+        t.set_epoch(0)
+        ranks.append(list(t))
+    assert all(len(x) == 17 for x in ranks) and set(sum(ranks, [])) == set(range(n))
+    assert ranks[0] != ranks[1]
+
+
+def test_dataset_chunk_starts(tmp_path):
+    d = tmp_path / "ds"
+    d.mkdir()
+    with ShardWriter(d, shard_size=12) as w:
+        for i in range(30):
+            w.write(make_sample(i))
+    starts = ShardDataset([d, d], limit=25).chunk_starts()
+    assert starts[0] == 0 and np.all(np.diff(starts) > 0) and starts[-1] < 50 and 25 in starts
