@@ -112,16 +112,23 @@ def fit_chain(kitti_dir: Path, output: Path, clusters: int, order: int, split: s
               help="Chain files: draw the clusters in (rho m, theta deg), coloured by cluster, into this PNG. "
                    "Shard directories: a grid of samples like the paper's Fig. 1 (purple road, pink sidewalk, "
                    "red past, green futures; the vehicle drives up).")
-@click.option("--n", "n_png", default=12, show_default=True, type=click.IntRange(1, 100),
-              help="Shard directories: samples in the --png grid (evenly spaced over the set).")
+@click.option("--n", "n_png", type=click.IntRange(1, 100000),
+              help="Shard directories: samples in the --png grid (default 12, at most 100) or the --foxglove view "
+                   "(default 100), evenly spaced over the set.")
+@click.option("--foxglove", type=click.Path(path_type=Path, dir_okay=False),
+              help="Shard directories: write a companion MCAP for Foxglove (foxglove.Grid map in Fig. 1 colours, "
+                   "foxglove.RawImage, past and futures as foxglove.SceneUpdate line strips), one sample per "
+                   "second of log time. Needs pip install 'synthtraj[foxglove]'.")
 @click.option("--check", is_flag=True,
               help="Shard directories: validate every shard against the manifest (size, sha256, schema, "
                    "counts, every sample decodes); exit 2 naming what is wrong.")
-def inspect(path: Path, png: Path | None, n_png: int, check: bool) -> None:
+def inspect(path: Path, png: Path | None, n_png: int | None, foxglove: Path | None, check: bool) -> None:
     """Summarise PATH: a chain file (.npz) or a shard directory."""
     if path.is_dir():
-        _inspect_shards(path, png, n_png, check)
+        _inspect_shards(path, png, n_png, check, foxglove)
         return
+    if foxglove is not None:
+        raise click.UsageError(f"--foxglove needs a shard directory, {path} is not one")
     from synthtraj.chain import MarkovChain, cluster_image
 
     if png is not None and not png.parent.is_dir():
@@ -133,16 +140,19 @@ def inspect(path: Path, png: Path | None, n_png: int, check: bool) -> None:
         click.echo(f"wrote {png}")
 
 
-def _inspect_shards(path: Path, png: Path | None, n_png: int, check: bool) -> None:
-    """The shard-directory branch of `inspect`: summary, optional full check, optional grid PNG."""
+def _inspect_shards(path: Path, png: Path | None, n_png: int | None, check: bool, foxglove: Path | None) -> None:
+    """The shard-directory branch of `inspect`: summary, optional full check, grid PNG, Foxglove view."""
     import json
 
+    from synthtraj import foxglove as fox
     from synthtraj.inspection import check_dir, inspect_dir
     from synthtraj.maps import render_grid
     from synthtraj.shards import ShardReader
 
     if png is not None and not png.parent.is_dir():
         raise click.UsageError(f"--png {png}: folder {png.parent} does not exist")
+    if png is not None and (n_png or 12) > 100:
+        raise click.UsageError(f"--n {n_png}: at most 100 samples in a --png grid")
     if check:
         problems = check_dir(path)
         for p in problems:
@@ -159,10 +169,12 @@ def _inspect_shards(path: Path, png: Path | None, n_png: int, check: bool) -> No
     if check:
         click.echo(f"{'check:':<26}ok, every shard matches the manifest")
     if png is not None:
-        reader = ShardReader(path, verify=False)
-        picks = sorted({round(k * (len(reader) - 1) / max(n_png - 1, 1)) for k in range(min(n_png, len(reader)))})
-        render_grid([reader[i] for i in picks], png)
+        reader = ShardReader(path)
+        render_grid([reader[i] for i in fox.pick(len(reader), n_png or 12)], png)
         click.echo(f"wrote {png}")
+    if foxglove is not None:
+        count = fox.export(path, foxglove, n_png or 100)
+        click.echo(f"wrote {foxglove} ({count} samples, one per second)")
 
 
 def _workers(value: str) -> int | None:

@@ -62,7 +62,7 @@ def _file_metadata(s: _OpenShard) -> dict:
 def inspect_dir(path: str | os.PathLike, max_samples: int = 5000) -> dict:
     """Summary of a shard directory: counts, bytes, metadata, futures-per-sample histogram, kinematics
     (over up to `max_samples` evenly spaced samples) and map label shares."""
-    reader = ShardReader(path, verify=False)
+    reader = ShardReader(path)
     n = len(reader)
     m = reader.manifest
     idx = np.unique(np.linspace(0, n - 1, min(n, max_samples)).astype(np.int64)) if n else np.array([], int)

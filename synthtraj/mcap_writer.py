@@ -143,8 +143,9 @@ class McapWriter:
             group = summary.count
             for r in records:
                 r.write(summary)
-            offsets.append(SummaryOffset(group_opcode=opcode, group_start=start + group,
-                                         group_length=summary.count - group))
+            if records:  # no offset for an empty group (the attachment index): `mcap doctor` flags one
+                offsets.append(SummaryOffset(group_opcode=opcode, group_start=start + group,
+                                             group_length=summary.count - group))
         offset_start = start + summary.count
         for o in offsets:
             o.write(summary)

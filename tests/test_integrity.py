@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,7 +25,7 @@ from synthtraj.samples import GeneratorConfig
 from synthtraj.shards import MANIFEST, ShardReader, ShardWriter, shard_name
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from test_shards import make_sample  # noqa: E402
+from test_shards import make_sample
 
 SMALL = GeneratorConfig(branching=2)
 
@@ -116,7 +117,7 @@ def test_concurrent_runs_on_one_folder(tmp_path):
         time.sleep(0.01)
     first.send_signal(signal.SIGSTOP)  # keep it mid-run (holding the lock) while the others try
     for extra in (["--resume"], ["--overwrite"], ["--seed", "3", "--resume"]):
-        second = subprocess.run(_cli(*gen, "-o", str(out), *extra), capture_output=True, text=True)
+        second = subprocess.run(_cli(*gen, "-o", str(out), *extra), capture_output=True, text=True, check=False)
         lines = second.stderr.strip().splitlines()
         assert second.returncode == 2 and len(lines) == 1 and "another synthtraj run" in lines[0], second.stderr
     first.send_signal(signal.SIGCONT)
@@ -126,9 +127,9 @@ def test_concurrent_runs_on_one_folder(tmp_path):
 
 
 def test_lock_is_exclusive_and_released(tmp_path):
-    with OutputLock(tmp_path / "o"), pytest.raises(ShardError, match="another synthtraj run"):
-        with OutputLock(tmp_path / "o"):
-            pass
+    with OutputLock(tmp_path / "o"), pytest.raises(ShardError, match="another synthtraj run"), \
+            OutputLock(tmp_path / "o"):
+        pass
     assert not (tmp_path / "o" / LOCK).exists()
     with OutputLock(tmp_path / "o"):
         pass
@@ -153,7 +154,7 @@ def test_manifest_types_are_checked(tmp_path, edit, match):
     (d / MANIFEST).write_text(json.dumps(m))
     with pytest.raises(ShardError, match=match):
         ShardReader(d)
-    res = subprocess.run(_cli("inspect", str(d)), capture_output=True, text=True)
+    res = subprocess.run(_cli("inspect", str(d)), capture_output=True, text=True, check=False)
     assert res.returncode == 2 and res.stderr.count("\n") == 1 and res.stderr.startswith("error: ")
 
 
@@ -163,7 +164,8 @@ def test_corrupt_plan_is_one_line(tmp_path, text):
     out.mkdir()
     (out / PLAN).write_text(text)
     before = listing(out)
-    res = subprocess.run(_cli("generate", "-o", str(out), "--n", "4", "--resume"), capture_output=True, text=True)
+    res = subprocess.run(_cli("generate", "-o", str(out), "--n", "4", "--resume"), capture_output=True, text=True,
+                         check=False)
     assert res.returncode == 2 and res.stderr.count("\n") == 1 and ".plan.json" in res.stderr, res.stderr
     assert listing(out) == before
 
@@ -194,7 +196,7 @@ def test_chunk_shuffle_sampler():
         t = ChunkShuffleSampler(starts, n, buffer_chunks=2, seed=1, rank=r, world=3)
         t.set_epoch(0)
         ranks.append(list(t))
-    assert all(len(x) == 17 for x in ranks) and set(sum(ranks, [])) == set(range(n))
+    assert all(len(x) == 17 for x in ranks) and set(np.concatenate(ranks)) == set(range(n))
     assert ranks[0] != ranks[1]
 
 
@@ -206,3 +208,47 @@ def test_dataset_chunk_starts(tmp_path):
             w.write(make_sample(i))
     starts = ShardDataset([d, d], limit=25).chunk_starts()
     assert starts[0] == 0 and np.all(np.diff(starts) > 0) and starts[-1] < 50 and 25 in starts
+
+
+def test_foxglove_view_and_doctor(tmp_path):
+    import shutil
+
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from synthtraj.foxglove import export
+
+    d = tmp_path / "ds"
+    d.mkdir()
+    with ShardWriter(d, shard_size=10) as w:
+        for i in range(12):
+            w.write(make_sample(i))
+    view = tmp_path / "view.mcap"
+    assert export(d, view, n=4) == 4
+    with open(view, "rb") as f:
+        r = make_reader(f, decoder_factories=[DecoderFactory()], validate_crcs=True)
+        summary = r.get_summary()
+        names = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+        assert names == {"/map": "foxglove.Grid", "/image": "foxglove.RawImage",
+                         "/trajectories": "foxglove.SceneUpdate"}
+        got = list(r.iter_decoded_messages())
+    picks = [0, 4, 7, 11]  # evenly spaced over 12
+    times = sorted({m.log_time for _, _, m, _ in got})
+    assert times == [t * 1_000_000_000 for t in range(4)]
+    for _, channel, message, msg in got:
+        s = make_sample(picks[message.log_time // 1_000_000_000])
+        if channel.topic == "/map":
+            rgba = np.frombuffer(msg.data, np.uint8).reshape(360, 360, 4)
+            assert msg.column_count == 360 and msg.cell_size.x == 0.5 and msg.pose.position.x == -90
+            np.testing.assert_array_equal(rgba[s.map == 1][:, :3], np.broadcast_to([128, 0, 128], (int((s.map == 1).sum()), 3)))
+        elif channel.topic == "/trajectories":
+            lines = msg.entities[0].lines
+            assert len(lines) == 1 + len(s.futures)
+            past = np.array([[p.x, p.y] for p in lines[0].points])
+            np.testing.assert_allclose(past, s.past, atol=1e-5)
+            np.testing.assert_allclose([[p.x, p.y] for p in lines[-1].points], s.futures[-1], atol=1e-5)
+    doctor = shutil.which("pymcap-cli") or shutil.which("pymcap-cli", path=str(Path(sys.executable).parent))
+    if doctor is None:
+        pytest.skip("pymcap-cli is not installed")
+    for f in (view, d / shard_name(0)):
+        res = subprocess.run([doctor, "doctor", str(f)], capture_output=True, text=True, check=False)
+        assert res.returncode == 0 and "error" not in res.stdout.lower().split("passed")[0], res.stdout
