@@ -11,8 +11,12 @@ Prints, measured in one run on this machine:
      runs), wall-clock samples/s and the floor's wall-clock rate over the same processes: measured under
      whatever else loads the machine; bytes/sample of the shards;
   3. reading + decoding the shards on one core (ShardReader): samples per CPU second sequentially, and
-     wall-clock sequential / random-access rates;
-  4. peak RSS of the generating processes for growing n (flat = memory does not grow with n).
+     wall-clock sequential, chunk-shuffled (the training order, predictor.data.ChunkShuffleSampler; target
+     >= 0.8 x sequential) and plain random-access rates;
+  4. the integrity cost: CPU microseconds per sample of the zstd content checksum each chunk carries
+     (compressing the same chunks with and without it) and of the MCAP chunk CRC32 that is not written
+     (zlib.crc32 of the same chunks), next to the pipeline's CPU per sample;
+  5. peak RSS of the generating processes for growing n (flat = memory does not grow with n).
 Run it pinned (taskset) and read the CPU figures; the wall-clock ones move with the machine's load.
 """
 
@@ -107,19 +111,75 @@ def end_to_end(n: int, workers: int, out: Path, seed: int = 0) -> tuple[float, d
     return n / (time.perf_counter() - t), manifest
 
 
-def read_speed(path: Path) -> tuple[float, float]:
-    """Sequential and random-access samples/s of ShardReader on one core (first open checks sha256)."""
+def read_speed(path: Path) -> tuple[float, float, float]:
+    """Sequential, chunk-shuffled and random-access samples/s of ShardReader on one core (each on a fresh
+    reader; first open checks sha256)."""
+    from predictor.data import ChunkShuffleSampler
+
     r = ShardReader(path)
     t = time.perf_counter()
     for s in r:
         _ = s.map, s.futures
     seq = len(r) / (time.perf_counter() - t)
     r = ShardReader(path)
+    order = list(ChunkShuffleSampler(r.chunk_starts(), len(r), seed=0))
+    r = ShardReader(path)
+    t = time.perf_counter()
+    for i in order:
+        _ = r[i]
+    shuffled = len(order) / (time.perf_counter() - t)
+    r = ShardReader(path)
     idx = np.random.default_rng(0).permutation(len(r))[:2000]
     t = time.perf_counter()
     for i in idx:
         _ = r[int(i)]
-    return seq, len(idx) / (time.perf_counter() - t)
+    return seq, shuffled, len(idx) / (time.perf_counter() - t)
+
+
+def integrity_cost(path: Path, rounds: int = 3) -> tuple[float, float]:
+    """CPU microseconds per sample of (the zstd content checksum, a chunk CRC32) over a shard's chunks:
+    compressing each chunk's records with the writer's parameters with and without the checksum, and
+    zlib.crc32 of the same records."""
+    import zlib
+
+    from mcap.reader import make_reader
+
+    from synthtraj.shards import shard_name
+
+    chunks = _chunk_records(path / shard_name(0))
+    with open(path / shard_name(0), "rb") as f:
+        n = make_reader(f).get_summary().statistics.message_count
+    ctx = {ck: zstandard.ZstdCompressor(compression_params=zstandard.ZstdCompressionParameters.from_level(
+        3, source_size=1 << 17, write_checksum=ck)) for ck in (False, True)}
+    spent = {False: 0.0, True: 0.0, "crc": 0.0}
+    for _ in range(rounds):
+        for ck in (False, True):
+            t = time.process_time()
+            for c in chunks:
+                ctx[ck].compress(c)
+            spent[ck] += time.process_time() - t
+        t = time.process_time()
+        for c in chunks:
+            zlib.crc32(c)
+        spent["crc"] += time.process_time() - t
+    per = 1e6 / rounds / n
+    return (spent[True] - spent[False]) * per, spent["crc"] * per
+
+
+def _chunk_records(path: Path) -> list[bytes]:
+    """The uncompressed records of every chunk of one shard (via its chunk index)."""
+    import struct
+
+    from mcap.reader import make_reader
+
+    out = []
+    with open(path, "rb") as f:
+        for c in make_reader(f).get_summary().chunk_indexes:
+            f.seek(c.chunk_start_offset + 9)
+            body = f.read(c.chunk_length - 9)
+            (n,) = struct.unpack_from("<I", body, 24)
+            out.append(zstandard.ZstdDecompressor().decompress(body[40 + n :], max_output_size=c.uncompressed_size))
+    return out
 
 
 def peak_rss_mb(n: int, workers: int) -> float:
@@ -163,9 +223,13 @@ def main() -> None:
               f"under load {os.getloadavg()[0]:.1f}); floor {fl:.0f} samples/s wall: {fl / e2e:.2f} x")
         print(f"storage        {bps:8.0f} bytes/sample (target <= 4096)")
         cpu_rate = read_cpu(out / "shards")
-        seq, rnd = read_speed(out / "shards")
+        seq, shuffled, rnd = read_speed(out / "shards")
         print(f"read + decode  {cpu_rate:8.0f} samples per CPU second, one core (target >= 10000); wall "
-              f"{seq:.0f} sequential, {rnd:.0f} random access")
+              f"{seq:.0f} sequential, {shuffled:.0f} chunk-shuffled ({shuffled / seq:.2f} x sequential, target "
+              f">= 0.8), {rnd:.0f} random access")
+        zck, crc = integrity_cost(out / "shards")
+        print(f"integrity      {zck:8.1f} us CPU/sample zstd content checksum (written), {crc:.1f} us CPU/sample "
+              f"a chunk CRC32 would add (not written); pipeline {full:.0f} us CPU/sample")
         if args.rss:
             for n in (int(v) for v in args.rss.split(",")):
                 print(f"peak RSS       {peak_rss_mb(n, args.workers):8.0f} MB   generate --n {n}")
