@@ -297,6 +297,10 @@ def generate_dataset(out: str | os.PathLike, n: int, config, chain, seed: int = 
                 entries[int(e["file"][6:12])] = e
                 if on_shard:
                     on_shard(e)
+        except BaseException:
+            if not entries:  # nothing finished (e.g. Ray never connected): leave no plan behind
+                finish_plan(d)
+            raise
         finally:
             if hasattr(results, "close"):  # an engine's generator: cancels its unfinished tasks
                 results.close()

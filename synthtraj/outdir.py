@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import os
@@ -35,7 +36,8 @@ def is_ours(name: str) -> bool:
 
 class OutputLock:
     """Exclusive lock on a run's output folder (created if missing): `with OutputLock(d, option): ...`.
-    ShardError (one line) if another process holds it. The lock file is removed on release."""
+    ShardError (one line) if another process holds it. The lock file is removed on release, and a folder the
+    lock created is removed again when the run fails before writing anything into it."""
 
     def __init__(self, directory: str | os.PathLike, option: str = "-o/--output") -> None:
         self.directory, self.option = Path(directory), option
@@ -46,6 +48,7 @@ class OutputLock:
         if d.exists() and not d.is_dir():
             raise ShardError(f"{self.option} {d}: exists and is not a directory")
         path = d / LOCK
+        self._created = not d.exists()
         try:
             d.mkdir(parents=True, exist_ok=True)
             fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
@@ -62,11 +65,14 @@ class OutputLock:
         self._fd = fd
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, exc_type, exc, tb) -> None:
         if self._fd is not None:
             (self.directory / LOCK).unlink(missing_ok=True)  # still held: no one else can have locked it
             os.close(self._fd)
             self._fd = None
+            if self._created and exc_type is not None:
+                with contextlib.suppress(OSError):  # only if empty
+                    self.directory.rmdir()
 
 
 def prepare_output(directory: str | os.PathLike, resume: bool = False, overwrite: bool = False,

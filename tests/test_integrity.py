@@ -252,3 +252,13 @@ def test_foxglove_view_and_doctor(tmp_path):
     for f in (view, d / shard_name(0)):
         res = subprocess.run([doctor, "doctor", str(f)], capture_output=True, text=True, check=False)
         assert res.returncode == 0 and "error" not in res.stdout.lower().split("passed")[0], res.stdout
+
+
+def test_run_that_never_started_leaves_nothing(tmp_path):
+    def unreachable(args, shards):
+        raise SynthtrajError("--address 127.0.0.1:1: cannot start or reach Ray")
+        yield  # a generator, like RayEngine
+
+    with pytest.raises(SynthtrajError, match="cannot start"):
+        generate_dataset(tmp_path / "o", 20, SMALL, default_chain(), shard_size=10, engine=unreachable)
+    assert not (tmp_path / "o").exists()
