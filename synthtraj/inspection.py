@@ -11,7 +11,7 @@ import numpy as np
 
 from synthtraj.codec import SCHEMA_VERSION
 from synthtraj.errors import ShardError
-from synthtraj.outdir import MANIFEST, PLAN, is_ours
+from synthtraj.outdir import STATE_FILES, is_ours
 from synthtraj.shards import _READ_ERRORS, ShardReader, _OpenShard, load_manifest
 
 
@@ -25,7 +25,7 @@ def check_dir(path: str | os.PathLike) -> list[str]:
         return [str(e)]
     problems = []
     listed = {e["file"] for e in manifest["shards"]}
-    for extra in sorted(p for p in path.iterdir() if is_ours(p.name) and p.name not in (MANIFEST, PLAN)):
+    for extra in sorted(p for p in path.iterdir() if is_ours(p.name) and p.name not in STATE_FILES):
         if extra.name not in listed:
             problems.append(f"{extra}: not listed in the manifest (left over from an interrupted run?)")
     for e in manifest["shards"]:

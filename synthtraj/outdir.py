@@ -24,14 +24,14 @@ MANIFEST = "manifest.json"
 PLAN = ".plan.json"  # written first by `generate`, removed when the manifest is written
 JOURNAL = ".done.jsonl"  # one manifest entry per finished shard, appended as each lands
 LOCK = ".lock"
-_STATE = (MANIFEST, PLAN, JOURNAL, LOCK)
+STATE_FILES = (MANIFEST, PLAN, JOURNAL, LOCK)
 
 
 def is_ours(name: str) -> bool:
     """A file this package writes into a shard directory, or the temp name of one."""
     if name.endswith(TMP_SUFFIX) and name.startswith("."):
         name = name[1:].rsplit(".", 3)[0]  # .NAME.PID.RANDOM.tmp -> NAME
-    return (name.startswith("shard-") and name.endswith(".mcap")) or name in _STATE
+    return (name.startswith("shard-") and name.endswith(".mcap")) or name in STATE_FILES
 
 
 class OutputLock:
