@@ -177,7 +177,7 @@ def _chunk_records(path: Path) -> list[bytes]:
         for c in make_reader(f).get_summary().chunk_indexes:
             f.seek(c.chunk_start_offset + 9)
             body = f.read(c.chunk_length - 9)
-            (n,) = struct.unpack_from("<I", body, 24)
+            (n,) = struct.unpack_from("<I", body, 28)
             out.append(zstandard.ZstdDecompressor().decompress(body[40 + n :], max_output_size=c.uncompressed_size))
     return out
 
