@@ -228,8 +228,8 @@ def git_commit() -> str | None:
 # ------------------------------------------------------------------------------------------------ data
 def kitti_shards(kitti: Path, work: Path, split: str, protocol: str = "mantra") -> Path:
     """The KITTI split converted once under work/ (kitti-<split>, or kitti-<split>-clean)."""
+    from synthtraj.inspection import check_dir
     from synthtraj.samples import convert_kitti
-    from synthtraj.shards import check_dir
 
     out = work / (f"kitti-{split}" + (f"-{protocol}" if protocol != "mantra" else ""))
     if not (out / "manifest.json").exists() or check_dir(out):
@@ -257,7 +257,8 @@ def chain_for(run: Run, kitti: Path, work: Path):
 
 def synthetic_shards(run: Run, budget: Budget, kitti: Path, work: Path, seed: int) -> Path:
     """The run's synthetic dataset, generated once (resumed if interrupted)."""
-    from synthtraj.samples import GeneratorConfig, generate_dataset
+    from synthtraj.engines import generate_dataset
+    from synthtraj.samples import GeneratorConfig
 
     out = work / f"{run.data_key()}-n{budget.synthetic}-s{seed}"
     if not (out / "manifest.json").exists():
