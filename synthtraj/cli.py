@@ -53,9 +53,9 @@ def cli() -> None:
     """Build trajectory-prediction datasets from synthetic Markov-chain trajectories.
 
     \b
-    synthtraj fit-chain KITTI_DIR -o chain.npz   fit the Markov chain on real tracks
+    synthtraj fit-chain PATH -o chain.npz        fit the Markov chain on real tracks
     synthtraj generate -o shards/                synthetic samples into MCAP shards
-    synthtraj convert KITTI_DIR -o kitti-test/   real KITTI windows into the same format
+    synthtraj convert PATH -o real-test/         real windows (KITTI, tracks, AV2) into the same format
     synthtraj inspect PATH                       summarise a chain file or a shard directory
     """
 
@@ -67,39 +67,62 @@ def _print_summary(summary: dict) -> None:
         click.echo(f"{key + ':':<22}{value}")
 
 
+def _dataset_options(f):
+    """Options fit-chain and convert share: the input format and the track filters (synthtraj.datasets)."""
+    opts = [
+        click.option("--format", "fmt", default="auto", show_default=True,
+                     type=click.Choice(["auto", "kitti", "tracks", "av2"]),
+                     help="Input: kitti (MANTRA folder), tracks (CSV/Parquet table or a folder of them), av2 "
+                          "(Argoverse 2 scenario folders); auto tells them from PATH."),
+        click.option("--hz", type=click.FloatRange(min=0, min_open=True),
+                     help="tracks: ticks per second of a timestep/frame column (t in seconds needs none)."),
+        click.option("--min-speed", type=click.FloatRange(min=0),
+                     help="Stationary filter, m/s: cut stretches moving less than this over --still-time "
+                          "(parked cars). Default: fit-chain on tracks/av2 1.0; kitti and convert off (0)."),
+        click.option("--still-time", default=1.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+                     help="Stationary filter: span in seconds a still stretch must last."),
+        click.option("--focal-only", is_flag=True, help="av2: only each scenario's focal track."),
+    ]
+    for opt in reversed(opts):
+        f = opt(f)
+    return f
+
+
 @cli.command("fit-chain")
-@click.argument("kitti_dir", type=click.Path(path_type=Path))
+@click.argument("path", type=click.Path(path_type=Path))
 @click.option("-o", "--output", required=True, type=click.Path(path_type=Path, dir_okay=False),
               help="Chain file to write (.npz); its folder must exist. Written atomically.")
 @click.option("--clusters", default=40, show_default=True, type=click.IntRange(min=1),
               help="K-means clusters C over the (rho m, theta deg) offsets.")
 @click.option("--order", default=2, show_default=True, type=click.IntRange(1, 3),
               help="States are N consecutive clusters (1..3).")
-@click.option("--split", default="train", show_default=True, type=click.Choice(["train", "test", "all"]),
-              help="KITTI drives to fit on (DESIRE split).")
+@click.option("--split", type=click.Choice(["train", "test", "all"]),
+              help="kitti: drives to fit on (DESIRE split; default train).")
 @click.option("--seed", default=0, show_default=True, type=int, help="K-means seed.")
-@click.option("--classes", default="vehicles", show_default=True,
-              help="Tracks to fit on: vehicles (Car, Van, Truck; the embedded chain's choice, see "
-                   "data/README.md), all, or a comma list such as Car,Van.")
-def fit_chain(kitti_dir: Path, output: Path, clusters: int, order: int, split: str, seed: int,
-              classes: str) -> None:
-    """Fit the Markov chain of polar offsets on the KITTI tracks in KITTI_DIR.
+@click.option("--classes",
+              help="Tracks to fit on: vehicles (default; kitti Car, Van, Truck, the embedded chain's choice; "
+                   "av2 vehicle, bus; tracks car, van, truck, bus, vehicle, any case), all, or a comma list "
+                   "such as Car,Van. A table without a class column keeps every track.")
+@_dataset_options
+def fit_chain(path: Path, output: Path, clusters: int, order: int, split: str | None, seed: int,
+              classes: str | None, fmt: str, hz: float | None, min_speed: float | None, still_time: float,
+              focal_only: bool) -> None:
+    """Fit the Markov chain of polar offsets on the real tracks in PATH.
 
-    KITTI_DIR is a MANTRA-format folder holding kitti_dataset.json (see data/README.md). Offsets are steps of
-    rho metres and theta degrees of heading change at 10 Hz.
+    PATH is a MANTRA-format KITTI folder (kitti_dataset.json), a track table or a folder of them, or AV2
+    scenarios (see README "Your own data"). Offsets are steps of rho metres and theta degrees of heading change
+    at 10 Hz.
     """
-    from synthtraj import kitti
     from synthtraj.chain import ChainConfig, MarkovChain
+    from synthtraj.datasets import Filters, fit_tracks
 
     t0 = time.perf_counter()
     if not output.parent.is_dir():
         raise click.UsageError(f"-o/--output {output}: folder {output.parent} does not exist")
     config = ChainConfig(clusters=clusters, order=order, seed=seed)
-    tracks = kitti.load_tracks(kitti_dir, split, kitti.resolve_classes(classes))
-    if not tracks:
-        raise click.UsageError(f"--classes {classes}: no track of these classes in the {split} split")
-    provenance = {"split": split, "classes": classes}
-    chain = MarkovChain.fit([t.xy for t in tracks], config, kitti.source_hashes(kitti_dir), provenance)
+    tracks, sources, provenance = fit_tracks(path, fmt, split, Filters(classes, min_speed, still_time,
+                                                                       focal_only), hz)
+    chain = MarkovChain.fit(tracks, config, sources, provenance)
     chain.save(output)
     _print_summary(chain.summary())
     click.echo(f"{'time:':<22}{time.perf_counter() - t0:.1f} s")
@@ -252,24 +275,36 @@ def generate(output: Path, n: int, branching: int, max_futures: int, chain_path:
 
 
 @cli.command("convert")
-@click.argument("kitti_dir", type=click.Path(path_type=Path))
+@click.argument("path", type=click.Path(path_type=Path))
 @click.option("-o", "--output", required=True, type=click.Path(path_type=Path, file_okay=False),
               help="Shard directory to write (created; must be empty unless --overwrite).")
-@click.option("--split", default="test", show_default=True, type=click.Choice(["train", "test"]),
-              help="KITTI drives (DESIRE split): 8613 train / 2907 test windows.")
-@click.option("--protocol", default="mantra", show_default=True, type=click.Choice(["mantra", "clean"]),
-              help="mantra zeroes stationary pasts and their futures like MANTRA's loader; clean keeps them.")
+@click.option("--split", type=click.Choice(["train", "test"]),
+              help="kitti: drives (DESIRE split; default test): 8613 train / 2907 test windows.")
+@click.option("--protocol", type=click.Choice(["mantra", "clean"]),
+              help="mantra zeroes stationary pasts and their futures like MANTRA's loader; clean keeps them. "
+                   "Default: mantra for kitti, clean otherwise.")
 @click.option("--shard-size", default=1000, show_default=True, type=click.IntRange(min=1),
               help="Samples per shard file.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing shard directory.")
-def convert(kitti_dir: Path, output: Path, split: str, protocol: str, shard_size: int, overwrite: bool) -> None:
-    """Write the real KITTI windows of KITTI_DIR (MANTRA format) into shards, one future each."""
-    from synthtraj import kitti
-    from synthtraj.samples import convert_kitti
+@click.option("--classes", help="tracks/av2: classes to convert (default all; vehicles or a comma list).")
+@click.option("--name", help="Dataset name recorded in every sample's source (default: kitti, av2, or the "
+                             "table's file/folder name); any name but 'synthetic' counts as real.")
+@click.option("--no-map", is_flag=True, help="tracks: background-only maps (tag map=none), for data without maps.")
+@click.option("--crossings", default="road", show_default=True, type=click.Choice(["road", "label"]),
+              help="av2: draw pedestrian crossings as road (1) or as label 3.")
+@_dataset_options
+def convert(path: Path, output: Path, split: str | None, protocol: str | None, shard_size: int, overwrite: bool,
+            classes: str | None, name: str | None, no_map: bool, crossings: str, fmt: str, hz: float | None,
+            min_speed: float | None, still_time: float, focal_only: bool) -> None:
+    """Write the real windows of PATH (KITTI, a track table or AV2 scenarios) into shards, one future each."""
+    from synthtraj.datasets import Filters, plan_convert
 
-    progress = _Progress(kitti.count_windows(kitti_dir, split), f"convert {split}")
-    manifest = convert_kitti(kitti_dir, output, split=split, protocol=protocol, shard_size=shard_size,
-                             overwrite=overwrite, on_shard=progress)
+    plan = plan_convert(path, fmt, split, protocol, name, Filters(classes, min_speed, still_time, focal_only),
+                        hz, no_map, crossings)
+    for note in plan.notes:
+        click.echo(f"note: {note}", err=True)
+    progress = _Progress(plan.count, plan.label)
+    manifest = plan.write(output, shard_size=shard_size, overwrite=overwrite, on_shard=progress)
     progress.finish(manifest)
 
 

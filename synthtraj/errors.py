@@ -15,3 +15,7 @@ class KittiError(SynthtrajError):
 
 class ShardError(SynthtrajError):
     """A shard file or directory that is missing, truncated, corrupt or of another schema version."""
+
+
+class DataError(SynthtrajError):
+    """A track table, AV2 scenario or map that is missing, unreadable or malformed (names file and column/row)."""
