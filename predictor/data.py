@@ -24,6 +24,11 @@ MAX_FUTURES = 5
 CENTRE = 180  # pixel of the present in the 360 × 360 map
 
 
+def is_real(source: str) -> bool:
+    """A sample is real unless synthtraj generated it: kitti, av2 or any converted dataset's name."""
+    return source != "synthetic"
+
+
 def crop_boxes(cfg: ModelConfig) -> list[tuple[int, int, int, int]]:
     """(row0, row1, col0, col1) of the left, straight and right crops in the 360 × 360 map."""
     r0 = CENTRE - cfg.crop_back
@@ -51,8 +56,8 @@ class ShardDataset(Dataset):
     """Samples of one or more shard directories, in order; item i is a dict of numpy arrays:
 
     crops (3, S, S) uint8, past (20, 2) float32 m, futures (5, 40, 2) float32 m (zero padded),
-    mask (5,) bool (real futures), real bool (a KITTI sample), index int (position in this dataset).
-    Each directory is one source (all synthetic or all KITTI); `limit` keeps the first samples of each.
+    mask (5,) bool (real futures), real bool (a real sample: any source but "synthetic", e.g. kitti, av2),
+    index int (position in this dataset). Each directory is one source (all synthetic or all of one real set); `limit` keeps the first samples of each.
     Safe with DataLoader workers: each process opens its own shard files (ShardReader is fork-aware).
     """
 
@@ -71,13 +76,13 @@ class ShardDataset(Dataset):
             self.sizes.append(len(r) if limit is None else min(limit, len(r)))
         self.offsets = np.concatenate([[0], np.cumsum(self.sizes)])
         self.sources = [r[0].source for r in self.readers]  # one source per directory
-        self.real = np.concatenate([np.full(n, s == "kitti") for n, s in zip(self.sizes, self.sources)])
+        self.real = np.concatenate([np.full(n, is_real(s)) for n, s in zip(self.sizes, self.sources)])
 
     def __len__(self) -> int:
         return int(self.offsets[-1])
 
     def protocols(self) -> list[str]:
-        """Per directory: the KITTI protocol (`mantra` / `clean`) it was converted with, or its source."""
+        """Per directory: the protocol (`mantra` / `clean`) a real set was converted with, or its source."""
         out = []
         for d, r, src in zip(self.dirs, self.readers, self.sources):
             meta = r.manifest.get("metadata", {})
@@ -99,7 +104,7 @@ class ShardDataset(Dataset):
         futures[:n] = s.futures[:MAX_FUTURES]
         mask = np.arange(MAX_FUTURES) < n
         return {"crops": cut_crops(s.map, self.cfg), "past": s.past.astype(np.float32), "futures": futures,
-                "mask": mask, "real": bool(s.source == "kitti"), "index": int(i)}
+                "mask": mask, "real": is_real(s.source), "index": int(i)}
 
 
 def collate(items: list[dict]) -> dict[str, torch.Tensor]:
@@ -119,7 +124,7 @@ class BalancedBatchSampler(Sampler[list[int]]):
         self.real_idx = np.flatnonzero(real)
         self.syn_idx = np.flatnonzero(~np.asarray(real, bool))
         if len(self.real_idx) == 0 or len(self.syn_idx) == 0:
-            raise ShardError("--mix balanced needs both real (kitti) and synthetic shard directories")
+            raise ShardError("--mix balanced needs both real (kitti, av2, ...) and synthetic shard directories")
         if batch_size < 2:
             raise ShardError(f"--mix balanced needs --batch-size >= 2, got {batch_size}")
         self.n_real, self.n_syn = batch_size // 2, batch_size - batch_size // 2

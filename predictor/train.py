@@ -266,7 +266,7 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 @click.option("--epochs", default=10, show_default=True, type=int)
 @click.option("--loss", type=click.Choice([m.value for m in Loss]), default="multimodality", show_default=True)
 @click.option("--mix", type=click.Choice(["none", "balanced"]), default="none", show_default=True,
-              help="balanced: every batch half real (kitti), half synthetic.")
+              help="balanced: every batch half real (any converted set: kitti, av2, ...), half synthetic.")
 @click.option("--synthetic", type=click.Choice(["none", "on-the-fly"]), default="none", show_default=True,
               help="on-the-fly: add fresh synthetic samples every epoch, generated in the loader workers.")
 @click.option("--synthetic-per-epoch", default=16000, show_default=True, type=click.IntRange(min=1),

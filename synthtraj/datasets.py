@@ -273,29 +273,30 @@ def plan_convert(path: str | Path, fmt: str = "auto", split: str | None = None, 
             for scene in dict.fromkeys(t.video for t in found):
                 maps[scene] = tracks.load_map(maps_dir, scene)
                 files += list(tracks.map_files(maps_dir, scene))
-        units = [(t, None) for t in found]
+        units = [(t, None, range(kitti.window_count(len(t.xy)))) for t in found]
         map_kind = "none (background only)" if no_map else "label PNG + JSON sidecar per scene"
     else:
         if no_map:
             raise SynthtrajError("--no-map applies to --format tracks; AV2 scenarios carry their maps")
         av2_maps = {s.id: av2.load_map(s.map_path) for s in ds.scenarios}
         if filters.focal_only:
-            units = [(Track(s.id, s.focal, "focal", s.focal_xy), s) for s in ds.scenarios
-                     if s.focal_xy is not None]
+            units = [(Track(s.id, s.focal, next((t.cls for t in s.tracks if t.track == s.focal), ""),
+                            s.focal_xy), s, range(1)) for s in ds.scenarios if s.focal_xy is not None]  # its 20 + 40 points around the present: one window
         else:
             by_id = {s.id: s for s in ds.scenarios}
-            units = [(t, by_id[t.video]) for t in _filter(ds.tracks, fmt, cset, min_speed, filters.still_time)]
+            units = [(t, by_id[t.video], range(kitti.window_count(len(t.xy))))
+                     for t in _filter(ds.tracks, fmt, cset, min_speed, filters.still_time)]
         map_kind = f"drivable areas as road, pedestrian crossings as {'road' if crossings == 'road' else 3}; " \
                    "no sidewalk layer"
-    count = sum(kitti.window_count(len(t.xy)) for t, _ in units)
+    count = sum(len(starts) for _, _, starts in units)
     if count == 0:
         raise DataError(f"{path}: empty selection: no track of --classes {classes} is long enough for a window "
                         f"(more than 60 points at 10 Hz)" + (" around its present" if filters.focal_only else ""))
     source = _check_name(name or (fmt if fmt == "av2" else Path(path).stem))
 
     def windows() -> Iterator[tuple[Window, np.ndarray, dict[str, str]]]:
-        for t, scen in units:
-            for start in range(kitti.window_count(len(t.xy))):
+        for t, scen, starts in units:
+            for start in starts:
                 win = kitti.make_window(t, start, None, protocol)
                 origin, angle = _frame(win, t)
                 if scen is not None:

@@ -4,7 +4,7 @@ Columns (aliases in brackets, for common exports): `scene` [scenario_id] (option
 `track_id`, `t` seconds or `timestep` [frame] counted at `--hz`, `x` [position_x] and `y` [position_y] in
 metres, and an optional `class` [object_type]. Rows of one (scene, track_id) must have strictly increasing
 times in file order; tracks keep the order of their first row. A step longer than `max_gap` seconds (default
-1.5 x the table's median step) splits a track into pieces `ID`, `ID#1`, ...; pieces off the 10 Hz grid are
+1.5 x the track's median step) splits a track into pieces `ID`, `ID#1`, ...; pieces off the 10 Hz grid are
 resampled to 10 Hz by linear interpolation (pieces already on it are kept as read).
 
 Maps (optional, for `convert`): `maps/<scene>.png` beside the table, an 8-bit single-channel label image, and
@@ -104,7 +104,7 @@ def _floats(path: Path, raw_name: str, col: np.ndarray) -> np.ndarray:
             try:
                 float(s)
             except (ValueError, TypeError):
-                raise DataError(f"{path}: row {i + 1}, column {raw_name}: {s!r} is not a number") from None
+                raise DataError(f"{path}: row {i + 1}, column {raw_name}: {str(s)!r} is not a number") from None
         raise
     bad = np.flatnonzero(~np.isfinite(v))
     if len(bad):
@@ -114,7 +114,8 @@ def _floats(path: Path, raw_name: str, col: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class TableConfig:
-    """How a table's times are read: hz for a timestep column; max_gap seconds (None: 1.5 x median step)."""
+    """How a table's times are read: hz for a timestep column; max_gap seconds (None: 1.5 x the track's
+    median step)."""
 
     hz: float | None = None
     max_gap: float | None = None
@@ -153,21 +154,19 @@ def table_tracks(path: Path, raw: dict[str, np.ndarray], config: TableConfig = T
         what = "duplicated" if dt[bad[0]] == 0 else "non-monotonic"
         raise DataError(f"{path}: row {row + 1}: {what} (track, t): track {track[row]!r} of scene "
                         f"{scene[row]!r} at t = {t[row]:g} s follows t = {t[order[bad[0]]]:g} s")
-    max_gap = config.max_gap
-    if max_gap is None:
-        steps = dt[same]
-        max_gap = 1.5 * float(np.median(steps)) if len(steps) else 1.5 / FPS
     starts = np.flatnonzero(np.concatenate([[True], ~same]))
     ends = np.append(starts[1:], n)
     out = []
     for a, b in zip(starts, ends):
         rows = order[a:b]
         tt, pts = t[rows], xy[rows]
-        cut = np.flatnonzero(np.diff(tt) > max_gap) + 1
+        steps = np.diff(tt)
+        max_gap = config.max_gap or (1.5 * float(np.median(steps)) if len(steps) else 1.5 / FPS)
+        cut = np.flatnonzero(steps > max_gap) + 1
         for k, (ta, pa) in enumerate(zip(np.split(tt, cut), np.split(pts, cut))):
             res = resample(ta, pa)
             if len(res):
-                name = track[rows[0]] if k == 0 else f"{track[rows[0]]}#{k}"
+                name = str(track[rows[0]]) if k == 0 else f"{track[rows[0]]}#{k}"
                 out.append(Track(str(scene[rows[0]]), name, str(cls[rows[0]]), res))
     return out
 
