@@ -1,8 +1,8 @@
 """Which stationary filter should fit-chain apply to a new dataset? Kinematics of chains fitted with
 `--min-speed` 0 (off), 0.5, 1, 2 and 3 m/s (still stretches of 1 s cut out) against the real tracks.
 
-KITTI stands in for any dataset with parked cars (under MANTRA's protocol 3912 of the 8613 train windows have a
-still past). Chains are fitted on the train vehicle tracks (C = 40, N = 2, seed 0) and sampled as 6 s
+KITTI stands in for any dataset with parked cars (under MANTRA's protocol 3912 of the 8613 train windows
+have a still past). Chains are fitted on the train vehicle tracks (C = 40, N = 2, seed 0) and sampled as 6 s
 trajectories (60 points); the real reference is every train vehicle window, and the moving ones (windows whose
 past MANTRA does not zero). Columns: mean speed, share of trajectories slower than 0.5 m/s on average
 ("parked"), W1 (Wasserstein-1, bench/kinematics.py) of speed, acceleration and yaw rate against the moving
@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from kinematics import WINDOW, kinematics, w1  # noqa: E402
+from kinematics import WINDOW, kinematics, w1
 
-from synthtraj import kitti  # noqa: E402
-from synthtraj.datasets import fit_chain  # noqa: E402
+from synthtraj import kitti
+from synthtraj.datasets import fit_chain
 
 SPEEDS = (0.0, 0.5, 1.0, 2.0, 3.0)  # m/s
 
@@ -44,7 +44,7 @@ def main() -> None:
     args = ap.parse_args()
     tracks = kitti.load_tracks(Path(args.kitti), "train", kitti.VEHICLES)
     wins = [(t, s) for t in tracks for s in range(kitti.window_count(len(t.xy)))]
-    real = np.stack([t.xy[s:s + WINDOW] for t, s in wins])  # (B, 60, 2)
+    real = np.stack([t.xy[s : s + WINDOW] for t, s in wins])  # (B, 60, 2)
     past = real[:, :20]
     moving = real[~((past.var(1) < kitti.STATIONARY_VAR).all(-1))]
     ref = kinematics(moving)

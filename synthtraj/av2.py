@@ -1,4 +1,4 @@
-"""Adapter for Argoverse 2 motion-forecasting scenarios: `scenario_<id>.parquet` + `log_map_archive_<id>.json`.
+"""Argoverse 2 motion-forecasting adapter: `scenario_<id>.parquet` + `log_map_archive_<id>.json` per scenario.
 
 Tracks: the parquet columns track_id, timestep, position_x, position_y (metres, city frame), object_type,
 object_category, observed, focal_track_id and city, at 10 Hz (read through `synthtraj.tracks`, so a gap in
@@ -29,8 +29,16 @@ from synthtraj.tracks import TableConfig, read_columns, table_tracks
 VEHICLES = ("vehicle", "bus")  # --classes vehicles
 CROSSING = 3  # label of a pedestrian crossing with crossings="label"
 CROSSINGS = ("road", "label")
-COLUMNS = ("track_id", "timestep", "position_x", "position_y", "object_type", "observed", "focal_track_id",
-           "city")
+COLUMNS = (
+    "track_id",
+    "timestep",
+    "position_x",
+    "position_y",
+    "object_type",
+    "observed",
+    "focal_track_id",
+    "city",
+)
 HZ = 10.0
 SHIFT = 4  # fillPoly sub-pixel bits
 
@@ -93,8 +101,9 @@ def load_scenario(parquet: Path, map_path: Path) -> Scenario:
     raw = read_columns(parquet)
     missing = [c for c in COLUMNS if c not in raw]
     if missing:
-        raise DataError(f"{parquet}: missing column {', '.join(missing)} (an AV2 scenario needs "
-                        f"{', '.join(COLUMNS)})")
+        raise DataError(
+            f"{parquet}: missing column {', '.join(missing)} (an AV2 scenario needs {', '.join(COLUMNS)})"
+        )
     sid = parquet.stem.removeprefix("scenario_")
     table = {k: raw[k] for k in ("track_id", "timestep", "position_x", "position_y", "object_type")}
     tracks = table_tracks(parquet, table, TableConfig(hz=HZ, max_gap=1.5 / HZ), default_scene=sid)
@@ -139,11 +148,19 @@ def load_map(path: Path) -> AV2Map:
     if not isinstance(data, dict) or "drivable_areas" not in data:
         raise DataError(f"{path}: unreadable map (no drivable_areas)")
     try:
-        drivable = [pts(a["area_boundary"], f"drivable_areas[{i}].area_boundary")
-                    for i, a in enumerate(items("drivable_areas"))]
-        crossings = [np.concatenate([pts(c["edge1"], f"pedestrian_crossings[{i}].edge1"),
-                                     pts(c["edge2"], f"pedestrian_crossings[{i}].edge2")[::-1]])
-                     for i, c in enumerate(items("pedestrian_crossings"))]
+        drivable = [
+            pts(a["area_boundary"], f"drivable_areas[{i}].area_boundary")
+            for i, a in enumerate(items("drivable_areas"))
+        ]
+        crossings = [
+            np.concatenate(
+                [
+                    pts(c["edge1"], f"pedestrian_crossings[{i}].edge1"),
+                    pts(c["edge2"], f"pedestrian_crossings[{i}].edge2")[::-1],
+                ]
+            )
+            for i, c in enumerate(items("pedestrian_crossings"))
+        ]
     except (KeyError, TypeError) as e:
         raise DataError(f"{path}: unreadable map (missing {e})") from None
     return AV2Map(drivable, crossings)

@@ -79,7 +79,8 @@ def _dataset_options(f):
         click.option("--min-speed", type=click.FloatRange(min=0),
                      help="Stationary filter, m/s: cut stretches moving less than this over --still-time "
                           "(parked cars). Default: fit-chain on tracks/av2 1.0; kitti and convert off (0)."),
-        click.option("--still-time", default=1.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+        click.option("--still-time", default=1.0, show_default=True,
+                     type=click.FloatRange(min=0, min_open=True),
                      help="Stationary filter: span in seconds a still stretch must last."),
         click.option("--focal-only", is_flag=True, help="av2: only each scenario's focal track."),
     ]
@@ -110,8 +111,8 @@ def fit_chain(path: Path, output: Path, clusters: int, order: int, split: str | 
     """Fit the Markov chain of polar offsets on the real tracks in PATH.
 
     PATH is a MANTRA-format KITTI folder (kitti_dataset.json), a track table or a folder of them, or AV2
-    scenarios (see README "Your own data"). Offsets are steps of rho metres and theta degrees of heading change
-    at 10 Hz.
+    scenarios (see README "Your own data"). Offsets are steps of rho metres and theta degrees of heading
+    change at 10 Hz.
     """
     from synthtraj.chain import ChainConfig, MarkovChain
     from synthtraj.datasets import Filters, fit_tracks

@@ -44,8 +44,10 @@ def detect(path: str | Path) -> str:
         return "tracks"
     if next(p.rglob("scenario_*.parquet"), None) is not None:
         return "av2"
-    raise DataError(f"{p}: cannot tell the format (no kitti_dataset.json, *.csv/*.parquet table or "
-                    "scenario_*.parquet); give --format")
+    raise DataError(
+        f"{p}: cannot tell the format (no kitti_dataset.json, *.csv/*.parquet table or "
+        "scenario_*.parquet); give --format"
+    )
 
 
 @dataclass(frozen=True)
@@ -65,7 +67,7 @@ class Filters:
 
 
 def class_set(fmt: str, spec: str) -> tuple[str, ...] | None:
-    """'all' -> None; 'vehicles' -> the format's vehicle classes; 'a,b' -> (a, b) (lower case but for kitti)."""
+    """'all' -> None; 'vehicles' -> the format's vehicle classes; 'a,b' -> (a, b); lower case but kitti."""
     if spec == "all":
         return None
     names = VEHICLES[fmt] if spec == "vehicles" else tuple(s.strip() for s in spec.split(",") if s.strip())
@@ -91,8 +93,9 @@ def base_id(track: str) -> str:
     return track.split("#")[0].split("/")[0]
 
 
-def _filter(found: list[Track], fmt: str, classes: tuple[str, ...] | None, min_speed: float,
-            still_time: float) -> list[Track]:
+def _filter(
+    found: list[Track], fmt: str, classes: tuple[str, ...] | None, min_speed: float, still_time: float
+) -> list[Track]:
     out = []
     for t in found:
         if classes is not None and (t.cls if fmt == "kitti" else t.cls.lower()) not in classes:
@@ -105,6 +108,7 @@ def _filter(found: list[Track], fmt: str, classes: tuple[str, ...] | None, min_s
 def sha256_files(files: list[Path], root: Path) -> dict[str, str]:
     """{name: sha256} of source files (names relative to root); more than MANY_SOURCES: one digest of the
     sorted "name sha256" lines, keyed "<N> files under <root>"."""
+
     def rel(f: Path) -> str:
         return f.name if root.is_file() or root == f else str(f.relative_to(root))
 
@@ -144,12 +148,23 @@ def read(path: str | Path, fmt: str, hz: float | None = None) -> Dataset:
         raise SynthtrajError("--hz applies to --format tracks (a timestep column); AV2 is 10 Hz")
     pairs = av2.scenario_files(root)
     scenarios = [av2.load_scenario(p, m) for p, m in pairs]
-    return Dataset("av2", root, [t for s in scenarios for t in s.tracks], [f for pair in pairs for f in pair],
-                   True, scenarios)
+    return Dataset(
+        "av2",
+        root,
+        [t for s in scenarios for t in s.tracks],
+        [f for pair in pairs for f in pair],
+        True,
+        scenarios,
+    )
 
 
-def fit_tracks(path: str | Path, fmt: str = "auto", split: str | None = None, filters: Filters = Filters(),
-               hz: float | None = None) -> tuple[list[np.ndarray], dict[str, str], dict[str, str]]:
+def fit_tracks(
+    path: str | Path,
+    fmt: str = "auto",
+    split: str | None = None,
+    filters: Filters = Filters(),
+    hz: float | None = None,
+) -> tuple[list[np.ndarray], dict[str, str], dict[str, str]]:
     """(tracks (T, 2) metres at 10 Hz, sources {file: sha256}, provenance) to fit a chain on."""
     filters.validate()
     fmt = detect(path) if fmt == "auto" else fmt
@@ -178,10 +193,16 @@ def fit_tracks(path: str | Path, fmt: str = "auto", split: str | None = None, fi
         pool = [t for s in ds.scenarios for t in s.tracks if base_id(t.track) == s.focal]
     found = _filter(pool, fmt, class_set(fmt, classes), min_speed, filters.still_time)
     if not any(len(t.xy) >= 3 for t in found):
-        raise DataError(f"{path}: empty selection: no track of --classes {classes} with 3 or more points left "
-                        f"after the stationary filter (--min-speed {min_speed:g})")
-    provenance = {"format": fmt, "classes": classes, "min_speed": f"{min_speed:g}",
-                  "still_time": f"{filters.still_time:g}"}
+        raise DataError(
+            f"{path}: empty selection: no track of --classes {classes} with 3 or more points left "
+            f"after the stationary filter (--min-speed {min_speed:g})"
+        )
+    provenance = {
+        "format": fmt,
+        "classes": classes,
+        "min_speed": f"{min_speed:g}",
+        "still_time": f"{filters.still_time:g}",
+    }
     if fmt == "tracks":
         provenance["hz"] = "t in seconds" if hz is None else f"{hz:g}"
     if filters.focal_only:
@@ -193,14 +214,19 @@ def fit_tracks(path: str | Path, fmt: str = "auto", split: str | None = None, fi
 def _sample(index: int, win: Window, crop: np.ndarray, source: str, tags: dict[str, str]):
     from synthtraj.samples import Sample
 
-    return Sample(index=index, source=source, map=crop, past=win.past.astype(np.float32),
-                  futures=win.future[None].astype(np.float32),
-                  tags={"start": str(win.start), "zeroed": "true" if win.zeroed else "false", **tags})
+    return Sample(
+        index=index,
+        source=source,
+        map=crop,
+        past=win.past.astype(np.float32),
+        futures=win.future[None].astype(np.float32),
+        tags={"start": str(win.start), "zeroed": "true" if win.zeroed else "false", **tags},
+    )
 
 
 def _frame(win: Window, track: Track) -> tuple[np.ndarray, float]:
     """Origin and angle the window was canonicalised with (angle 0 for a zeroed mantra past)."""
-    origin, angle = canonical_transform(track.xy[win.start: win.start + PAST_LEN])
+    origin, angle = canonical_transform(track.xy[win.start : win.start + PAST_LEN])
     return origin, 0.0 if win.zeroed else angle
 
 
@@ -215,16 +241,28 @@ class ConvertPlan:
     label: str = "convert"  # progress bar label
     notes: list[str] = field(default_factory=list)  # printed by the CLI before writing
 
-    def write(self, out: str | os.PathLike, shard_size: int = 1000, overwrite: bool = False,
-              on_shard: Callable[[dict], None] | None = None) -> dict:
+    def write(
+        self,
+        out: str | os.PathLike,
+        shard_size: int = 1000,
+        overwrite: bool = False,
+        on_shard: Callable[[dict], None] | None = None,
+    ) -> dict:
         """Write the windows into shards under out; returns the manifest. Nothing is written on bad input."""
         from synthtraj.samples import convert_kitti
         from synthtraj.shards import ShardWriter, prepare_output
 
         if self.kitti_args is not None:
             root, split, protocol = self.kitti_args
-            return convert_kitti(root, out, split=split, protocol=protocol, shard_size=shard_size,
-                                 overwrite=overwrite, on_shard=on_shard)
+            return convert_kitti(
+                root,
+                out,
+                split=split,
+                protocol=protocol,
+                shard_size=shard_size,
+                overwrite=overwrite,
+                on_shard=on_shard,
+            )
         if shard_size < 1:
             raise SynthtrajError(f"--shard-size must be >= 1, got {shard_size}")
         d = prepare_output(out, overwrite=overwrite)
@@ -240,19 +278,34 @@ def _check_name(name: str) -> str:
     return name
 
 
-def plan_convert(path: str | Path, fmt: str = "auto", split: str | None = None, protocol: str | None = None,
-                 name: str | None = None, filters: Filters = Filters(), hz: float | None = None,
-                 no_map: bool = False, crossings: str = "road") -> ConvertPlan:
+def plan_convert(
+    path: str | Path,
+    fmt: str = "auto",
+    split: str | None = None,
+    protocol: str | None = None,
+    name: str | None = None,
+    filters: Filters = Filters(),
+    hz: float | None = None,
+    no_map: bool = False,
+    crossings: str = "road",
+) -> ConvertPlan:
     """Read and check everything `convert` needs (tracks, maps) before anything is written."""
     filters.validate()
     fmt = detect(path) if fmt == "auto" else fmt
     if fmt == "kitti":
         if filters != Filters() or hz is not None or no_map or name not in (None, "kitti"):
-            raise SynthtrajError("--classes, --min-speed, --focal-only, --hz, --no-map and --name apply to "
-                                 "--format tracks or av2; convert --format kitti writes every window of a split")
+            raise SynthtrajError(
+                "--classes, --min-speed, --focal-only, --hz, --no-map and --name apply to "
+                "--format tracks or av2; convert --format kitti writes every window of a split"
+            )
         split, protocol = split or "test", protocol or "mantra"
-        return ConvertPlan(kitti.count_windows(path, split), {}, lambda: iter(()), (path, split, protocol),
-                           f"convert {split}")
+        return ConvertPlan(
+            kitti.count_windows(path, split),
+            {},
+            lambda: iter(()),
+            (path, split, protocol),
+            f"convert {split}",
+        )
     _not_kitti(fmt, split, filters)
     protocol = protocol or "clean"
     if protocol not in kitti.PROTOCOLS:
@@ -280,18 +333,33 @@ def plan_convert(path: str | Path, fmt: str = "auto", split: str | None = None, 
             raise SynthtrajError("--no-map applies to --format tracks; AV2 scenarios carry their maps")
         av2_maps = {s.id: av2.load_map(s.map_path) for s in ds.scenarios}
         if filters.focal_only:
-            units = [(Track(s.id, s.focal, next((t.cls for t in s.tracks if t.track == s.focal), ""),
-                            s.focal_xy), s, range(1)) for s in ds.scenarios if s.focal_xy is not None]  # its 20 + 40 points around the present: one window
+            units = [
+                (
+                    Track(
+                        s.id, s.focal, next((t.cls for t in s.tracks if t.track == s.focal), ""), s.focal_xy
+                    ),
+                    s,
+                    range(1),
+                )
+                for s in ds.scenarios
+                if s.focal_xy is not None
+            ]  # its 20 + 40 points around the present: one window
         else:
             by_id = {s.id: s for s in ds.scenarios}
-            units = [(t, by_id[t.video], range(kitti.window_count(len(t.xy))))
-                     for t in _filter(ds.tracks, fmt, cset, min_speed, filters.still_time)]
-        map_kind = f"drivable areas as road, pedestrian crossings as {'road' if crossings == 'road' else 3}; " \
-                   "no sidewalk layer"
+            units = [
+                (t, by_id[t.video], range(kitti.window_count(len(t.xy))))
+                for t in _filter(ds.tracks, fmt, cset, min_speed, filters.still_time)
+            ]
+        map_kind = (
+            f"drivable areas as road, pedestrian crossings as {'road' if crossings == 'road' else 3}; "
+            "no sidewalk layer"
+        )
     count = sum(len(starts) for _, _, starts in units)
     if count == 0:
-        raise DataError(f"{path}: empty selection: no track of --classes {classes} is long enough for a window "
-                        f"(more than 60 points at 10 Hz)" + (" around its present" if filters.focal_only else ""))
+        raise DataError(
+            f"{path}: empty selection: no track of --classes {classes} is long enough for a window "
+            f"(more than 60 points at 10 Hz)" + (" around its present" if filters.focal_only else "")
+        )
     source = _check_name(name or (fmt if fmt == "av2" else Path(path).stem))
 
     def windows() -> Iterator[tuple[Window, np.ndarray, dict[str, str]]]:
@@ -301,17 +369,41 @@ def plan_convert(path: str | Path, fmt: str = "auto", split: str | None = None, 
                 origin, angle = _frame(win, t)
                 if scen is not None:
                     crop = av2_maps[scen.id].raster(origin, angle, crossings)
-                    tags = {"scenario": scen.id, "track": t.track, "cls": t.cls, "city": scen.city,
-                            "focal": "true" if base_id(t.track) == scen.focal else "false"}
+                    tags = {
+                        "scenario": scen.id,
+                        "track": t.track,
+                        "cls": t.cls,
+                        "city": scen.city,
+                        "focal": "true" if base_id(t.track) == scen.focal else "false",
+                    }
                 else:
-                    crop = np.zeros((MAP_SIZE, MAP_SIZE), np.uint8) if no_map else maps[t.video].crop(origin, angle)
-                    tags = {"scene": t.video, "track": t.track, "cls": t.cls, **({"map": "none"} if no_map else {})}
+                    crop = (
+                        np.zeros((MAP_SIZE, MAP_SIZE), np.uint8)
+                        if no_map
+                        else maps[t.video].crop(origin, angle)
+                    )
+                    tags = {
+                        "scene": t.video,
+                        "track": t.track,
+                        "cls": t.cls,
+                        **({"map": "none"} if no_map else {}),
+                    }
                 yield win, crop, {**tags, "protocol": protocol}
 
-    metadata = {"source": source, "format": fmt, "protocol": protocol, "map": map_kind,
-                "filters": {"classes": classes, "min_speed": min_speed, "still_time": filters.still_time,
-                            "focal_only": filters.focal_only},
-                "sources_sha256": sha256_files(files, ds.root), "synthtraj_version": __version__}
+    metadata = {
+        "source": source,
+        "format": fmt,
+        "protocol": protocol,
+        "map": map_kind,
+        "filters": {
+            "classes": classes,
+            "min_speed": min_speed,
+            "still_time": filters.still_time,
+            "focal_only": filters.focal_only,
+        },
+        "sources_sha256": sha256_files(files, ds.root),
+        "synthtraj_version": __version__,
+    }
     notes = ["av2 maps have no sidewalk layer: label 2 never appears"] if fmt == "av2" else []
     if fmt == "tracks" and no_map:
         notes.append("--no-map: every map is background only (tag map=none)")
@@ -319,8 +411,14 @@ def plan_convert(path: str | Path, fmt: str = "auto", split: str | None = None, 
 
 
 # ------------------------------------------------------------------------------------------------- public API
-def fit_chain(tracks: Iterable, min_speed: float = 0.0, still_time: float = STILL_TIME,
-              sources: Mapping[str, str] | None = None, provenance: Mapping[str, str] | None = None, **config):
+def fit_chain(
+    tracks: Iterable,
+    min_speed: float = 0.0,
+    still_time: float = STILL_TIME,
+    sources: Mapping[str, str] | None = None,
+    provenance: Mapping[str, str] | None = None,
+    **config,
+):
     """Fit a Markov chain on tracks held in memory: each a (T, 2) array (metres, 10 Hz) or a Track.
 
     `min_speed` m/s > 0 cuts still stretches first (see the module doc); `config` are ChainConfig fields
@@ -335,16 +433,26 @@ def fit_chain(tracks: Iterable, min_speed: float = 0.0, still_time: float = STIL
     return MarkovChain.fit(pieces, ChainConfig(**config), dict(sources or {}), prov)
 
 
-def write_samples(out: str | os.PathLike, tracks: Iterable, name: str,
-                  maps: WorldMap | Mapping[str, WorldMap] | None = None, protocol: str = "clean",
-                  shard_size: int = 1000, overwrite: bool = False, metadata: Mapping | None = None,
-                  on_shard: Callable[[dict], None] | None = None) -> dict:
-    """Write the 20 + 40 point windows of real tracks into shards (what `convert` writes); returns the manifest.
+def write_samples(
+    out: str | os.PathLike,
+    tracks: Iterable,
+    name: str,
+    maps: WorldMap | Mapping[str, WorldMap] | None = None,
+    protocol: str = "clean",
+    shard_size: int = 1000,
+    overwrite: bool = False,
+    metadata: Mapping | None = None,
+    on_shard: Callable[[dict], None] | None = None,
+) -> dict:
+    """Write the 20 + 40 point windows of real tracks into shards (what `convert` writes); returns the
+    manifest.
 
     tracks: (T, 2) arrays (metres, 10 Hz, one world frame) or Tracks; maps: None (background), one WorldMap
     for every track, or {scene (Track.video): WorldMap}; `name` goes into every sample's `source`."""
-    found = [t if isinstance(t, Track) else Track("", str(i), "", np.asarray(t, np.float64))
-             for i, t in enumerate(tracks)]
+    found = [
+        t if isinstance(t, Track) else Track("", str(i), "", np.asarray(t, np.float64))
+        for i, t in enumerate(tracks)
+    ]
     if protocol not in kitti.PROTOCOLS:
         raise SynthtrajError(f"protocol must be one of {', '.join(kitti.PROTOCOLS)}, got {protocol!r}")
     count = sum(kitti.window_count(len(t.xy)) for t in found)
@@ -361,11 +469,24 @@ def write_samples(out: str | os.PathLike, tracks: Iterable, name: str,
             for start in range(kitti.window_count(len(t.xy))):
                 win = kitti.make_window(t, start, None, protocol)
                 crop = np.zeros((MAP_SIZE, MAP_SIZE), np.uint8) if wm is None else wm.crop(*_frame(win, t))
-                yield win, crop, {"scene": t.video, "track": t.track, "cls": t.cls, "protocol": protocol,
-                                  **({"map": "none"} if wm is None else {})}
+                yield (
+                    win,
+                    crop,
+                    {
+                        "scene": t.video,
+                        "track": t.track,
+                        "cls": t.cls,
+                        "protocol": protocol,
+                        **({"map": "none"} if wm is None else {}),
+                    },
+                )
 
-    meta = {"source": _check_name(name), "format": "api", "protocol": protocol,
-            "map": "none (background only)" if maps is None else "WorldMap", **dict(metadata or {}),
-            "synthtraj_version": __version__}
+    meta = {
+        "source": _check_name(name),
+        "format": "api",
+        "protocol": protocol,
+        "map": "none (background only)" if maps is None else "WorldMap",
+        **dict(metadata or {}),
+        "synthtraj_version": __version__,
+    }
     return ConvertPlan(count, meta, windows).write(out, shard_size, overwrite, on_shard)
-

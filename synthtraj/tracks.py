@@ -49,7 +49,9 @@ def read_columns(path: Path) -> dict[str, np.ndarray]:
         try:
             import pyarrow.parquet as pq
         except ImportError:
-            raise DataError(f"{path}: reading Parquet needs pyarrow: pip install 'synthtraj[parquet]'") from None
+            raise DataError(
+                f"{path}: reading Parquet needs pyarrow: pip install 'synthtraj[parquet]'"
+            ) from None
         try:
             table = pq.read_table(path)
         except (OSError, ValueError) as e:
@@ -81,8 +83,9 @@ def resolve(path: Path, raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         if found:
             out[name] = raw[found[0]]
     if "t" in out and "timestep" in out:
-        raise DataError(f"{path}: mixed units: both t (seconds) and {_name(raw, 'timestep')} (ticks) given; "
-                        "keep one")
+        raise DataError(
+            f"{path}: mixed units: both t (seconds) and {_name(raw, 'timestep')} (ticks) given; keep one"
+        )
     missing = [n for n in ("track_id", "x", "y") if n not in out]
     if "t" not in out and "timestep" not in out:
         missing.append("t (or timestep)")
@@ -104,7 +107,9 @@ def _floats(path: Path, raw_name: str, col: np.ndarray) -> np.ndarray:
             try:
                 float(s)
             except (ValueError, TypeError):
-                raise DataError(f"{path}: row {i + 1}, column {raw_name}: {str(s)!r} is not a number") from None
+                raise DataError(
+                    f"{path}: row {i + 1}, column {raw_name}: {str(s)!r} is not a number"
+                ) from None
         raise
     bad = np.flatnonzero(~np.isfinite(v))
     if len(bad):
@@ -121,13 +126,19 @@ class TableConfig:
     max_gap: float | None = None
 
 
-def table_tracks(path: Path, raw: dict[str, np.ndarray], config: TableConfig = TableConfig(),
-                 default_scene: str | None = None) -> list[Track]:
+def table_tracks(
+    path: Path,
+    raw: dict[str, np.ndarray],
+    config: TableConfig = TableConfig(),
+    default_scene: str | None = None,
+) -> list[Track]:
     """Tracks of one table, 10 Hz, in order of their first row; DataError naming the file, column and row."""
     cols = resolve(path, raw)
     if "timestep" in cols:
         if config.hz is None:
-            raise DataError(f"{path}: column {_name(raw, 'timestep')} counts ticks; give --hz (ticks per second)")
+            raise DataError(
+                f"{path}: column {_name(raw, 'timestep')} counts ticks; give --hz (ticks per second)"
+            )
         t = _floats(path, _name(raw, "timestep"), cols["timestep"]) / config.hz
     else:
         if config.hz is not None:
@@ -152,8 +163,10 @@ def table_tracks(path: Path, raw: dict[str, np.ndarray], config: TableConfig = T
     if len(bad):
         row = order[bad[0] + 1]
         what = "duplicated" if dt[bad[0]] == 0 else "non-monotonic"
-        raise DataError(f"{path}: row {row + 1}: {what} (track, t): track {track[row]!r} of scene "
-                        f"{scene[row]!r} at t = {t[row]:g} s follows t = {t[order[bad[0]]]:g} s")
+        raise DataError(
+            f"{path}: row {row + 1}: {what} (track, t): track {track[row]!r} of scene "
+            f"{scene[row]!r} at t = {t[row]:g} s follows t = {t[order[bad[0]]]:g} s"
+        )
     starts = np.flatnonzero(np.concatenate([[True], ~same]))
     ends = np.append(starts[1:], n)
     out = []
@@ -172,7 +185,7 @@ def table_tracks(path: Path, raw: dict[str, np.ndarray], config: TableConfig = T
 
 
 def resample(t: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """(T,) seconds, (T, 2) metres -> (T', 2) at 10 Hz on the ticks t0..tN; unchanged where already on them."""
+    """(T,) seconds, (T, 2) metres -> (T', 2) at 10 Hz on the ticks t0..tN; unchanged if already on them."""
     k = t * FPS
     tick = np.rint(k)
     if np.all(np.abs(k - tick) < GRID_TOL) and np.all(np.diff(tick) == 1):
@@ -195,7 +208,9 @@ def table_files(path: Path) -> list[Path]:
     return files
 
 
-def load_tracks(path: str | Path, config: TableConfig = TableConfig()) -> tuple[list[Track], list[Path], bool]:
+def load_tracks(
+    path: str | Path, config: TableConfig = TableConfig()
+) -> tuple[list[Track], list[Path], bool]:
     """Every track of a table or a folder of tables (files in name order) -> (tracks, files, has_class)."""
     files = table_files(Path(path))
     tracks, time_cols, has_class = [], {}, []
@@ -207,15 +222,17 @@ def load_tracks(path: str | Path, config: TableConfig = TableConfig()) -> tuple[
         tracks += table_tracks(f, raw, config)
     if len(set(time_cols.values())) > 1:
         odd = next(f for f, c in time_cols.items() if c != time_cols[files[0]])
-        raise DataError(f"{odd}: mixed units: times in {time_cols[odd]} here but in {time_cols[files[0]]} in "
-                        f"{files[0].name}")
+        raise DataError(
+            f"{odd}: mixed units: times in {time_cols[odd]} here but in {time_cols[files[0]]} in "
+            f"{files[0].name}"
+        )
     return tracks, files, all(has_class)
 
 
 # ------------------------------------------------------------------------------------------------- maps
 @dataclass(frozen=True)
 class WorldMap:
-    """A label map in a world frame: labels (H, W) uint8 0/1/2; world (x, y) at pixel ((y-oy)/res, (x-ox)/res)."""
+    """A label map in a world frame: labels 0/1/2; world (x, y) at pixel ((y - oy) / res, (x - ox) / res)."""
 
     labels: np.ndarray  # (H, W) uint8, 0 background, 1 road, 2 sidewalk
     origin: tuple[float, float]  # metres, world position of pixel (0, 0)
@@ -227,8 +244,14 @@ class WorldMap:
         r = rotation(angle)
         t = MAP_SIZE / 2 - (1.0 / MAP_RES) * (r @ (np.asarray(centre, np.float64) - np.asarray(self.origin)))
         m = np.hstack([(self.resolution / MAP_RES) * r, t[:, None]])
-        return cv2.warpAffine(self.labels, m, (MAP_SIZE, MAP_SIZE), flags=cv2.INTER_NEAREST,
-                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return cv2.warpAffine(
+            self.labels,
+            m,
+            (MAP_SIZE, MAP_SIZE),
+            flags=cv2.INTER_NEAREST,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
 
 
 def map_files(maps_dir: Path, scene: str) -> tuple[Path, Path]:
@@ -251,9 +274,15 @@ def load_map(maps_dir: Path, scene: str) -> WorldMap:
         shape = tuple(int(v) for v in meta["shape"])
         labels = {int(k): str(v) for k, v in meta.get("labels", DEFAULT_LABELS).items()}
     except (KeyError, TypeError, ValueError, AttributeError) as e:
-        raise DataError(f"{side}: needs origin [x, y], resolution and shape [rows, cols] ({type(e).__name__}: "
-                        f"{e})") from None
-    if len(origin) != 2 or not np.isfinite(origin).all() or not (np.isfinite(res) and res > 0) or len(shape) != 2:
+        raise DataError(
+            f"{side}: needs origin [x, y], resolution and shape [rows, cols] ({type(e).__name__}: {e})"
+        ) from None
+    if (
+        len(origin) != 2
+        or not np.isfinite(origin).all()
+        or not (np.isfinite(res) and res > 0)
+        or len(shape) != 2
+    ):
         raise DataError(f"{side}: origin must be 2 finite numbers, resolution > 0, shape [rows, cols]")
     unknown = sorted({v for v in labels.values() if v not in LABELS})
     if unknown:
@@ -262,13 +291,17 @@ def load_map(maps_dir: Path, scene: str) -> WorldMap:
     if img is None or img.ndim != 2 or img.dtype != np.uint8:
         raise DataError(f"{png}: unreadable map (expected an 8-bit single-channel label PNG)")
     if img.shape != shape:
-        raise DataError(f"{png}: map is {img.shape[0]} x {img.shape[1]} px, its sidecar {side.name} says "
-                        f"{shape[0]} x {shape[1]}")
+        raise DataError(
+            f"{png}: map is {img.shape[0]} x {img.shape[1]} px, its sidecar {side.name} says "
+            f"{shape[0]} x {shape[1]}"
+        )
     if "labels" in meta:
         extra = np.setdiff1d(np.unique(img), [0, *labels])
         if len(extra):
             r, c = np.argwhere(img == extra[0])[0]
-            raise DataError(f"{png}: value {extra[0]} at row {r}, column {c} is not in the labels of {side.name}")
+            raise DataError(
+                f"{png}: value {extra[0]} at row {r}, column {c} is not in the labels of {side.name}"
+            )
     lut = np.zeros(256, np.uint8)
     for value, name in labels.items():
         if 0 <= value < 256:

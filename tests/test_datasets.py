@@ -60,8 +60,9 @@ def test_aliases_resampling_and_gap_split(tmp_path):
     rows = [["s", "7", i / 20, x, y, "Car"] for i, (x, y) in enumerate(xy)]
     rows += [["s", "8", i / 10, i, 0.0, "Car"] for i in range(10)]
     rows += [["s", "8", 3.0 + i / 10, i, 0.0, "Car"] for i in range(5)]  # 2 s gap: a second piece
-    f = write_csv(tmp_path / "a.csv", rows, ["scenario_id", "track_id", "t", "position_x", "position_y",
-                                             "object_type"])
+    f = write_csv(
+        tmp_path / "a.csv", rows, ["scenario_id", "track_id", "t", "position_x", "position_y", "object_type"]
+    )
     found, files, has_class = tracks.load_tracks(f)
     assert files == [f] and has_class
     assert [(t.video, t.track, len(t.xy)) for t in found] == [("s", "7", 21), ("s", "8", 10), ("s", "8#1", 5)]
@@ -70,7 +71,9 @@ def test_aliases_resampling_and_gap_split(tmp_path):
 
 
 def test_timestep_needs_hz_and_mixed_units(tmp_path):
-    f = write_csv(tmp_path / "a.csv", [["1", i, i * 0.5, 0.0] for i in range(70)], ["track_id", "frame", "x", "y"])
+    f = write_csv(
+        tmp_path / "a.csv", [["1", i, i * 0.5, 0.0] for i in range(70)], ["track_id", "frame", "x", "y"]
+    )
     with pytest.raises(synthtraj_errors(), match="give --hz"):
         tracks.load_tracks(f)
     (t,), _, has_class = tracks.load_tracks(f, tracks.TableConfig(hz=5.0))
@@ -90,18 +93,27 @@ def drop_t(rows: list) -> list:
     return [x[:2] + x[3:] for x in rows]
 
 
-@pytest.mark.parametrize("mutate, needles", [
-    (drop_t, ["missing column t"]),
-    (lambda r: r[:5] + [r[5][:3] + ["nan"] + r[5][4:]] + r[6:], ["row 6, column x: NaN or inf"]),
-    (lambda r: r[:5] + [r[4]] + r[5:], ["row 6: duplicated (track, t)"]),
-    (lambda r: r[:4] + [r[5], r[4]] + r[6:], ["row 6: non-monotonic (track, t)"]),
-    (lambda r: r[:3] + [r[3][:3] + ["abc"] + r[3][4:]] + r[4:], ["row 4, column x: 'abc' is not a number"]),
-])
+@pytest.mark.parametrize(
+    "mutate, needles",
+    [
+        (drop_t, ["missing column t"]),
+        (lambda r: r[:5] + [r[5][:3] + ["nan"] + r[5][4:]] + r[6:], ["row 6, column x: NaN or inf"]),
+        (lambda r: r[:5] + [r[4]] + r[5:], ["row 6: duplicated (track, t)"]),
+        (lambda r: r[:4] + [r[5], r[4]] + r[6:], ["row 6: non-monotonic (track, t)"]),
+        (
+            lambda r: r[:3] + [r[3][:3] + ["abc"] + r[3][4:]] + r[4:],
+            ["row 4, column x: 'abc' is not a number"],
+        ),
+    ],
+)
 def test_bad_tables_one_line_nothing_written(tmp_path, mutate, needles):
     rows = track_rows("s", "1", wiggly(80, 1))
     header = drop_t([HEADER])[0] if mutate is drop_t else HEADER
     f = write_csv(tmp_path / "bad.csv", mutate(rows), header)
-    for cmd in (["fit-chain", f, "-o", tmp_path / "c.npz"], ["convert", f, "-o", tmp_path / "out", "--no-map"]):
+    for cmd in (
+        ["fit-chain", f, "-o", tmp_path / "c.npz"],
+        ["convert", f, "-o", tmp_path / "out", "--no-map"],
+    ):
         one_line_error(run(*cmd), "bad.csv", *needles)
     assert not (tmp_path / "c.npz").exists() and not (tmp_path / "out").exists()
 
@@ -147,7 +159,9 @@ def test_convert_tracks_with_sidecar_map_and_no_map(tmp_path):
     assert len(r) == 20 and check_dir(tmp_path / "out") == []
     s = r[0]
     assert s.source == "fleet" and s.tags["scene"] == "s1" and s.tags["protocol"] == "clean"
-    np.testing.assert_allclose(s.past[-1], 0) and np.testing.assert_allclose(s.futures[0][-1], [0, 40], atol=1e-4)
+    np.testing.assert_allclose(s.past[-1], 0) and np.testing.assert_allclose(
+        s.futures[0][-1], [0, 40], atol=1e-4
+    )
     assert s.map[200, 180] == 1 and s.map[200, 180 + 12] == 2 and s.map[200, 180 + 30] == 0  # 1 m px -> 2 px
     meta = r.manifest["metadata"]
     assert meta["source"] == "fleet" and meta["format"] == "tracks"
@@ -182,23 +196,49 @@ def write_scenario(root: Path, sid: str, x0: float = 0.0) -> Path:
         "P": ("vehicle", np.stack([x0 + 30 + rng.normal(0, 0.02, 110), 8 + rng.normal(0, 0.02, 110)], 1), 1),
         "W": ("pedestrian", np.stack([x0 + 20 + ts * 0.1, -6 + 0 * ts], 1), 1),
     }
-    cols = {k: [] for k in ("observed", "track_id", "object_type", "object_category", "timestep", "position_x",
-                            "position_y", "heading", "scenario_id", "focal_track_id", "city")}
+    cols = {
+        k: []
+        for k in (
+            "observed",
+            "track_id",
+            "object_type",
+            "object_category",
+            "timestep",
+            "position_x",
+            "position_y",
+            "heading",
+            "scenario_id",
+            "focal_track_id",
+            "city",
+        )
+    }
     for tid, (kind, xy, cat) in parts.items():
         for t, (x, y) in zip(ts, xy):
-            for k, v in zip(cols, (bool(t < 50), tid, kind, cat, int(t), float(x), float(y), 0.0, sid, "F",
-                                   "PIT")):
+            for k, v in zip(
+                cols, (bool(t < 50), tid, kind, cat, int(t), float(x), float(y), 0.0, sid, "F", "PIT")
+            ):
                 cols[k].append(v)
     pq.write_table(pa.table(cols), d / f"scenario_{sid}.parquet")
 
     def pts(a):
         return [{"x": float(x), "y": float(y), "z": 0.0} for x, y in a]
 
-    m = {"drivable_areas": {"1": {"id": 1, "area_boundary": pts([[x0 - 100, -5], [x0 + 300, -5], [x0 + 300, 5],
-                                                                [x0 - 100, 5]])}},
-         "pedestrian_crossings": {"2": {"id": 2, "edge1": pts([[x0 + 60, -5], [x0 + 60, 5]]),
-                                        "edge2": pts([[x0 + 64, -5], [x0 + 64, 5]])}},
-         "lane_segments": {}}
+    m = {
+        "drivable_areas": {
+            "1": {
+                "id": 1,
+                "area_boundary": pts([[x0 - 100, -5], [x0 + 300, -5], [x0 + 300, 5], [x0 - 100, 5]]),
+            }
+        },
+        "pedestrian_crossings": {
+            "2": {
+                "id": 2,
+                "edge1": pts([[x0 + 60, -5], [x0 + 60, 5]]),
+                "edge2": pts([[x0 + 64, -5], [x0 + 64, 5]]),
+            }
+        },
+        "lane_segments": {},
+    }
     (d / f"log_map_archive_{sid}.json").write_text(json.dumps(m))
     return d
 
@@ -223,15 +263,18 @@ def test_av2_tracks_windows_and_raster(av2_root, tmp_path):
     s = r[29]  # F, start 29: present = timestep 48, x = 48 m
     assert s.tags["scenario"] == "aaa" and s.tags["focal"] == "true" and s.tags["city"] == "PIT"
     assert s.map[180 + 2 * 8, 180] == 1 and s.map[180 + 2 * 8, 180 + 2 * 8] == 0  # road ahead, off-road aside
-    assert s.map[180 + 2 * 14, 180] == 3 and not (s.map == 2).any()  # the crossing 12..16 m ahead, no sidewalk
+    assert (
+        s.map[180 + 2 * 14, 180] == 3 and not (s.map == 2).any()
+    )  # the crossing 12..16 m ahead, no sidewalk
     assert r.manifest["metadata"]["filters"]["classes"] == "vehicles"
     res = run("convert", av2_root, "-o", tmp_path / "focal", "--focal-only")
     assert res.exit_code == 0, res.output
     r = ShardReader(tmp_path / "focal")
     assert len(r) == 2 and [r[i].tags["scenario"] for i in range(2)] == ["aaa", "bbb"]
     s = r[1]  # present at the last observed timestep (49), future 50..89
-    np.testing.assert_allclose(s.futures[0][-1, 1], np.linalg.norm([40, 0.3 * (np.sin(89 / 15) - np.sin(49 / 15))]),
-                               atol=0.3)
+    np.testing.assert_allclose(
+        s.futures[0][-1, 1], np.linalg.norm([40, 0.3 * (np.sin(89 / 15) - np.sin(49 / 15))]), atol=0.3
+    )
     assert s.map[180 + 2 * 13, 180] == 1  # crossings default to road
 
 
@@ -249,7 +292,9 @@ def test_av2_fit_chain_filters_parked_and_records_provenance(av2_root, tmp_path)
     res = run("fit-chain", av2_root, "-o", out, "--clusters", "4", "--focal-only")
     assert res.exit_code == 0 and MarkovChain.load(out).meta["provenance"]["focal_only"] == "true"
     (av2_root / "bbb" / "log_map_archive_bbb.json").write_text("{")
-    one_line_error(run("convert", av2_root, "-o", tmp_path / "x"), "log_map_archive_bbb.json", "unreadable map")
+    one_line_error(
+        run("convert", av2_root, "-o", tmp_path / "x"), "log_map_archive_bbb.json", "unreadable map"
+    )
     assert not (tmp_path / "x").exists()
 
 
@@ -265,8 +310,11 @@ def test_parquet_missing_pyarrow_names_the_extra(tmp_path, monkeypatch):
 
     (tmp_path / "t.parquet").write_bytes(b"PAR1")
     monkeypatch.setattr(builtins, "__import__", no_pyarrow)
-    one_line_error(run("fit-chain", tmp_path / "t.parquet", "-o", tmp_path / "c.npz"), "t.parquet",
-                   "pip install 'synthtraj[parquet]'")
+    one_line_error(
+        run("fit-chain", tmp_path / "t.parquet", "-o", tmp_path / "c.npz"),
+        "t.parquet",
+        "pip install 'synthtraj[parquet]'",
+    )
 
 
 # ------------------------------------------------------------------------------------------------- API
@@ -283,7 +331,7 @@ def test_public_api(tmp_path):
     assert m["count"] == len(r) == 60 and r[0].source == "mine" and r[0].map[180, 180] == 1
 
 
-# ------------------------------------------------------------------------------------------------- KITTI equivalence
+# ----------------------------------------------------------------------------------------- KITTI equivalence
 def export_kitti(root: Path, split: str, out: Path, parquet: bool = False, drives=None) -> Path:
     """The KITTI tracks of a split (or of some of its drives) as a track table (t in seconds for CSV, frame
     at 10 Hz for Parquet)."""
@@ -298,11 +346,24 @@ def export_kitti(root: Path, split: str, out: Path, parquet: bool = False, drive
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        pq.write_table(pa.table({"scenario_id": scene, "track_id": tid, "frame": frame, "position_x": xy[:, 0],
-                                 "position_y": xy[:, 1], "object_type": cls}), out / "kitti.parquet")
+        pq.write_table(
+            pa.table(
+                {
+                    "scenario_id": scene,
+                    "track_id": tid,
+                    "frame": frame,
+                    "position_x": xy[:, 0],
+                    "position_y": xy[:, 1],
+                    "object_type": cls,
+                }
+            ),
+            out / "kitti.parquet",
+        )
     else:
-        write_csv(out / "kitti.csv", [[s, k, f / 10, x, y, c] for s, k, f, (x, y), c in
-                                      zip(scene, tid, frame, xy.tolist(), cls)])
+        write_csv(
+            out / "kitti.csv",
+            [[s, k, f / 10, x, y, c] for s, k, f, (x, y), c in zip(scene, tid, frame, xy.tolist(), cls)],
+        )
     return out
 
 
@@ -347,8 +408,11 @@ def test_kitti_export_converts_to_the_same_samples(kitti_root, tmp_path):
     n = 0
     for i, win in zip(range(len(b)), ref):
         sa, sb = kitti_sample(i, win, "test", "mantra"), b[i]
-        assert (sa.tags["video"], sa.tags["track"], sa.tags["start"]) == (sb.tags["scene"], sb.tags["track"],
-                                                                         sb.tags["start"])
+        assert (sa.tags["video"], sa.tags["track"], sa.tags["start"]) == (
+            sb.tags["scene"],
+            sb.tags["track"],
+            sb.tags["start"],
+        )
         np.testing.assert_array_equal(sa.past, sb.past)
         np.testing.assert_array_equal(sa.futures, sb.futures)
         np.testing.assert_array_equal(sa.map, sb.map)

@@ -1,5 +1,5 @@
-"""Real means real: every converted dataset (kitti, av2, a named table) counts as real in predictor, and a mixed
-run combines KITTI and AV2 shards with synthetic ones."""
+"""Real means real: every converted dataset (kitti, av2, a named table) counts as real in predictor, and a
+mixed run combines KITTI and AV2 shards with synthetic ones."""
 
 from __future__ import annotations
 
@@ -35,10 +35,33 @@ def test_mixed_run_with_kitti_and_av2(tmp_path):
     assert all(sum(ds.real[i] for i in b) == 2 for b in batches)
     assert {i for b in batches for i in b if ds.real[i]} == set(range(12))  # both real sets are drawn
     out = tmp_path / "run"
-    r = CliRunner().invoke(train.main, [str(a) for a in ["--shards", kitti, "--shards", tmp_path / "av2",
-                                                         "--shards", syn, "--mix", "balanced", "--limit", "6",
-                                                         "--eval-shards", kitti, "--epochs", "1", "--max-steps",
-                                                         "3", "-o", out, *FAST]])
+    r = CliRunner().invoke(
+        train.main,
+        [
+            str(a)
+            for a in [
+                "--shards",
+                kitti,
+                "--shards",
+                tmp_path / "av2",
+                "--shards",
+                syn,
+                "--mix",
+                "balanced",
+                "--limit",
+                "6",
+                "--eval-shards",
+                kitti,
+                "--epochs",
+                "1",
+                "--max-steps",
+                "3",
+                "-o",
+                out,
+                *FAST,
+            ]
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert "train 18 samples (12 real)" in r.output
     lines = [json.loads(s) for s in (out / "metrics.jsonl").read_text().splitlines()]
