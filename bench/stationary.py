@@ -6,9 +6,10 @@ have a still past). Chains are fitted on the train vehicle tracks (C = 40, N = 2
 trajectories (60 points); the real reference is every train vehicle window, and the moving ones (windows whose
 past MANTRA does not zero). Columns: mean speed, share of trajectories slower than 0.5 m/s on average
 ("parked"), W1 (Wasserstein-1, bench/kinematics.py) of speed, acceleration and yaw rate against the moving
-windows, and stop-and-go.
+windows, and stop-and-go. A second table: past speeds of generated samples (`--generate N`, default 2000;
+generate's default options) from chains fitted without and with the default filter, against the windows.
 
-    python bench/stationary.py [KITTI_DIR] [--seed 0]
+    python bench/stationary.py [KITTI_DIR] [--seed 0] [--generate 2000]
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from kinematics import WINDOW, kinematics, w1
 
 from synthtraj import kitti
-from synthtraj.datasets import fit_chain
+from synthtraj.datasets import FIT_MIN_SPEED, fit_chain
+from synthtraj.samples import GeneratorConfig, generate_samples
 
 SPEEDS = (0.0, 0.5, 1.0, 2.0, 3.0)  # m/s
 
@@ -37,10 +39,19 @@ def row(name: str, xy: np.ndarray, ref: dict) -> str:
     return f"| {name} | {' | '.join(cells)} | {100 * k['stop_go'].mean():.1f} % |"
 
 
+def speeds(name: str, past: np.ndarray, future: np.ndarray) -> str:
+    """Row of mean speeds per sample: past (B, 20, 2), future (B, 40, 2) metres."""
+    ps = np.linalg.norm(np.diff(past, axis=1), axis=-1).mean(1) * 10
+    fs = np.linalg.norm(np.diff(future, axis=1), axis=-1).mean(1) * 10
+    return (f"| {name} | {ps.mean():.2f} | {np.median(ps):.2f} | {np.percentile(ps, 95):.2f} | "
+            f"{100 * (ps < 0.5).mean():.1f} % | {fs.mean():.2f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("kitti", nargs="?", default=os.environ.get("SYNTHTRAJ_KITTI", "../shared/data/kitti"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--generate", type=int, default=2000, help="generated samples per chain (0: none)")
     args = ap.parse_args()
     tracks = kitti.load_tracks(Path(args.kitti), "train", kitti.VEHICLES)
     wins = [(t, s) for t in tracks for s in range(kitti.window_count(len(t.xy)))]
@@ -56,6 +67,16 @@ def main() -> None:
         chain = fit_chain([t.xy for t in tracks], min_speed=v)
         xy = chain.sample(len(real), WINDOW - 1, np.random.default_rng(args.seed))
         print(row(f"chain, --min-speed {v:g} ({chain.meta['offsets_kept']} offsets)", xy, ref))
+    if args.generate:
+        print("\n| set | past speed mean m/s | median | p95 | pasts < 0.5 m/s | future speed mean |")
+        print("|---|---|---|---|---|---|")
+        print(speeds(f"KITTI train vehicle windows, all {len(real)}", real[:, :20], real[:, 20:]))
+        print(speeds(f"KITTI train vehicle windows, moving {len(moving)}", moving[:, :20], moving[:, 20:]))
+        for v in (0.0, FIT_MIN_SPEED):
+            chain = fit_chain([t.xy for t in tracks], min_speed=v)
+            got = list(generate_samples(GeneratorConfig(), chain, args.seed, 0, args.generate))
+            past, fut = np.stack([s.past for s in got]), np.stack([s.futures[0] for s in got])
+            print(speeds(f"generated, chain --min-speed {v:g}, {args.generate} samples", past, fut))
 
 
 if __name__ == "__main__":

@@ -179,7 +179,7 @@ def fit_tracks(
         provenance = {"split": split, "classes": classes}
         if filters.min_speed:  # off by default: the embedded chain's recipe, byte for byte
             found = _filter(found, fmt, None, filters.min_speed, filters.still_time)
-            provenance.update(min_speed=str(filters.min_speed), still_time=str(filters.still_time))
+            provenance.update(min_speed=f"{filters.min_speed:g}", still_time=f"{filters.still_time:g}")
         return [t.xy for t in found], kitti.source_hashes(path), provenance
     _not_kitti(fmt, split, filters)
     ds = read(path, fmt, hz)
@@ -319,7 +319,11 @@ def plan_convert(
     cset, min_speed = class_set(fmt, classes), filters.min_speed or 0.0
     files = list(ds.files)
     if fmt == "tracks":
-        found = _filter(ds.tracks, fmt, cset, min_speed, filters.still_time)
+        found = [
+            t
+            for t in _filter(ds.tracks, fmt, cset, min_speed, filters.still_time)
+            if kitti.window_count(len(t.xy))
+        ]
         maps_dir = ds.files[0].parent / "maps"
         maps: dict[str, WorldMap] = {}
         if not no_map:
