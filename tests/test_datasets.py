@@ -419,3 +419,14 @@ def test_kitti_export_converts_to_the_same_samples(kitti_root, tmp_path):
         n += sa.tags["zeroed"] == "true"
     assert len(b) > 500 and n > 0 and int(next(ref).video) not in drives  # every window of the 4 drives
     assert b[0].source == "t" and b.manifest["metadata"]["protocol"] == "mantra"
+
+
+def test_readme_example_csv_reads(tmp_path):
+    text = (Path(__file__).parents[1] / "README.md").read_text()
+    block = text.split("```csv\n", 1)[1].split("```", 1)[0]
+    (tmp_path / "ex.csv").write_text(block)
+    found, _, has_class = tracks.load_tracks(tmp_path / "ex.csv")
+    assert has_class and [(t.video, t.track, len(t.xy), t.cls) for t in found] == [
+        ("drive_01", "7", 3, "car"),
+        ("drive_01", "9", 1, "pedestrian"),
+    ]
