@@ -357,7 +357,7 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 @click.option("--epochs", default=10, show_default=True, type=int)
 @click.option("--loss", type=click.Choice([m.value for m in Loss]), default="multimodality", show_default=True)
 @click.option("--mix", type=click.Choice(["none", "balanced"]), default="none", show_default=True,
-              help="balanced: every batch half real (kitti), half synthetic.")
+              help="balanced: every batch half real (any converted set: kitti, av2, ...), half synthetic.")
 @click.option("--order", type=click.Choice(["chunks", "random"]), default="chunks", show_default=True,
               help="--mix none: chunks shuffles the compressed chunks, then the samples within a few chunks "
               "(each chunk decoded once per epoch); random: plain random access (a chunk decoded per sample).")
