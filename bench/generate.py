@@ -34,7 +34,8 @@ import zstandard
 
 from synthtraj.chain import default_chain
 from synthtraj.maps import draw
-from synthtraj.samples import GeneratorConfig, build_samples, generate_dataset, make_bank
+from synthtraj.bank import make_bank
+from synthtraj.samples import GeneratorConfig, build_samples, generate_dataset
 from synthtraj.shards import ShardReader
 
 CONFIG = GeneratorConfig(branching=5)

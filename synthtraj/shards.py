@@ -36,7 +36,7 @@ from synthtraj import __version__
 from synthtraj.errors import ShardError
 from synthtraj.geometry import FUTURE_LEN, MAP_RES, PAST_LEN
 from synthtraj.mcap_writer import McapWriter
-from synthtraj.samples import Sample
+from synthtraj.sample import Sample
 
 SCHEMA_VERSION = 1  # bump when the message layout changes; readers refuse other versions
 SCHEMA_NAME = "synthtraj.Sample"

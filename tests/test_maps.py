@@ -17,7 +17,7 @@ from synthtraj.maps import (
     render_grid,
     resample,
 )
-from synthtraj.samples import Sample
+from synthtraj.sample import Sample
 
 
 def straight(x: float = 0.0, length: float = 200.0) -> np.ndarray:
