@@ -107,23 +107,27 @@ def motion(bank: TrajectoryBank, start: np.ndarray, length: int, heading: np.nda
 
 
 def splice(bank: TrajectoryBank, u_first: np.ndarray, u_next: np.ndarray, length: int,
-           piece: int) -> tuple[np.ndarray, np.ndarray]:
+           piece: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Motion of `length` steps per row from pieces of `piece` steps: the first at a uniform bank start
     (u_first (n,)), each next one (u_next (n, P-1)) at a start that matches the speed and the 1 s turn where
-    the last one ended. Returns speeds (n, length) m/step and headings (n, length) radians."""
+    the last one ended. Returns speeds (n, length) m/step, headings (n, length) radians and the bank step
+    each step was taken from (n, length) int64 (trajectory * L + step: what tells whether two samples share
+    motion)."""
     n_pieces = -(-length // piece)
     n = len(u_first)
     start = bank.starts[np.minimum((u_first * len(bank.starts)).astype(np.int64), len(bank.starts) - 1)]
     speed = np.empty((n, n_pieces * piece))
     heading = np.empty((n, n_pieces * piece))
+    ids = np.empty((n, n_pieces * piece), np.int64)
     h = bank.heading[start[:, 0], start[:, 1] - 1]
     for p in range(n_pieces):
         e = (p + 1) * piece
         speed[:, e - piece : e], heading[:, e - piece : e] = motion(bank, start, piece, h)
+        ids[:, e - piece : e] = (start[:, :1] * bank.speed.shape[1] + start[:, 1:]) + np.arange(piece)
         if p + 1 < n_pieces:
             v, h = speed[:, e - 1], heading[:, e - 1]
             start = pick(bank, v, wrap(h - heading[:, e - 1 - TURN_STEPS]), u_next[:, p], join_tol(v))
-    return speed[:, :length], heading[:, :length]
+    return speed[:, :length], heading[:, :length], ids[:, :length]
 
 
 def positions(speed: np.ndarray, heading: np.ndarray, at: np.ndarray) -> np.ndarray:

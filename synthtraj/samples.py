@@ -239,6 +239,7 @@ class Vehicle:
     levels: np.ndarray  # (n, LEVEL_COLUMNS) sidewalk levels
     past: np.ndarray  # (n, 20, 2) metres
     future: np.ndarray  # (n, 40, 2) metres, the vehicle's own future
+    motion_ids: np.ndarray  # (n, 59) int64 bank steps of the segment's 59 steps (see bank.splice)
 
 
 def vehicle_road(config: GeneratorConfig, bank: TrajectoryBank, d: dict) -> Vehicle:
@@ -247,7 +248,7 @@ def vehicle_road(config: GeneratorConfig, bank: TrajectoryBank, d: dict) -> Vehi
     rows = np.arange(n)
     pre = PRE[0] + _floor_int(d["pre"][:, 0], PRE[1] - PRE[0])
     span = pre + SEGMENT + POST[0] + _floor_int(d["post"][:, 0], POST[1] - POST[0])
-    speed, heading = splice(bank, d["first"][:, 0], d["joins"], SPAN_MAX, config.piece)
+    speed, heading, ids = splice(bank, d["first"][:, 0], d["joins"], SPAN_MAX, config.piece)
     z = positions(speed, heading, np.zeros((n, 2))).view(np.complex128)[..., 0]  # (n, SPAN_MAX + 1)
     p0 = pre + PAST_LEN - 1  # the present
     v = z[rows, p0 - 4] - z[rows, p0]
@@ -263,7 +264,8 @@ def vehicle_road(config: GeneratorConfig, bank: TrajectoryBank, d: dict) -> Vehi
     past = road[rows[:, None], pre[:, None] + np.arange(PAST_LEN)]
     future = road[rows[:, None], p0[:, None] + 1 + np.arange(FUTURE_LEN)]
     return Vehicle(road, polyline, span, p0, speed, heading, _lanes(config, d["lanes"][:, 0]),
-                   _levels(d["bytes"], 1)[:, 0], past, future)
+                   _levels(d["bytes"], 1)[:, 0], past, future,
+                   ids[rows[:, None], pre[:, None] + np.arange(SEGMENT - 1)])
 
 
 def _distance_to_path(points: np.ndarray, path: np.ndarray) -> np.ndarray:
