@@ -3,8 +3,9 @@
 A map is planned as strokes (polylines in pixels grouped by thickness and label) and then drawn with a few
 `cv2.polylines` calls: sidewalks first (label 2, road width + 2 x sidewalk width), roads on top (label 1).
 A road's sidewalk width changes from one stretch to the next (0..sidewalk_max), which gives irregular
-borders. LiDAR-like noise turns road and sidewalk cells to background with a probability that grows with the
-distance from the centre, from a precomputed threshold image and one draw of random bytes.
+borders. LiDAR-like noise (`apply_holes`) turns road and sidewalk pixels to background as KITTI's LiDAR maps
+lose them: single pixels on the drivable area's border, and 1, 2 and 4 m cells anywhere, a little more far
+from the centre.
 
 Pixel convention (DESIGN.md): canonical point (x, y) metres falls at row 180 + 2y, column 180 + 2x; a cv2
 point is (column, row). Labels: 0 background, 1 road, 2 sidewalk.
@@ -189,43 +190,74 @@ def draw(plan: MapPlan) -> np.ndarray:
     return canvas
 
 
+@dataclass(frozen=True)
+class Holes:
+    """Drop probabilities of the LiDAR-like noise, at a cell 45 m from the centre (they grow linearly with
+    the distance d from the centre: x (1 + growth (d / 90 m - 0.5))), fitted to the hole shares and sizes of
+    KITTI's maps (data/README.md)."""
+
+    edge: float = 0.5  # a road/sidewalk pixel on the border of the drivable area (ragged borders)
+    cell2: float = 0.14  # a 2 px (1 m) cell anywhere
+    cell4: float = 0.06  # a 4 px (2 m) cell
+    cell8: float = 0.08  # an 8 px (4 m) cell
+    growth: float = 0.7  # relative growth per 90 m from the centre
+
+    def __post_init__(self) -> None:
+        if not all(0 <= p <= 1 for p in (self.edge, self.cell2, self.cell4, self.cell8)) or self.growth < 0:
+            raise SynthtrajError("hole probabilities must be in 0..1 and growth >= 0")
+
+
+TEXTURE = 1024  # px: side of the process's random texture that 1 px and 2 px holes are cut from
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+
+
+@functools.lru_cache(maxsize=2)
+def noise_texture(seed: int) -> np.ndarray:
+    """(TEXTURE, TEXTURE) uint8 random bytes of a run (a function of seed only): a map's per-pixel draws are a
+    window of it at the map's own offset, 130 KB of draws per map for the cost of two integers."""
+    return np.random.default_rng([seed, 0x4015E]).integers(0, 256, (TEXTURE, TEXTURE), dtype=np.uint8)
+
+
 @functools.lru_cache(maxsize=8)
-def noise_threshold(near: float, far: float, block: int) -> np.ndarray:
-    """(360 / block, 360 / block) uint16 thresholds: a cell is dropped when a random byte < threshold.
-    Drop probability near + (far - near) * (d / 90 m)**2, d = cell distance from the centre, capped at 1."""
-    cells = -(-MAP_SIZE // block)
-    c = (np.arange(cells) + 0.5) * block * MAP_RES - HALF  # cell centres, metres
-    d = np.hypot(c[None, :], c[:, None])
-    p = near + (far - near) * np.minimum(d / HALF, 1.0) ** 2
-    return np.rint(np.clip(p, 0, 1) * 256).astype(np.uint16)
+def hole_thresholds(holes: Holes) -> tuple[np.ndarray, ...]:
+    """uint16 thresholds per scale (a cell is dropped when its random byte < threshold): full-size (360, 360)
+    for edge pixels, then (180, 180), (90, 90) and (45, 45) for the 2, 4 and 8 px cells."""
+    out = []
+    for p, size in ((holes.edge, 1), (holes.cell2, 2), (holes.cell4, 4), (holes.cell8, 8)):
+        c = (np.arange(MAP_SIZE // size) + 0.5) * size * MAP_RES - HALF  # cell centres, metres
+        d = np.hypot(c[None, :], c[:, None]) / (2 * HALF)
+        out.append(np.rint(np.clip(p * (1 + holes.growth * (d - 0.5)), 0, 1) * 256).astype(np.uint16))
+    return tuple(out)
 
 
-def noise_keep(u: np.ndarray, near: float, far: float, block: int) -> np.ndarray:
-    """Cells kept by the LiDAR-like noise: random bytes u (..., cells, cells) -> uint8 0/1 of the same shape
-    (a cell is dropped when its byte < its threshold)."""
-    return (u >= noise_threshold(near, far, block)).view(np.uint8)
+def _up(mask: np.ndarray, factor: int) -> np.ndarray:
+    """(h, w) uint8 -> (h * factor, w * factor), each cell repeated."""
+    return cv2.resize(mask, None, fx=factor, fy=factor, interpolation=cv2.INTER_NEAREST)
 
 
-def apply_noise(canvas: np.ndarray, keep: np.ndarray, block: int) -> None:
-    """Zero the (block x block px) cells of canvas (360, 360) where keep (cells, cells) is 0, in place.
-    With 8 px cells one row of a cell is one 64-bit word, so the noise is one AND per word."""
-    if block == 8 and canvas.flags.c_contiguous:
-        words = canvas.view(np.uint64).reshape(MAP_SIZE // 8, 8, MAP_SIZE // 8)  # (cells, 8, cells)
-        words &= (keep.astype(np.uint64) * np.uint64(0xFFFF_FFFF_FFFF_FFFF))[:, None, :]
-        return
-    cols = np.repeat(keep, block, axis=-1)[:, :MAP_SIZE]  # (cells, 360)
-    if MAP_SIZE % block == 0 and canvas.flags.c_contiguous:
-        rows = canvas.reshape(-1, block, MAP_SIZE)  # a view: rows of cells
-        rows *= cols[:, None, :]
-    else:
-        canvas *= np.repeat(cols, block, axis=0)[:MAP_SIZE]
+def apply_holes(canvas: np.ndarray, holes: Holes, fine: tuple[np.ndarray, np.ndarray], coarse: np.ndarray) -> None:
+    """Turn road and sidewalk pixels of canvas (360, 360) to background in place, as LiDAR maps lose them:
+    pixels on the border of the drivable area (edge), and cells of 1, 2 and 4 m anywhere, a little more far
+    from the centre. fine: (360, 360) and (180, 180) uint8 random bytes for the pixels and the 1 m cells (in
+    generation, windows of `noise_texture`); coarse (90 * 90 + 45 * 45,) uint8 random bytes, the map's own."""
+    t_edge, t2, t4, t8 = hole_thresholds(holes)
+    c4 = coarse[: 90 * 90].reshape(90, 90) < t4
+    c4 |= _up((coarse[90 * 90 :].reshape(45, 45) < t8).view(np.uint8), 2).view(bool)
+    drop = (fine[1] < t2).view(np.uint8)
+    drop |= _up(c4.view(np.uint8), 2)
+    drop = _up(drop, 2)
+    occ = np.minimum(canvas, 1)
+    edge = occ - cv2.erode(occ, _CROSS, borderType=cv2.BORDER_REPLICATE)  # 1 on the drivable area's border
+    drop |= edge & (fine[0] < t_edge).view(np.uint8)
+    canvas *= 1 - drop
 
 
-def lidar_noise(canvas: np.ndarray, rng: np.random.Generator, near: float, far: float, block: int) -> None:
-    """Turn road and sidewalk cells (block x block px) to background in place, more of them far out."""
-    t = noise_threshold(near, far, block)
-    u = np.frombuffer(rng.bytes(t.size), dtype=np.uint8).reshape(t.shape)
-    apply_noise(canvas, noise_keep(u, near, far, block), block)
+def lidar_noise(canvas: np.ndarray, rng: np.random.Generator, holes: Holes | None = None) -> None:
+    """LiDAR-like holes (`apply_holes`) in canvas (360, 360) in place, with draws from rng."""
+    u = rng.integers(0, 256, MAP_SIZE * MAP_SIZE + 180 * 180 + 90 * 90 + 45 * 45, dtype=np.uint8)
+    fine = (u[: MAP_SIZE * MAP_SIZE].reshape(MAP_SIZE, MAP_SIZE),
+            u[MAP_SIZE * MAP_SIZE : MAP_SIZE * MAP_SIZE + 180 * 180].reshape(180, 180))
+    apply_holes(canvas, holes or Holes(), fine, u[MAP_SIZE * MAP_SIZE + 180 * 180 :])
 
 
 # ------------------------------------------------------------------------------------------------- pictures

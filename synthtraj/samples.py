@@ -16,7 +16,7 @@ The recipe (paper, DESIGN.md "Maps and samples"), one function per stage, called
 5. `shift_offset`: the trajectory shifted across its road, biased to the driver's right (-x canonical, as
    measured on real KITTI samples): the map moves, the trajectory stays in the canonical frame.
 6. `rasterise`: roads and sidewalks planned as strokes and drawn (maps).
-7. `lidar_noise`: holes like KITTI's LiDAR maps (maps.noise_keep).
+7. `lidar_noise`: holes like those of KITTI's LiDAR maps (maps.apply_holes).
 
 Sample i depends only on (config, chain, seed, i). Each stage draws from its own random stream (`_stream`:
 sample i owns a fixed stretch of the stage's PCG64 stream, a function of seed and i only), so switching a
@@ -57,11 +57,13 @@ from synthtraj.geometry import FUTURE_LEN, MAP_SIZE, PAST_LEN
 from synthtraj.maps import (
     HALF,
     SIDEWALK_LEVELS,
+    TEXTURE,
+    Holes,
     MapPlan,
-    apply_noise,
+    apply_holes,
     draw,
     group_rows,
-    noise_keep,
+    noise_texture,
     plan_maps,
     resample_rows,
 )
@@ -91,10 +93,12 @@ class GeneratorConfig:
     max_yaw_rate: float = 30.0  # degrees/s, fastest turn onto a fork (ours)
     unreachable: bool = True  # roads not connected to the vehicle's road, or behind it (paper)
     max_unreachable: int = 2  # unreachable roads: uniform in 1..max_unreachable (ours)
-    lidar_noise: bool = True  # drop road/sidewalk pixels, more far from the centre (paper)
-    noise_near: float = 0.0  # drop probability at the centre (ours)
-    noise_far: float = 0.5  # drop probability 90 m from the centre and beyond, quadratic in between (ours)
-    noise_block: int = 8  # px, side of the square cells dropped together: 4 m (ours)
+    lidar_noise: bool = True  # LiDAR-like holes: road/sidewalk pixels turned to background (paper)
+    hole_edge: float = 0.5  # drop probability of a pixel on the drivable area's border (ours, fitted to KITTI)
+    hole_cell2: float = 0.14  # of a 1 m cell anywhere (ours, fitted to KITTI; see maps.Holes)
+    hole_cell4: float = 0.06  # of a 2 m cell (ours, fitted to KITTI)
+    hole_cell8: float = 0.08  # of a 4 m cell (ours, fitted to KITTI)
+    hole_growth: float = 0.7  # relative growth of those per 90 m from the centre (ours, fitted to KITTI)
     shift: bool = True  # shift the trajectory orthogonally to its road (paper)
     shift_mean: float = 0.25  # mean lateral offset as a share of the road width, > 0 = right (ours)
     shift_std: float = 0.15  # std of the lateral offset, share of the road width (ours)
@@ -116,8 +120,8 @@ class GeneratorConfig:
             (0 <= self.turn_min <= self.turn_max <= 180, "turn_min..turn_max must lie in 0..180 degrees"),
             (self.lateral_accel > 0 and self.max_yaw_rate > 0, "lateral_accel and max_yaw_rate must be > 0"),
             (self.max_unreachable >= 1, f"--max-unreachable must be >= 1, got {self.max_unreachable}"),
-            (0 <= self.noise_near <= 1 and 0 <= self.noise_far <= 1, "noise probabilities must be in 0..1"),
-            (self.noise_block >= 1, f"noise_block must be >= 1, got {self.noise_block}"),
+            (all(0 <= p <= 1 for p in (self.hole_edge, self.hole_cell2, self.hole_cell4, self.hole_cell8))
+             and self.hole_growth >= 0, "hole probabilities must be in 0..1 and hole_growth >= 0"),
             (self.shift_std >= 0, f"shift_std must be >= 0, got {self.shift_std}"),
             (self.bank_size >= 16, f"bank_size must be >= 16, got {self.bank_size}"),
             (self.bank_steps >= 200, f"bank_steps must be >= 200, got {self.bank_steps}"),
@@ -129,6 +133,10 @@ class GeneratorConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @property
+    def holes(self) -> Holes:
+        return Holes(self.hole_edge, self.hole_cell2, self.hole_cell4, self.hole_cell8, self.hole_growth)
 
 
 PRE = (10, 60)  # road steps before the past (uniform range)
@@ -298,7 +306,7 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
     kept[:, 0] = True
     if ne == 0:
         return futures, kept
-    rows, b_ = np.arange(n), np.arange(n)[:, None]
+    b_ = np.arange(n)[:, None]
     j = FORK_AHEAD[0] + _floor_int(d["j"], FORK_AHEAD[1] - FORK_AHEAD[0] + 1)  # (n, NE) future steps before
     q = vehicle.present[:, None] + j  # road point of each fork
     v, h = vehicle.speed[b_, q - 1], vehicle.heading[b_, q - 1]
@@ -429,13 +437,14 @@ def rasterise(config: GeneratorConfig, vehicle: Vehicle, roads: Roads, offset: n
                      np.concatenate([vehicle.levels, *roads.levels]), n, config.sidewalk_max, config.sidewalk_piece)
 
 
-def lidar_noise(config: GeneratorConfig, maps: list[np.ndarray], d: dict) -> None:
-    """Stage 7: LiDAR-like holes in the drawn maps, in place."""
-    cells = -(-MAP_SIZE // config.noise_block)
-    keep = noise_keep(d["bytes"].reshape(len(maps), cells, cells), config.noise_near, config.noise_far,
-                      config.noise_block)
-    for m, k in zip(maps, keep):
-        apply_noise(m, k, config.noise_block)
+def lidar_noise(config: GeneratorConfig, seed: int, maps: list[np.ndarray], d: dict) -> None:
+    """Stage 7: LiDAR-like holes in the drawn maps, in place (maps.apply_holes): per-pixel draws from windows
+    of the run's texture at the sample's own offsets, coarse cells from the sample's own bytes."""
+    tex = noise_texture(seed)
+    at = _floor_int(d["at"], TEXTURE - MAP_SIZE)  # (n, 4) window corners
+    for m, (y, x, y2, x2), coarse in zip(maps, at.tolist(), d["bytes"]):
+        apply_holes(m, config.holes, (tex[y : y + MAP_SIZE, x : x + MAP_SIZE], tex[y2 : y2 + 180, x2 : x2 + 180]),
+                    coarse)
 
 
 def _draw_mask(taken: np.ndarray, pts: np.ndarray, owner: np.ndarray, width: np.ndarray) -> None:
@@ -466,7 +475,6 @@ def stage_draws(config: GeneratorConfig, seed: int, indices: list[int]) -> dict[
     """Every stage's draws for samples `indices` (see `_stream`); a switched-off stage draws nothing."""
     ne, nb, nu = config.max_futures - 1, config.branching - 1, 3 * config.max_unreachable
     joins = -(-SPAN_MAX // config.piece) - 1
-    cells = -(-MAP_SIZE // config.noise_block)
     spec = {
         "road": ({"pre": 1, "post": 1, "lanes": 1, "first": 1, "joins": joins}, LEVEL_COLUMNS),
         "futures": ({"want": 1, "j": ne, "side": 1, "angle": ne, "pick": ne, "lanes": ne}, ne * LEVEL_COLUMNS),
@@ -479,7 +487,7 @@ def stage_draws(config: GeneratorConfig, seed: int, indices: list[int]) -> dict[
     if config.shift:
         spec["shift"] = ({"normal": 2}, 0)
     if config.lidar_noise:
-        spec["noise"] = ({}, cells * cells)
+        spec["noise"] = ({"at": 4}, 90 * 90 + 45 * 45)
     return {stage: _stream(seed, stage, indices, fields, n_bytes) for stage, (fields, n_bytes) in spec.items()}
 
 
@@ -507,7 +515,7 @@ def build_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, indice
     plans = rasterise(config, vehicle, roads, offset)
     maps = [draw(plan) for plan in plans]  # one array per map (a batch array would be fresh pages every batch)
     if config.lidar_noise:
-        lidar_noise(config, maps, d["noise"])
+        lidar_noise(config, seed, maps, d["noise"])
     q_past, q_fut = _quantize(vehicle.past), _quantize(futures)
     tags = zip(branching.tolist(), n_unreach.tolist(), np.rint(vehicle.width / config.lane_width).astype(int).tolist())
     return [(Sample(index=index, source="synthetic", map=maps[r], past=q_past[r], futures=q_fut[r][kept[r]],

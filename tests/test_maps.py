@@ -1,4 +1,4 @@
-"""Procedural maps: resampling, road and sidewalk strokes, LiDAR-like noise, pictures."""
+"""Procedural maps: resampling, road and sidewalk strokes, LiDAR-like holes, pictures."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ from synthtraj.maps import (
     PALETTE,
     ROAD,
     SIDEWALK,
-    apply_noise,
+    Holes,
     draw,
+    hole_thresholds,
     lidar_noise,
-    noise_threshold,
     plan_roads,
     render_grid,
     resample,
@@ -54,36 +54,29 @@ def test_road_and_sidewalk_widths():
     assert not (no_sidewalk == SIDEWALK).any()
 
 
-def test_lidar_noise_grows_with_distance():
-    rng = np.random.default_rng(3)
-    drop_near, drop_far = [], []
-    for _ in range(20):
-        m = np.ones((360, 360), np.uint8)
-        lidar_noise(m, rng, 0.0, 0.5, 6)
-        drop_near.append(1 - m[150:210, 150:210].mean())
-        drop_far.append(1 - m[:30, :].mean())
-    assert np.mean(drop_near) < 0.03 and 0.2 < np.mean(drop_far) < 0.6
-    m = np.full((360, 360), 2, np.uint8)
-    lidar_noise(m, np.random.default_rng(0), 0.2, 0.2, 6)
-    blocks = m.reshape(60, 6, 60, 6).transpose(0, 2, 1, 3).reshape(3600, 36)
-    assert (blocks.min(axis=1) == blocks.max(axis=1)).all()  # whole 6 px cells are dropped together
-    assert set(np.unique(m)) == {0, 2} and abs((m == 0).mean() - 0.2) < 0.03
+def test_holes_fall_on_borders_and_cells_grow_with_distance():
+    """Only road/sidewalk pixels turn to background; edge holes lie on the drivable area's border; cell
+    holes are whole 1/2/4 m cells, more of them far from the centre; the same draws give the same holes."""
+    m = np.zeros((360, 360), np.uint8)
+    m[:, 150:210] = ROAD
+    m[:, 146:150] = SIDEWALK
+    edge_only = m.copy()
+    lidar_noise(edge_only, np.random.default_rng(0), Holes(edge=1.0, cell2=0, cell4=0, cell8=0, growth=0))
+    lost = (m > 0) & (edge_only == 0)
+    assert set(np.flatnonzero(lost.any(axis=0))) == {146, 209}  # the two border columns, every row
+    assert lost[:, 146].all() and not (edge_only[:, :146] != 0).any()
+    full = np.ones((360, 360), np.uint8)
+    lidar_noise(full, np.random.default_rng(1), Holes(edge=0, cell2=0.2, cell4=0, cell8=0, growth=1.0))
+    cells = full.reshape(180, 2, 180, 2).transpose(0, 2, 1, 3).reshape(-1, 4)
+    assert (cells.min(axis=1) == cells.max(axis=1)).all()  # whole 1 m cells
+    near, far = 1 - full[150:210, 150:210].mean(), 1 - full[:20].mean()
+    assert 0.08 < near < 0.2 and far > near + 0.05
     a, b = np.ones((360, 360), np.uint8), np.ones((360, 360), np.uint8)
-    lidar_noise(a, np.random.default_rng(7), 0.1, 0.5, 2)
-    lidar_noise(b, np.random.default_rng(7), 0.1, 0.5, 2)
+    lidar_noise(a, np.random.default_rng(7))
+    lidar_noise(b, np.random.default_rng(7))
     np.testing.assert_array_equal(a, b)
-    t = noise_threshold(0.0, 1.0, 4)
-    assert t.shape == (90, 90) and t[45, 45] < 5 and t[0, 0] == 256
-
-
-def test_noise_cells_of_8_px_take_the_word_path():
-    """8 px cells (the default) are zeroed a 64-bit word at a time: the same as repeating the cells."""
-    rng = np.random.default_rng(1)
-    m = rng.integers(0, 3, (360, 360)).astype(np.uint8)
-    keep = (rng.random((45, 45)) > 0.3).astype(np.uint8)
-    a = m.copy()
-    apply_noise(a, keep, 8)
-    np.testing.assert_array_equal(a, m * np.kron(keep, np.ones((8, 8), np.uint8)))
+    t = hole_thresholds(Holes())
+    assert [x.shape for x in t] == [(360, 360), (180, 180), (90, 90), (45, 45)] and t[0][0, 0] > t[0][180, 180]
 
 
 def test_render_grid_colours(tmp_path):

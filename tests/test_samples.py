@@ -178,3 +178,102 @@ def test_batch_equals_single(chain):
     assert [encode(s) for s in streamed] == [encode(s) for s, _ in batch]
     shuffled = build_samples(SMALL, chain, 4, [55, 31, 55])
     assert encode(shuffled[0][0]) == encode(batch[25][0]) == encode(shuffled[2][0])
+
+
+def _off_own_path(future: np.ndarray, own: np.ndarray) -> float:
+    """Metres from a future's end to the own future's path (from the present, prolonged 200 m straight)."""
+    d = own[-1] - own[-11]
+    path = np.concatenate([[[0.0, 0.0]], own, [own[-1] + 200 * d / max(np.linalg.norm(d), 1e-9)]])
+    a, ab = path[:-1], np.diff(path, axis=0)
+    t = np.clip(((future[-1] - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-12), 0, 1)
+    return float(np.linalg.norm(future[-1] - a - t[:, None] * ab, axis=1).min())
+
+
+def test_extra_futures_leave_on_another_road(samples):
+    """Every extra future ends more than a lane width off the own future's path, on a road of the
+    noise-free map; moving vehicles mostly have several futures."""
+    moving = [s for s, _ in samples if np.linalg.norm(s.futures[0, -1]) > 20]  # > 5 m/s
+    assert len(moving) > 20
+    assert np.mean([len(s.futures) > 1 for s in moving]) > 0.5
+    n_extra, on, total = 0, 0, 0
+    for s, plan in samples:
+        m = draw(plan)
+        for f in s.futures[1:]:
+            n_extra += 1
+            assert _off_own_path(f, s.futures[0]) > SMALL.lane_width
+            rc = np.rint(f * 2 + 180).astype(int)
+            inside = (rc >= 0).all(1) & (rc < 360).all(1)
+            on += (m[rc[inside, 1], rc[inside, 0]] > 0).sum()
+            total += inside.sum()
+    assert n_extra > 30 and on / total > 0.97
+
+
+def test_branching_one_is_a_road_without_intersections(chain):
+    cfg = replace(SMALL, branching=1, unreachable=False)
+    for i in range(20):
+        s, plan = build_sample(cfg, chain, 2, i)
+        assert len(s.futures) == 1 and s.tags["branches"] == "1"
+        roads = [a for (label, _), arrays in plan.strokes.items() if label == 1 for a in arrays]
+        assert sum(len(a) for a in roads) == 1  # one road polyline: the vehicle's
+
+
+def test_paired_switches(chain):
+    """A switch changes only its own feature: every other draw of a sample stays the same."""
+    from synthtraj.maps import ROAD
+
+    def built(cfg, i):
+        return build_sample(cfg, chain, 9, i)
+
+    for i in range(12):
+        s, plan = built(SMALL, i)
+        quiet, quiet_plan = built(replace(SMALL, lidar_noise=False), i)  # same trajectories and noise-free map
+        np.testing.assert_array_equal(s.past, quiet.past)
+        np.testing.assert_array_equal(s.futures, quiet.futures)
+        np.testing.assert_array_equal(draw(plan), quiet.map)
+        assert s.tags == quiet.tags
+        alone, alone_plan = built(replace(SMALL, unreachable=False), i)  # same vehicle road and futures
+        np.testing.assert_array_equal(s.past, alone.past)
+        np.testing.assert_array_equal(s.futures, alone.futures)
+        full, part = draw(plan), draw(alone_plan)
+        assert ((part == ROAD) <= (full > 0)).all()  # its roads are the full map's, less the unreachable ones
+        assert alone.tags["branches"] == s.tags["branches"] and alone.tags["unreachable"] == "0"
+        centred = built(replace(SMALL, shift=False), i)[0]  # the trajectory stays, the map moves
+        np.testing.assert_array_equal(s.past, centred.past)
+        np.testing.assert_array_equal(s.futures, centred.futures)
+        assert s.tags == centred.tags
+
+
+def _sharing(ids: np.ndarray, least: int = 30) -> float:
+    """Share of rows of ids (n, m) (bank steps of each sample's motion) that have `least` or more steps in
+    common with one other row."""
+    n, m = ids.shape
+    flat, owner = ids.ravel(), np.repeat(np.arange(n), m)
+    order = np.lexsort((owner, flat))
+    flat, owner = flat[order], owner[order]
+    starts = np.flatnonzero(np.r_[True, flat[1:] != flat[:-1]])
+    sizes = np.diff(np.r_[starts, len(flat)])
+    pairs = [np.zeros((0, 2), np.int64)]
+    for k in range(2, sizes.max() + 1):  # every pair of samples using one bank step
+        users = owner[starts[sizes == k][:, None] + np.arange(k)]
+        a, b = np.triu_indices(k, 1)
+        pairs.append(np.stack([users[:, a].ravel(), users[:, b].ravel()], axis=1))
+    p = np.concatenate(pairs)
+    p = p[p[:, 0] != p[:, 1]]
+    key, count = np.unique(np.concatenate([p[:, 0] * n + p[:, 1], p[:, 1] * n + p[:, 0]]), return_counts=True)
+    best = np.zeros(n, np.int64)
+    np.maximum.at(best, key // n, count)
+    return float((best >= least).mean())
+
+
+def test_every_sample_has_its_own_motion(chain):
+    """Samples of a run rarely share 30 of their 59 segment steps (they are spliced from bank pieces), where
+    windows cut whole from the bank would repeat them: here 1000 samples from a 256-trajectory bank."""
+    from synthtraj.bank import make_bank
+    from synthtraj.samples import SEGMENT, stage_draws, vehicle_road
+
+    bank = make_bank(chain, 0, SMALL.bank_size, SMALL.bank_steps)
+    ids = vehicle_road(SMALL, bank, stage_draws(SMALL, 0, list(range(1000)))["road"]).motion_ids  # (n, 59)
+    assert ids.shape == (1000, SEGMENT - 1) and _sharing(ids) <= 0.05
+    rng = np.random.default_rng(0)  # whole windows: 1000 starts over the same bank
+    b, a = rng.integers(0, SMALL.bank_size, 1000), rng.integers(1, SMALL.bank_steps - 200, 1000)
+    assert _sharing((b * SMALL.bank_steps + a)[:, None] + np.arange(SEGMENT - 1)) > 0.5
