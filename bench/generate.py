@@ -32,9 +32,9 @@ from pathlib import Path
 import numpy as np
 import zstandard
 
+from synthtraj.bank import make_bank
 from synthtraj.chain import default_chain
 from synthtraj.maps import draw
-from synthtraj.bank import make_bank
 from synthtraj.samples import GeneratorConfig, build_samples, generate_dataset
 from synthtraj.shards import ShardReader
 

@@ -132,10 +132,10 @@ def splice(bank: TrajectoryBank, u_first: np.ndarray, u_next: np.ndarray, length
 
 def positions(speed: np.ndarray, heading: np.ndarray, at: np.ndarray) -> np.ndarray:
     """Points (n, L+1, 2) metres of motions speed, heading (n, L) from start points at (n, 2)."""
-    z = np.zeros((len(speed), speed.shape[1] + 1), np.complex128)
-    np.cumsum(speed * np.exp(1j * heading), axis=1, out=z[:, 1:])
-    z += np.ascontiguousarray(at, dtype=np.float64).view(np.complex128)
-    return z[..., None].view(np.float64).reshape(len(speed), -1, 2)
+    out = np.empty((len(speed), speed.shape[1] + 1, 2))
+    out[:, 0] = at
+    out[:, 1:, 0], out[:, 1:, 1] = speed * np.cos(heading), speed * np.sin(heading)
+    return np.cumsum(out, axis=1, out=out)
 
 
 def unit(v: np.ndarray) -> np.ndarray:

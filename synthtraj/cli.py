@@ -199,9 +199,9 @@ class _Progress:
               help="Shard directory to write (created; must be empty unless --resume/--overwrite).")
 @click.option("--n", "n", default=16000, show_default=True, type=click.IntRange(min=1), help="Samples.")
 @click.option("--branching", default=5, show_default=True, type=click.IntRange(min=1),
-              help="Forks/crossroads per map: uniform in 1..B (paper: up to 5).")
+              help="Branching factor b in 1..B, at least the futures: b - 1 forks/crossroads (1 = no intersection).")
 @click.option("--max-futures", default=5, show_default=True, type=click.IntRange(1, 5),
-              help="Futures per sample: uniform in 1..F, each a continuation with its own road (paper: 5).")
+              help="Futures wanted per sample: uniform in 1..F, each leaving on a fork ahead (paper: 5).")
 @click.option("--chain", "chain_path", type=click.Path(path_type=Path, dir_okay=False),
               help="Chain file from fit-chain (default: the embedded KITTI chain). An order-1 chain gives the "
                    "paper's single-state ablation.")

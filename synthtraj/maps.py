@@ -4,8 +4,8 @@ A map is planned as strokes (polylines in pixels grouped by thickness and label)
 `cv2.polylines` calls: sidewalks first (label 2, road width + 2 x sidewalk width), roads on top (label 1).
 A road's sidewalk width changes from one stretch to the next (0..sidewalk_max), which gives irregular
 borders. LiDAR-like noise (`apply_holes`) turns road and sidewalk pixels to background as KITTI's LiDAR maps
-lose them: single pixels on the drivable area's border, and 1, 2 and 4 m cells anywhere, a little more far
-from the centre.
+lose them: single pixels, most on the sidewalks that border the drivable area, and 1, 2 and 4 m cells, a
+little more far from the centre.
 
 Pixel convention (DESIGN.md): canonical point (x, y) metres falls at row 180 + 2y, column 180 + 2x; a cv2
 point is (column, row). Labels: 0 background, 1 road, 2 sidewalk.
@@ -192,72 +192,79 @@ def draw(plan: MapPlan) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Holes:
-    """Drop probabilities of the LiDAR-like noise, at a cell 45 m from the centre (they grow linearly with
-    the distance d from the centre: x (1 + growth (d / 90 m - 0.5))), fitted to the hole shares and sizes of
-    KITTI's maps (data/README.md)."""
+    """Drop probabilities of the LiDAR-like noise, fitted to the hole shares and sizes of KITTI's maps
+    (data/README.md). Cells grow more likely with the distance d from the centre: x (1 + growth (d / 90 m -
+    0.5)), so they are the given value at 45 m."""
 
-    edge: float = 0.5  # a road/sidewalk pixel on the border of the drivable area (ragged borders)
-    cell2: float = 0.14  # a 2 px (1 m) cell anywhere
-    cell4: float = 0.06  # a 4 px (2 m) cell
-    cell8: float = 0.08  # an 8 px (4 m) cell
-    growth: float = 0.7  # relative growth per 90 m from the centre
+    sidewalk: float = 0.3  # a sidewalk pixel: the border of the drivable area (ragged borders)
+    road: float = 0.01  # a road pixel
+    cell2: float = 0.08  # a 2 px (1 m) cell
+    cell4: float = 0.07  # a 4 px (2 m) cell
+    cell8: float = 0.11  # an 8 px (4 m) cell
+    growth: float = 1.0  # relative growth of the cells' probability per 90 m from the centre
 
     def __post_init__(self) -> None:
-        if not all(0 <= p <= 1 for p in (self.edge, self.cell2, self.cell4, self.cell8)) or self.growth < 0:
+        probs = (self.sidewalk, self.road, self.cell2, self.cell4, self.cell8)
+        if not all(0 <= p <= 1 for p in probs) or self.growth < 0:
             raise SynthtrajError("hole probabilities must be in 0..1 and growth >= 0")
 
 
-TEXTURE = 1024  # px: side of the process's random texture that 1 px and 2 px holes are cut from
-_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
-
-
-@functools.lru_cache(maxsize=2)
-def noise_texture(seed: int) -> np.ndarray:
-    """(TEXTURE, TEXTURE) uint8 random bytes of a run (a function of seed only): a map's per-pixel draws are a
-    window of it at the map's own offset, 130 KB of draws per map for the cost of two integers."""
-    return np.random.default_rng([seed, 0x4015E]).integers(0, 256, (TEXTURE, TEXTURE), dtype=np.uint8)
-
-
-@functools.lru_cache(maxsize=8)
-def hole_thresholds(holes: Holes) -> tuple[np.ndarray, ...]:
-    """uint16 thresholds per scale (a cell is dropped when its random byte < threshold): full-size (360, 360)
-    for edge pixels, then (180, 180), (90, 90) and (45, 45) for the 2, 4 and 8 px cells."""
-    out = []
-    for p, size in ((holes.edge, 1), (holes.cell2, 2), (holes.cell4, 4), (holes.cell8, 8)):
-        c = (np.arange(MAP_SIZE // size) + 0.5) * size * MAP_RES - HALF  # cell centres, metres
-        d = np.hypot(c[None, :], c[:, None]) / (2 * HALF)
-        out.append(np.rint(np.clip(p * (1 + holes.growth * (d - 0.5)), 0, 1) * 256).astype(np.uint16))
-    return tuple(out)
+TEXTURE = 1024  # px: side of the run's random texture that the pixel holes are cut from
+CELL_MASKS = 128  # cell-hole masks drawn once per run; a map takes a window of one
+CELL_MARGIN = 16  # px a cell mask is larger than the map: 17 x 17 windows of each (the radial growth moves
+# by at most 4 m)
 
 
 def _up(mask: np.ndarray, factor: int) -> np.ndarray:
-    """(h, w) uint8 -> (h * factor, w * factor), each cell repeated."""
-    return cv2.resize(mask, None, fx=factor, fy=factor, interpolation=cv2.INTER_NEAREST)
+    """(..., h, w) -> (..., h * factor, w * factor), each cell repeated."""
+    *lead, h, w = mask.shape
+    return np.broadcast_to(mask[..., :, None, :, None], (*lead, h, factor, w, factor)).reshape(*lead, h * factor,
+                                                                                              w * factor)
 
 
-def apply_holes(canvas: np.ndarray, holes: Holes, fine: tuple[np.ndarray, np.ndarray], coarse: np.ndarray) -> None:
+@functools.lru_cache(maxsize=2)
+def noise_texture(seed: int, holes: Holes) -> tuple[np.ndarray, np.ndarray]:
+    """What the noise of run `seed` draws from, once per process: a pixel-hole texture (TEXTURE, TEXTURE)
+    uint8 (a map uses a window at its own offset; see `pixel_keep`) and CELL_MASKS cell masks (M, 376, 376)
+    uint8 (`cell_masks`; a map uses a 360 px window)."""
+    rng = np.random.default_rng([seed, 0x4015E])
+    pixels = pixel_keep(rng.integers(0, 256, (TEXTURE, TEXTURE), dtype=np.uint8), holes)
+    return pixels, cell_masks(rng, holes, CELL_MASKS, MAP_SIZE + CELL_MARGIN)
+
+
+def pixel_keep(u: np.ndarray, holes: Holes) -> np.ndarray:
+    """Random bytes u (...) -> uint8 masks to AND with a map: bit 0 (road, label 1) clear with probability
+    holes.road, bit 1 (sidewalk, label 2) clear with probability holes.sidewalk; the other bits set."""
+    road = np.where(u < round(holes.road * 256), 0, 1)
+    side = np.where(u < round(holes.sidewalk * 256), 0, 2)
+    return (0xFC | road | side).astype(np.uint8)
+
+
+def cell_masks(rng: np.random.Generator, holes: Holes, count: int, side: int = MAP_SIZE) -> np.ndarray:
+    """(count, side, side) uint8 masks of cell holes (side a multiple of 8 px), centred on the map's centre:
+    0 = a hole, 255 = kept."""
+    drop = np.zeros((count, side, side), bool)
+    for p, size in ((holes.cell2, 2), (holes.cell4, 4), (holes.cell8, 8)):
+        c = (np.arange(side // size) + 0.5) * size * MAP_RES - side * MAP_RES / 2  # cell centres, metres
+        d = np.hypot(c[None, :], c[:, None]) / (2 * HALF)
+        prob = np.clip(p * (1 + holes.growth * (d - 0.5)), 0, 1)
+        drop |= _up(rng.random((count, *prob.shape)) < prob, size)
+    return np.where(drop, 0, 255).astype(np.uint8)
+
+
+def apply_holes(canvas: np.ndarray, pixels: np.ndarray, cells: np.ndarray) -> None:
     """Turn road and sidewalk pixels of canvas (360, 360) to background in place, as LiDAR maps lose them:
-    pixels on the border of the drivable area (edge), and cells of 1, 2 and 4 m anywhere, a little more far
-    from the centre. fine: (360, 360) and (180, 180) uint8 random bytes for the pixels and the 1 m cells (in
-    generation, windows of `noise_texture`); coarse (90 * 90 + 45 * 45,) uint8 random bytes, the map's own."""
-    t_edge, t2, t4, t8 = hole_thresholds(holes)
-    c4 = coarse[: 90 * 90].reshape(90, 90) < t4
-    c4 |= _up((coarse[90 * 90 :].reshape(45, 45) < t8).view(np.uint8), 2).view(bool)
-    drop = (fine[1] < t2).view(np.uint8)
-    drop |= _up(c4.view(np.uint8), 2)
-    drop = _up(drop, 2)
-    occ = np.minimum(canvas, 1)
-    edge = occ - cv2.erode(occ, _CROSS, borderType=cv2.BORDER_REPLICATE)  # 1 on the drivable area's border
-    drop |= edge & (fine[0] < t_edge).view(np.uint8)
-    canvas *= 1 - drop
+    single pixels, most on the sidewalks that border the drivable area (pixels (360, 360) uint8, see
+    `pixel_keep`), and the cell holes of `cells` (360, 360) uint8 (0 = hole, 255 = kept): two ANDs."""
+    np.bitwise_and(canvas, pixels, out=canvas)
+    np.bitwise_and(canvas, cells, out=canvas)
 
 
 def lidar_noise(canvas: np.ndarray, rng: np.random.Generator, holes: Holes | None = None) -> None:
     """LiDAR-like holes (`apply_holes`) in canvas (360, 360) in place, with draws from rng."""
-    u = rng.integers(0, 256, MAP_SIZE * MAP_SIZE + 180 * 180 + 90 * 90 + 45 * 45, dtype=np.uint8)
-    fine = (u[: MAP_SIZE * MAP_SIZE].reshape(MAP_SIZE, MAP_SIZE),
-            u[MAP_SIZE * MAP_SIZE : MAP_SIZE * MAP_SIZE + 180 * 180].reshape(180, 180))
-    apply_holes(canvas, holes or Holes(), fine, u[MAP_SIZE * MAP_SIZE + 180 * 180 :])
+    holes = holes or Holes()
+    pixels = pixel_keep(rng.integers(0, 256, (MAP_SIZE, MAP_SIZE), dtype=np.uint8), holes)
+    apply_holes(canvas, pixels, cell_masks(rng, holes, 1)[0])
 
 
 # ------------------------------------------------------------------------------------------------- pictures

@@ -94,11 +94,12 @@ class GeneratorConfig:
     unreachable: bool = True  # roads not connected to the vehicle's road, or behind it (paper)
     max_unreachable: int = 2  # unreachable roads: uniform in 1..max_unreachable (ours)
     lidar_noise: bool = True  # LiDAR-like holes: road/sidewalk pixels turned to background (paper)
-    hole_edge: float = 0.5  # drop probability of a pixel on the drivable area's border (ours, fitted to KITTI)
-    hole_cell2: float = 0.14  # of a 1 m cell anywhere (ours, fitted to KITTI; see maps.Holes)
-    hole_cell4: float = 0.06  # of a 2 m cell (ours, fitted to KITTI)
-    hole_cell8: float = 0.08  # of a 4 m cell (ours, fitted to KITTI)
-    hole_growth: float = 0.7  # relative growth of those per 90 m from the centre (ours, fitted to KITTI)
+    hole_sidewalk: float = 0.3  # drop probability of a sidewalk pixel: ragged borders (ours, fitted to KITTI)
+    hole_road: float = 0.01  # of a road pixel (ours, fitted to KITTI; see maps.Holes)
+    hole_cell2: float = 0.08  # of a 1 m cell (ours, fitted to KITTI)
+    hole_cell4: float = 0.07  # of a 2 m cell (ours, fitted to KITTI)
+    hole_cell8: float = 0.11  # of a 4 m cell (ours, fitted to KITTI)
+    hole_growth: float = 1.0  # relative growth of those per 90 m from the centre (ours, fitted to KITTI)
     shift: bool = True  # shift the trajectory orthogonally to its road (paper)
     shift_mean: float = 0.25  # mean lateral offset as a share of the road width, > 0 = right (ours)
     shift_std: float = 0.15  # std of the lateral offset, share of the road width (ours)
@@ -120,8 +121,9 @@ class GeneratorConfig:
             (0 <= self.turn_min <= self.turn_max <= 180, "turn_min..turn_max must lie in 0..180 degrees"),
             (self.lateral_accel > 0 and self.max_yaw_rate > 0, "lateral_accel and max_yaw_rate must be > 0"),
             (self.max_unreachable >= 1, f"--max-unreachable must be >= 1, got {self.max_unreachable}"),
-            (all(0 <= p <= 1 for p in (self.hole_edge, self.hole_cell2, self.hole_cell4, self.hole_cell8))
-             and self.hole_growth >= 0, "hole probabilities must be in 0..1 and hole_growth >= 0"),
+            (all(0 <= p <= 1 for p in (self.hole_sidewalk, self.hole_road, self.hole_cell2, self.hole_cell4,
+                                       self.hole_cell8)) and self.hole_growth >= 0,
+             "hole probabilities must be in 0..1 and hole_growth >= 0"),
             (self.shift_std >= 0, f"shift_std must be >= 0, got {self.shift_std}"),
             (self.bank_size >= 16, f"bank_size must be >= 16, got {self.bank_size}"),
             (self.bank_steps >= 200, f"bank_steps must be >= 200, got {self.bank_steps}"),
@@ -136,7 +138,8 @@ class GeneratorConfig:
 
     @property
     def holes(self) -> Holes:
-        return Holes(self.hole_edge, self.hole_cell2, self.hole_cell4, self.hole_cell8, self.hole_growth)
+        return Holes(self.hole_sidewalk, self.hole_road, self.hole_cell2, self.hole_cell4, self.hole_cell8,
+                     self.hole_growth)
 
 
 PRE = (10, 60)  # road steps before the past (uniform range)
@@ -197,7 +200,7 @@ def _lanes(config: GeneratorConfig, u: np.ndarray) -> np.ndarray:
 
 def _levels(raw: np.ndarray, roads: int) -> np.ndarray:
     """Sidewalk levels (n, roads, LEVEL_COLUMNS) from random bytes (n, roads * LEVEL_COLUMNS)."""
-    return (raw.reshape(len(raw), roads, LEVEL_COLUMNS) % SIDEWALK_LEVELS).astype(np.int64)
+    return raw.reshape(len(raw), roads, LEVEL_COLUMNS) & np.uint8(SIDEWALK_LEVELS - 1)  # a power of 2
 
 
 def _direction(a: np.ndarray, b: np.ndarray, fallback: np.ndarray) -> np.ndarray:
@@ -428,9 +431,10 @@ def rasterise(config: GeneratorConfig, vehicle: Vehicle, roads: Roads, offset: n
     reach of the map and planned as road and sidewalk strokes, one plan per sample."""
     n = len(offset)
     owner = np.concatenate([np.arange(n), *roads.owner])
-    main_r, main_n = resample_rows(vehicle.polyline - offset[:, None], np.zeros((n, 2)))
+    # every second chain point (<= 4 m apart, the resampling's spacing) and the ends: half the work
+    main_r, main_n = resample_rows(vehicle.polyline[:, ::2] - offset[:, None], np.zeros((n, 2)))
     others = np.concatenate(roads.points) if roads.points else np.zeros((0, ROAD_STEPS + 3, 2))
-    oth_r, oth_n = resample_rows(others - offset[owner[n:], None], np.zeros((len(others), 2)))
+    oth_r, oth_n = resample_rows(others[:, ::2] - offset[owner[n:], None], np.zeros((len(others), 2)))
     kmax = max(main_r.shape[1], oth_r.shape[1])
     pts = np.concatenate([_pad_to(main_r, kmax), _pad_to(oth_r, kmax)])  # (R, K, 2)
     return plan_maps(pts, np.concatenate([main_n, oth_n]), np.concatenate([vehicle.width, *roads.width]), owner,
@@ -438,13 +442,13 @@ def rasterise(config: GeneratorConfig, vehicle: Vehicle, roads: Roads, offset: n
 
 
 def lidar_noise(config: GeneratorConfig, seed: int, maps: list[np.ndarray], d: dict) -> None:
-    """Stage 7: LiDAR-like holes in the drawn maps, in place (maps.apply_holes): per-pixel draws from windows
-    of the run's texture at the sample's own offsets, coarse cells from the sample's own bytes."""
-    tex = noise_texture(seed)
-    at = _floor_int(d["at"], TEXTURE - MAP_SIZE)  # (n, 4) window corners
-    for m, (y, x, y2, x2), coarse in zip(maps, at.tolist(), d["bytes"]):
-        apply_holes(m, config.holes, (tex[y : y + MAP_SIZE, x : x + MAP_SIZE], tex[y2 : y2 + 180, x2 : x2 + 180]),
-                    coarse)
+    """Stage 7: LiDAR-like holes in the drawn maps, in place (maps.apply_holes): pixel draws from a window of
+    the run's texture at the sample's own offset, cell holes from a window of one of the run's cell masks."""
+    texture, masks = noise_texture(seed, config.holes)
+    at = _floor_int(d["at"], TEXTURE - MAP_SIZE)  # (n, 2) window corners in the texture
+    cell_at = _floor_int(d["mask"], [len(masks), masks.shape[1] - MAP_SIZE + 1, masks.shape[1] - MAP_SIZE + 1])
+    for m, (y, x), (k, dy, dx) in zip(maps, at.tolist(), cell_at.tolist()):
+        apply_holes(m, texture[y : y + MAP_SIZE, x : x + MAP_SIZE], masks[k, dy : dy + MAP_SIZE, dx : dx + MAP_SIZE])
 
 
 def _draw_mask(taken: np.ndarray, pts: np.ndarray, owner: np.ndarray, width: np.ndarray) -> None:
@@ -487,7 +491,7 @@ def stage_draws(config: GeneratorConfig, seed: int, indices: list[int]) -> dict[
     if config.shift:
         spec["shift"] = ({"normal": 2}, 0)
     if config.lidar_noise:
-        spec["noise"] = ({"at": 4}, 90 * 90 + 45 * 45)
+        spec["noise"] = ({"at": 2, "mask": 3}, 0)
     return {stage: _stream(seed, stage, indices, fields, n_bytes) for stage, (fields, n_bytes) in spec.items()}
 
 

@@ -10,9 +10,10 @@ from synthtraj.maps import (
     ROAD,
     SIDEWALK,
     Holes,
+    cell_masks,
     draw,
-    hole_thresholds,
     lidar_noise,
+    pixel_keep,
     plan_roads,
     render_grid,
     resample,
@@ -55,18 +56,20 @@ def test_road_and_sidewalk_widths():
 
 
 def test_holes_fall_on_borders_and_cells_grow_with_distance():
-    """Only road/sidewalk pixels turn to background; edge holes lie on the drivable area's border; cell
-    holes are whole 1/2/4 m cells, more of them far from the centre; the same draws give the same holes."""
+    """Only road/sidewalk pixels turn to background; pixel holes are mostly on the sidewalks (the borders of
+    the drivable area); cell holes are whole 1 m cells, more of them far from the centre; the same draws
+    give the same holes."""
     m = np.zeros((360, 360), np.uint8)
     m[:, 150:210] = ROAD
     m[:, 146:150] = SIDEWALK
-    edge_only = m.copy()
-    lidar_noise(edge_only, np.random.default_rng(0), Holes(edge=1.0, cell2=0, cell4=0, cell8=0, growth=0))
-    lost = (m > 0) & (edge_only == 0)
-    assert set(np.flatnonzero(lost.any(axis=0))) == {146, 209}  # the two border columns, every row
-    assert lost[:, 146].all() and not (edge_only[:, :146] != 0).any()
+    pixels_only = m.copy()
+    lidar_noise(pixels_only, np.random.default_rng(0), Holes(sidewalk=0.5, road=0.02, cell2=0, cell4=0, cell8=0))
+    lost = (m > 0) & (pixels_only == 0)
+    assert abs(lost[:, 146:150].mean() - 0.5) < 0.02 and abs(lost[:, 150:210].mean() - 0.02) < 0.005
+    assert set(np.unique(pixels_only)) == {0, 1, 2} and (pixels_only[m == 0] == 0).all()
+    assert ((pixels_only == m) | (pixels_only == 0)).all()  # labels are dropped, never changed
     full = np.ones((360, 360), np.uint8)
-    lidar_noise(full, np.random.default_rng(1), Holes(edge=0, cell2=0.2, cell4=0, cell8=0, growth=1.0))
+    lidar_noise(full, np.random.default_rng(1), Holes(sidewalk=0, road=0, cell2=0.2, cell4=0, cell8=0, growth=1.0))
     cells = full.reshape(180, 2, 180, 2).transpose(0, 2, 1, 3).reshape(-1, 4)
     assert (cells.min(axis=1) == cells.max(axis=1)).all()  # whole 1 m cells
     near, far = 1 - full[150:210, 150:210].mean(), 1 - full[:20].mean()
@@ -75,8 +78,10 @@ def test_holes_fall_on_borders_and_cells_grow_with_distance():
     lidar_noise(a, np.random.default_rng(7))
     lidar_noise(b, np.random.default_rng(7))
     np.testing.assert_array_equal(a, b)
-    t = hole_thresholds(Holes())
-    assert [x.shape for x in t] == [(360, 360), (180, 180), (90, 90), (45, 45)] and t[0][0, 0] > t[0][180, 180]
+    masks = cell_masks(np.random.default_rng(2), Holes(), 3, 376)
+    assert masks.shape == (3, 376, 376) and set(np.unique(masks)) == {0, 255}
+    keep = pixel_keep(np.arange(256, dtype=np.uint8), Holes(sidewalk=0.5, road=0.25))
+    assert ((keep & 2) == 0).sum() == 128 and ((keep & 1) == 0).sum() == 64 and (keep | 3 == 255).all()
 
 
 def test_render_grid_colours(tmp_path):
