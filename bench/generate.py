@@ -36,10 +36,11 @@ from pathlib import Path
 import numpy as np
 import zstandard
 
+from synthtraj.bank import make_bank
 from synthtraj.chain import default_chain
 from synthtraj.engines import generate_dataset
 from synthtraj.maps import draw
-from synthtraj.samples import GeneratorConfig, build_samples, make_bank
+from synthtraj.samples import GeneratorConfig, build_samples
 from synthtraj.shards import ShardReader
 
 CONFIG = GeneratorConfig(branching=5)

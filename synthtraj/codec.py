@@ -16,7 +16,7 @@ from google.protobuf.message import DecodeError
 
 from synthtraj.errors import ShardError
 from synthtraj.geometry import FUTURE_LEN, MAP_RES, PAST_LEN
-from synthtraj.samples import Sample
+from synthtraj.sample import Sample
 
 SCHEMA_VERSION = 1  # bump when the message layout changes; readers refuse other versions
 SCHEMA_NAME = "synthtraj.Sample"

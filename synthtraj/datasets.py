@@ -212,7 +212,7 @@ def fit_tracks(
 
 # ------------------------------------------------------------------------------------------------- convert
 def _sample(index: int, win: Window, crop: np.ndarray, source: str, tags: dict[str, str]):
-    from synthtraj.samples import Sample
+    from synthtraj.sample import Sample
 
     return Sample(
         index=index,

@@ -3,8 +3,9 @@
 A map is planned as strokes (polylines in pixels grouped by thickness and label) and then drawn with a few
 `cv2.polylines` calls: sidewalks first (label 2, road width + 2 x sidewalk width), roads on top (label 1).
 A road's sidewalk width changes from one stretch to the next (0..sidewalk_max), which gives irregular
-borders. LiDAR-like noise turns road and sidewalk cells to background with a probability that grows with the
-distance from the centre, from a precomputed threshold image and one draw of random bytes.
+borders. LiDAR-like noise (`apply_holes`) turns road and sidewalk pixels to background as KITTI's LiDAR maps
+lose them: single pixels, most on the sidewalks that border the drivable area, and 1, 2 and 4 m cells, a
+little more far from the centre.
 
 Pixel convention (DESIGN.md): canonical point (x, y) metres falls at row 180 + 2y, column 180 + 2x; a cv2
 point is (column, row). Labels: 0 background, 1 road, 2 sidewalk.
@@ -189,43 +190,81 @@ def draw(plan: MapPlan) -> np.ndarray:
     return canvas
 
 
-@functools.lru_cache(maxsize=8)
-def noise_threshold(near: float, far: float, block: int) -> np.ndarray:
-    """(360 / block, 360 / block) uint16 thresholds: a cell is dropped when a random byte < threshold.
-    Drop probability near + (far - near) * (d / 90 m)**2, d = cell distance from the centre, capped at 1."""
-    cells = -(-MAP_SIZE // block)
-    c = (np.arange(cells) + 0.5) * block * MAP_RES - HALF  # cell centres, metres
-    d = np.hypot(c[None, :], c[:, None])
-    p = near + (far - near) * np.minimum(d / HALF, 1.0) ** 2
-    return np.rint(np.clip(p, 0, 1) * 256).astype(np.uint16)
+@dataclass(frozen=True)
+class Holes:
+    """Drop probabilities of the LiDAR-like noise, fitted to the hole shares and sizes of KITTI's maps
+    (data/README.md). Cells grow more likely with the distance d from the centre: x (1 + growth (d / 90 m -
+    0.5)), so they are the given value at 45 m."""
+
+    sidewalk: float = 0.3  # a sidewalk pixel: the border of the drivable area (ragged borders)
+    road: float = 0.01  # a road pixel
+    cell2: float = 0.08  # a 2 px (1 m) cell
+    cell4: float = 0.07  # a 4 px (2 m) cell
+    cell8: float = 0.11  # an 8 px (4 m) cell
+    growth: float = 1.0  # relative growth of the cells' probability per 90 m from the centre
+
+    def __post_init__(self) -> None:
+        probs = (self.sidewalk, self.road, self.cell2, self.cell4, self.cell8)
+        if not all(0 <= p <= 1 for p in probs) or self.growth < 0:
+            raise SynthtrajError("hole probabilities must be in 0..1 and growth >= 0")
 
 
-def noise_keep(u: np.ndarray, near: float, far: float, block: int) -> np.ndarray:
-    """Cells kept by the LiDAR-like noise: random bytes u (..., cells, cells) -> uint8 0/1 of the same shape
-    (a cell is dropped when its byte < its threshold)."""
-    return (u >= noise_threshold(near, far, block)).view(np.uint8)
+TEXTURE = 1024  # px: side of the run's random texture that the pixel holes are cut from
+CELL_MASKS = 128  # cell-hole masks drawn once per run; a map takes a window of one
+CELL_MARGIN = 16  # px a cell mask is larger than the map: 17 x 17 windows of each (the radial growth moves
+# by at most 4 m)
 
 
-def apply_noise(canvas: np.ndarray, keep: np.ndarray, block: int) -> None:
-    """Zero the (block x block px) cells of canvas (360, 360) where keep (cells, cells) is 0, in place.
-    With 8 px cells one row of a cell is one 64-bit word, so the noise is one AND per word."""
-    if block == 8 and canvas.flags.c_contiguous:
-        words = canvas.view(np.uint64).reshape(MAP_SIZE // 8, 8, MAP_SIZE // 8)  # (cells, 8, cells)
-        words &= (keep.astype(np.uint64) * np.uint64(0xFFFF_FFFF_FFFF_FFFF))[:, None, :]
-        return
-    cols = np.repeat(keep, block, axis=-1)[:, :MAP_SIZE]  # (cells, 360)
-    if MAP_SIZE % block == 0 and canvas.flags.c_contiguous:
-        rows = canvas.reshape(-1, block, MAP_SIZE)  # a view: rows of cells
-        rows *= cols[:, None, :]
-    else:
-        canvas *= np.repeat(cols, block, axis=0)[:MAP_SIZE]
+def _up(mask: np.ndarray, factor: int) -> np.ndarray:
+    """(..., h, w) -> (..., h * factor, w * factor), each cell repeated."""
+    *lead, h, w = mask.shape
+    return np.broadcast_to(mask[..., :, None, :, None], (*lead, h, factor, w, factor)).reshape(*lead, h * factor,
+                                                                                              w * factor)
 
 
-def lidar_noise(canvas: np.ndarray, rng: np.random.Generator, near: float, far: float, block: int) -> None:
-    """Turn road and sidewalk cells (block x block px) to background in place, more of them far out."""
-    t = noise_threshold(near, far, block)
-    u = np.frombuffer(rng.bytes(t.size), dtype=np.uint8).reshape(t.shape)
-    apply_noise(canvas, noise_keep(u, near, far, block), block)
+@functools.lru_cache(maxsize=2)
+def noise_texture(seed: int, holes: Holes) -> tuple[np.ndarray, np.ndarray]:
+    """What the noise of run `seed` draws from, once per process: a pixel-hole texture (TEXTURE, TEXTURE)
+    uint8 (a map uses a window at its own offset; see `pixel_keep`) and CELL_MASKS cell masks (M, 376, 376)
+    uint8 (`cell_masks`; a map uses a 360 px window)."""
+    rng = np.random.default_rng([seed, 0x4015E])
+    pixels = pixel_keep(rng.integers(0, 256, (TEXTURE, TEXTURE), dtype=np.uint8), holes)
+    return pixels, cell_masks(rng, holes, CELL_MASKS, MAP_SIZE + CELL_MARGIN)
+
+
+def pixel_keep(u: np.ndarray, holes: Holes) -> np.ndarray:
+    """Random bytes u (...) -> uint8 masks to AND with a map: bit 0 (road, label 1) clear with probability
+    holes.road, bit 1 (sidewalk, label 2) clear with probability holes.sidewalk; the other bits set."""
+    road = np.where(u < round(holes.road * 256), 0, 1)
+    side = np.where(u < round(holes.sidewalk * 256), 0, 2)
+    return (0xFC | road | side).astype(np.uint8)
+
+
+def cell_masks(rng: np.random.Generator, holes: Holes, count: int, side: int = MAP_SIZE) -> np.ndarray:
+    """(count, side, side) uint8 masks of cell holes (side a multiple of 8 px), centred on the map's centre:
+    0 = a hole, 255 = kept."""
+    drop = np.zeros((count, side, side), bool)
+    for p, size in ((holes.cell2, 2), (holes.cell4, 4), (holes.cell8, 8)):
+        c = (np.arange(side // size) + 0.5) * size * MAP_RES - side * MAP_RES / 2  # cell centres, metres
+        d = np.hypot(c[None, :], c[:, None]) / (2 * HALF)
+        prob = np.clip(p * (1 + holes.growth * (d - 0.5)), 0, 1)
+        drop |= _up(rng.random((count, *prob.shape)) < prob, size)
+    return np.where(drop, 0, 255).astype(np.uint8)
+
+
+def apply_holes(canvas: np.ndarray, pixels: np.ndarray, cells: np.ndarray) -> None:
+    """Turn road and sidewalk pixels of canvas (360, 360) to background in place, as LiDAR maps lose them:
+    single pixels, most on the sidewalks that border the drivable area (pixels (360, 360) uint8, see
+    `pixel_keep`), and the cell holes of `cells` (360, 360) uint8 (0 = hole, 255 = kept): two ANDs."""
+    np.bitwise_and(canvas, pixels, out=canvas)
+    np.bitwise_and(canvas, cells, out=canvas)
+
+
+def lidar_noise(canvas: np.ndarray, rng: np.random.Generator, holes: Holes | None = None) -> None:
+    """LiDAR-like holes (`apply_holes`) in canvas (360, 360) in place, with draws from rng."""
+    holes = holes or Holes()
+    pixels = pixel_keep(rng.integers(0, 256, (MAP_SIZE, MAP_SIZE), dtype=np.uint8), holes)
+    apply_holes(canvas, pixels, cell_masks(rng, holes, 1)[0])
 
 
 # ------------------------------------------------------------------------------------------------- pictures

@@ -38,7 +38,7 @@ from synthtraj.errors import ShardError
 from synthtraj.files import atomic_write, write_atomic
 from synthtraj.mcap_writer import McapWriter
 from synthtraj.outdir import MANIFEST, PLAN, valid_entry
-from synthtraj.samples import Sample
+from synthtraj.sample import Sample
 
 TOPIC = "/sample"
 FORMAT = "synthtraj-shards"

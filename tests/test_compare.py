@@ -11,7 +11,7 @@ from click.testing import CliRunner
 from synthtraj import compare as cmp
 from synthtraj.cli import cli
 from synthtraj.geometry import from_offsets, heading, to_offsets
-from synthtraj.samples import Sample
+from synthtraj.sample import Sample
 from synthtraj.shards import ShardWriter
 
 CFG = cmp.CompareConfig()

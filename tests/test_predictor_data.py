@@ -13,7 +13,7 @@ from torch.utils.data import DataLoader
 from predictor.data import BalancedBatchSampler, ShardDataset, collate, crop_boxes, cut_crops, mirror
 from predictor.model import ModelConfig
 from synthtraj.errors import ShardError
-from synthtraj.samples import Sample
+from synthtraj.sample import Sample
 from synthtraj.shards import ShardWriter
 
 

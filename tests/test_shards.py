@@ -14,7 +14,7 @@ import pytest
 from synthtraj.errors import ShardError
 from synthtraj.files import temp_name
 from synthtraj.inspection import check_dir, inspect_dir
-from synthtraj.samples import Sample
+from synthtraj.sample import Sample
 from synthtraj.shards import MANIFEST, ShardReader, ShardWriter, shard_name
 
 
