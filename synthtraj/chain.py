@@ -26,6 +26,7 @@ from sklearn.cluster import KMeans
 from synthtraj import __version__
 from synthtraj.errors import ChainError
 from synthtraj.geometry import from_offsets, to_offsets
+from synthtraj.options import MAX_CLUSTERS
 
 FORMAT_VERSION = 1  # version of the .npz layout written by MarkovChain.save
 DEFAULT_CHAIN_PATH = Path(__file__).parent / "data" / "default_chain.npz"
@@ -45,8 +46,8 @@ class ChainConfig:
 
     def validate(self) -> None:
         """Raise ChainError naming the option for values outside their range."""
-        if self.clusters < 1:
-            raise ChainError(f"--clusters must be >= 1, got {self.clusters}")
+        if not 1 <= self.clusters <= MAX_CLUSTERS:
+            raise ChainError(f"--clusters must be in 1..{MAX_CLUSTERS}, got {self.clusters}")
         if not 1 <= self.order <= 3:
             raise ChainError(f"--order must be 1, 2 or 3, got {self.order}")
         if self.rho_min < 0 or self.theta_max < 0:
@@ -318,7 +319,8 @@ class MarkovChain:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> MarkovChain:
-        """Read a file written by `save`. ChainError naming the file if missing, truncated, corrupt or of an
+        """Read a file written by `save`. ChainError naming the file if missing, truncated, corrupt, edited (the
+        recorded sha256 is required and must match; every value is checked before it is used) or of an
         unknown version."""
         path = Path(path)
         if not path.is_file():
@@ -334,31 +336,24 @@ class MarkovChain:
                     )
                 data = {name: z[name] for name in z.files}
             meta = json.loads(str(data["meta"]))
-            config = ChainConfig(**meta["config"])
+            config = _checked_config(meta)
             c = config.clusters
+            centroids, members, member_start, unigram = _checked_arrays(data, c)
             tables = []
             for k in range(1, config.order + 1):
-                states = data[f"states{k}"].astype(np.int64)
-                trans = data[f"trans{k}"].astype(np.int64)
+                states, trans = _checked_table(data, k, c, len(members))
                 counts = np.zeros((len(states), c), dtype=np.int64)
                 counts[trans[:, 0], trans[:, 1]] = trans[:, 2]
                 tables.append(_Table(states, counts))
-            chain = cls(
-                config,
-                data["centroids"].astype(np.float64),
-                data["members"].astype(np.float32),
-                data["member_start"].astype(np.int64),
-                tables,
-                data["unigram"].astype(np.int64),
-                {k: v for k, v in meta.items() if k != "sha256"},
-            )
-        except ChainError:
-            raise
-        except (OSError, ValueError, KeyError, IndexError, TypeError, EOFError, zipfile.BadZipFile) as e:
+            chain = cls(config, centroids, members, member_start, tables, unigram,
+                        {k: v for k, v in meta.items() if k != "sha256"})
+        except ChainError as e:
+            msg = str(e)
+            raise ChainError(msg if msg.startswith(f"{path}:") else f"{path}: corrupt chain file ({msg})") from None
+        except (OSError, ValueError, KeyError, IndexError, TypeError, EOFError, MemoryError,
+                zipfile.BadZipFile) as e:
             raise ChainError(f"{path}: truncated or corrupt chain file ({type(e).__name__}: {e})") from None
-        if chain.centroids.shape != (c, 2) or chain.member_start.shape != (c + 1,):
-            raise ChainError(f"{path}: corrupt chain file (array shapes do not match {c} clusters)")
-        if "sha256" in meta and meta["sha256"] != chain.sha256:
+        if meta["sha256"] != chain.sha256:
             raise ChainError(f"{path}: corrupt chain file (content does not match its recorded sha256)")
         return chain
 
@@ -383,6 +378,74 @@ class MarkovChain:
             "package_version": self.meta.get("package_version"),
             "sha256": self.sha256,
         }
+
+
+def _checked_config(meta) -> ChainConfig:
+    """The ChainConfig recorded in a file's meta, every field of the right type and range (ChainError)."""
+    if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
+        raise ChainError("meta holds no config")
+    if not isinstance(meta.get("sha256"), str):
+        raise ChainError("meta holds no sha256")
+    fields = ChainConfig.__dataclass_fields__
+    raw = meta["config"]
+    if set(raw) != set(fields):
+        raise ChainError(f"config fields {sorted(raw)} differ from {sorted(fields)}")
+    for name, value in raw.items():
+        want = type(getattr(ChainConfig(), name))
+        ok = isinstance(value, want) and not (want is not bool and isinstance(value, bool))
+        if want is float:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
+        if not ok:
+            raise ChainError(f"config {name} = {value!r} is not a valid {want.__name__}")
+    config = ChainConfig(**raw)
+    if not 1 <= config.clusters <= MAX_CLUSTERS:
+        raise ChainError(f"clusters {config.clusters} outside 1..{MAX_CLUSTERS}")
+    config.validate()
+    return config
+
+
+def _checked_arrays(data: dict, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """centroids (C, 2), members (M, 2), member_start (C+1,) and unigram (C,), checked (ChainError)."""
+    centroids, members = data["centroids"], data["members"]
+    member_start, unigram = data["member_start"], data["unigram"]
+    if centroids.shape != (c, 2) or member_start.shape != (c + 1,) or unigram.shape != (c,):
+        raise ChainError(f"array shapes do not match {c} clusters")
+    if members.ndim != 2 or members.shape[1] != 2 or len(members) < c:
+        raise ChainError(f"members of shape {members.shape}, expected (M >= {c}, 2)")
+    for name, arr in (("centroids", centroids), ("members", members)):
+        if arr.dtype.kind != "f" or not np.isfinite(arr).all():
+            raise ChainError(f"{name} hold NaN, inf or non-floats")
+    for name, arr in (("member_start", member_start), ("unigram", unigram)):
+        if arr.dtype.kind not in "iu":
+            raise ChainError(f"{name} are not integers")
+    sizes = np.diff(member_start)
+    if member_start[0] != 0 or member_start[-1] != len(members) or (sizes < 1).any():
+        raise ChainError(f"member_start is not increasing from 0 to {len(members)}")
+    if (unigram < 0).any() or unigram.sum() <= 0:
+        raise ChainError("unigram counts must be >= 0 and not all 0")
+    return (centroids.astype(np.float64), members.astype(np.float32), member_start.astype(np.int64),
+            unigram.astype(np.int64))
+
+
+def _checked_table(data: dict, k: int, c: int, n_members: int) -> tuple[np.ndarray, np.ndarray]:
+    """states (S, k) and transitions (T, 3) [row, next cluster, count] of order k, checked before the (S, C)
+    count table is allocated: S <= M (every state was left at least once), sorted unique ids in 0..C-1."""
+    states, trans = data[f"states{k}"], data[f"trans{k}"]
+    if states.dtype.kind not in "iu" or trans.dtype.kind not in "iu":
+        raise ChainError(f"states{k}/trans{k} are not integers")
+    if states.ndim != 2 or states.shape[1] != k or len(states) > n_members:
+        raise ChainError(f"states{k} of shape {states.shape}, expected (S <= {n_members}, {k})")
+    if trans.ndim != 2 or trans.shape[1] != 3:
+        raise ChainError(f"trans{k} of shape {trans.shape}, expected (T, 3)")
+    states, trans = states.astype(np.int64), trans.astype(np.int64)
+    if ((states < 0) | (states >= c)).any() or (np.diff(_encode(states, c)) <= 0).any():
+        raise ChainError(f"states{k} hold cluster ids outside 0..{c - 1} or are not sorted and unique")
+    if (((trans[:, 0] < 0) | (trans[:, 0] >= len(states)) | (trans[:, 1] < 0) | (trans[:, 1] >= c)).any()
+            or (trans[:, 2] < 1).any()):
+        raise ChainError(f"trans{k} holds rows, clusters or counts out of range")
+    if len(np.unique(trans[:, 0])) != len(states):
+        raise ChainError(f"states{k} holds a state without transitions")
+    return states, trans
 
 
 @functools.lru_cache(maxsize=1)

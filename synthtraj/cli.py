@@ -13,7 +13,21 @@ from pathlib import Path
 import click
 
 from synthtraj import __version__
-from synthtraj.errors import SynthtrajError
+from synthtraj.errors import SynthtrajError, os_error_message
+from synthtraj.options import (
+    MAX_BRANCHING,
+    MAX_CLUSTERS,
+    MAX_LANE_WIDTH,
+    MAX_SIDEWALK,
+    MAX_WORKERS,
+    SEED32_MAX,
+    SEED_MAX,
+    Finite,
+    InputPath,
+    OutputDir,
+    OutputFile,
+    seed_type,
+)
 
 
 class CliError(click.ClickException):
@@ -26,13 +40,15 @@ class CliError(click.ClickException):
 
 
 class OneLineErrors:
-    """Mixin for click commands and groups: usage errors and library errors end as `error: …`, exit 2."""
+    """Mixin for click commands and groups: usage errors, library errors and I/O errors (permission, disk full,
+    file too large, is a directory: `error: PATH: reason`) end as one line `error: …`, exit 2. The library's
+    writers remove their temp files before the error gets here."""
 
     def make_context(self, info_name, args, parent=None, **extra):
         try:
             return super().make_context(info_name, args, parent=parent, **extra)
         except click.UsageError as e:
-            raise CliError(e.format_message()) from None
+            raise CliError(_usage_message(e)) from None
 
     def invoke(self, ctx: click.Context):
         try:
@@ -40,7 +56,19 @@ class OneLineErrors:
         except SynthtrajError as e:
             raise CliError(str(e)) from None
         except click.UsageError as e:
-            raise CliError(e.format_message()) from None
+            raise CliError(_usage_message(e)) from None
+        except OSError as e:
+            raise CliError(os_error_message(e)) from None
+
+
+def _usage_message(e: click.UsageError) -> str:
+    """click's message; a bad value as `--flag: message` (the flag as written in --help)."""
+    if isinstance(e, click.BadParameter) and not isinstance(e, click.MissingParameter) and e.param is not None \
+            and e.param_hint is None:
+        p = e.param
+        name = "/".join(p.opts) if isinstance(p, click.Option) else p.human_readable_name
+        return f"{name}: {e.message}"
+    return e.format_message()
 
 
 class Group(OneLineErrors, click.Group):
@@ -68,16 +96,17 @@ def _print_summary(summary: dict) -> None:
 
 
 @cli.command("fit-chain")
-@click.argument("kitti_dir", type=click.Path(path_type=Path))
-@click.option("-o", "--output", required=True, type=click.Path(path_type=Path, dir_okay=False),
+@click.argument("kitti_dir", type=InputPath())
+@click.option("-o", "--output", required=True, type=OutputFile(),
               help="Chain file to write (.npz); its folder must exist. Written atomically.")
-@click.option("--clusters", default=40, show_default=True, type=click.IntRange(min=1),
-              help="K-means clusters C over the (rho m, theta deg) offsets.")
+@click.option("--clusters", default=40, show_default=True, type=click.IntRange(1, MAX_CLUSTERS),
+              help=f"K-means clusters C over the (rho m, theta deg) offsets (1..{MAX_CLUSTERS}).")
 @click.option("--order", default=2, show_default=True, type=click.IntRange(1, 3),
               help="States are N consecutive clusters (1..3).")
 @click.option("--split", default="train", show_default=True, type=click.Choice(["train", "test", "all"]),
               help="KITTI drives to fit on (DESIRE split).")
-@click.option("--seed", default=0, show_default=True, type=int, help="K-means seed.")
+@click.option("--seed", default=0, show_default=True, type=seed_type(SEED32_MAX),
+              help=f"K-means seed (0..{SEED32_MAX}).")
 @click.option("--classes", default="vehicles", show_default=True,
               help="Tracks to fit on: vehicles (Car, Van, Truck; the embedded chain's choice, see "
                    "data/README.md), all, or a comma list such as Car,Van.")
@@ -92,8 +121,6 @@ def fit_chain(kitti_dir: Path, output: Path, clusters: int, order: int, split: s
     from synthtraj.chain import ChainConfig, MarkovChain
 
     t0 = time.perf_counter()
-    if not output.parent.is_dir():
-        raise click.UsageError(f"-o/--output {output}: folder {output.parent} does not exist")
     config = ChainConfig(clusters=clusters, order=order, seed=seed)
     tracks = kitti.load_tracks(kitti_dir, split, kitti.resolve_classes(classes))
     if not tracks:
@@ -107,8 +134,8 @@ def fit_chain(kitti_dir: Path, output: Path, clusters: int, order: int, split: s
 
 
 @cli.command("inspect")
-@click.argument("path", type=click.Path(path_type=Path))
-@click.option("--png", type=click.Path(path_type=Path, dir_okay=False),
+@click.argument("path", type=InputPath())
+@click.option("--png", type=OutputFile(),
               help="Chain files: draw the clusters in (rho m, theta deg), coloured by cluster, into this PNG. "
                    "Shard directories: a grid of samples like the paper's Fig. 1 (purple road, pink sidewalk, "
                    "red past, green futures; the vehicle drives up).")
@@ -122,10 +149,13 @@ def inspect(path: Path, png: Path | None, n_png: int, check: bool) -> None:
     if path.is_dir():
         _inspect_shards(path, png, n_png, check)
         return
+    if not path.exists():
+        what = "chain file" if path.suffix == ".npz" and not check else "shard directory"
+        raise CliError(f"{path}: no such {what}")
+    if check:
+        raise CliError(f"{path}: --check needs a shard directory, this is a file")
     from synthtraj.chain import MarkovChain, cluster_image
 
-    if png is not None and not png.parent.is_dir():
-        raise click.UsageError(f"--png {png}: folder {png.parent} does not exist")
     chain = MarkovChain.load(path)
     _print_summary(chain.summary())
     if png is not None:
@@ -140,8 +170,6 @@ def _inspect_shards(path: Path, png: Path | None, n_png: int, check: bool) -> No
     from synthtraj.maps import render_grid
     from synthtraj.shards import ShardReader, check_dir, inspect_dir
 
-    if png is not None and not png.parent.is_dir():
-        raise click.UsageError(f"--png {png}: folder {png.parent} does not exist")
     if check:
         problems = check_dir(path)
         for p in problems:
@@ -170,9 +198,9 @@ def _workers(value: str) -> int | None:
     try:
         n = int(value)
     except ValueError:
-        raise click.UsageError(f"--workers must be 'auto' or an integer >= 1, got {value!r}") from None
-    if n < 1:
-        raise click.UsageError(f"--workers must be 'auto' or an integer >= 1, got {value}")
+        raise click.UsageError(f"--workers must be 'auto' or an integer in 1..{MAX_WORKERS}, got {value!r}") from None
+    if not 1 <= n <= MAX_WORKERS:
+        raise click.UsageError(f"--workers must be 'auto' or an integer in 1..{MAX_WORKERS}, got {value}")
     return n
 
 
@@ -195,30 +223,31 @@ class _Progress:
 
 
 @cli.command("generate")
-@click.option("-o", "--output", required=True, type=click.Path(path_type=Path, file_okay=False),
+@click.option("-o", "--output", required=True, type=OutputDir(),
               help="Shard directory to write (created; must be empty unless --resume/--overwrite).")
 @click.option("--n", "n", default=16000, show_default=True, type=click.IntRange(min=1), help="Samples.")
-@click.option("--branching", default=5, show_default=True, type=click.IntRange(min=1),
-              help="Forks/crossroads per map: uniform in 1..B (paper: up to 5).")
+@click.option("--branching", default=5, show_default=True, type=click.IntRange(1, MAX_BRANCHING),
+              help=f"Forks/crossroads per map: uniform in 1..B (paper: up to 5; at most {MAX_BRANCHING}).")
 @click.option("--max-futures", default=5, show_default=True, type=click.IntRange(1, 5),
               help="Futures per sample: uniform in 1..F, each a continuation with its own road (paper: 5).")
-@click.option("--chain", "chain_path", type=click.Path(path_type=Path, dir_okay=False),
+@click.option("--chain", "chain_path", type=InputPath(),
               help="Chain file from fit-chain (default: the embedded KITTI chain). An order-1 chain gives the "
                    "paper's single-state ablation.")
-@click.option("--seed", default=0, show_default=True, type=click.IntRange(min=0),
-              help="Run seed: sample i depends only on (seed, i).")
+@click.option("--seed", default=0, show_default=True, type=seed_type(SEED_MAX),
+              help="Run seed (0..2**63-1): sample i depends only on (seed, i).")
 @click.option("--workers", default="auto", show_default=True,
               help="Processes (auto = CPU cores); any number gives the same bytes.")
 @click.option("--shard-size", default=1000, show_default=True, type=click.IntRange(min=1),
               help="Samples per shard file.")
 @click.option("--resume", is_flag=True, help="Finish an interrupted run with the same options.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing shard directory.")
-@click.option("--lane-width", default=6.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
-              help="Metres per lane (paper: 6).")
-@click.option("--two-lane-prob", default=0.3, show_default=True, type=click.FloatRange(0, 1),
+@click.option("--lane-width", default=6.0, show_default=True, type=Finite(0, MAX_LANE_WIDTH, min_open=True),
+              help=f"Metres per lane (paper: 6; at most {MAX_LANE_WIDTH:g}).")
+@click.option("--two-lane-prob", default=0.3, show_default=True, type=Finite(0, 1),
               help="Share of roads with two lanes (double width).")
-@click.option("--sidewalk-max", default=1.5, show_default=True, type=click.FloatRange(min=0),
-              help="Widest sidewalk in metres (paper: 1.5); the width varies along each road.")
+@click.option("--sidewalk-max", default=1.5, show_default=True, type=Finite(0, MAX_SIDEWALK),
+              help=f"Widest sidewalk in metres (paper: 1.5; at most {MAX_SIDEWALK:g}); the width varies along "
+                   "each road.")
 @click.option("--no-lidar-noise", is_flag=True, help="Ablation: no LiDAR-like noise.")
 @click.option("--no-shift", is_flag=True, help="Ablation: no lateral shift of the trajectory on its road.")
 @click.option("--no-unreachable", is_flag=True, help="Ablation: no unreachable roads.")
@@ -252,8 +281,8 @@ def generate(output: Path, n: int, branching: int, max_futures: int, chain_path:
 
 
 @cli.command("convert")
-@click.argument("kitti_dir", type=click.Path(path_type=Path))
-@click.option("-o", "--output", required=True, type=click.Path(path_type=Path, file_okay=False),
+@click.argument("kitti_dir", type=InputPath())
+@click.option("-o", "--output", required=True, type=OutputDir(),
               help="Shard directory to write (created; must be empty unless --overwrite).")
 @click.option("--split", default="test", show_default=True, type=click.Choice(["train", "test"]),
               help="KITTI drives (DESIRE split): 8613 train / 2907 test windows.")

@@ -15,3 +15,20 @@ class KittiError(SynthtrajError):
 
 class ShardError(SynthtrajError):
     """A shard file or directory that is missing, truncated, corrupt or of another schema version."""
+
+
+def os_error_message(e: OSError, path: object = None) -> str:
+    """`PATH: reason` for an OSError (permission, disk full, file too large, is a directory ...): the file the
+    error names, else `path` (the file being written when the error carries no name)."""
+    name = e.filename if e.filename is not None else path
+    reason = e.strerror or str(e) or type(e).__name__
+    if e.filename2 is not None:
+        return f"{name} -> {e.filename2}: {reason}"
+    return f"{name}: {reason}" if name is not None else reason
+
+
+def name_os_error(e: OSError, path: object) -> OSError:
+    """`e` with `path` as its file name when it carries none (a failed write on an open file), for re-raising."""
+    if e.filename is None:
+        e.filename = str(path)
+    return e

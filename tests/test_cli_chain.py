@@ -135,7 +135,7 @@ def test_tracks_too_short(tmp_path):
 @pytest.mark.parametrize(
     ("args", "needles"),
     [
-        (("--clusters", "100000"), ("--clusters 100000", "larger than")),
+        (("--clusters", "100000"), ("--clusters", "1<=x<=1000")),
         (("--clusters", "0"), ("--clusters",)),
         (("--clusters", "-3"), ("--clusters",)),
         (("--order", "0"), ("--order",)),
