@@ -23,15 +23,20 @@ class Command(OneLineErrors, click.Command):
 
 
 def pick_device(name: str) -> torch.device:
-    """`auto` -> cuda when available, else cpu; PredictorError for a device this machine lacks."""
+    """`auto` -> cuda when available, else cpu; PredictorError for a device this machine lacks or one the
+    predictor does not run on (only cpu and cuda[:N])."""
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     try:
         device = torch.device(name)
-    except RuntimeError as e:
-        raise PredictorError(f"--device {name}: {e}") from None
+    except (RuntimeError, ValueError, TypeError) as e:
+        raise PredictorError(f"--device {name}: {str(e).splitlines()[0] if str(e) else 'not a device'}") from None
+    if device.type not in ("cpu", "cuda"):
+        raise PredictorError(f"--device {name}: the predictor runs on auto, cpu or cuda[:N]")
     if device.type == "cuda" and not torch.cuda.is_available():
         raise PredictorError(f"--device {name}: CUDA is not available on this machine")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise PredictorError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s)")
     return device
 
 

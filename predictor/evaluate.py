@@ -28,6 +28,10 @@ from predictor.metrics import (
     format_table,
 )
 from predictor.model import ModelConfig, Predictor
+from synthtraj.options import MAX_THREADS, MAX_WORKERS, InputPath, OutputDir, OutputFile
+
+MAX_BATCH = 65536
+MAX_PNGS = 1000
 
 CHECKPOINT_KEYS = ("model", "optimizer", "config", "epoch", "best_metric")
 
@@ -146,23 +150,24 @@ def write_text_atomic(path: Path, text: str) -> None:
 
 # ------------------------------------------------------------------------------------------------- CLI
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
-@click.option("--checkpoint", type=click.Path(path_type=Path), help="A checkpoint written by predictor.train.")
+@click.option("--checkpoint", type=InputPath(), help="A checkpoint written by predictor.train.")
 @click.option("--baseline", type=click.Choice(["cv", "linear"]), help="Evaluate a baseline instead.")
-@click.option("--shards", "shards", multiple=True, required=True, type=click.Path(path_type=Path),
+@click.option("--shards", "shards", multiple=True, required=True, type=InputPath(),
               help="Test shard directory (repeatable), e.g. kitti-test/.")
-@click.option("--train-shards", multiple=True, type=click.Path(path_type=Path),
+@click.option("--train-shards", multiple=True, type=InputPath(),
               help="Train shards to fit the linear baseline on (kitti-train/).")
-@click.option("--batch-size", default=256, show_default=True, type=click.IntRange(min=1))
+@click.option("--batch-size", default=256, show_default=True, type=click.IntRange(1, MAX_BATCH))
 @click.option("--limit", type=click.IntRange(min=1), help="Only the first N samples of each directory.")
-@click.option("--json", "json_path", type=click.Path(path_type=Path), help="Also write the metrics as JSON.")
-@click.option("--markdown", type=click.Path(path_type=Path), help="Also write the table as markdown.")
-@click.option("--png", type=click.Path(path_type=Path), help="Draw predictions over maps into this folder.")
-@click.option("--png-count", default=8, show_default=True, type=click.IntRange(min=1))
+@click.option("--json", "json_path", type=OutputFile(), help="Also write the metrics as JSON.")
+@click.option("--markdown", type=OutputFile(), help="Also write the table as markdown.")
+@click.option("--png", type=OutputDir(), help="Draw predictions over maps into this folder.")
+@click.option("--png-count", default=8, show_default=True, type=click.IntRange(1, MAX_PNGS),
+              help=f"Pictures for --png (1..{MAX_PNGS}).")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:1 ...")
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True,
               help="auto: bf16 autocast on CPUs with AMX and on CUDA, else fp32.")
-@click.option("--workers", default=1, show_default=True, type=click.IntRange(min=0))
-@click.option("--threads", type=click.IntRange(min=1), help="Torch CPU threads (default: all cores).")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(0, MAX_WORKERS))
+@click.option("--threads", type=click.IntRange(1, MAX_THREADS), help="Torch CPU threads (default: all cores).")
 def main(checkpoint, baseline, shards, train_shards, batch_size, limit, json_path, markdown, png, png_count,
          device, precision, workers, threads) -> None:
     """ADE/FDE at 1-4 s of a checkpoint or baseline on test shards (MANTRA's best-of-K protocol)."""
@@ -170,6 +175,8 @@ def main(checkpoint, baseline, shards, train_shards, batch_size, limit, json_pat
         raise PredictorError("give exactly one of --checkpoint or --baseline")
     if baseline == "linear" and not train_shards:
         raise PredictorError("--baseline linear needs --train-shards (the split it is fitted on)")
+    if train_shards and baseline != "linear":
+        raise PredictorError("--train-shards is only for --baseline linear")
     set_threads(threads)
     dev = pick_device(device)
     model, ckpt = (load_checkpoint(checkpoint, dev) if checkpoint else (None, None))

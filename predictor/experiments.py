@@ -17,6 +17,7 @@ results/<family>.json with protocol, budget, seed, hardware, wall time and git c
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import subprocess
@@ -32,7 +33,8 @@ from predictor.data import ShardDataset
 from predictor.evaluate import evaluate_model, load_checkpoint, trajectories, write_text_atomic
 from predictor.metrics import LinearRegressor, constant_velocity, evaluate_arrays
 from predictor.model import ModelConfig
-from predictor.train import TrainConfig, train
+from predictor.train import MAX_SAMPLES, MAX_STEPS, TrainConfig, train
+from synthtraj.options import MAX_THREADS, SEED32_MAX, InputPath, OutputDir, OutputFile, seed_type
 
 # Paper, Tables 2-4 (KITTI, K = 5, metres): ADE and FDE at 1-4 s where the paper gives them.
 PAPER = {
@@ -275,7 +277,7 @@ def _write_results(out: Path, family: str, budget: Budget, results: list[dict], 
     path = out / f"{family}-{budget.name}{f'-seed{seed}' if seed else ''}.json"
     if path.exists():
         new = {r["name"] for r in results}
-        kept = [r for r in json.loads(path.read_text())["rows"] if r["name"] not in new]
+        kept = [r for r in load_results(path)["rows"] if r["name"] not in new]
         order = {name: i for i, name in enumerate(
             ["constant velocity", "linear"] + [r.name for r in FAMILIES[family]])}
         results = sorted(kept + results, key=lambda r: order.get(r["name"], len(order)))
@@ -284,6 +286,47 @@ def _write_results(out: Path, family: str, budget: Budget, results: list[dict], 
 
 
 # ------------------------------------------------------------------------------------------------ report
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _row_problem(r) -> str | None:
+    """What is wrong with one results row (None: a row `family_table` and `seed_table` can print)."""
+    if not isinstance(r, dict) or not isinstance(r.get("name"), str):
+        return "a row without a name"
+    m = r.get("metrics")
+    if not isinstance(m, dict) or not all(_number(v) for v in m.values()) or not _number(m.get("n")):
+        return f"row {r['name']!r}: metrics must be numbers, n included"
+    if not isinstance(r.get("protocol"), str) or not isinstance(r.get("hardware", {}), dict):
+        return f"row {r['name']!r}: protocol must be a string and hardware an object"
+    if not isinstance(r.get("seed", 0), int):
+        return f"row {r['name']!r}: seed must be an integer"
+    if not r.get("baseline"):
+        b = r.get("budget")
+        if not (isinstance(b, dict) and isinstance(b.get("name"), str) and _number(b.get("width"))
+                and _number(b.get("batch_size")) and _number(r.get("steps")) and _number(r.get("train_seconds"))):
+            return f"row {r['name']!r}: needs budget (name, width, batch_size), steps and train_seconds"
+        if not all(k in m for k in ("fde_4s", "ade_4s")):
+            return f"row {r['name']!r}: metrics need fde_4s and ade_4s"
+    return None
+
+
+def load_results(path: Path) -> dict:
+    """A family's results JSON ({family, budget, seed, rows}), checked; PredictorError naming the file."""
+    try:
+        data = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise PredictorError(f"{path}: not a results JSON ({e})") from None
+    if not (isinstance(data, dict) and isinstance(data.get("family"), str) and isinstance(data.get("budget"), str)
+            and isinstance(data.get("seed", 0), int) and isinstance(data.get("rows"), list)):
+        raise PredictorError(f"{path}: not a results JSON (needs family, budget, seed and a list of rows)")
+    for r in data["rows"]:
+        problem = _row_problem(r)
+        if problem:
+            raise PredictorError(f"{path}: {problem}")
+    return data
+
+
 COLS = [f"ade_{i}s" for i in range(1, 5)] + [f"fde_{i}s" for i in range(1, 5)]
 
 
@@ -311,7 +354,7 @@ def seed_table(out: Path, family: str = "main", budget: str = "cpu") -> str:
     FDE@4s and ADE@4s as mean and range; '' when no row was run with more than one seed."""
     runs: dict[str, list[dict]] = {}
     for path in sorted(out.glob(f"{family}-{budget}*.json")):
-        data = json.loads(path.read_text())
+        data = load_results(path)
         if data.get("family") != family or data.get("budget") != budget:
             continue
         for r in data["rows"]:
@@ -335,8 +378,10 @@ def report(out: Path, readme: Path | None = None) -> str:
     """Write out/README.md from every out/*.json; with `readme`, refresh its headline table (the main family
     at the cpu budget) between the markers `<!-- results:main -->` and `<!-- /results:main -->`."""
     sections = []
+    if not out.is_dir():
+        raise PredictorError(f"-o/--out {out}: no such folder of results JSON")
     for path in sorted(out.glob("*.json")):
-        data = json.loads(path.read_text())
+        data = load_results(path)
         if not data.get("rows"):
             continue
         hw = next((r["hardware"] for r in data["rows"] if "hardware" in r), {})
@@ -356,7 +401,7 @@ def report(out: Path, readme: Path | None = None) -> str:
         start, end = "<!-- results:main -->", "<!-- /results:main -->"
         body = readme.read_text()
         if start in body and end in body:
-            table = family_table(json.loads(main.read_text()))
+            table = family_table(load_results(main))
             if seeds:
                 table += "\n\nOver seeds (the same budget, each seed its own synthetic set and training run):\n\n" + seeds
             body = body[: body.index(start) + len(start)] + "\n" + table + "\n" + body[body.index(end):]
@@ -369,18 +414,18 @@ def report(out: Path, readme: Path | None = None) -> str:
 @click.argument("family", type=click.Choice([*FAMILIES, "report"]))
 @click.option("--budget", type=click.Choice(list(BUDGETS)), default="cpu", show_default=True,
               help="cpu: reduced width and steps for a 2-core machine; full: paper-size, for a GPU.")
-@click.option("-o", "--out", type=click.Path(path_type=Path), default=Path("results"), show_default=True,
+@click.option("-o", "--out", type=OutputDir(), default=Path("results"), show_default=True,
               help="Where <family>-<budget>.json and README.md go.")
-@click.option("--work", type=click.Path(path_type=Path), default=Path("work"), show_default=True,
+@click.option("--work", type=OutputDir(), default=Path("work"), show_default=True,
               help="Data and run folders (large; not for git).")
-@click.option("--kitti", type=click.Path(path_type=Path), envvar="SYNTHTRAJ_KITTI",
+@click.option("--kitti", type=InputPath(), envvar="SYNTHTRAJ_KITTI",
               help="MANTRA-format KITTI folder [env SYNTHTRAJ_KITTI].")
-@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--seed", default=0, show_default=True, type=seed_type(SEED32_MAX), help=f"0..{SEED32_MAX}.")
 @click.option("--only", multiple=True, help="Run only the rows with this name (repeatable).")
-@click.option("--steps", type=click.IntRange(min=1), help="Override the budget's optimiser steps per run.")
-@click.option("--synthetic", type=click.IntRange(min=1), help="Override the budget's synthetic samples.")
-@click.option("--threads", type=click.IntRange(min=1), help="Torch CPU threads (default: all cores).")
-@click.option("--readme", type=click.Path(path_type=Path), default=Path("README.md"), show_default=True,
+@click.option("--steps", type=click.IntRange(1, MAX_STEPS), help="Override the budget's optimiser steps per run.")
+@click.option("--synthetic", type=click.IntRange(1, MAX_SAMPLES), help="Override the budget's synthetic samples.")
+@click.option("--threads", type=click.IntRange(1, MAX_THREADS), help="Torch CPU threads (default: all cores).")
+@click.option("--readme", type=OutputFile(), default=Path("README.md"), show_default=True,
               help="README whose headline table (between <!-- results:main --> markers) is refreshed.")
 def main(family, budget, out, work, kitti, seed, only, steps, synthetic, threads, readme) -> None:
     """Run one experiment family of the paper on KITTI (resumable), or rebuild the report."""

@@ -29,6 +29,14 @@ from predictor.data import BalancedBatchSampler, ShardDataset, collate, mirror
 from predictor.evaluate import evaluate_model, load_checkpoint, trajectories
 from predictor.losses import LEFTOVER, Loss, loss_fn
 from predictor.model import ModelConfig, Predictor, fit_anchors
+from synthtraj.options import MAX_THREADS, MAX_WORKERS, SEED32_MAX, Finite, InputPath, OutputDir, seed_type
+
+MAX_EPOCHS = 100_000  # documented maxima of the training options
+MAX_STEPS = 10**9
+MAX_BATCH = 65536
+MAX_SAMPLES = 10**8
+MAX_WIDTH = 4096
+MAX_LR = 10.0
 
 
 @dataclass
@@ -77,8 +85,14 @@ class TrainConfig:
             raise PredictorError(f"--max-steps must be >= 1, got {self.max_steps}")
         if self.schedule not in ("cosine", "constant"):
             raise PredictorError(f"--schedule must be cosine or constant, got {self.schedule!r}")
-        if not self.lr > 0:
-            raise PredictorError(f"--lr must be > 0, got {self.lr}")
+        if not (isinstance(self.lr, (int, float)) and 0 < self.lr <= MAX_LR):
+            raise PredictorError(f"--lr must be in (0, {MAX_LR:g}], got {self.lr}")
+        if not 0 <= self.seed <= SEED32_MAX:
+            raise PredictorError(f"--seed must be in 0..{SEED32_MAX}, got {self.seed}")
+        if not 0 <= self.workers <= MAX_WORKERS:
+            raise PredictorError(f"--workers must be in 0..{MAX_WORKERS}, got {self.workers}")
+        if Path(self.out).exists() and not Path(self.out).is_dir():
+            raise PredictorError(f"-o/--out {self.out}: exists and is not a folder")
         Loss(self.loss)
         if self.leftover not in LEFTOVER:
             raise PredictorError(f"--leftover must be one of {', '.join(LEFTOVER)}, got {self.leftover!r}")
@@ -258,37 +272,37 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 
 
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
-@click.option("--shards", multiple=True, type=click.Path(path_type=Path), help="Training shard directory "
+@click.option("--shards", multiple=True, type=InputPath(), help="Training shard directory "
               "(repeatable: real and synthetic).")
-@click.option("--eval-shards", multiple=True, type=click.Path(path_type=Path), help="Test shards, "
+@click.option("--eval-shards", multiple=True, type=InputPath(), help="Test shards, "
               "evaluated every epoch (repeatable).")
-@click.option("-o", "--out", required=True, type=click.Path(path_type=Path), help="Run folder.")
-@click.option("--epochs", default=10, show_default=True, type=int)
+@click.option("-o", "--out", required=True, type=OutputDir(), help="Run folder.")
+@click.option("--epochs", default=10, show_default=True, type=click.IntRange(1, MAX_EPOCHS))
 @click.option("--loss", type=click.Choice([m.value for m in Loss]), default="multimodality", show_default=True)
 @click.option("--mix", type=click.Choice(["none", "balanced"]), default="none", show_default=True,
               help="balanced: every batch half real (kitti), half synthetic.")
 @click.option("--synthetic", type=click.Choice(["none", "on-the-fly"]), default="none", show_default=True,
               help="on-the-fly: add fresh synthetic samples every epoch, generated in the loader workers.")
-@click.option("--synthetic-per-epoch", default=16000, show_default=True, type=click.IntRange(min=1),
+@click.option("--synthetic-per-epoch", default=16000, show_default=True, type=click.IntRange(1, MAX_SAMPLES),
               help="--synthetic on-the-fly: generated samples per epoch (all processes).")
-@click.option("--batch-size", default=64, show_default=True, type=int, help="Per process.")
-@click.option("--lr", default=1e-3, show_default=True, type=float)
+@click.option("--batch-size", default=64, show_default=True, type=click.IntRange(1, MAX_BATCH), help="Per process.")
+@click.option("--lr", default=1e-3, show_default=True, type=Finite(0, MAX_LR, min_open=True))
 @click.option("--schedule", type=click.Choice(["cosine", "constant"]), default="cosine", show_default=True,
               help="Learning rate: cosine decay to 0 over the run (--max-steps or --epochs), or constant.")
-@click.option("--seed", default=0, show_default=True, type=int)
-@click.option("--max-steps", type=int, help="Stop after this many optimiser steps.")
+@click.option("--seed", default=0, show_default=True, type=seed_type(SEED32_MAX), help=f"0..{SEED32_MAX}.")
+@click.option("--max-steps", type=click.IntRange(1, MAX_STEPS), help="Stop after this many optimiser steps.")
 @click.option("--limit", type=click.IntRange(min=1), help="First N samples of each training directory.")
 @click.option("--eval-limit", type=click.IntRange(min=1), help="First N samples of each eval directory.")
-@click.option("--width", default=256, show_default=True, type=click.IntRange(min=4),
+@click.option("--width", default=256, show_default=True, type=click.IntRange(4, MAX_WIDTH),
               help="Hidden size of every GRU and code; 256 = the paper, 64 = a quick CPU model.")
 @click.option("--no-attention", is_flag=True, help="Ablation: the controller state is the code itself.")
 @click.option("--no-velocity-prior", is_flag=True, help="Decode plain offsets, not residuals over the last "
               "observed step.")
-@click.option("--workers", default=1, show_default=True, type=click.IntRange(min=0))
-@click.option("--device", default="auto", show_default=True)
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(0, MAX_WORKERS))
+@click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:1 ...")
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True,
               help="auto: bf16 autocast on CPUs with AMX and on CUDA, else fp32.")
-@click.option("--threads", type=click.IntRange(min=1), help="Torch CPU threads per process.")
+@click.option("--threads", type=click.IntRange(1, MAX_THREADS), help="Torch CPU threads per process.")
 @click.option("--resume", is_flag=True, help="Continue from OUT/last.pt.")
 @click.option("--single-future", is_flag=True,
               help="Train on the first ground truth of each sample only (the paper's MSE and Variety rows).")

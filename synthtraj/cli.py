@@ -209,14 +209,18 @@ class _Progress:
 
     def __init__(self, total: int, label: str) -> None:
         self.bar = click.progressbar(length=total, label=label, file=sys.stderr, show_pos=True)
-        self.bar.__enter__()
+        self.started = False  # drawn from the first finished shard on: a run refused at once prints one line
         self.t0 = time.perf_counter()
 
     def __call__(self, entry: dict) -> None:
+        if not self.started:
+            self.bar.__enter__()
+            self.started = True
         self.bar.update(entry["count"])
 
     def finish(self, manifest: dict) -> None:
-        self.bar.__exit__(None, None, None)
+        if self.started:
+            self.bar.__exit__(None, None, None)
         n, dt = manifest["count"], time.perf_counter() - self.t0
         click.echo(f"{n} samples, {len(manifest['shards'])} shards, {manifest['bytes'] / max(n, 1):.0f} "
                    f"bytes/sample, {n / max(dt, 1e-9):.0f} samples/s")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +21,7 @@ from synthtraj.errors import SynthtrajError
 
 ENGINES = ("local", "ray")
 RAY_MISSING = "--engine ray needs Ray: pip install 'synthtraj[ray]'"
+CONNECT_TIMEOUT = 5.0  # seconds to reach --address HOST:PORT
 
 
 def import_ray():
@@ -45,6 +47,17 @@ class RayEngine:
     max_retries: int = 3  # resubmissions of a task whose worker died
     task: Callable[[tuple, int], dict] | None = None  # default samples.write_shard_task (tests inject faults)
 
+    def connect(self) -> None:
+        """Start or reach Ray now (before the output folder is touched); `__call__` then uses the session
+        and `close` shuts it down if this call started it."""
+        self._started = self._connect(import_ray())
+
+    def close(self) -> None:
+        ray = import_ray()
+        if getattr(self, "_started", False) and ray.is_initialized():
+            ray.shutdown()
+        self._started = False
+
     def __call__(self, args: tuple, shards: list[int]) -> Iterator[dict]:
         ray = import_ray()
         started = self._connect(ray)
@@ -69,9 +82,18 @@ class RayEngine:
                 ray.shutdown()
 
     def _connect(self, ray) -> bool:
-        """Initialise Ray unless it already is; True if this call started the session."""
+        """Initialise Ray unless it already is; True if this call started the session. A HOST:PORT that
+        accepts no TCP connection within CONNECT_TIMEOUT seconds fails at once (Ray itself retries for
+        minutes)."""
         if ray.is_initialized():
             return False
+        if self.address not in (None, "auto"):
+            host, _, port = self.address.removeprefix("ray://").rpartition(":")
+            try:
+                socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT).close()
+            except OSError as e:
+                reason = e.strerror or str(e) or type(e).__name__
+                raise SynthtrajError(f"--address {self.address}: cannot reach Ray ({reason})") from None
         kwargs = {"include_dashboard": False, "logging_level": logging.WARNING, "log_to_driver": True}
         try:
             if self.address is None:
@@ -126,15 +148,27 @@ def generate(out: str | os.PathLike, n: int, config, chain, seed: int = 0, shard
     """`samples.generate_dataset` on the chosen engine; returns the manifest. The output, resume and
     overwrite rules are the local engine's, and so are the bytes. With `engine="ray"`, `workers` is the
     CPU count of a local Ray started here (ignored when joining a cluster with `address`)."""
-    from synthtraj.samples import generate_dataset
+    from synthtraj.samples import generate_dataset, remove_output
+    from synthtraj.shards import PLAN
 
     address = check(engine, address)  # fails before anything is written
-    if engine == "local":
-        return generate_dataset(out, n, config, chain, seed=seed, shard_size=shard_size, workers=workers,
-                                resume=resume, overwrite=overwrite, on_shard=on_shard)
     if workers is not None and workers < 1:
         raise SynthtrajError(f"--workers must be >= 1, got {workers}")
-    ray_engine = RayEngine(address=address, num_cpus=workers, max_retries=max_retries)
-    # absolute: Ray workers on other nodes (or in other working directories) write to the same path
-    return generate_dataset(Path(out).absolute(), n, config, chain, seed=seed, shard_size=shard_size,
-                            resume=resume, overwrite=overwrite, on_shard=on_shard, engine=ray_engine)
+    ray_engine = None
+    if engine == "ray":
+        ray_engine = RayEngine(address=address, num_cpus=workers, max_retries=max_retries)
+        ray_engine.connect()  # a Ray that cannot be reached fails before the output folder is touched
+        # absolute: Ray workers on other nodes (or in other working directories) write to the same path
+        out, workers = Path(out).absolute(), None
+    created, had_plan = not Path(out).exists(), (Path(out) / PLAN).exists()
+    try:
+        return generate_dataset(out, n, config, chain, seed=seed, shard_size=shard_size, workers=workers,
+                                resume=resume, overwrite=overwrite, on_shard=on_shard, engine=ray_engine)
+    except Exception:
+        d = Path(out)
+        if not (resume or had_plan) and (d / PLAN).exists() and not any(d.glob("shard-*.mcap")):
+            remove_output(d, created)  # failed before its first shard: nothing to resume, nothing left
+        raise
+    finally:
+        if ray_engine is not None:
+            ray_engine.close()

@@ -80,6 +80,8 @@ class OutputDir(click.ParamType):
 
     def convert(self, value, param, ctx):
         path = _not_empty(value, param, ctx, self)
+        if path.is_file():
+            self.fail(f"{path} is a file, not a folder.", param, ctx)
         if path.exists() and not path.is_dir():
             self.fail(f"{path} exists and is not a folder.", param, ctx)
         for up in path.parents:  # a file where a folder of the path should be

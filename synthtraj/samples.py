@@ -21,11 +21,14 @@ of workers, and an interrupted run can resume.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import multiprocessing
 import os
+import signal
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -541,6 +544,21 @@ def _init_worker(config: GeneratorConfig, chain: MarkovChain, seed: int, out: st
                    shard_size=shard_size)
 
 
+def _init_pool_worker(*args) -> None:
+    """`_init_worker` in a pool process that ends with its parent: SIGKILL when the parent dies (Linux
+    PR_SET_PDEATHSIG), so after a `kill -9` of `generate` no orphan prints BrokenPipeError tracebacks; Ctrl-C
+    is left to the parent, which stops the pool."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: orphans end at their next write instead
+        pass
+    parent = multiprocessing.parent_process()
+    if parent is not None and os.getppid() != parent.pid:  # the parent died before prctl took effect
+        os._exit(0)
+    _init_worker(*args)
+
+
 def _write_one(shard: int) -> dict:
     """Generate and write one shard (a pool task); returns its manifest entry."""
     from synthtraj.shards import write_shard
@@ -631,7 +649,7 @@ def generate_dataset(out: str | os.PathLike, n: int, config: GeneratorConfig, ch
     else:
         methods = multiprocessing.get_all_start_methods()
         ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-        pool = ctx.Pool(workers, initializer=_init_worker, initargs=args)
+        pool = ctx.Pool(workers, initializer=_init_pool_worker, initargs=args)
         results = pool.imap_unordered(_write_one, todo)
     try:
         for e in results:
@@ -676,8 +694,25 @@ def convert_kitti(root: str | os.PathLike, out: str | os.PathLike, split: str = 
     windows = kitti.iter_windows(root, split, protocol)  # checks the folder before anything is written
     metadata = {"source": "kitti", "split": split, "protocol": protocol,
                 "kitti_sha256": kitti.source_hashes(root), "synthtraj_version": __version__}
+    created = not Path(out).exists()
     d = prepare_output(out, overwrite=overwrite)
-    with ShardWriter(d, shard_size=shard_size, metadata=metadata, on_shard=on_shard) as w:
-        for i, win in enumerate(windows):
-            w.write(kitti_sample(i, win, split, protocol))
+    try:
+        with ShardWriter(d, shard_size=shard_size, metadata=metadata, on_shard=on_shard) as w:
+            for i, win in enumerate(windows):
+                w.write(kitti_sample(i, win, split, protocol))
+    except Exception:  # an unreadable map, a full disk: no half-converted folder is left
+        remove_output(d, created)
+        raise
     return w.manifest
+
+
+def remove_output(d: Path, created: bool) -> None:
+    """Undo a run that failed: this package's files in d (shards, plan, manifest, temp files), and d itself
+    when the run created it."""
+    from synthtraj.shards import _ours
+
+    for p in d.iterdir():
+        if _ours(p.name):
+            p.unlink(missing_ok=True)
+    if created and not any(d.iterdir()):
+        d.rmdir()

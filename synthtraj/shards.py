@@ -467,6 +467,8 @@ class _OpenShard:
         size = path.stat().st_size if path.is_file() else -1
         if size < 0:
             raise ShardError(f"{path}: shard file missing")
+        if path.is_symlink() and not path.resolve().is_relative_to(path.parent.resolve()):
+            raise ShardError(f"{path}: a link to {path.resolve()}, outside the shard directory (refused)")
         if size != entry["bytes"]:
             raise ShardError(f"{path}: {size} bytes, the manifest says {entry['bytes']} (truncated or changed)")
         if verify and _sha256(path) != entry["sha256"]:
