@@ -10,6 +10,7 @@ optimizer, config, train_config, epoch, step, best_metric, metric). `--resume` c
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -29,6 +30,7 @@ from predictor.data import BalancedBatchSampler, ShardDataset, collate, mirror
 from predictor.evaluate import evaluate_model, load_checkpoint, trajectories
 from predictor.losses import LEFTOVER, Loss, loss_fn
 from predictor.model import ModelConfig, Predictor, fit_anchors
+from synthtraj.files import atomic_write
 from synthtraj.options import MAX_THREADS, MAX_WORKERS, SEED32_MAX, Finite, InputPath, OutputDir, seed_type
 
 MAX_EPOCHS = 100_000  # documented maxima of the training options
@@ -99,9 +101,27 @@ class TrainConfig:
 
 
 def _atomic_save(obj: dict, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    """torch.save into memory, then one atomic write: a full disk is an OSError naming `path` (torch's own
+    writer turns it into a RuntimeError) and leaves no temp file."""
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    with atomic_write(path) as f:
+        f.write(buf.getbuffer())
+
+
+def _write_metrics(path: Path, record: dict) -> None:
+    """Rewrite metrics.jsonl atomically with `record` as its last line; lines of this and later epochs (left by
+    a run that stopped before their checkpoint) are dropped, so every line has its checkpoint."""
+    lines = []
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                if json.loads(line)["epoch"] < record["epoch"]:
+                    lines.append(line)
+            except (ValueError, KeyError, TypeError):
+                continue
+    with atomic_write(path, "w") as f:
+        f.write("".join(ln + "\n" for ln in [*lines, json.dumps(record)]))
 
 
 def _distributed() -> tuple[int, int, int]:
@@ -134,8 +154,14 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, log=print) -> dict:
             device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
             torch.cuda.set_device(device)
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    created = not Path(cfg.out).exists()
     try:
         return _train(cfg, model_cfg, rank, world, device, log)
+    except Exception:
+        out = Path(cfg.out)
+        if rank == 0 and created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()  # a run that failed before its first checkpoint leaves no empty folder
+        raise
     finally:
         if world > 1:
             dist.destroy_process_group()
@@ -255,11 +281,10 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
             state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "config": model_cfg.to_dict(),
                      "train_config": asdict(cfg), "epoch": epoch, "step": step, "best_metric": best_metric,
                      "metric": "eval_fde_4s" if eval_ds is not None else "train_loss"}
-            with open(out / "metrics.jsonl", "a") as f:
-                f.write(json.dumps(record) + "\n")
-            _atomic_save(state, last)
+            _atomic_save(state, last)  # the checkpoint first: metrics.jsonl never lists an epoch without it
             if improved:
                 _atomic_save(state, best)
+            _write_metrics(out / "metrics.jsonl", record)
             shown = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in record.items()}
             log(json.dumps(shown))
         if world > 1:
