@@ -19,10 +19,12 @@ import io
 import json
 import os
 import shutil
+import signal
 import stat
 import subprocess
 import sys
 import tempfile
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -696,3 +698,70 @@ def test_disk_full(command: str, world: World, tmp_path: Path) -> None:
     errors = [ln for ln in (p.stdout + p.stderr).splitlines() if ln.startswith("error: ")]
     assert len(errors) == 1 and "File too large" in errors[0] and str(tmp_path) in errors[0], p.stderr
     assert snapshot(world.base, tmp_path) == before, sorted(set(snapshot(world.base, tmp_path)) ^ set(before))
+
+
+# ------------------------------------------------------------------------------------------------- the rest
+def test_ray_address_that_refuses_fails_fast_and_leaves_nothing(tmp_path: Path) -> None:
+    """--address HOST:PORT where nothing listens: one line within seconds (a TCP probe, not Ray's minutes of
+    retries), and no output folder or plan."""
+    pytest.importorskip("ray")
+    res = CliRunner().invoke(cli, ["generate", "-o", str(tmp_path / "out"), *GEN, "--engine", "ray",
+                                   "--address", "127.0.0.1:1"])
+    assert_one_line(res, [], ("--address 127.0.0.1:1", "cannot reach Ray"))
+    assert not (tmp_path / "out").exists()
+
+
+def test_metrics_line_only_after_its_checkpoint(world: World, tmp_path: Path, monkeypatch) -> None:
+    """A checkpoint write that fails in epoch 1 (disk full): exit 2, last.pt still holds epoch 0, and
+    metrics.jsonl lists epoch 0 only."""
+    real, calls = train._atomic_save, []
+
+    def failing(obj, path):
+        calls.append(path.name)
+        if obj.get("epoch") == 1:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real(obj, path)
+
+    monkeypatch.setattr(train, "_atomic_save", failing)
+    out = tmp_path / "run"
+    res = CliRunner().invoke(train.main, ["--shards", str(world.shards), "-o", str(out), *FAST_TRAIN,
+                                          "--epochs", "2"])
+    assert res.exit_code == 2 and res.output.strip().splitlines()[-1].startswith("error: "), res.output
+    lines = [json.loads(s) for s in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in lines] == [0]
+    import torch
+
+    assert torch.load(out / "last.pt", weights_only=True)["epoch"] == 0
+    assert sorted(p.name for p in out.iterdir()) == ["best.pt", "last.pt", "metrics.jsonl"]  # no temp file
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_pool_workers_end_quietly_when_generate_is_killed(tmp_path: Path) -> None:
+    """kill -9 of `generate` (the parent only): its pool workers end at once, with no BrokenPipeError
+    traceback on the shared stderr."""
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    p = subprocess.Popen([sys.executable, "-m", "synthtraj.cli", "generate", "-o", str(out), "--n", "400",
+                          "--shard-size", "10", "--workers", "2"], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, text=True, env=env)
+    kids: list[str] = []
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not list(out.glob("shard-*.mcap")) and p.poll() is None:
+            time.sleep(0.02)
+        kids = Path(f"/proc/{p.pid}/task/{p.pid}/children").read_text().split()
+        assert len(kids) == 2, kids
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(timeout=30)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and any(Path(f"/proc/{k}").exists() for k in kids):
+            time.sleep(0.05)
+        assert not any(Path(f"/proc/{k}").exists() for k in kids)
+        assert "Traceback" not in p.stderr.read()
+    finally:
+        for k in kids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(int(k), signal.SIGKILL)
+        if p.poll() is None:
+            p.kill()
+        p.stderr.close()
