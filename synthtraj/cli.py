@@ -308,11 +308,11 @@ def convert(kitti_dir: Path, output: Path, split: str, protocol: str, shard_size
 
 
 @cli.command("compare")
-@click.argument("real", type=click.Path(path_type=Path))
-@click.argument("synthetic", type=click.Path(path_type=Path))
-@click.option("--png", type=click.Path(path_type=Path, dir_okay=False),
+@click.argument("real", type=InputPath())
+@click.argument("synthetic", type=InputPath())
+@click.option("--png", type=OutputFile(),
               help="Draw each statistic's two distributions overlaid (real blue, synthetic orange) into this PNG.")
-@click.option("--json", "json_path", type=click.Path(path_type=Path, dir_okay=False),
+@click.option("--json", "json_path", type=OutputFile(),
               help="Write the full report (every statistic, the reference split) as JSON. Written atomically.")
 def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | None) -> None:
     """Realism report of the SYNTHETIC shard directory against the REAL one.
@@ -324,9 +324,6 @@ def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | Non
     from synthtraj import compare as cmp
     from synthtraj.shards import write_json_atomic
 
-    for flag, path in (("--png", png), ("--json", json_path)):
-        if path is not None and not path.parent.is_dir():
-            raise click.UsageError(f"{flag} {path}: folder {path.parent} does not exist")
     t0 = time.perf_counter()
     report, real_m, syn_m = cmp.compare(real, synthetic)
     dt = time.perf_counter() - t0

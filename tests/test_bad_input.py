@@ -1,7 +1,7 @@
 """Every bad input of every command ends as one line `error: …` naming the flag or file, exit code 2, no traceback,
 and leaves the file system as it was (names, sizes and mtimes of every file under the test folders).
 
-Commands: synthtraj fit-chain, generate, convert, inspect; predictor train, evaluate, experiments. Categories:
+Commands: synthtraj fit-chain, generate, convert, inspect, compare; predictor train, evaluate, experiments. Categories:
 option values (ranges, finite floats, seeds, documented maxima, impossible combinations), input files (missing,
 malformed, edited chain files), output paths (empty, a file, a folder, a special file, a missing folder, a
 folder that cannot be written), and a full disk (RLIMIT_FSIZE in a subprocess).
@@ -546,6 +546,34 @@ add("convert -o special", "synthtraj", lambda w, t: ["convert", w.kitti, "-o", w
 add("convert -o not empty", "synthtraj", lambda w, t: ["convert", w.kitti, "-o", w.ro], ("-o/--output", "not empty"))
 add("convert -o read-only", "synthtraj", lambda w, t: ["convert", w.kitti, "-o", w.ro / "k"], ("ro",), ro=True)
 add("synthtraj unknown command", "synthtraj", lambda w, t: ["bogus"], ("bogus",))
+
+# compare
+def _cmp(*extra, real=None, syn=None):
+    return lambda w, t: ["compare", real(w, t) if real else w.test, syn(w, t) if syn else w.shards, *extra]
+
+
+add("compare REAL missing", "synthtraj", _cmp(real=lambda w, t: t / "gone"), ("gone",))
+add("compare SYNTHETIC missing", "synthtraj", _cmp(syn=lambda w, t: t / "gone"), ("gone",))
+add("compare REAL empty string", "synthtraj", _cmp(real=lambda w, t: ""), ("REAL", "empty"))
+add("compare SYNTHETIC empty string", "synthtraj", _cmp(syn=lambda w, t: ""), ("SYNTHETIC", "empty"))
+add("compare REAL empty folder", "synthtraj", _cmp(real=lambda w, t: w.empty), ("manifest.json",))
+add("compare REAL a file", "synthtraj", _cmp(real=lambda w, t: w.file), lambda w, t: (w.file,))
+add("compare SYNTHETIC no manifest", "synthtraj", _cmp(syn=lambda w, t: w.extra["shards:no_manifest"]),
+    ("manifest.json",))
+add("compare SYNTHETIC truncated", "synthtraj", _cmp(syn=lambda w, t: w.extra["shards:truncated"]),
+    lambda w, t: (w.extra["shards:truncated"],))
+add("compare SYNTHETIC link outside", "synthtraj", _cmp(syn=lambda w, t: w.extra["shards:link_outside"]),
+    lambda w, t: (w.extra["shards:link_outside"],))
+add("compare missing SYNTHETIC", "synthtraj", lambda w, t: ["compare", w.test], ("SYNTHETIC",))
+for opt in ("--png", "--json"):
+    add(f"compare {opt} empty", "synthtraj", _cmp(opt, ""), (opt, "empty"))
+    add(f"compare {opt} folder", "synthtraj", lambda w, t, o=opt: _cmp(o, w.empty)(w, t), (opt, "folder"))
+    add(f"compare {opt} special", "synthtraj", lambda w, t, o=opt: _cmp(o, w.fifo)(w, t),
+        (opt, "not a regular file"))
+    add(f"compare {opt} missing folder", "synthtraj", lambda w, t, o=opt: _cmp(o, t / "no" / "x")(w, t),
+        (opt, "does not exist"))
+    add(f"compare {opt} read-only", "synthtraj", lambda w, t, o=opt: _cmp(o, w.ro / "x")(w, t),
+        ("ro", "Permission denied"), ro=True)
 
 # predictor train
 TRAIN_BAD = {"--epochs": ["0", "-1", "x", str(10**9)], "--batch-size": ["0", "-1", "x", str(10**6)],
