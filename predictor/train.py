@@ -215,7 +215,11 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
                             num_workers=cfg.workers, collate_fn=collate, persistent_workers=cfg.workers > 0)
     if ckpt is None and model_cfg.anchors:  # before DDP, which broadcasts rank 0's buffers
         past, fut = _anchor_trajectories(cfg, model_cfg)
-        model.anchors.copy_(torch.from_numpy(fit_anchors(past, fut, model_cfg, seed=cfg.seed)))
+        try:
+            anchors = fit_anchors(past, fut, model_cfg, seed=cfg.seed)
+        except ValueError as e:
+            raise PredictorError(f"--shards: {e} to fit the anchors on (more samples, or --no-anchors)") from None
+        model.anchors.copy_(torch.from_numpy(anchors))
     net = DistributedDataParallel(model) if world > 1 else model
     bf16 = use_bf16(cfg.precision, device)
     criterion = loss_fn(cfg.loss, cfg.leftover)

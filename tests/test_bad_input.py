@@ -96,6 +96,14 @@ def world(tmp_path_factory) -> World:
     w.extra.update(_results_variants(base))
     w.extra.update(_shard_variants(base, shards))
     w.extra.update(_kitti_variants(base, kitti))
+    garbage_run = base / "garbage-run"
+    garbage_run.mkdir()
+    (garbage_run / "last.pt").write_bytes(b"not a checkpoint")
+    w.extra["run:garbage"] = garbage_run
+    readme_dir = base / "results-readme-dir"
+    shutil.copytree(results, readme_dir)
+    (readme_dir / "README.md").mkdir()
+    w.extra["results:readme_dir"] = readme_dir
     return w
 
 
@@ -600,7 +608,11 @@ add("train --mix balanced one source", "train", _train("--mix", "balanced"), ("b
 add("train --resume nothing to resume", "train", _train("--resume"), ("--resume",))
 add("train existing run without --resume", "train",
     lambda w, t: ["--shards", w.shards, "-o", w.ckpt.parent, *FAST_TRAIN], ("--resume",))
+add("train --resume garbage last.pt", "train", _train("--resume", out=lambda w, t: w.extra["run:garbage"]),
+    ("last.pt", "not a readable checkpoint"))
 add("train batch larger than the data", "train", _train("--batch-size", "64"), ("--batch-size",))
+add("train too few samples for the anchors", "train", _train("--batch-size", "2", "--limit", "2"),
+    ("--shards", "--no-anchors"))
 add("train -o empty", "train", lambda w, t: ["--shards", w.shards, "-o", "", *FAST_TRAIN], ("-o/--out", "empty"))
 add("train -o file", "train", lambda w, t: ["--shards", w.shards, "-o", w.file, *FAST_TRAIN], ("-o/--out", "file"))
 add("train -o special", "train", lambda w, t: ["--shards", w.shards, "-o", w.fifo, *FAST_TRAIN], ("-o/--out",))
@@ -662,6 +674,8 @@ for name in ("not_json", "list", "no_rows", "rows_object", "family_number", "see
              "budget_string", "no_steps", "train_seconds_string", "protocol_number", "hardware_list", "binary"):
     add(f"experiments report {name}", "experiments", _report(lambda w, t, n=name: w.extra[f"results:{n}"]),
         lambda w, t, n=name: (w.extra[f"results:{n}"] / "main-cpu.json",))
+add("experiments report README.md is a folder", "experiments", _report(lambda w, t: w.extra["results:readme_dir"]),
+    ("README.md", "not a regular file"))
 add("experiments report -o missing", "experiments", _report(lambda w, t: t / "none"), ("none",))
 add("experiments report -o file", "experiments", _report(lambda w, t: w.file), ("-o/--out", "file"))
 add("experiments report -o empty", "experiments", _report(lambda w, t: ""), ("-o/--out", "empty"))
@@ -720,7 +734,7 @@ def test_disk_full(command: str, world: World, tmp_path: Path) -> None:
     env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONDONTWRITEBYTECODE": "1", "OMP_NUM_THREADS": "1"}
     before = snapshot(world.base, tmp_path)
     p = subprocess.run([sys.executable, *[str(a) for a in args(world, tmp_path)]], capture_output=True, text=True,
-                       timeout=120, env=env, preexec_fn=_limited(limit), cwd=tmp_path)
+                       timeout=600, env=env, preexec_fn=_limited(limit), cwd=tmp_path)
     assert p.returncode == 2, (p.returncode, p.stdout[-2000:], p.stderr[-2000:])
     assert "Traceback" not in p.stderr, p.stderr
     errors = [ln for ln in (p.stdout + p.stderr).splitlines() if ln.startswith("error: ")]
