@@ -29,7 +29,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -254,7 +253,7 @@ def _shard_variants(base: Path, shards: Path) -> dict[str, Path]:
     linked = base / "linked"
     shutil.copytree(shards, linked)
     outside = base / "outside.mcap"
-    first = sorted(linked.glob("shard-*.mcap"))[0]
+    first = min(linked.glob("shard-*.mcap"))
     shutil.copyfile(first, outside)
     first.unlink()
     first.symlink_to(outside)
@@ -265,7 +264,7 @@ def _shard_variants(base: Path, shards: Path) -> dict[str, Path]:
     out["shards:no_manifest"] = no_manifest
     truncated = base / "truncated-shard"
     shutil.copytree(shards, truncated)
-    shard = sorted(truncated.glob("shard-*.mcap"))[0]
+    shard = min(truncated.glob("shard-*.mcap"))
     shard.write_bytes(shard.read_bytes()[:100])
     out["shards:truncated"] = truncated
     return out
@@ -733,8 +732,8 @@ def test_disk_full(command: str, world: World, tmp_path: Path) -> None:
     args, limit = DISK_FULL[command]
     env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONDONTWRITEBYTECODE": "1", "OMP_NUM_THREADS": "1"}
     before = snapshot(world.base, tmp_path)
-    p = subprocess.run([sys.executable, *[str(a) for a in args(world, tmp_path)]], capture_output=True, text=True,
-                       timeout=600, env=env, preexec_fn=_limited(limit), cwd=tmp_path)
+    p = subprocess.run([sys.executable, *[str(a) for a in args(world, tmp_path)]], check=False, capture_output=True,
+                       text=True, timeout=600, env=env, preexec_fn=_limited(limit), cwd=tmp_path)
     assert p.returncode == 2, (p.returncode, p.stdout[-2000:], p.stderr[-2000:])
     assert "Traceback" not in p.stderr, p.stderr
     errors = [ln for ln in (p.stdout + p.stderr).splitlines() if ln.startswith("error: ")]
