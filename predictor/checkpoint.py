@@ -3,6 +3,7 @@ best_metric, metric; `batch` and `rng` in mid-epoch ones), written atomically an
 
 from __future__ import annotations
 
+import io
 import os
 from pathlib import Path
 
@@ -16,9 +17,12 @@ CHECKPOINT_KEYS = ("model", "optimizer", "config", "epoch", "best_metric")
 
 
 def save_checkpoint(state: dict, path: Path) -> None:
-    """torch.save through `atomic_write`: a reader never sees half a checkpoint."""
+    """torch.save into memory, then one `atomic_write`: a reader never sees half a checkpoint, and a full disk
+    is an OSError naming `path` (torch's own writer turns it into a RuntimeError) that leaves no temp file."""
+    buf = io.BytesIO()
+    torch.save(state, buf)
     with atomic_write(path) as f:
-        torch.save(state, f)
+        f.write(buf.getbuffer())
 
 
 def load_checkpoint(path: str | os.PathLike, device: torch.device | str = "cpu") -> tuple[Predictor, dict]:

@@ -25,6 +25,18 @@ from predictor.errors import PredictorError
 from predictor.metrics import MetricAccumulator, format_markdown, format_table
 from predictor.model import ModelConfig, Predictor
 from synthtraj.files import write_atomic
+from synthtraj.options import (
+    MAX_THREADS,
+    MAX_WORKERS,
+    SEED32_MAX,
+    InputPath,
+    OutputDir,
+    OutputFile,
+    seed_type,
+)
+
+MAX_BATCH = 65536
+MAX_PNGS = 1000
 
 
 @torch.inference_mode()
@@ -107,26 +119,28 @@ def write_text_atomic(path: Path, text: str) -> None:
 
 # ------------------------------------------------------------------------------------------------- CLI
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
-@click.option("--checkpoint", type=click.Path(path_type=Path), help="A checkpoint written by predictor.train.")
+@click.option("--checkpoint", type=InputPath(), help="A checkpoint written by predictor.train.")
 @click.option("--baseline", type=click.Choice(BASELINES), help="Evaluate a baseline instead: constant velocity, "
               "least squares, a constant-velocity Kalman filter (noise fitted on --train-shards), an MLP to K "
               "futures (trained on --train-shards with the best-of-K loss) or one to a single future (mlp1).")
-@click.option("--shards", "shards", multiple=True, required=True, type=click.Path(path_type=Path),
+@click.option("--shards", "shards", multiple=True, required=True, type=InputPath(),
               help="Test shard directory (repeatable), e.g. kitti-test/.")
-@click.option("--train-shards", multiple=True, type=click.Path(path_type=Path),
+@click.option("--train-shards", multiple=True, type=InputPath(),
               help="Train shards to fit the linear, kalman and mlp baselines on (kitti-train/).")
-@click.option("--seed", default=0, show_default=True, type=int, help="--baseline mlp: weights and batch order.")
-@click.option("--batch-size", default=256, show_default=True, type=click.IntRange(min=1))
+@click.option("--seed", default=0, show_default=True, type=seed_type(SEED32_MAX),
+              help="--baseline mlp: weights and batch order.")
+@click.option("--batch-size", default=256, show_default=True, type=click.IntRange(1, MAX_BATCH))
 @click.option("--limit", type=click.IntRange(min=1), help="Only the first N samples of each directory.")
-@click.option("--json", "json_path", type=click.Path(path_type=Path), help="Also write the metrics as JSON.")
-@click.option("--markdown", type=click.Path(path_type=Path), help="Also write the table as markdown.")
-@click.option("--png", type=click.Path(path_type=Path), help="Draw predictions over maps into this folder.")
-@click.option("--png-count", default=8, show_default=True, type=click.IntRange(min=1))
+@click.option("--json", "json_path", type=OutputFile(), help="Also write the metrics as JSON.")
+@click.option("--markdown", type=OutputFile(), help="Also write the table as markdown.")
+@click.option("--png", type=OutputDir(), help="Draw predictions over maps into this folder.")
+@click.option("--png-count", default=8, show_default=True, type=click.IntRange(1, MAX_PNGS),
+              help=f"Pictures for --png (1..{MAX_PNGS}).")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:1 ...")
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True,
               help="auto: bf16 autocast on CPUs with AMX and on CUDA, else fp32.")
-@click.option("--workers", default=1, show_default=True, type=click.IntRange(min=0))
-@click.option("--threads", type=click.IntRange(min=1), help="Torch CPU threads (default: all cores).")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(0, MAX_WORKERS))
+@click.option("--threads", type=click.IntRange(1, MAX_THREADS), help="Torch CPU threads (default: all cores).")
 def main(checkpoint, baseline, shards, train_shards, seed, batch_size, limit, json_path, markdown, png,
          png_count, device, precision, workers, threads) -> None:
     """ADE/FDE at 1-4 s of a checkpoint or baseline on test shards (MANTRA's best-of-K protocol)."""
@@ -134,6 +148,8 @@ def main(checkpoint, baseline, shards, train_shards, seed, batch_size, limit, js
         raise PredictorError("give exactly one of --checkpoint or --baseline")
     if baseline not in (None, "cv") and not train_shards:
         raise PredictorError(f"--baseline {baseline} needs --train-shards (the split it is fitted on)")
+    if train_shards and baseline in (None, "cv"):
+        raise PredictorError(f"--train-shards is only for --baseline {', '.join(b for b in BASELINES if b != 'cv')}")
     set_threads(threads)
     dev = pick_device(device)
     model, ckpt = (load_checkpoint(checkpoint, dev) if checkpoint else (None, None))

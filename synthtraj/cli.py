@@ -13,7 +13,21 @@ from pathlib import Path
 import click
 
 from synthtraj import __version__
-from synthtraj.errors import SynthtrajError
+from synthtraj.errors import SynthtrajError, os_error_message
+from synthtraj.options import (
+    MAX_BRANCHING,
+    MAX_CLUSTERS,
+    MAX_LANE_WIDTH,
+    MAX_SIDEWALK,
+    MAX_WORKERS,
+    SEED32_MAX,
+    SEED_MAX,
+    Finite,
+    InputPath,
+    OutputDir,
+    OutputFile,
+    seed_type,
+)
 
 
 class CliError(click.ClickException):
@@ -26,13 +40,15 @@ class CliError(click.ClickException):
 
 
 class OneLineErrors:
-    """Mixin for click commands and groups: usage errors and library errors end as `error: …`, exit 2."""
+    """Mixin for click commands and groups: usage errors, library errors and I/O errors (permission, disk full,
+    file too large, is a directory: `error: PATH: reason`) end as one line `error: …`, exit 2. The library's
+    writers remove their temp files before the error gets here."""
 
     def make_context(self, info_name, args, parent=None, **extra):
         try:
             return super().make_context(info_name, args, parent=parent, **extra)
         except click.UsageError as e:
-            raise CliError(e.format_message()) from None
+            raise CliError(_usage_message(e)) from None
 
     def invoke(self, ctx: click.Context):
         try:
@@ -40,7 +56,19 @@ class OneLineErrors:
         except SynthtrajError as e:
             raise CliError(str(e)) from None
         except click.UsageError as e:
-            raise CliError(e.format_message()) from None
+            raise CliError(_usage_message(e)) from None
+        except OSError as e:
+            raise CliError(os_error_message(e)) from None
+
+
+def _usage_message(e: click.UsageError) -> str:
+    """click's message; a bad value as `--flag: message` (the flag as written in --help)."""
+    if isinstance(e, click.BadParameter) and not isinstance(e, click.MissingParameter) and e.param is not None \
+            and e.param_hint is None:
+        p = e.param
+        name = "/".join(p.opts) if isinstance(p, click.Option) else p.human_readable_name
+        return f"{name}: {e.message}"
+    return e.format_message()
 
 
 class Group(OneLineErrors, click.Group):
@@ -91,16 +119,17 @@ def _dataset_options(f):
 
 
 @cli.command("fit-chain")
-@click.argument("path", type=click.Path(path_type=Path))
-@click.option("-o", "--output", required=True, type=click.Path(path_type=Path, dir_okay=False),
+@click.argument("path", type=InputPath())
+@click.option("-o", "--output", required=True, type=OutputFile(),
               help="Chain file to write (.npz); its folder must exist. Written atomically.")
-@click.option("--clusters", default=40, show_default=True, type=click.IntRange(min=1),
-              help="K-means clusters C over the (rho m, theta deg) offsets.")
+@click.option("--clusters", default=40, show_default=True, type=click.IntRange(1, MAX_CLUSTERS),
+              help=f"K-means clusters C over the (rho m, theta deg) offsets (1..{MAX_CLUSTERS}).")
 @click.option("--order", default=2, show_default=True, type=click.IntRange(1, 3),
               help="States are N consecutive clusters (1..3).")
 @click.option("--split", type=click.Choice(["train", "test", "all"]),
               help="kitti: drives to fit on (DESIRE split; default train).")
-@click.option("--seed", default=0, show_default=True, type=int, help="K-means seed.")
+@click.option("--seed", default=0, show_default=True, type=seed_type(SEED32_MAX),
+              help=f"K-means seed (0..{SEED32_MAX}).")
 @click.option("--classes",
               help="Tracks to fit on: vehicles (default; kitti Car, Van, Truck, the embedded chain's choice; "
                    "av2 vehicle, bus; tracks car, van, truck, bus, vehicle, any case), all, or a comma list "
@@ -119,8 +148,6 @@ def fit_chain(path: Path, output: Path, clusters: int, order: int, split: str | 
     from synthtraj.datasets import Filters, fit_tracks
 
     t0 = time.perf_counter()
-    if not output.parent.is_dir():
-        raise click.UsageError(f"-o/--output {output}: folder {output.parent} does not exist")
     config = ChainConfig(clusters=clusters, order=order, seed=seed)
     tracks, sources, provenance = fit_tracks(path, fmt, split, Filters(classes, min_speed, still_time,
                                                                        focal_only), hz)
@@ -132,15 +159,15 @@ def fit_chain(path: Path, output: Path, clusters: int, order: int, split: str | 
 
 
 @cli.command("inspect")
-@click.argument("path", type=click.Path(path_type=Path))
-@click.option("--png", type=click.Path(path_type=Path, dir_okay=False),
+@click.argument("path", type=InputPath())
+@click.option("--png", type=OutputFile(),
               help="Chain files: draw the clusters in (rho m, theta deg), coloured by cluster, into this PNG. "
                    "Shard directories: a grid of samples like the paper's Fig. 1 (purple road, pink sidewalk, "
                    "red past, green futures; the vehicle drives up).")
 @click.option("--n", "n_png", type=click.IntRange(1, 100000),
               help="Shard directories: samples in the --png grid (default 12, at most 100) or the --foxglove view "
                    "(default 100), evenly spaced over the set.")
-@click.option("--foxglove", type=click.Path(path_type=Path, dir_okay=False),
+@click.option("--foxglove", type=OutputFile(),
               help="Shard directories: write a companion MCAP for Foxglove (foxglove.Grid map in Fig. 1 colours, "
                    "foxglove.RawImage, past and futures as foxglove.SceneUpdate line strips), one sample per "
                    "second of log time. Needs pip install 'synthtraj[foxglove]'.")
@@ -152,12 +179,15 @@ def inspect(path: Path, png: Path | None, n_png: int | None, foxglove: Path | No
     if path.is_dir():
         _inspect_shards(path, png, n_png, check, foxglove)
         return
+    if not path.exists():
+        what = "chain file" if path.suffix == ".npz" and not check else "shard directory"
+        raise CliError(f"{path}: no such {what}")
+    if check:
+        raise CliError(f"{path}: --check needs a shard directory, this is a file")
     if foxglove is not None:
         raise click.UsageError(f"--foxglove needs a shard directory, {path} is not one")
     from synthtraj.chain import MarkovChain, cluster_image
 
-    if png is not None and not png.parent.is_dir():
-        raise click.UsageError(f"--png {png}: folder {png.parent} does not exist")
     chain = MarkovChain.load(path)
     _print_summary(chain.summary())
     if png is not None:
@@ -174,8 +204,6 @@ def _inspect_shards(path: Path, png: Path | None, n_png: int | None, check: bool
     from synthtraj.maps import render_grid
     from synthtraj.shards import ShardReader
 
-    if png is not None and not png.parent.is_dir():
-        raise click.UsageError(f"--png {png}: folder {png.parent} does not exist")
     if png is not None and (n_png or 12) > 100:
         raise click.UsageError(f"--n {n_png}: at most 100 samples in a --png grid")
     if check:
@@ -208,9 +236,9 @@ def _workers(value: str) -> int | None:
     try:
         n = int(value)
     except ValueError:
-        raise click.UsageError(f"--workers must be 'auto' or an integer >= 1, got {value!r}") from None
-    if n < 1:
-        raise click.UsageError(f"--workers must be 'auto' or an integer >= 1, got {value}")
+        raise click.UsageError(f"--workers must be 'auto' or an integer in 1..{MAX_WORKERS}, got {value!r}") from None
+    if not 1 <= n <= MAX_WORKERS:
+        raise click.UsageError(f"--workers must be 'auto' or an integer in 1..{MAX_WORKERS}, got {value}")
     return n
 
 
@@ -220,7 +248,7 @@ class _Progress:
 
     def __init__(self, total: int, label: str) -> None:
         self.bar = click.progressbar(length=total, label=label, file=sys.stderr, show_pos=True)
-        self.started = False
+        self.started = False  # drawn from the first finished shard on: a run refused at once prints one line
         self.t0 = time.perf_counter()
 
     def __call__(self, entry: dict) -> None:
@@ -238,30 +266,32 @@ class _Progress:
 
 
 @cli.command("generate")
-@click.option("-o", "--output", required=True, type=click.Path(path_type=Path, file_okay=False),
+@click.option("-o", "--output", required=True, type=OutputDir(),
               help="Shard directory to write (created; must be empty unless --resume/--overwrite).")
 @click.option("--n", "n", default=16000, show_default=True, type=click.IntRange(min=1), help="Samples.")
-@click.option("--branching", default=5, show_default=True, type=click.IntRange(min=1),
-              help="Branching factor b in 1..B, at least the futures: b - 1 forks/crossroads (1 = no intersection).")
+@click.option("--branching", default=5, show_default=True, type=click.IntRange(1, MAX_BRANCHING),
+              help="Branching factor b in 1..B, at least the futures: b - 1 forks/crossroads (1 = no "
+              f"intersection; paper: up to 5; at most {MAX_BRANCHING}).")
 @click.option("--max-futures", default=5, show_default=True, type=click.IntRange(1, 5),
               help="Futures wanted per sample: uniform in 1..F, each leaving on a fork ahead (paper: 5).")
-@click.option("--chain", "chain_path", type=click.Path(path_type=Path, dir_okay=False),
+@click.option("--chain", "chain_path", type=InputPath(),
               help="Chain file from fit-chain (default: the embedded KITTI chain). An order-1 chain gives the "
                    "paper's single-state ablation.")
-@click.option("--seed", default=0, show_default=True, type=click.IntRange(min=0),
-              help="Run seed: sample i depends only on (seed, i).")
+@click.option("--seed", default=0, show_default=True, type=seed_type(SEED_MAX),
+              help="Run seed (0..2**63-1): sample i depends only on (seed, i).")
 @click.option("--workers", default="auto", show_default=True,
               help="Processes (auto = CPU cores); any number gives the same bytes.")
 @click.option("--shard-size", default=1000, show_default=True, type=click.IntRange(min=1),
               help="Samples per shard file.")
 @click.option("--resume", is_flag=True, help="Finish an interrupted run with the same options.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing shard directory.")
-@click.option("--lane-width", default=6.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
-              help="Metres per lane (paper: 6).")
-@click.option("--two-lane-prob", default=0.3, show_default=True, type=click.FloatRange(0, 1),
+@click.option("--lane-width", default=6.0, show_default=True, type=Finite(0, MAX_LANE_WIDTH, min_open=True),
+              help=f"Metres per lane (paper: 6; at most {MAX_LANE_WIDTH:g}).")
+@click.option("--two-lane-prob", default=0.3, show_default=True, type=Finite(0, 1),
               help="Share of roads with two lanes (double width).")
-@click.option("--sidewalk-max", default=1.5, show_default=True, type=click.FloatRange(min=0),
-              help="Widest sidewalk in metres (paper: 1.5); the width varies along each road.")
+@click.option("--sidewalk-max", default=1.5, show_default=True, type=Finite(0, MAX_SIDEWALK),
+              help=f"Widest sidewalk in metres (paper: 1.5; at most {MAX_SIDEWALK:g}); the width varies along "
+                   "each road.")
 @click.option("--no-lidar-noise", is_flag=True, help="Ablation: no LiDAR-like noise.")
 @click.option("--no-shift", is_flag=True, help="Ablation: no lateral shift of the trajectory on its road.")
 @click.option("--no-unreachable", is_flag=True, help="Ablation: no unreachable roads.")
@@ -295,8 +325,8 @@ def generate(output: Path, n: int, branching: int, max_futures: int, chain_path:
 
 
 @cli.command("convert")
-@click.argument("path", type=click.Path(path_type=Path))
-@click.option("-o", "--output", required=True, type=click.Path(path_type=Path, file_okay=False),
+@click.argument("path", type=InputPath())
+@click.option("-o", "--output", required=True, type=OutputDir(),
               help="Shard directory to write (created; must be empty unless --overwrite).")
 @click.option("--split", type=click.Choice(["train", "test", "val"]),
               help="kitti: drives (DESIRE split; default test): 8613 train / 2907 test windows; val: the "
@@ -336,11 +366,11 @@ def convert(path: Path, output: Path, split: str | None, val_drives: str, protoc
 
 
 @cli.command("compare")
-@click.argument("real", type=click.Path(path_type=Path))
-@click.argument("synthetic", type=click.Path(path_type=Path))
-@click.option("--png", type=click.Path(path_type=Path, dir_okay=False),
+@click.argument("real", type=InputPath())
+@click.argument("synthetic", type=InputPath())
+@click.option("--png", type=OutputFile(),
               help="Draw each statistic's two distributions overlaid (real blue, synthetic orange) into this PNG.")
-@click.option("--json", "json_path", type=click.Path(path_type=Path, dir_okay=False),
+@click.option("--json", "json_path", type=OutputFile(),
               help="Write the full report (every statistic, the reference split) as JSON. Written atomically.")
 @click.option("--workers", default="auto", show_default=True,
               help="Processes that read and measure (auto = CPU cores); any number gives the same report.")
@@ -355,9 +385,6 @@ def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | Non
     from synthtraj.shards import write_json_atomic
 
     n_workers = _workers(workers)
-    for flag, path in (("--png", png), ("--json", json_path)):
-        if path is not None and not path.parent.is_dir():
-            raise click.UsageError(f"{flag} {path}: folder {path.parent} does not exist")
     t0 = time.perf_counter()
     report, real_m, syn_m = cmp.compare(real, synthetic, workers=n_workers)
     dt = time.perf_counter() - t0

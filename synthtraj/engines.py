@@ -15,9 +15,12 @@ lazily: `pip install synthtraj` stays light and only `--engine ray` needs `synth
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import multiprocessing
 import os
+import signal
+import socket
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +29,7 @@ from synthtraj.errors import ShardError, SynthtrajError
 
 ENGINES = ("local", "ray")
 RAY_MISSING = "--engine ray needs Ray: pip install 'synthtraj[ray]'"
+CONNECT_TIMEOUT = 5.0  # seconds to reach --address HOST:PORT
 
 
 def import_ray():
@@ -51,6 +55,17 @@ class RayEngine:
     max_retries: int = 3  # resubmissions of a task whose worker died
     task: Callable[[tuple, int], dict] | None = None  # default write_shard_task (tests inject faults)
 
+    def connect(self) -> None:
+        """Start or reach Ray now (before the output folder is touched); `__call__` then uses the session
+        and `close` shuts it down if this call started it."""
+        self._started = self._connect(import_ray())
+
+    def close(self) -> None:
+        ray = import_ray()
+        if getattr(self, "_started", False) and ray.is_initialized():
+            ray.shutdown()
+        self._started = False
+
     def __call__(self, args: tuple, shards: list[int]) -> Iterator[dict]:
         ray = import_ray()
         started = self._connect(ray)
@@ -73,9 +88,18 @@ class RayEngine:
                 ray.shutdown()
 
     def _connect(self, ray) -> bool:
-        """Initialise Ray unless it already is; True if this call started the session."""
+        """Initialise Ray unless it already is; True if this call started the session. A HOST:PORT that
+        accepts no TCP connection within CONNECT_TIMEOUT seconds fails at once (Ray itself retries for
+        minutes)."""
         if ray.is_initialized():
             return False
+        if self.address not in (None, "auto"):
+            host, _, port = self.address.removeprefix("ray://").rpartition(":")
+            try:
+                socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT).close()
+            except OSError as e:
+                reason = e.strerror or str(e) or type(e).__name__
+                raise SynthtrajError(f"--address {self.address}: cannot reach Ray ({reason})") from None
         kwargs = {"include_dashboard": False, "logging_level": logging.WARNING, "log_to_driver": True}
         try:
             if self.address is None:
@@ -135,15 +159,19 @@ def generate(out: str | os.PathLike, n: int, config, chain, seed: int = 0, shard
     are the same for both engines, and so are the bytes. With `engine="ray"`, `workers` is the CPU count of a
     local Ray started here (ignored when joining a cluster with `address`)."""
     address = check(engine, address)  # fails before anything is written
+    if workers is not None and workers < 1:
+        raise SynthtrajError(f"--workers must be >= 1, got {workers}")
     if engine == "local":
         return generate_dataset(out, n, config, chain, seed=seed, shard_size=shard_size, workers=workers,
                                 resume=resume, overwrite=overwrite, on_shard=on_shard)
-    if workers is not None and workers < 1:
-        raise SynthtrajError(f"--workers must be >= 1, got {workers}")
     ray_engine = RayEngine(address=address, num_cpus=workers, max_retries=max_retries)
-    # absolute: Ray workers on other nodes (or in other working directories) write to the same path
-    return generate_dataset(Path(out).absolute(), n, config, chain, seed=seed, shard_size=shard_size,
-                            resume=resume, overwrite=overwrite, on_shard=on_shard, engine=ray_engine)
+    ray_engine.connect()  # a Ray that cannot be reached fails before the output folder is touched
+    try:
+        # absolute: Ray workers on other nodes (or in other working directories) write to the same path
+        return generate_dataset(Path(out).absolute(), n, config, chain, seed=seed, shard_size=shard_size,
+                                resume=resume, overwrite=overwrite, on_shard=on_shard, engine=ray_engine)
+    finally:
+        ray_engine.close()
 
 
 # ------------------------------------------------------------------------------------------------- shard tasks
@@ -153,6 +181,21 @@ _WORKER: dict = {}
 def _init_worker(config, chain, seed: int, out: str, metadata: dict, n: int, shard_size: int) -> None:
     _WORKER.update(config=config, chain=chain, seed=seed, out=out, metadata=metadata, n=n,
                    shard_size=shard_size)
+
+
+def _init_pool_worker(*args) -> None:
+    """`_init_worker` in a pool process that ends with its parent: SIGKILL when the parent dies (Linux
+    PR_SET_PDEATHSIG), so after a `kill -9` of `generate` no orphan prints BrokenPipeError tracebacks; Ctrl-C
+    is left to the parent, which stops the pool."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: orphans end at their next write instead
+        pass
+    parent = multiprocessing.parent_process()
+    if parent is not None and os.getppid() != parent.pid:  # the parent died before prctl took effect
+        os._exit(0)
+    _init_worker(*args)
 
 
 def _write_one(shard: int) -> dict:
@@ -289,7 +332,7 @@ def generate_dataset(out: str | os.PathLike, n: int, config, chain, seed: int = 
         else:
             methods = multiprocessing.get_all_start_methods()
             ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-            pool = ctx.Pool(workers, initializer=_init_worker, initargs=args)
+            pool = ctx.Pool(workers, initializer=_init_pool_worker, initargs=args)
             results = pool.imap_unordered(_write_one, todo)
         try:
             for e in results:

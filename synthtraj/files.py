@@ -8,6 +8,7 @@ never a part, and two writers never share a temp file. Any failure (an exception
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import secrets
 from collections.abc import Iterator
@@ -35,18 +36,34 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     if mode not in ("wb", "w"):
         raise ValueError(f"atomic_write mode must be 'wb' or 'w', got {mode!r}")
     path = Path(path)
+    if path.exists() and not path.is_file():  # a rename would replace a folder, a device node, a FIFO
+        raise OSError(errno.EEXIST, "exists and is not a regular file", str(path))
     tmp = temp_name(path)
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # umask applies, as for open()
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # umask applies, as for open()
+    except OSError as e:
+        raise _named(e, tmp, path) from None
     try:
         with os.fdopen(fd, mode, encoding=None if "b" in mode else "utf-8") as f:
             yield f
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         tmp.unlink(missing_ok=True)
+        if isinstance(e, OSError):
+            raise _named(e, tmp, path)
         raise
     _fsync_dir(path.parent)
+
+
+def _named(e: OSError, tmp: Path, path: Path) -> OSError:
+    """`e` naming the file the caller asked for (not its temp name), so `error: PATH: reason` says PATH."""
+    if e.filename is None or e.filename == str(tmp):
+        e.filename = str(path)
+        if e.filename2 is not None:
+            e.filename2 = None
+    return e
 
 
 def write_atomic(path: str | os.PathLike, data: bytes | str) -> None:

@@ -105,6 +105,14 @@ def prepare_output(directory: str | os.PathLike, resume: bool = False, overwrite
     return d
 
 
+def remove_ours(directory: Path) -> None:
+    """Undo a run that failed (under its OutputLock): this package's files in `directory` (shards, plan,
+    journal, manifest, temps) go; anything else stays."""
+    for p in directory.iterdir():
+        if p.name != LOCK and is_ours(p.name):
+            p.unlink(missing_ok=True)
+
+
 def remove_temps(directory: Path) -> None:
     """Delete the temp files of this package's writers in `directory` (left by killed writers; call it only
     under the folder's OutputLock, once no writer of this run is alive)."""

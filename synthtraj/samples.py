@@ -566,7 +566,7 @@ def convert_kitti(root: str | os.PathLike, out: str | os.PathLike, split: str = 
     manifest (2907 test / 8613 train samples for the real data). With `val_drives`, split "train" leaves
     those train drives out and "val" writes them alone."""
     from synthtraj import __version__, kitti
-    from synthtraj.outdir import OutputLock, prepare_output
+    from synthtraj.outdir import OutputLock, prepare_output, remove_ours
     from synthtraj.shards import ShardWriter
 
     if shard_size < 1:
@@ -578,7 +578,11 @@ def convert_kitti(root: str | os.PathLike, out: str | os.PathLike, split: str = 
         metadata["val_drives"] = sorted(val_drives)
     with OutputLock(out):
         d = prepare_output(out, overwrite=overwrite)
-        with ShardWriter(d, shard_size=shard_size, metadata=metadata, on_shard=on_shard) as w:
-            for i, win in enumerate(windows):
-                w.write(kitti_sample(i, win, split, protocol))
+        try:
+            with ShardWriter(d, shard_size=shard_size, metadata=metadata, on_shard=on_shard) as w:
+                for i, win in enumerate(windows):
+                    w.write(kitti_sample(i, win, split, protocol))
+        except Exception:  # an unreadable map, a full disk: no half-converted folder is left
+            remove_ours(d)  # then the lock removes the folder if it created it
+            raise
     return w.manifest
