@@ -5,8 +5,8 @@ their other roads from.
 trajectories fresh, so a run draws `size` trajectories once per process (a function of chain, seed and size
 only). A sample's own motion is spliced from `piece`-step pieces of the bank: each next piece starts where
 the bank's vehicle had the speed and the 1 s turn with which the last piece ended (`pick`), so the joins keep
-the chain's speed and turn and no two samples share their motion (a 16k run has ~2 % of samples sharing 30
-of their 60 steps with another, against 95 % for windows cut whole from a 1024-trajectory bank).
+the chain's speed and turn and no two samples share their motion (a 16k run has 0.4 % of samples sharing 30
+of their 59 segment steps with another, against 94.8 % for windows cut whole from a 1024-trajectory bank).
 """
 
 from __future__ import annotations

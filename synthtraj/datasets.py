@@ -249,8 +249,9 @@ class ConvertPlan:
         on_shard: Callable[[dict], None] | None = None,
     ) -> dict:
         """Write the windows into shards under out; returns the manifest. Nothing is written on bad input."""
+        from synthtraj.outdir import OutputLock, prepare_output, remove_ours
         from synthtraj.samples import convert_kitti
-        from synthtraj.shards import ShardWriter, prepare_output
+        from synthtraj.shards import ShardWriter
 
         if self.kitti_args is not None:
             root, split, protocol, val_drives = self.kitti_args
@@ -266,10 +267,15 @@ class ConvertPlan:
             )
         if shard_size < 1:
             raise SynthtrajError(f"--shard-size must be >= 1, got {shard_size}")
-        d = prepare_output(out, overwrite=overwrite)
-        with ShardWriter(d, shard_size=shard_size, metadata=self.metadata, on_shard=on_shard) as w:
-            for i, (win, crop, tags) in enumerate(self.windows()):
-                w.write(_sample(i, win, crop, self.metadata["source"], tags))
+        with OutputLock(out):
+            d = prepare_output(out, overwrite=overwrite)
+            try:
+                with ShardWriter(d, shard_size=shard_size, metadata=self.metadata, on_shard=on_shard) as w:
+                    for i, (win, crop, tags) in enumerate(self.windows()):
+                        w.write(_sample(i, win, crop, self.metadata["source"], tags))
+            except Exception:  # an unreadable map, a full disk: no half-converted folder is left
+                remove_ours(d)  # then the lock removes the folder if it created it
+                raise
         return w.manifest
 
 

@@ -193,15 +193,15 @@ def draw(plan: MapPlan) -> np.ndarray:
 @dataclass(frozen=True)
 class Holes:
     """Drop probabilities of the LiDAR-like noise, fitted to the hole shares and sizes of KITTI's maps
-    (data/README.md). Cells grow more likely with the distance d from the centre: x (1 + growth (d / 90 m -
-    0.5)), so they are the given value at 45 m."""
+    (data/README.md). Cells grow more likely with the distance d from the centre: x (1 + growth (d / 180 m -
+    0.5)), so they are the given value at 90 m."""
 
     sidewalk: float = 0.3  # a sidewalk pixel: the border of the drivable area (ragged borders)
     road: float = 0.01  # a road pixel
     cell2: float = 0.08  # a 2 px (1 m) cell
     cell4: float = 0.07  # a 4 px (2 m) cell
     cell8: float = 0.11  # an 8 px (4 m) cell
-    growth: float = 1.0  # relative growth of the cells' probability per 90 m from the centre
+    growth: float = 1.0  # relative growth of the cells' probability per 180 m from the centre
 
     def __post_init__(self) -> None:
         probs = (self.sidewalk, self.road, self.cell2, self.cell4, self.cell8)

@@ -97,7 +97,7 @@ class GeneratorConfig:
     hole_cell2: float = 0.08  # of a 1 m cell (ours, fitted to KITTI)
     hole_cell4: float = 0.07  # of a 2 m cell (ours, fitted to KITTI)
     hole_cell8: float = 0.11  # of a 4 m cell (ours, fitted to KITTI)
-    hole_growth: float = 1.0  # relative growth of those per 90 m from the centre (ours, fitted to KITTI)
+    hole_growth: float = 1.0  # relative growth of those per 180 m from the centre (ours, fitted to KITTI)
     shift: bool = True  # shift the trajectory orthogonally to its road (paper)
     shift_mean: float = 0.25  # mean lateral offset as a share of the road width, > 0 = right (ours)
     shift_std: float = 0.15  # std of the lateral offset, share of the road width (ours)

@@ -17,7 +17,8 @@ from synthtraj import datasets, kitti, tracks
 from synthtraj.chain import MarkovChain
 from synthtraj.cli import cli
 from synthtraj.samples import kitti_sample
-from synthtraj.shards import ShardReader, check_dir
+from synthtraj.inspection import check_dir
+from synthtraj.shards import ShardReader
 
 HEADER = ["scene", "track_id", "t", "x", "y", "class"]
 
