@@ -176,6 +176,8 @@ def fit_chain(path: Path, output: Path, clusters: int, order: int, split: str | 
                    "counts, every sample decodes); exit 2 naming what is wrong.")
 def inspect(path: Path, png: Path | None, n_png: int | None, foxglove: Path | None, check: bool) -> None:
     """Summarise PATH: a chain file (.npz) or a shard directory."""
+    if n_png is not None and png is None and foxglove is None:
+        raise click.UsageError("--n: says how many samples --png or --foxglove draws; give one of them")
     if path.is_dir():
         _inspect_shards(path, png, n_png, check, foxglove)
         return

@@ -79,7 +79,7 @@ def world(tmp_path_factory) -> World:
     assert r.exit_code == 0, r.output
     results = base / "results"
     results.mkdir()
-    shutil.copyfile(ROOT / "results" / "main-cpu.json", results / "main-cpu.json")
+    shutil.copyfile(ROOT / "results" / "v0.3" / "main-cpu.json", results / "main-cpu.json")
     (base / "file").write_text("x")
     fifo = base / "special"
     if os.geteuid() == 0:
@@ -191,7 +191,7 @@ def _chain_variants(base: Path) -> dict[str, Path]:
 
 def _results_variants(base: Path) -> dict[str, Path]:
     """Folders holding one bad results JSON each, for `experiments report`."""
-    good = json.loads((ROOT / "results" / "main-cpu.json").read_text())
+    good = json.loads((ROOT / "results" / "v0.3" / "main-cpu.json").read_text())
     trained = next(i for i, r in enumerate(good["rows"]) if not r.get("baseline"))
 
     def with_row(**kw):
@@ -442,13 +442,13 @@ for flag, values in {"--clusters": ["0", "-3", "1001", "100000", "x", "1.5", ""]
 add("fit-chain --classes Bogus", "synthtraj", _fit("--classes", "Bogus"), ("--classes Bogus",))
 add("fit-chain --bogus", "synthtraj", _fit("--bogus"), ("--bogus",))
 add("fit-chain no -o", "synthtraj", lambda w, t: ["fit-chain", w.kitti], ("-o",))
-add("fit-chain no KITTI_DIR", "synthtraj", lambda w, t: ["fit-chain", "-o", t / "c.npz"], ("KITTI_DIR",))
+add("fit-chain no PATH", "synthtraj", lambda w, t: ["fit-chain", "-o", t / "c.npz"], ("PATH",))
 add("fit-chain extra argument", "synthtraj", lambda w, t: ["fit-chain", w.kitti, w.kitti, "-o", t / "c.npz"])
 # fit-chain: inputs
 add("fit-chain KITTI_DIR missing", "synthtraj", lambda w, t: ["fit-chain", t / "absent", "-o", t / "c.npz"],
     ("absent", "no such folder"))
-add("fit-chain KITTI_DIR empty string", "synthtraj", lambda w, t: ["fit-chain", "", "-o", t / "c.npz"],
-    ("KITTI_DIR", "empty"))
+add("fit-chain PATH empty string", "synthtraj", lambda w, t: ["fit-chain", "", "-o", t / "c.npz"],
+    ("PATH", "empty"))
 add("fit-chain KITTI_DIR empty folder", "synthtraj", lambda w, t: ["fit-chain", w.empty, "-o", t / "c.npz"],
     ("kitti_dataset.json",))
 add("fit-chain KITTI_DIR is a file", "synthtraj", lambda w, t: ["fit-chain", w.file, "-o", t / "c.npz"],
@@ -479,6 +479,8 @@ add("inspect empty string", "synthtraj", lambda w, t: ["inspect", ""], ("PATH", 
 add("inspect chain --check", "synthtraj", lambda w, t: ["inspect", w.chain, "--check"], ("--check",))
 for v in ("0", "101", "x", "-1"):
     add(f"inspect --n {v}", "synthtraj", lambda w, t, v=v: ["inspect", w.shards, "--n", v], ("--n",))
+add("inspect --png --n 101", "synthtraj", lambda w, t: ["inspect", w.shards, "--png", t / "g.png", "--n", "101"],
+    ("--n", "at most 100"))
 for name, target in {"chain": lambda w: w.chain, "shards": lambda w: w.shards}.items():
     add(f"inspect {name} --png empty", "synthtraj", lambda w, t, g=target: ["inspect", g(w), "--png", ""],
         ("--png", "empty"))
@@ -546,7 +548,7 @@ for key in ("bad_json", "top_list", "no_maps", "bad_map"):
     add(f"convert KITTI_DIR {key}", "synthtraj",
         lambda w, t, k=key: ["convert", w.extra[f"kitti:{k}"], "-o", t / "k"], lambda w, t, k=key: (w.extra[f"kitti:{k}"],))
 add("convert KITTI_DIR missing", "synthtraj", lambda w, t: ["convert", t / "nowhere", "-o", t / "k"], ("nowhere",))
-add("convert KITTI_DIR empty string", "synthtraj", lambda w, t: ["convert", "", "-o", t / "k"], ("KITTI_DIR",))
+add("convert PATH empty string", "synthtraj", lambda w, t: ["convert", "", "-o", t / "k"], ("PATH",))
 add("convert -o empty", "synthtraj", lambda w, t: ["convert", w.kitti, "-o", ""], ("-o/--output", "empty"))
 add("convert -o file", "synthtraj", lambda w, t: ["convert", w.kitti, "-o", w.file], ("-o/--output", "is a file"))
 add("convert -o special", "synthtraj", lambda w, t: ["convert", w.kitti, "-o", w.fifo], ("-o/--output",))
@@ -755,7 +757,7 @@ def test_ray_address_that_refuses_fails_fast_and_leaves_nothing(tmp_path: Path) 
 def test_metrics_line_only_after_its_checkpoint(world: World, tmp_path: Path, monkeypatch) -> None:
     """A checkpoint write that fails in epoch 1 (disk full): exit 2, last.pt still holds epoch 0, and
     metrics.jsonl lists epoch 0 only."""
-    real, calls = train._atomic_save, []
+    real, calls = train.save_checkpoint, []
 
     def failing(obj, path):
         calls.append(path.name)
@@ -763,7 +765,7 @@ def test_metrics_line_only_after_its_checkpoint(world: World, tmp_path: Path, mo
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         real(obj, path)
 
-    monkeypatch.setattr(train, "_atomic_save", failing)
+    monkeypatch.setattr(train, "save_checkpoint", failing)
     out = tmp_path / "run"
     res = CliRunner().invoke(train.main, ["--shards", str(world.shards), "-o", str(out), *FAST_TRAIN,
                                           "--epochs", "2"])
@@ -773,7 +775,7 @@ def test_metrics_line_only_after_its_checkpoint(world: World, tmp_path: Path, mo
     import torch
 
     assert torch.load(out / "last.pt", weights_only=True)["epoch"] == 0
-    assert sorted(p.name for p in out.iterdir()) == ["best.pt", "last.pt", "metrics.jsonl"]  # no temp file
+    assert sorted(p.name for p in out.iterdir()) == ["last.pt", "metrics.jsonl"]  # no temp file (no val: no best.pt)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
