@@ -16,8 +16,8 @@ import synthtraj
 from synthtraj import datasets, kitti, tracks
 from synthtraj.chain import MarkovChain
 from synthtraj.cli import cli
-from synthtraj.samples import kitti_sample
 from synthtraj.inspection import check_dir
+from synthtraj.samples import kitti_sample
 from synthtraj.shards import ShardReader
 
 HEADER = ["scene", "track_id", "t", "x", "y", "class"]
