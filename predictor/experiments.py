@@ -64,7 +64,7 @@ PAPER = {
         "ours synthetic": _m(0.32, 0.54, 0.85, 1.31, 0.52, 1.01, 1.90, 3.44),
         "ours real": PAPER_REAL,
         "ours mixed": PAPER_MIXED},
-        "match": {"Kalman": "Kalman", "linear": "Linear", "MLP": "MLP", "MLP (K=1)": "MLP", "synthetic": "ours synthetic",
+        "match": {"Kalman": "Kalman", "linear": "Linear", "MLP (K=1)": "MLP", "synthetic": "ours synthetic",
                   "real": "ours real", "mixed": "ours mixed", "paper recipe (real)": "ours real",
                   "paper recipe (mixed)": "ours mixed"}},
     "losses": {"table": "Table 3", "rows": {
