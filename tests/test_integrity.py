@@ -30,16 +30,21 @@ from test_shards import make_sample
 SMALL = GeneratorConfig(branching=2)
 
 
+def write_dir(d, n: int, shard_size: int):
+    """A shard directory of make_sample(0..n-1)."""
+    d.mkdir()
+    with ShardWriter(d, shard_size=shard_size) as w:
+        for i in range(n):
+            w.write(make_sample(i))
+    return d
+
+
 def listing(d) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted(d.iterdir())}
 
 
 def test_bit_flips_in_chunks_detected_by_plain_mcap_reader(tmp_path):
-    d = tmp_path / "ds"
-    d.mkdir()
-    with ShardWriter(d, shard_size=16) as w:
-        for i in range(16):
-            w.write(make_sample(i))
+    d = write_dir(tmp_path / "ds", 16, shard_size=16)
     data = (d / shard_name(0)).read_bytes()
     chunks = make_reader(io.BytesIO(data)).get_summary().chunk_indexes
     ref = [m.data for _, _, m in make_reader(io.BytesIO(data), validate_crcs=True).iter_messages()]
@@ -62,11 +67,7 @@ def test_bit_flips_in_chunks_detected_by_plain_mcap_reader(tmp_path):
 
 
 def test_readers_verify_by_default(tmp_path):
-    d = tmp_path / "ds"
-    d.mkdir()
-    with ShardWriter(d, shard_size=10) as w:
-        for i in range(10):
-            w.write(make_sample(i))
+    d = write_dir(tmp_path / "ds", 10, shard_size=10)
     f = d / shard_name(0)
     b = bytearray(f.read_bytes())
     b[len(b) // 2] ^= 0x10  # a byte of the map chunk
@@ -144,11 +145,7 @@ def test_lock_is_exclusive_and_released(tmp_path):
     (lambda m: m["shards"].append("x"), "inconsistent shard entry"),
 ])
 def test_manifest_types_are_checked(tmp_path, edit, match):
-    d = tmp_path / "ds"
-    d.mkdir()
-    with ShardWriter(d, shard_size=10) as w:
-        for i in range(20):
-            w.write(make_sample(i))
+    d = write_dir(tmp_path / "ds", 20, shard_size=10)
     m = json.loads((d / MANIFEST).read_text())
     edit(m)
     (d / MANIFEST).write_text(json.dumps(m))
@@ -201,11 +198,7 @@ def test_chunk_shuffle_sampler():
 
 
 def test_dataset_chunk_starts(tmp_path):
-    d = tmp_path / "ds"
-    d.mkdir()
-    with ShardWriter(d, shard_size=12) as w:
-        for i in range(30):
-            w.write(make_sample(i))
+    d = write_dir(tmp_path / "ds", 30, shard_size=12)
     starts = ShardDataset([d, d], limit=25).chunk_starts()
     assert starts[0] == 0 and np.all(np.diff(starts) > 0) and starts[-1] < 50 and 25 in starts
 
@@ -217,11 +210,7 @@ def test_foxglove_view_and_doctor(tmp_path):
 
     from synthtraj.foxglove import export
 
-    d = tmp_path / "ds"
-    d.mkdir()
-    with ShardWriter(d, shard_size=10) as w:
-        for i in range(12):
-            w.write(make_sample(i))
+    d = write_dir(tmp_path / "ds", 12, shard_size=10)
     view = tmp_path / "view.mcap"
     assert export(d, view, n=4) == 4
     with open(view, "rb") as f:
