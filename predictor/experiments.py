@@ -34,6 +34,7 @@ from pathlib import Path
 import click
 import torch
 
+import synthtraj
 from predictor.baselines import NAMES, fit_baseline
 from predictor.checkpoint import load_checkpoint
 from predictor.cli import Command, set_threads
@@ -158,11 +159,12 @@ class Run:
         return "_".join(parts).replace("=", "-")
 
     def data_key(self) -> str:
-        """Name of the synthetic dataset this run needs (runs with equal keys share it)."""
+        """Name of the synthetic dataset this run needs (runs with equal keys share it). It carries synthtraj's
+        version, so a new generator never reuses an older version's set or the runs trained on it."""
         parts = [f"{k}={v}" for k, v in self.generator]
         if (self.chain_order, self.chain_clusters) != (2, 40):
             parts.append(f"chain-C{self.chain_clusters}-N{self.chain_order}")
-        return "syn-" + ("-".join(parts) if parts else "default")
+        return "syn-" + ("-".join(parts) if parts else "default") + f"-v{synthtraj.__version__}"
 
 
 MIXED = Run("mixed", real=True, synthetic=True)
@@ -192,6 +194,14 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="full model"),
     ],
     "clusters": [replace(MIXED, name=f"C={c}", chain_clusters=c) for c in (20, 40, 60, 80)],
+    # What kind of extra futures helps: none, the chain's continuations only (the paper's way, the default),
+    # half of them turning onto forks, every one turning onto a fork (0.4.0)
+    "futures": [
+        replace(MIXED, name="one future (--max-futures 1)", generator=(("max_futures", 1),)),
+        replace(MIXED, name="continuations (default, --fork-share 0)"),
+        replace(MIXED, name="half forks (--fork-share 0.5)", generator=(("fork_share", 0.5),)),
+        replace(MIXED, name="forks only (--fork-share 1)", generator=(("fork_share", 1.0),)),
+    ],
     # Is mixing weighed fairly? Each switch alone, then all together; "real" and "mixed" are main's runs.
     "mixing": [
         REAL,

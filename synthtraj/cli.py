@@ -275,7 +275,12 @@ class _Progress:
               help="Branching factor b in 1..B, at least the futures: b - 1 forks/crossroads (1 = no "
               f"intersection; paper: up to 5; at most {MAX_BRANCHING}).")
 @click.option("--max-futures", default=5, show_default=True, type=click.IntRange(1, 5),
-              help="Futures wanted per sample: uniform in 1..F, each leaving on a fork ahead (paper: 5).")
+              help="Futures wanted per sample: uniform in 1..F, each extra one leaving the own future 0.2-1.5 s "
+                   "ahead (paper: 5).")
+@click.option("--fork-share", default=0.0, show_default=True, type=Finite(0, 1),
+              help="Share of extra futures that turn onto a fork road (0..1); the others continue the chain "
+                   "from their point of the future with other transitions (the paper's way: mostly other "
+                   "speeds). Default 0: forks made mixed training worse (data/README.md).")
 @click.option("--chain", "chain_path", type=InputPath(),
               help="Chain file from fit-chain (default: the embedded KITTI chain). An order-1 chain gives the "
                    "paper's single-state ablation.")
@@ -302,7 +307,7 @@ class _Progress:
                    "the same bytes. Ray nodes must all see OUTPUT.")
 @click.option("--address", help="--engine ray: 'auto' (this machine's cluster) or HOST:PORT; default: start a "
                                 "local Ray with --workers CPUs.")
-def generate(output: Path, n: int, branching: int, max_futures: int, chain_path: Path | None, seed: int,
+def generate(output: Path, n: int, branching: int, max_futures: int, fork_share: float, chain_path: Path | None, seed: int,
              workers: str, shard_size: int, resume: bool, overwrite: bool, lane_width: float,
              two_lane_prob: float, sidewalk_max: float, no_lidar_noise: bool, no_shift: bool,
              no_unreachable: bool, engine: str, address: str | None) -> None:
@@ -316,7 +321,8 @@ def generate(output: Path, n: int, branching: int, max_futures: int, chain_path:
     n_workers = _workers(workers)
     chain = MarkovChain.load(chain_path) if chain_path is not None else default_chain()
     config = GeneratorConfig(lane_width=lane_width, two_lane_prob=two_lane_prob, sidewalk_max=sidewalk_max,
-                             branching=branching, max_futures=max_futures, lidar_noise=not no_lidar_noise,
+                             branching=branching, max_futures=max_futures, fork_share=fork_share,
+                             lidar_noise=not no_lidar_noise,
                              shift=not no_shift, unreachable=not no_unreachable)
     engines.check(engine, address)
     progress = _Progress(n, "generate")
@@ -376,7 +382,11 @@ def convert(path: Path, output: Path, split: str | None, val_drives: str, protoc
               help="Write the full report (every statistic, the reference split) as JSON. Written atomically.")
 @click.option("--workers", default="auto", show_default=True,
               help="Processes that read and measure (auto = CPU cores); any number gives the same report.")
-def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | None, workers: str) -> None:
+@click.option("--futures", default="each", show_default=True, type=click.Choice(["each", "own"]),
+              help="Motion over the past + each future (a sample with F futures gives F trajectories), or + the "
+                   "vehicle's own (first) future only, one trajectory per sample as in real data.")
+def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | None, workers: str,
+            futures: str) -> None:
     """Realism report of the SYNTHETIC shard directory against the REAL one.
 
     Per statistic (motion, maps, futures; definitions in synthtraj/compare.py and the README): median
@@ -388,7 +398,7 @@ def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | Non
 
     n_workers = _workers(workers)
     t0 = time.perf_counter()
-    report, real_m, syn_m = cmp.compare(real, synthetic, workers=n_workers)
+    report, real_m, syn_m = cmp.compare(real, synthetic, cmp.CompareConfig(futures=futures), workers=n_workers)
     dt = time.perf_counter() - t0
     ref = report["reference"]
     zeroed = report["real"]["zeroed"]

@@ -11,7 +11,8 @@ difference between the two halves.
 Statistics (canonical frame, 10 Hz, metres; `CompareConfig` holds every threshold):
 
 *motion*, over each 6 s trajectory = the past (20 points) followed by one future (40 points), so a sample
-with F futures gives F trajectories. Samples tagged `zeroed=true` (MANTRA's loader zeroed their past and
+with F futures gives F trajectories (`futures="each"`, the default; `"own"`: only the first future, the
+vehicle's own, so a sample gives one trajectory as a real one does). Samples tagged `zeroed=true` (MANTRA's loader zeroed their past and
 future, `convert --protocol mantra`) give none: their trajectories are not measurements.
 - `speed` m/s: |p[t+1] - p[t]| * 10 over every step.
 - `acceleration` m/s²: difference of consecutive speeds * 10 over every step.
@@ -78,6 +79,7 @@ class CompareConfig:
     bands: tuple[float, ...] = (0.0, 30.0, 60.0, 90.0)  # m from the present, hole-share bands
     other_road_m: float = 6.0  # m, an extra future ending farther than this from the own path leaves on another
     prolong_m: float = 100.0  # m, the own future is prolonged straight this far
+    futures: str = "each"  # motion over the past + "each" future, or + the "own" (first) future only
     seed: int = 0  # random halves when REAL carries no drive tag
     batch: int = 500  # samples measured at once (memory: about 0.2 MB per sample)
 
@@ -266,11 +268,11 @@ def measure_samples(samples: list, cfg: CompareConfig, first: int = 0) -> Measur
     out.zeroed = int(zeroed.sum())
     past = np.stack([s.past for s in samples]).astype(np.float64)  # (B, 20, 2)
     live = np.flatnonzero(~zeroed)
-    nf = np.array([len(samples[b].futures) for b in live], dtype=np.int64)
+    nf = np.array([len(samples[b].futures) if cfg.futures == "each" else 1 for b in live], dtype=np.int64)
     tracks = np.zeros((0, PAST_LEN + FUTURE_LEN, 2))
     if len(live):
         tracks = np.concatenate([np.concatenate([np.broadcast_to(past[b], (f, PAST_LEN, 2)),
-                                                 samples[b].futures.astype(np.float64)], axis=1)
+                                                 samples[b].futures[:f].astype(np.float64)], axis=1)
                                  for b, f in zip(live, nf)])  # (T, 60, 2): the past, then each future
     _put_motion(out, tracks, np.repeat(rows[live], nf), past, rows, cfg)
     per_map, hole_sizes, hole_rows = map_measures(np.stack([s.map for s in samples]), cfg)

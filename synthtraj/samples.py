@@ -85,6 +85,9 @@ class GeneratorConfig:
     crossroad_prob: float = 0.5  # an intersection off the future crosses its road (else a T / fork) (ours)
     max_futures: int = 5  # futures wanted per sample: uniform in 1..max_futures, at most b (paper)
     min_future_sep: float = 4.0  # m, final points of two futures at least this far apart (ours)
+    fork_share: float = 0.0  # share of extra futures that steer onto a fork road; the others continue the
+    #   chain from a point of the future (the paper's mechanism: mostly other speeds on the same road). 0 by
+    #   measurement: forks cost mixed training accuracy (data/README.md, "Futures") (ours)
     turn_min: float = 30.0  # degrees, least turn of a fork ahead off the vehicle's heading (ours)
     turn_max: float = 90.0  # degrees, largest turn of a fork ahead (ours)
     lateral_accel: float = 3.0  # m/s2, most lateral acceleration when a future steers onto its fork (ours)
@@ -116,6 +119,7 @@ class GeneratorConfig:
             (0 <= self.crossroad_prob <= 1, f"crossroad_prob must be in 0..1, got {self.crossroad_prob}"),
             (1 <= self.max_futures <= 5, f"--max-futures must be in 1..5, got {self.max_futures}"),
             (self.min_future_sep >= 0, f"--min-future-sep must be >= 0, got {self.min_future_sep}"),
+            (0 <= self.fork_share <= 1, f"--fork-share must be in 0..1, got {self.fork_share}"),
             (0 <= self.turn_min <= self.turn_max <= 180, "turn_min..turn_max must lie in 0..180 degrees"),
             (self.lateral_accel > 0 and self.max_yaw_rate > 0, "lateral_accel and max_yaw_rate must be > 0"),
             (self.max_unreachable >= 1, f"--max-unreachable must be >= 1, got {self.max_unreachable}"),
@@ -296,11 +300,12 @@ def own_path(vehicle: Vehicle) -> np.ndarray:
 
 def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicle, want: np.ndarray, d: dict,
                   roads: Roads) -> tuple[np.ndarray, np.ndarray]:
-    """Stage 2: forks ahead of the vehicle, each with a future that leaves on its road: want - 1 (n,) are
-    tried, on alternate sides; one is kept when it ends farther than a lane width from the own path
-    (prolonged) and min_future_sep from the other futures' ends.
-    Returns the futures (n, max_futures, 40, 2) metres (own first) and which are kept (n, max_futures); adds
-    the kept ones' roads."""
+    """Stage 2: want - 1 (n,) extra futures tried, each leaving the own future 0.2-1.5 s ahead. A share
+    `fork_share` steer onto a fork road (alternate sides) and are kept when they end farther than a lane width
+    from the own path (prolonged); the others continue the chain from that point with other transitions (the
+    paper's "new trajectories initialised from points in the future segment"). Every kept future ends at
+    least min_future_sep from the other futures' ends; the ones that end off the own path get a road.
+    Returns the futures (n, max_futures, 40, 2) metres (own first) and which are kept (n, max_futures)."""
     n, ne = len(vehicle.future), config.max_futures - 1
     futures = np.repeat(vehicle.future[:, None], ne + 1, axis=1)
     kept = np.zeros((n, ne + 1), bool)
@@ -314,11 +319,13 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
     turn = wrap(h - vehicle.heading[b_, q - 1 - TURN_STEPS])
     start = pick(bank, v.ravel(), turn.ravel(), d["pick"].ravel(), join_tol(v.ravel()))
     speed, heading = motion(bank, start, ROAD_STEPS, h.ravel())  # (n NE, ROAD_STEPS)
-    # steer onto the fork: the heading ramps to +-alpha at a bounded lateral acceleration and yaw rate
-    alpha = np.radians(config.turn_min + (config.turn_max - config.turn_min) * d["angle"].ravel())
+    # steer onto the fork: the heading ramps to +-alpha at a bounded lateral acceleration and yaw rate;
+    # a continuation (alpha 0) keeps the chain's own headings
+    fork = d["kind"] < config.fork_share  # (n, NE)
+    alpha = np.radians(config.turn_min + (config.turn_max - config.turn_min) * d["angle"]) * fork
     rate = np.minimum(config.lateral_accel / np.maximum(10 * speed, 0.1), np.radians(config.max_yaw_rate)) / 10
     side = (np.where(d["side"][:, :1] < 0.5, -1.0, 1.0) * (-1.0) ** np.arange(ne)).ravel()  # alternate sides
-    heading = heading + side[:, None] * np.minimum(np.cumsum(rate, axis=1), alpha[:, None])
+    heading = heading + side[:, None] * np.minimum(np.cumsum(rate, axis=1), alpha.ravel()[:, None])
     pts = positions(speed, heading, vehicle.road[b_, q].reshape(-1, 2)).reshape(n, ne, ROAD_STEPS + 1, 2)
     t = np.arange(FUTURE_LEN)[None, None, :]
     own = t + 1 <= j[..., None]  # (n, NE, 40): still on the vehicle's road
@@ -330,9 +337,9 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
         prev = np.linalg.norm(ends[:, k, None] - np.concatenate([vehicle.future[:, None, -1], ends], axis=1),
                               axis=-1)  # (n, 1 + NE)
         prev = np.where(kept, prev, np.inf).min(axis=1)
-        kept[:, k + 1] = (k < want - 1) & off[:, k] & (prev >= config.min_future_sep)
+        kept[:, k + 1] = (k < want - 1) & (off[:, k] | ~fork[:, k]) & (prev >= config.min_future_sep)
     futures[:, 1:] = cand
-    owner, slot = np.nonzero(kept[:, 1:])
+    owner, slot = np.nonzero(kept[:, 1:] & off)
     seg = pts[owner, slot]
     fh = heading.reshape(n, ne, -1)[owner, slot, -1]
     out_e = _direction(seg[:, -11], seg[:, -1], fh)
@@ -479,7 +486,7 @@ def stage_draws(config: GeneratorConfig, seed: int, indices: list[int]) -> dict[
     joins = -(-SPAN_MAX // config.piece) - 1
     spec = {
         "road": ({"pre": 1, "post": 1, "lanes": 1, "first": 1, "joins": joins}, LEVEL_COLUMNS),
-        "futures": ({"want": 1, "j": ne, "side": 1, "angle": ne, "pick": ne, "lanes": ne}, ne * LEVEL_COLUMNS),
+        "futures": ({"want": 1, "j": ne, "side": 1, "angle": ne, "pick": ne, "lanes": ne, "kind": ne}, ne * LEVEL_COLUMNS),
         "forks": ({"branching": 1, "at": 4 * nb, "turn": nb, "sign": nb, "speed": nb, "pick": nb, "cross": nb,
                    "lanes": nb}, nb * LEVEL_COLUMNS),
     }

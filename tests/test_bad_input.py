@@ -520,7 +520,8 @@ GEN_BAD = {"--n": ["0", "-5", "2.5", "x"], "--branching": ["0", "21", "100000", 
            "--workers": ["0", "-1", "many", "257", "1.5"],
            "--two-lane-prob": ["1.5", "-0.1", "nan", "inf"],
            "--lane-width": ["0", "-1", "inf", "nan", "1e300", "31", "-inf"],
-           "--sidewalk-max": ["-1", "inf", "nan", "11", "1e300"], "--engine": ["bogus"]}
+           "--sidewalk-max": ["-1", "inf", "nan", "11", "1e300"], "--fork-share": ["-0.1", "1.5", "nan", "x"],
+           "--engine": ["bogus"]}
 for flag, values in GEN_BAD.items():
     for v in values:
         add(f"generate {flag} {v!r}", "synthtraj", _gen(flag, v), (flag,))

@@ -228,3 +228,17 @@ def test_workers_give_the_same_measures(tmp_path):
         assert np.array_equal(one.values[k], two.values[k]) and np.array_equal(one.owner[k], two.owner[k]), k
     whole = cmp.measure_samples(make_samples(tracks(40), videos=[f"{i % 3:04d}" for i in range(40)]), CFG)
     assert np.allclose(np.sort(whole.values["speed"]), np.sort(one.values["speed"]), atol=1e-4)
+
+
+def test_motion_over_the_own_future_only():
+    """futures="own": a sample gives one trajectory (its past + first future), so an extra future moves no
+    motion statistic; "each" counts it."""
+    xy = tracks(20, seed=4)
+    extra = xy[:, 20:] * 2.0  # twice as far in 4 s: other speeds
+    base = cmp.measure_samples(make_samples(xy), CFG)
+    each = cmp.measure_samples(make_samples(xy, extra=extra), CFG)
+    own = cmp.measure_samples(make_samples(xy, extra=extra), cmp.CompareConfig(futures="own"))
+    for name in ("speed", "acceleration", "net_turn"):
+        np.testing.assert_array_equal(own.values[name], base.values[name])
+        assert len(each.values[name]) > len(base.values[name])
+    assert own.values["futures"].tolist() == [2.0] * 20  # the futures statistics still see every future

@@ -143,3 +143,17 @@ def test_report_tables_come_from_the_json(tmp_path):
     text = experiments.report(tmp_path, readme)
     assert "| ours: mixed | 0, 1 | 5.00 (4.00–6.00) | 3.00 (2.00–4.00) |" in text
     assert "| ours: mixed | 0, 1 | 5.00 (4.00–6.00)" in readme.read_text()
+
+
+def test_synthetic_sets_are_keyed_by_generator_version():
+    """A new synthtraj version never reuses an older version's cached synthetic set or the runs trained on
+    it; real-only runs keep their folders."""
+    import synthtraj
+
+    mixed = next(r for r in experiments.FAMILIES["main"] if r.name == "mixed")
+    real = next(r for r in experiments.FAMILIES["main"] if r.name == "real")
+    assert mixed.data_key().endswith(f"-v{synthtraj.__version__}")
+    assert mixed.data_key() in mixed.key() and "-v" not in real.key()
+    names = {r.name for r in experiments.FAMILIES["futures"]}
+    keys = {r.data_key() for r in experiments.FAMILIES["futures"]}
+    assert len(keys) == len(names) == 4  # each kind of extra futures its own set

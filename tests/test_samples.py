@@ -43,7 +43,7 @@ def test_frame_shapes_and_dtypes(samples):
 
 def test_futures_distinct_and_start_from_present(samples):
     counts = np.bincount([len(s.futures) for s, _ in samples], minlength=6)
-    assert counts[1] > 0 and counts[2:].sum() > 20 and counts[5] > 0
+    assert counts[1] > 0 and counts[2:].sum() > 20 and counts[3:].sum() > 0
     for s, _ in samples:
         ends = s.futures[:, -1]
         d = np.linalg.norm(ends[:, None] - ends[None], axis=-1) + np.eye(len(ends)) * 1e9
@@ -190,23 +190,58 @@ def _off_own_path(future: np.ndarray, own: np.ndarray) -> float:
     return float(np.linalg.norm(future[-1] - a - t[:, None] * ab, axis=1).min())
 
 
-def test_extra_futures_leave_on_another_road(samples):
-    """Every extra future ends more than a lane width off the own future's path, on a road of the
-    noise-free map; moving vehicles mostly have several futures."""
-    moving = [s for s, _ in samples if np.linalg.norm(s.futures[0, -1]) > 20]  # > 5 m/s
+def _extra_futures(cfg, chain, n: int = 120):
+    """(extra future, own future, noise-free map) of the first n samples of run 0."""
+    from synthtraj.samples import build_samples
+
+    return [(f, s.futures[0], draw(plan)) for s, plan in build_samples(cfg, chain, 0, range(n)) for f in s.futures[1:]]
+
+
+def _on_road(f: np.ndarray, m: np.ndarray) -> tuple[int, int]:
+    """(points of future f on a road or sidewalk of map m, points inside the map)."""
+    rc = np.rint(f * 2 + 180).astype(int)
+    inside = (rc >= 0).all(1) & (rc < 360).all(1)
+    return int((m[rc[inside, 1], rc[inside, 0]] > 0).sum()), int(inside.sum())
+
+
+def test_extra_futures_leave_on_another_road(chain):
+    """With fork_share 1 every extra future turns onto a fork: it ends more than a lane width off the own
+    future's path, on a road of the noise-free map; moving vehicles mostly have several futures."""
+    cfg = replace(SMALL, fork_share=1.0)
+    from synthtraj.samples import build_samples
+
+    samples = [s for s, _ in build_samples(cfg, chain, 0, range(120))]
+    moving = [s for s in samples if np.linalg.norm(s.futures[0, -1]) > 20]  # > 5 m/s
     assert len(moving) > 20
     assert np.mean([len(s.futures) > 1 for s in moving]) > 0.5
-    n_extra, on, total = 0, 0, 0
-    for s, plan in samples:
-        m = draw(plan)
-        for f in s.futures[1:]:
-            n_extra += 1
-            assert _off_own_path(f, s.futures[0]) > SMALL.lane_width
-            rc = np.rint(f * 2 + 180).astype(int)
-            inside = (rc >= 0).all(1) & (rc < 360).all(1)
-            on += (m[rc[inside, 1], rc[inside, 0]] > 0).sum()
-            total += inside.sum()
-    assert n_extra > 30 and on / total > 0.97
+    extra = _extra_futures(cfg, chain)
+    assert len(extra) > 30
+    assert all(_off_own_path(f, own) > SMALL.lane_width for f, own, _ in extra)
+    on, total = np.sum([_on_road(f, m) for f, _, m in extra], axis=0)
+    assert on / total > 0.97
+
+
+def test_continuations_are_other_speeds_of_the_chain(chain):
+    """With fork_share 0 the extra futures continue the chain from a point of the own future (the paper's
+    mechanism): they keep its heading within a few degrees, differ from it by at least min_future_sep at
+    the end, and stay on a road. fork_share 0.5 mixes both kinds: at least half of the extra futures leave
+    on another road (issue #10's bar)."""
+    cont = _extra_futures(replace(SMALL, fork_share=0.0), chain, 200)
+    assert len(cont) > 10
+    ends = np.array([np.linalg.norm(f[-1] - own[-1]) for f, own, _ in cont])
+    assert (ends >= SMALL.min_future_sep - 1e-3).all()
+
+    def bearing(f):
+        d = f[-1] - f[-11]
+        return np.degrees(np.arctan2(d[0], d[1]))
+
+    turn = np.abs([(bearing(f) - bearing(own) + 180) % 360 - 180 for f, own, _ in cont])
+    assert np.median(turn) < 10
+    on, total = np.sum([_on_road(f, m) for f, _, m in cont], axis=0)
+    assert on / total > 0.97
+    mixed = _extra_futures(replace(SMALL, fork_share=0.5), chain)
+    off = np.mean([_off_own_path(f, own) > SMALL.lane_width for f, own, _ in mixed])
+    assert 0.5 <= off < 1.0
 
 
 def test_branching_one_is_a_road_without_intersections(chain):
