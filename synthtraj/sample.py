@@ -16,4 +16,7 @@ class Sample:
     map: np.ndarray  # (360, 360) uint8 labels 0 background, 1 road, 2 sidewalk; row 180 + 2y, column 180 + 2x
     past: np.ndarray  # (20, 2) float32 metres, past[-1] == (0, 0), past[-5] on the negative y axis
     futures: np.ndarray  # (F, 40, 2) float32 metres, F in 1..5
-    tags: dict[str, str] = field(default_factory=dict)  # kitti: video, track, cls, start, protocol, zeroed
+    # kitti: video, track, cls, start, protocol, zeroed; synthetic: branches, unreachable, lanes;
+    # convert --format tracks: scene, track, cls, start, zeroed (map: none with --no-map); av2: scenario, track,
+    # cls, city, focal, start, zeroed
+    tags: dict[str, str] = field(default_factory=dict)
