@@ -143,6 +143,7 @@ class Run:
     weighting: str = "pair"  # loss over all matched pairs (the paper) or per "sample" first
     train_protocol: str = "mantra"  # KITTI train split protocol; "clean" keeps MANTRA's zeroed windows real
     steps_scale: int = 1  # times the budget's steps (2 with mixed data: as many real samples as real-only)
+    order: str = "random"  # training order without mixing: "random" or "chunks" (predictor.train --order)
 
     def key(self) -> str:
         """Folder name of the run: its settings, not its name, so equal rows of two families share one run
@@ -155,6 +156,7 @@ class Run:
         parts += [f"lr-{self.schedule}"] * (self.schedule != "cosine") + ["wsample"] * (self.weighting != "pair")
         if self.real:
             parts += [f"train-{self.train_protocol}"] * (self.train_protocol != "mantra")
+        parts += [f"order-{self.order}"] * (self.order != "random")
         parts += [f"x{self.steps_scale}"] * (self.steps_scale != 1)
         return "_".join(parts).replace("=", "-")
 
@@ -207,6 +209,7 @@ FAMILIES: dict[str, list[Run]] = {
         REAL,
         MIXED,
         replace(MIXED, name="mixed, per-sample weight", weighting="sample"),
+        replace(REAL, name="real, chunk-shuffled order", order="chunks"),
         replace(REAL, name="real, clean train", train_protocol="clean"),
         replace(MIXED, name="mixed, clean train", train_protocol="clean"),
         replace(REAL, name="real, 2x steps", steps_scale=2),
@@ -307,7 +310,7 @@ def run_one(run: Run, family: str, budget: Budget, kitti: Path, work: Path, seed
                       mix="balanced" if run.real and run.synthetic else "none",
                       batch_size=budget.batch_size, lr=budget.lr, schedule=run.schedule, seed=seed, max_steps=steps,
                       single_future=run.single_future, mirror=run.mirror, leftover=run.leftover,
-                      weighting=run.weighting, workers=budget.workers, precision=budget.precision,
+                      weighting=run.weighting, order=run.order, workers=budget.workers, precision=budget.precision,
                       threads=budget.threads, checkpoint_every=budget.checkpoint_every, resume=last.exists())
     log(f"[{family}] {run.name}: {len(probe)} training samples, {steps} steps of {budget.batch_size}")
     if not (last.exists() and load_checkpoint(last)[1].get("step", 0) >= steps):  # else: killed after training

@@ -64,7 +64,8 @@ class TrainConfig:
     epochs: int = 10
     loss: str = Loss.multimodality.value
     mix: str = "none"  # "balanced": half real, half synthetic in every batch
-    order: str = "chunks"  # --mix none: "chunks" (chunk-aware shuffle, sequential read speed) or "random"
+    order: str = "random"  # --mix none: "random" or "chunks" (chunk-aware shuffle: sequential read speed, but
+    #   batches of neighbouring KITTI windows; see README "Training notes")
     synthetic: str = "none"  # "on-the-fly": fresh generated samples every epoch (predictor.stream)
     synthetic_per_epoch: int = 16000  # generated samples per epoch, all processes (paper: ≈16k synthetic)
     batch_size: int = 64  # per process
@@ -397,9 +398,10 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 @click.option("--loss", type=click.Choice([m.value for m in Loss]), default="multimodality", show_default=True)
 @click.option("--mix", type=click.Choice(["none", "balanced"]), default="none", show_default=True,
               help="balanced: every batch half real (any converted set: kitti, av2, ...), half synthetic.")
-@click.option("--order", type=click.Choice(["chunks", "random"]), default="chunks", show_default=True,
-              help="--mix none: chunks shuffles the compressed chunks, then the samples within a few chunks "
-              "(each chunk decoded once per epoch); random: plain random access (a chunk decoded per sample).")
+@click.option("--order", type=click.Choice(["chunks", "random"]), default="random", show_default=True,
+              help="--mix none: random: plain random access (a chunk decoded per sample); chunks shuffles the "
+              "compressed chunks, then the samples within a few chunks (each chunk decoded once per epoch: "
+              "~5x faster reads, but a batch holds neighbouring windows; it trained KITTI worse, see README).")
 @click.option("--synthetic", type=click.Choice(["none", "on-the-fly"]), default="none", show_default=True,
               help="on-the-fly: add fresh synthetic samples every epoch, generated in the loader workers.")
 @click.option("--synthetic-per-epoch", default=16000, show_default=True, type=click.IntRange(1, MAX_SAMPLES),
