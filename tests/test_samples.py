@@ -14,7 +14,7 @@ from synthtraj.errors import SynthtrajError
 from synthtraj.files import temp_name
 from synthtraj.inspection import check_dir
 from synthtraj.maps import draw
-from synthtraj.samples import GeneratorConfig, build_sample, convert_kitti, generate_sample
+from synthtraj.samples import GeneratorConfig, build_sample, build_samples, convert_kitti, generate_sample
 from synthtraj.shards import MANIFEST, ShardReader, shard_name
 
 SMALL = GeneratorConfig(bank_size=256, bank_steps=300)  # a small bank keeps the tests fast
@@ -168,7 +168,7 @@ def test_batch_equals_single(chain):
     """build_samples computes a batch with array operations; every sample equals the one built alone, and the
     shard writer's batched generator gives the same samples."""
     from synthtraj.codec import encode
-    from synthtraj.samples import build_samples, generate_samples
+    from synthtraj.samples import generate_samples
 
     batch = build_samples(SMALL, chain, 4, range(30, 70))
     for k in (0, 7, 23, 39):
@@ -192,8 +192,6 @@ def _off_own_path(future: np.ndarray, own: np.ndarray) -> float:
 
 def _extra_futures(cfg, chain, n: int = 120):
     """(extra future, own future, noise-free map) of the first n samples of run 0."""
-    from synthtraj.samples import build_samples
-
     return [(f, s.futures[0], draw(plan)) for s, plan in build_samples(cfg, chain, 0, range(n)) for f in s.futures[1:]]
 
 
@@ -208,8 +206,6 @@ def test_extra_futures_leave_on_another_road(chain):
     """With fork_share 1 every extra future turns onto a fork: it ends more than a lane width off the own
     future's path, on a road of the noise-free map; moving vehicles mostly have several futures."""
     cfg = replace(SMALL, fork_share=1.0)
-    from synthtraj.samples import build_samples
-
     samples = [s for s, _ in build_samples(cfg, chain, 0, range(120))]
     moving = [s for s in samples if np.linalg.norm(s.futures[0, -1]) > 20]  # > 5 m/s
     assert len(moving) > 20
