@@ -6,7 +6,8 @@ Prints, measured in one run on this machine:
   1. one process, CPU time (time.process_time, robust to other load): microseconds per sample of the whole
      pipeline (batched generation, encode, MCAP + zstd, write one shard) and of the raster floor (only
      drawing the same samples' strokes, planned beforehand and untimed, and zstd-compressing the maps),
-     alternated round by round, their ratio (target <= 2) and the projected 2-core rate 2 / (CPU s/sample);
+     alternated round by round (medians, and the range of the rounds' ratios; target <= 2), the projected
+     2-core rate 2 / (CPU s/sample), and what a process computes once (chain bank, noise texture);
   2. end to end: generate_dataset with --workers processes (what `synthtraj generate --n N --branching 5`
      runs), wall-clock samples/s and the floor's wall-clock rate over the same processes: measured under
      whatever else loads the machine; bytes/sample of the shards;
@@ -67,30 +68,38 @@ def floor(n: int, workers: int, seed: int = 0, block: int = 1000) -> float:
     return n / (sum(times) / workers)
 
 
-def cpu_per_sample(n: int, out: Path, seed: int = 1) -> tuple[float, float]:
+def cpu_per_sample(n: int, out: Path, seed: int = 1, rounds: int = 6) -> tuple[float, float, list[float], dict]:
     """CPU microseconds per sample in this process (time.process_time: robust to other load, unlike wall
     time): the whole pipeline into one shard (generate, encode, MCAP + zstd, write) and the raster floor on
-    the same samples' strokes (planned beforehand, untimed). Rounds alternate so both see the same load."""
+    the same samples' strokes (planned beforehand, untimed). Rounds alternate so both see the same load; the
+    medians and each round's ratio are returned (this machine's speed drifts by tens of percent within a
+    minute). What a process computes once (the chain bank, the noise texture) is timed apart, in ms."""
     from synthtraj.engines import run_metadata
+    from synthtraj.maps import noise_texture
     from synthtraj.samples import generate_samples
     from synthtraj.shards import write_shard
 
     chain = default_chain()
+    once = {}
+    t = time.process_time()
     make_bank(chain, seed, CONFIG.bank_size, CONFIG.bank_steps)
+    once["chain bank"] = (time.process_time() - t) * 1e3
+    t = time.process_time()
+    noise_texture(seed, CONFIG.holes)
+    once["noise texture"] = (time.process_time() - t) * 1e3
     out.mkdir(parents=True, exist_ok=True)
     plans = [p for lo in range(0, n, 100) for _, p in build_samples(CONFIG, chain, seed, range(lo, min(n, lo + 100)))]
     cctx = zstandard.ZstdCompressor(level=3)
-    full = floor_t = 0.0
-    rounds = 3
+    full, floor_t = [], []
     for _ in range(rounds):
         t = time.process_time()
         write_shard(out, 0, generate_samples(CONFIG, chain, seed, 0, n), run_metadata(CONFIG, chain, seed, n, n))
-        full += time.process_time() - t
+        full.append((time.process_time() - t) / n * 1e6)
         t = time.process_time()
         for plan in plans:
             cctx.compress(draw(plan).tobytes())
-        floor_t += time.process_time() - t
-    return full / rounds / n * 1e6, floor_t / rounds / n * 1e6
+        floor_t.append((time.process_time() - t) / n * 1e6)
+    return float(np.median(full)), float(np.median(floor_t)), [a / b for a, b in zip(full, floor_t)], once
 
 
 def read_cpu(path: Path, rounds: int = 3) -> float:
@@ -213,9 +222,12 @@ def main() -> None:
           f"n: {args.n}, branching 5, max futures 5, load average before: {os.getloadavg()[0]:.2f}")
     out = Path(tempfile.mkdtemp(prefix="synthtraj-bench-"))
     try:
-        full, fl_cpu = cpu_per_sample(args.cpu_n, out / "cpu")
+        full, fl_cpu, ratios, once = cpu_per_sample(args.cpu_n, out / "cpu")
         print(f"one process    {full:8.0f} us CPU/sample pipeline, {fl_cpu:.0f} us CPU/sample raster floor "
-              f"(draw + zstd): {full / fl_cpu:.2f} x floor (target <= 2)")
+              f"(draw + zstd), medians of {len(ratios)} alternating rounds: {np.median(ratios):.2f} x floor "
+              f"(rounds {min(ratios):.2f}-{max(ratios):.2f}; target <= 2)")
+        print(f"once a process {', '.join(f'{k} {v:.0f} ms' for k, v in once.items())} (outside the figures above; "
+              f"{sum(once.values()) * 1e3 / (args.n / args.workers):.0f} us/sample over --n on --workers)")
         print(f"projected      {2e6 / full:8.0f} samples/s on 2 cores (2 / CPU s per sample; target >= 2000)")
         e2e, manifest = end_to_end(args.n, args.workers, out / "shards")
         fl = floor(args.n, args.workers)

@@ -144,19 +144,22 @@ def unit(v: np.ndarray) -> np.ndarray:
 
 
 def cut(bank: TrajectoryBank, b: np.ndarray, s: np.ndarray, length: int, at: np.ndarray,
-        heading: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        heading: np.ndarray, steps: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Windows of `length` steps from bank starts (b, s) (n,), moved rigidly so that the start lies at `at`
     (n, 2) and the step before it points along `heading` (n,).
-    Returns points (n, length+1, 2) and the outward unit directions (n, 2) at the start and at the end."""
+    Returns points (n, length+1, 2) (only the window's `steps` (k,) 0..length where given: (n, k, 2), the
+    same values) and the outward unit directions (n, 2) at the start and at the end."""
     e = s + length
     row = b * bank.xy.shape[1] + s
+    steps = np.arange(length + 1) if steps is None else np.asarray(steps)
     xy = bank.xy.reshape(-1, 2).view(np.complex128)[:, 0]  # points as x + iy: a rotation is one product
-    seg = np.take(xy, row[:, None] + np.arange(length + 1)[None, :])  # (n, length+1) complex
-    out_start = seg[:, 0] - bank.xy[b, np.minimum(bank.ahead[b, s], e)].view(np.complex128)[:, 0]
-    out_end = seg[:, -1] - bank.xy[b, np.maximum(bank.back[b, e], s)].view(np.complex128)[:, 0]
+    first = np.take(xy, row)  # (n,) complex
+    seg = np.take(xy, row[:, None] + steps[None, :])  # (n, k) complex
+    out_start = first - bank.xy[b, np.minimum(bank.ahead[b, s], e)].view(np.complex128)[:, 0]
+    out_end = xy[row + length] - bank.xy[b, np.maximum(bank.back[b, e], s)].view(np.complex128)[:, 0]
     turn = heading - bank.heading[b, s - 1]
     spin = np.cos(turn) + 1j * np.sin(turn)  # (n,)
-    seg = seg * spin[:, None] + (np.ascontiguousarray(at).view(np.complex128)[:, 0] - seg[:, 0] * spin)[:, None]
+    seg = seg * spin[:, None] + (np.ascontiguousarray(at).view(np.complex128)[:, 0] - first * spin)[:, None]
     out_start, out_end = out_start * spin, out_end * spin
-    seg = seg.view(np.float64).reshape(len(seg), length + 1, 2)
+    seg = seg.view(np.float64).reshape(len(seg), len(steps), 2)
     return seg, unit(out_start.view(np.float64).reshape(-1, 2)), unit(out_end.view(np.float64).reshape(-1, 2))

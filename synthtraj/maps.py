@@ -215,13 +215,6 @@ CELL_MARGIN = 16  # px a cell mask is larger than the map: 17 x 17 windows of ea
 # by at most 4 m)
 
 
-def _up(mask: np.ndarray, factor: int) -> np.ndarray:
-    """(..., h, w) -> (..., h * factor, w * factor), each cell repeated."""
-    *lead, h, w = mask.shape
-    return np.broadcast_to(mask[..., :, None, :, None], (*lead, h, factor, w, factor)).reshape(*lead, h * factor,
-                                                                                              w * factor)
-
-
 @functools.lru_cache(maxsize=2)
 def noise_texture(seed: int, holes: Holes) -> tuple[np.ndarray, np.ndarray]:
     """What the noise of run `seed` draws from, once per process: a pixel-hole texture (TEXTURE, TEXTURE)
@@ -235,21 +228,25 @@ def noise_texture(seed: int, holes: Holes) -> tuple[np.ndarray, np.ndarray]:
 def pixel_keep(u: np.ndarray, holes: Holes) -> np.ndarray:
     """Random bytes u (...) -> uint8 masks to AND with a map: bit 0 (road, label 1) clear with probability
     holes.road, bit 1 (sidewalk, label 2) clear with probability holes.sidewalk; the other bits set."""
-    road = np.where(u < round(holes.road * 256), 0, 1)
-    side = np.where(u < round(holes.sidewalk * 256), 0, 2)
-    return (0xFC | road | side).astype(np.uint8)
+    road = (u >= round(holes.road * 256)).view(np.uint8)
+    side = (u >= round(holes.sidewalk * 256)).view(np.uint8) << 1
+    return np.uint8(0xFC) | road | side
 
 
 def cell_masks(rng: np.random.Generator, holes: Holes, count: int, side: int = MAP_SIZE) -> np.ndarray:
     """(count, side, side) uint8 masks of cell holes (side a multiple of 8 px), centred on the map's centre:
-    0 = a hole, 255 = kept."""
-    drop = np.zeros((count, side, side), bool)
+    0 = a hole, 255 = kept. The three cell sizes are combined on the 2 px grid, then widened once."""
+    fine = side // 2
+    keep = np.ones((count, fine, fine), bool)
     for p, size in ((holes.cell2, 2), (holes.cell4, 4), (holes.cell8, 8)):
         c = (np.arange(side // size) + 0.5) * size * MAP_RES - side * MAP_RES / 2  # cell centres, metres
         d = np.hypot(c[None, :], c[:, None]) / (2 * HALF)
         prob = np.clip(p * (1 + holes.growth * (d - 0.5)), 0, 1)
-        drop |= _up(rng.random((count, *prob.shape)) < prob, size)
-    return np.where(drop, 0, 255).astype(np.uint8)
+        k, f = rng.random((count, *prob.shape)) >= prob, size // 2  # kept cells; 2 px cells per cell side
+        keep &= np.repeat(np.repeat(k, f, axis=1), f, axis=2) if f > 1 else k
+    out = np.empty((count, side, side), np.uint8)
+    out.reshape(count, fine, 2, fine, 2)[:] = (keep.view(np.uint8) * np.uint8(255))[:, :, None, :, None]
+    return out
 
 
 def apply_holes(canvas: np.ndarray, pixels: np.ndarray, cells: np.ndarray) -> None:

@@ -1,7 +1,7 @@
 """Synthetic samples: the paper's recipe as named stages, computed for a batch of samples at once.
 
 The recipe (paper, DESIGN.md "Maps and samples"), one function per stage, called in this order by
-`build_samples`:
+`iter_samples`:
 1. `vehicle_road`: the vehicle's motion, spliced from pieces of the run's chain bank (bank.splice), holds
    the 60-point segment (20 past + 40 future); its road is that motion prolonged straight at both ends so it
    leaves the map ("roads are born from agents' paths"), one or two lanes wide. Everything is then in the
@@ -16,7 +16,8 @@ The recipe (paper, DESIGN.md "Maps and samples"), one function per stage, called
 5. `shift_offset`: the trajectory shifted across its road, biased to the driver's right (-x canonical, as
    measured on real KITTI samples): the map moves, the trajectory stays in the canonical frame.
 6. `rasterise`: roads and sidewalks planned as strokes and drawn (maps).
-7. `lidar_noise`: holes like those of KITTI's LiDAR maps (maps.apply_holes).
+7. `noise_windows`: holes like those of KITTI's LiDAR maps (maps.apply_holes), applied to each map as it is
+   drawn.
 
 Sample i depends only on (config, chain, seed, i). Each stage draws from its own random stream (`_stream`:
 sample i owns a fixed stretch of the stage's PCG64 stream, a function of seed and i only), so switching a
@@ -67,7 +68,7 @@ from synthtraj.maps import (
 )
 from synthtraj.sample import Sample
 
-__all__ = ["GeneratorConfig", "Sample", "build_sample", "build_samples", "generate_sample", "generate_samples",
+__all__ = ["GeneratorConfig", "Sample", "build_sample", "build_samples", "generate_sample", "generate_samples", "iter_samples",
            "make_bank"]
 
 
@@ -318,15 +319,22 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
     v, h = vehicle.speed[b_, q - 1], vehicle.heading[b_, q - 1]
     turn = wrap(h - vehicle.heading[b_, q - 1 - TURN_STEPS])
     start = pick(bank, v.ravel(), turn.ravel(), d["pick"].ravel(), join_tol(v.ravel()))
-    speed, heading = motion(bank, start, ROAD_STEPS, h.ravel())  # (n NE, ROAD_STEPS)
     # steer onto the fork: the heading ramps to +-alpha at a bounded lateral acceleration and yaw rate;
     # a continuation (alpha 0) keeps the chain's own headings
     fork = d["kind"] < config.fork_share  # (n, NE)
-    alpha = np.radians(config.turn_min + (config.turn_max - config.turn_min) * d["angle"]) * fork
-    rate = np.minimum(config.lateral_accel / np.maximum(10 * speed, 0.1), np.radians(config.max_yaw_rate)) / 10
+    alpha = (np.radians(config.turn_min + (config.turn_max - config.turn_min) * d["angle"]) * fork).ravel()
     side = (np.where(d["side"][:, :1] < 0.5, -1.0, 1.0) * (-1.0) ** np.arange(ne)).ravel()  # alternate sides
-    heading = heading + side[:, None] * np.minimum(np.cumsum(rate, axis=1), alpha.ravel()[:, None])
-    pts = positions(speed, heading, vehicle.road[b_, q].reshape(-1, 2)).reshape(n, ne, ROAD_STEPS + 1, 2)
+    at = vehicle.road[b_, q].reshape(-1, 2)
+
+    def steer(r: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """Points (len(r), steps + 1, 2) and headings (len(r), steps) of the tries r (flat n * NE indices):
+        the futures need their first steps only, a road the whole ROAD_STEPS (a prefix is computed alike)."""
+        speed, heading = motion(bank, start[r], steps, h.ravel()[r])
+        rate = np.minimum(config.lateral_accel / np.maximum(10 * speed, 0.1), np.radians(config.max_yaw_rate)) / 10
+        heading = heading + side[r, None] * np.minimum(np.cumsum(rate, axis=1), alpha[r, None])
+        return positions(speed, heading, at[r]), heading
+
+    pts = steer(np.arange(n * ne), FUTURE_LEN - FORK_AHEAD[0])[0].reshape(n, ne, -1, 2)
     t = np.arange(FUTURE_LEN)[None, None, :]
     own = t + 1 <= j[..., None]  # (n, NE, 40): still on the vehicle's road
     cand = np.where(own[..., None], vehicle.future[:, None],
@@ -340,9 +348,8 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
         kept[:, k + 1] = (k < want - 1) & (off[:, k] | ~fork[:, k]) & (prev >= config.min_future_sep)
     futures[:, 1:] = cand
     owner, slot = np.nonzero(kept[:, 1:] & off)
-    seg = pts[owner, slot]
-    fh = heading.reshape(n, ne, -1)[owner, slot, -1]
-    out_e = _direction(seg[:, -11], seg[:, -1], fh)
+    seg, fh = steer(owner * ne + slot, ROAD_STEPS)
+    out_e = _direction(seg[:, -11], seg[:, -1], fh[:, -1])
     roads.add(_with_ends(seg, out_e, out_e, False, True), owner, _lanes(config, d["lanes"][owner, slot]),
               _levels(d["bytes"], ne)[owner, slot])
     return futures, kept
@@ -407,16 +414,18 @@ def unreachable_roads(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Ve
     at = -HALF + 2 * HALF * d["at"].reshape(n * nu, 2)
     speed = 0.5 + d["speed"].ravel()
     start = pick(bank, speed, np.zeros_like(speed), d["pick"].ravel(), join_tol(speed))
-    seg, cs, ce = cut(bank, start[:, 0], start[:, 1], ROAD_STEPS, at, np.pi * (2 * d["heading"].ravel() - 1))
+    heading = np.pi * (2 * d["heading"].ravel() - 1)
     # the candidates: every fourth chain step (2-6 m apart at their 0.5-1.5 m/step: they cannot step over a
-    # mask stroke, 15 m or wider) and the last one, each on the mask's 2 m grid
-    cell = np.floor(seg[:, np.r_[0 : ROAD_STEPS + 1 : 4, ROAD_STEPS]] / COARSE_CELL + COARSE_SIZE / 2).astype(np.int64)
+    # mask stroke, 15 m or wider) and the last one, each on the mask's 2 m grid; only the chosen are cut whole
+    probe = cut(bank, start[:, 0], start[:, 1], ROAD_STEPS, at, heading, np.r_[0 : ROAD_STEPS + 1 : 4, ROAD_STEPS])[0]
+    cell = np.floor(probe / COARSE_CELL + COARSE_SIZE / 2).astype(np.int64)
     ok = ((cell >= 0) & (cell < COARSE_SIZE)).all(axis=2)  # points on the grid
     cell = np.clip(cell, 0, COARSE_SIZE - 1)
     free = ~(taken[o[:, None], cell[..., 1], cell[..., 0]].astype(bool) & ok).any(axis=1)
     rank = np.cumsum(free.reshape(n, nu), axis=1).ravel()  # free candidates so far in this sample
     chosen = np.flatnonzero(free & (rank <= want[o]))
-    roads.add(_with_ends(seg[chosen], cs[chosen], ce[chosen], False, False), o[chosen],
+    seg, cs, ce = cut(bank, start[chosen, 0], start[chosen, 1], ROAD_STEPS, at[chosen], heading[chosen])
+    roads.add(_with_ends(seg, cs, ce, False, False), o[chosen],
               _lanes(config, d["lanes"].ravel()[chosen]), _levels(d["bytes"], nu).reshape(n * nu, -1)[chosen])
     return np.bincount(o[chosen], minlength=n)
 
@@ -446,14 +455,19 @@ def rasterise(config: GeneratorConfig, vehicle: Vehicle, roads: Roads, offset: n
                      np.concatenate([vehicle.levels, *roads.levels]), n, config.sidewalk_max, config.sidewalk_piece)
 
 
-def lidar_noise(config: GeneratorConfig, seed: int, maps: list[np.ndarray], d: dict) -> None:
-    """Stage 7: LiDAR-like holes in the drawn maps, in place (maps.apply_holes): pixel draws from a window of
-    the run's texture at the sample's own offset, cell holes from a window of one of the run's cell masks."""
+def noise_windows(config: GeneratorConfig, seed: int, d: dict) -> Callable[[np.ndarray, int], None]:
+    """Stage 7: LiDAR-like holes (maps.apply_holes) for the drawn map of row r, in place: pixel draws from a
+    window of the run's texture at the sample's own offset, cell holes from a window of one of the run's cell
+    masks. Returns noise(map, r), applied to each map as it is drawn (so it is still in the CPU's cache)."""
     texture, masks = noise_texture(seed, config.holes)
-    at = _floor_int(d["at"], TEXTURE - MAP_SIZE)  # (n, 2) window corners in the texture
-    cell_at = _floor_int(d["mask"], [len(masks), masks.shape[1] - MAP_SIZE + 1, masks.shape[1] - MAP_SIZE + 1])
-    for m, (y, x), (k, dy, dx) in zip(maps, at.tolist(), cell_at.tolist()):
+    at = _floor_int(d["at"], TEXTURE - MAP_SIZE).tolist()  # (n, 2) window corners in the texture
+    cell_at = _floor_int(d["mask"], [len(masks), masks.shape[1] - MAP_SIZE + 1, masks.shape[1] - MAP_SIZE + 1]).tolist()
+
+    def noise(m: np.ndarray, r: int) -> None:
+        (y, x), (k, dy, dx) = at[r], cell_at[r]
         apply_holes(m, texture[y : y + MAP_SIZE, x : x + MAP_SIZE], masks[k, dy : dy + MAP_SIZE, dx : dx + MAP_SIZE])
+
+    return noise
 
 
 def _draw_mask(taken: np.ndarray, pts: np.ndarray, owner: np.ndarray, width: np.ndarray) -> None:
@@ -500,15 +514,16 @@ def stage_draws(config: GeneratorConfig, seed: int, indices: list[int]) -> dict[
     return {stage: _stream(seed, stage, indices, fields, n_bytes) for stage, (fields, n_bytes) in spec.items()}
 
 
-def build_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, indices) -> list[tuple[Sample, MapPlan]]:
-    """Samples `indices` of run `seed` and the plans (strokes) of their maps, computed together; the maps are
-    drawn and noised. Sample i draws only its own words of each stage's random stream and every array
-    operation is per sample, so a sample does not depend on the others of its batch:
-    build_samples(..., [i])[0] equals the i-th entry of any batch."""
+def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, indices) -> Iterator[tuple[Sample, MapPlan]]:
+    """Samples `indices` of run `seed` and the plans (strokes) of their maps: planned together, each map drawn
+    and noised as its sample is yielded (one map at a time in the cache, not a batch of them in memory).
+    Sample i draws only its own words of each stage's random stream and every array operation is per sample,
+    so a sample does not depend on the others of its batch: build_samples(..., [i])[0] equals the i-th entry
+    of any batch."""
     indices = [int(i) for i in indices]
     n = len(indices)
     if n == 0:
-        return []
+        return
     bank = make_bank(chain, seed, config.bank_size, config.bank_steps)
     d = stage_draws(config, seed, indices)
     roads = Roads([], [], [], [])
@@ -522,14 +537,20 @@ def build_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, indice
                  else np.zeros(n, np.int64))
     offset = shift_offset(config, vehicle, d["shift"]) if config.shift else np.zeros((n, 2))
     plans = rasterise(config, vehicle, roads, offset)
-    maps = [draw(plan) for plan in plans]  # one array per map (a batch array would be fresh pages every batch)
-    if config.lidar_noise:
-        lidar_noise(config, seed, maps, d["noise"])
+    noise = noise_windows(config, seed, d["noise"]) if config.lidar_noise else None
     q_past, q_fut = _quantize(vehicle.past), _quantize(futures)
     tags = zip(branching.tolist(), n_unreach.tolist(), np.rint(vehicle.width / config.lane_width).astype(int).tolist())
-    return [(Sample(index=index, source="synthetic", map=maps[r], past=q_past[r], futures=q_fut[r][kept[r]],
-                    tags={"branches": str(b), "unreachable": str(m), "lanes": str(k)}), plans[r])
-            for r, (index, (b, m, k)) in enumerate(zip(indices, tags))]
+    for r, (index, (b, m, k)) in enumerate(zip(indices, tags)):
+        canvas = draw(plans[r])
+        if noise is not None:
+            noise(canvas, r)
+        yield (Sample(index=index, source="synthetic", map=canvas, past=q_past[r], futures=q_fut[r][kept[r]],
+                      tags={"branches": str(b), "unreachable": str(m), "lanes": str(k)}), plans[r])
+
+
+def build_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, indices) -> list[tuple[Sample, MapPlan]]:
+    """Samples `indices` of run `seed` and the plans of their maps, as a list (see `iter_samples`)."""
+    return list(iter_samples(config, chain, seed, indices))
 
 
 def build_sample(config: GeneratorConfig, chain: MarkovChain, seed: int, index: int) -> tuple[Sample, MapPlan]:
@@ -548,7 +569,7 @@ BATCH = 100  # samples computed together by generate_samples
 def generate_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, lo: int, hi: int) -> Iterator[Sample]:
     """Samples lo..hi-1 of run `seed`, computed BATCH at a time (the same samples as generate_sample)."""
     for start in range(lo, hi, BATCH):
-        for sample, _ in build_samples(config, chain, seed, range(start, min(hi, start + BATCH))):
+        for sample, _ in iter_samples(config, chain, seed, range(start, min(hi, start + BATCH))):
             yield sample
 
 

@@ -84,6 +84,17 @@ def test_holes_fall_on_borders_and_cells_grow_with_distance():
     assert ((keep & 2) == 0).sum() == 128 and ((keep & 1) == 0).sum() == 64 and (keep | 3 == 255).all()
 
 
+def test_cell_masks_drop_whole_cells():
+    """Each cell size drops whole aligned cells: 2 px blocks with every size on, 8 px blocks with 4 m cells only,
+    and a probability near the given one (at the centre the growth term is -0.5: p * 0.5 ... p * 1.2)."""
+    masks = cell_masks(np.random.default_rng(3), Holes(), 4, 376)
+    assert (masks.reshape(4, 188, 2, 188, 2) == masks[:, ::2, None, ::2, None]).all()
+    only8 = cell_masks(np.random.default_rng(3), Holes(cell2=0, cell4=0, cell8=0.5), 40, 376)
+    assert (only8.reshape(40, 47, 8, 47, 8) == only8[:, ::8, None, ::8, None]).all()
+    assert 0.5 * 0.5 < (only8 == 0).mean() < 0.5 * 1.25
+    assert (cell_masks(np.random.default_rng(3), Holes(cell2=0, cell4=0, cell8=0), 2, 376) == 255).all()
+
+
 def test_render_grid_colours(tmp_path):
     m = np.zeros((360, 360), np.uint8)
     m[:, 170:190] = 2

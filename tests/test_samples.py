@@ -297,6 +297,22 @@ def _sharing(ids: np.ndarray, least: int = 30) -> float:
     return float((best >= least).mean())
 
 
+def test_cut_of_some_steps_equals_those_of_the_whole_window(chain):
+    """bank.cut with `steps` (what the unreachable-road check probes) gives exactly the whole window's points."""
+    from synthtraj.bank import cut, make_bank
+
+    bank = make_bank(chain, 0, SMALL.bank_size, SMALL.bank_steps)
+    rng = np.random.default_rng(1)
+    b, s = rng.integers(0, SMALL.bank_size, 50), rng.integers(1, SMALL.bank_steps - 120, 50)
+    at, heading = rng.uniform(-90, 90, (50, 2)), rng.uniform(-np.pi, np.pi, 50)
+    whole, cs, ce = cut(bank, b, s, 100, at, heading)
+    some, cs2, ce2 = cut(bank, b, s, 100, at, heading, np.r_[0:101:4, 100])
+    np.testing.assert_array_equal(some, whole[:, np.r_[0:101:4, 100]])
+    np.testing.assert_array_equal(cs, cs2)
+    np.testing.assert_array_equal(ce, ce2)
+    np.testing.assert_allclose(whole[:, 0], at)
+
+
 def test_every_sample_has_its_own_motion(chain):
     """Samples of a run rarely share 30 of their 59 segment steps (they are spliced from bank pieces), where
     windows cut whole from the bank would repeat them: here 1000 samples from a 256-trajectory bank."""
