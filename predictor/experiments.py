@@ -45,6 +45,7 @@ from predictor.metrics import evaluate_arrays
 from predictor.model import ModelConfig
 from predictor.train import MAX_SAMPLES, MAX_STEPS, TrainConfig, train
 from synthtraj.options import MAX_THREADS, SEED32_MAX, InputPath, OutputDir, OutputFile, seed_type
+from synthtraj.samples import KITTI_LANES
 
 
 # The paper's numbers (KITTI, K = 5, metres), per family: the table they come from, its rows (ADE and FDE at
@@ -163,7 +164,7 @@ class Run:
     def data_key(self) -> str:
         """Name of the synthetic dataset this run needs (runs with equal keys share it). It carries synthtraj's
         version, so a new generator never reuses an older version's set or the runs trained on it."""
-        parts = [f"{k}={v}" for k, v in self.generator]
+        parts = [f"{k}={'-'.join(f'{x:g}' for x in v) if isinstance(v, tuple) else v}" for k, v in self.generator]
         if (self.chain_order, self.chain_clusters) != (2, 40):
             parts.append(f"chain-C{self.chain_clusters}-N{self.chain_order}")
         return "syn-" + ("-".join(parts) if parts else "default") + f"-v{synthtraj.__version__}"
@@ -176,6 +177,9 @@ REAL = Run("real", real=True)
 PAPER_RECIPE = {"anchors": False, "leftover": "nearest", "velocity_prior": False, "mirror": False,
                 "schedule": "constant"}
 FAIR = {"weighting": "sample", "train_protocol": "clean"}
+# Maps measured like KITTI's (synthtraj compare; data/README.md "Road widths"): the vehicle's road 1..8 lanes
+# as wide as KITTI's at the present (--lanes kitti), cell holes x1.3 to keep KITTI's hole shares on wider roads
+KITTI_MAPS = (("lane_probs", KITTI_LANES), ("hole_cell2", 0.104), ("hole_cell4", 0.091), ("hole_cell8", 0.143))
 FAMILIES: dict[str, list[Run]] = {
     "main": [REAL, Run("synthetic", real=False, synthetic=True), MIXED,
              replace(REAL, name="paper recipe (real)", **PAPER_RECIPE),
@@ -203,6 +207,11 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="continuations (default, --fork-share 0)"),
         replace(MIXED, name="half forks (--fork-share 0.5)", generator=(("fork_share", 0.5),)),
         replace(MIXED, name="forks only (--fork-share 1)", generator=(("fork_share", 1.0),)),
+    ],
+    # Maps like KITTI's against the paper's one- or two-lane roads
+    "maps": [
+        replace(MIXED, name="paper lanes (default)"),
+        replace(MIXED, name="KITTI road widths, holes x1.3 (--lanes kitti)", generator=KITTI_MAPS),
     ],
     # Is mixing weighed fairly? Each switch alone, then all together; "real" and "mixed" are main's runs.
     "mixing": [

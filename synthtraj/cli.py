@@ -24,6 +24,7 @@ from synthtraj.options import (
     SEED_MAX,
     Finite,
     InputPath,
+    LaneProbs,
     OutputDir,
     OutputFile,
     seed_type,
@@ -296,6 +297,10 @@ class _Progress:
               help=f"Metres per lane (paper: 6; at most {MAX_LANE_WIDTH:g}).")
 @click.option("--two-lane-prob", default=0.3, show_default=True, type=Finite(0, 1),
               help="Share of roads with two lanes (double width).")
+@click.option("--lanes", "lane_probs", default="paper", show_default=True, type=LaneProbs(),
+              help="Lanes of the vehicle's road: 'paper' (one, or two with --two-lane-prob, like every other "
+                   "road), 'kitti' (1..8 lanes, fitted to the road width at the present of KITTI's maps; "
+                   "data/README.md) or probabilities of 1, 2, ... lanes, e.g. 0.5,0.3,0.2.")
 @click.option("--sidewalk-max", default=1.5, show_default=True, type=Finite(0, MAX_SIDEWALK),
               help=f"Widest sidewalk in metres (paper: 1.5; at most {MAX_SIDEWALK:g}); the width varies along "
                    "each road.")
@@ -309,7 +314,8 @@ class _Progress:
                                 "local Ray with --workers CPUs.")
 def generate(output: Path, n: int, branching: int, max_futures: int, fork_share: float, chain_path: Path | None, seed: int,
              workers: str, shard_size: int, resume: bool, overwrite: bool, lane_width: float,
-             two_lane_prob: float, sidewalk_max: float, no_lidar_noise: bool, no_shift: bool,
+             two_lane_prob: float, lane_probs: tuple[float, ...], sidewalk_max: float, no_lidar_noise: bool,
+             no_shift: bool,
              no_unreachable: bool, engine: str, address: str | None) -> None:
     """Generate synthetic samples (map, past, 1..5 futures) into MCAP shards in OUTPUT."""
     from synthtraj import engines
@@ -320,7 +326,8 @@ def generate(output: Path, n: int, branching: int, max_futures: int, fork_share:
         raise click.UsageError("--resume and --overwrite exclude each other")
     n_workers = _workers(workers)
     chain = MarkovChain.load(chain_path) if chain_path is not None else default_chain()
-    config = GeneratorConfig(lane_width=lane_width, two_lane_prob=two_lane_prob, sidewalk_max=sidewalk_max,
+    config = GeneratorConfig(lane_width=lane_width, two_lane_prob=two_lane_prob, lane_probs=lane_probs,
+                             sidewalk_max=sidewalk_max,
                              branching=branching, max_futures=max_futures, fork_share=fork_share,
                              lidar_noise=not no_lidar_noise,
                              shift=not no_shift, unreachable=not no_unreachable)

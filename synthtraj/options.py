@@ -36,6 +36,32 @@ class Finite(click.FloatRange):
         return super().convert(rv, param, ctx)
 
 
+class LaneProbs(click.ParamType):
+    """Lane counts of the vehicle's road: "paper" (one or two lanes, --two-lane-prob), "kitti" (1..8 lanes fitted
+    to KITTI's road widths) or comma-separated probabilities of 1, 2, ... lanes that sum to 1. Converts to a tuple
+    (empty for "paper")."""
+
+    name = "lanes"
+
+    def convert(self, value, param, ctx):
+        from synthtraj.samples import KITTI_LANES, MAX_LANES
+
+        if isinstance(value, tuple):
+            return value
+        if value == "paper":
+            return ()
+        if value == "kitti":
+            return KITTI_LANES
+        try:
+            probs = tuple(float(v) for v in str(value).split(","))
+        except ValueError:
+            self.fail(f"{value!r} is not 'paper', 'kitti' or comma-separated probabilities.", param, ctx)
+        if not (len(probs) <= MAX_LANES and all(math.isfinite(p) and 0 <= p <= 1 for p in probs)
+                and abs(sum(probs) - 1) < 1e-6):
+            self.fail(f"{value!r}: give at most {MAX_LANES} probabilities in 0..1 that sum to 1.", param, ctx)
+        return probs
+
+
 def seed_type(maximum: int = SEED_MAX) -> click.IntRange:
     """A seed: an integer in 0..maximum."""
     return click.IntRange(0, maximum)

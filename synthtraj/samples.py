@@ -80,6 +80,9 @@ class GeneratorConfig:
 
     lane_width: float = 6.0  # m, one lane (paper)
     two_lane_prob: float = 0.3  # share of roads with two lanes, double width (paper: "some"; ours)
+    lane_probs: tuple[float, ...] = ()  # probabilities of 1, 2, ... lanes of the vehicle's road, replacing
+    #   two_lane_prob there where given (the other roads keep it); KITTI_LANES matches the road width at the
+    #   present of KITTI's maps (data/README.md, "Road widths") (ours)
     sidewalk_max: float = 1.5  # m, widest sidewalk (paper); width varies along the road in 0..max
     sidewalk_piece: float = 12.0  # m, mean length of a stretch of constant sidewalk width (ours)
     branching: int = 5  # branching factor b in 1..branching, at least the futures: b - 1 intersections (paper)
@@ -114,6 +117,9 @@ class GeneratorConfig:
         checks = [
             (self.lane_width > 0, f"--lane-width must be > 0, got {self.lane_width}"),
             (0 <= self.two_lane_prob <= 1, f"--two-lane-prob must be in 0..1, got {self.two_lane_prob}"),
+            (len(self.lane_probs) <= MAX_LANES and all(0 <= p <= 1 for p in self.lane_probs)
+             and (not self.lane_probs or abs(sum(self.lane_probs) - 1) < 1e-6),
+             f"--lanes: at most {MAX_LANES} probabilities in 0..1 that sum to 1, got {list(self.lane_probs)}"),
             (self.sidewalk_max >= 0, f"--sidewalk-max must be >= 0, got {self.sidewalk_max}"),
             (self.sidewalk_piece > 0, f"sidewalk_piece must be > 0, got {self.sidewalk_piece}"),
             (self.branching >= 1, f"--branching must be >= 1, got {self.branching}"),
@@ -137,13 +143,26 @@ class GeneratorConfig:
                 raise SynthtrajError(message)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The run's settings as written into its shards; lane_probs only where set, so that a run with the
+        paper's lanes writes the same bytes as before the option existed (and resumes alike)."""
+        d = asdict(self)
+        if not self.lane_probs:
+            del d["lane_probs"]
+        else:
+            d["lane_probs"] = list(self.lane_probs)
+        return d
 
     @property
     def holes(self) -> Holes:
         return Holes(self.hole_sidewalk, self.hole_road, self.hole_cell2, self.hole_cell4, self.hole_cell8,
                      self.hole_growth)
 
+
+MAX_LANES = 16  # longest lane_probs
+# Lane counts 1..8 of the vehicle's road (6 m lanes) matching the road width at the present of KITTI train's
+# maps (compare's road_width, clean protocol, 7965 windows whose present is on the road; width w ->
+# round((w - 0.5) / 6) lanes, clipped to 1..8)
+KITTI_LANES = (0.11, 0.23, 0.15, 0.16, 0.12, 0.08, 0.04, 0.11)
 
 PRE = (10, 60)  # road steps before the past (uniform range)
 POST = (20, 80)  # road steps after the future
@@ -199,6 +218,15 @@ def _floor_int(u: np.ndarray, n) -> np.ndarray:
 def _lanes(config: GeneratorConfig, u: np.ndarray) -> np.ndarray:
     """Road widths (metres) from uniforms: one lane, or two with probability two_lane_prob."""
     return config.lane_width * np.where(u < config.two_lane_prob, 2, 1)
+
+
+def _vehicle_lanes(config: GeneratorConfig, u: np.ndarray) -> np.ndarray:
+    """The vehicle's road width (metres) from uniforms: `_lanes`, or with lane_probs 1 + the number of k >= 1
+    with u < P(more than k lanes)."""
+    if not config.lane_probs:
+        return _lanes(config, u)
+    more = np.cumsum(config.lane_probs[::-1])[::-1][1:]  # P(lanes > k), k = 1, 2, ...
+    return config.lane_width * (1 + (u[..., None] < more).sum(axis=-1))
 
 
 def _levels(raw: np.ndarray, roads: int) -> np.ndarray:
@@ -277,7 +305,7 @@ def vehicle_road(config: GeneratorConfig, bank: TrajectoryBank, d: dict) -> Vehi
     polyline = _with_ends(road, out_s, out_e, True, True)
     past = road[rows[:, None], pre[:, None] + np.arange(PAST_LEN)]
     future = road[rows[:, None], p0[:, None] + 1 + np.arange(FUTURE_LEN)]
-    return Vehicle(road, polyline, span, p0, speed, heading, _lanes(config, d["lanes"][:, 0]),
+    return Vehicle(road, polyline, span, p0, speed, heading, _vehicle_lanes(config, d["lanes"][:, 0]),
                    _levels(d["bytes"], 1)[:, 0], past, future,
                    ids[rows[:, None], pre[:, None] + np.arange(SEGMENT - 1)])
 

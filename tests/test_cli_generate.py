@@ -44,6 +44,8 @@ def assert_user_error(res, *words: str) -> None:
         (["--workers", "0"], ["--workers"]),
         (["--workers", "many"], ["--workers"]),
         (["--two-lane-prob", "1.5"], ["--two-lane-prob"]),
+        (["--lanes", "0.5,0.4"], ["--lanes"]),
+        (["--lanes", "wide"], ["--lanes"]),
         (["--resume", "--overwrite"], ["--resume", "--overwrite"]),
     ],
 )
