@@ -1,0 +1,132 @@
+"""Generator and chain variants against real data: the figures of data/README.md "Road widths (`--lanes`) and
+what the chain's motion still lacks", rerun side by side.
+
+    python bench/realism.py REAL_SHARDS [--kitti KITTI_DIR] [--n 16000] [--seed 0] [--only NAME ...]
+
+REAL_SHARDS is a `synthtraj convert --split train --protocol clean` folder. Each variant generates --n samples
+(seed --seed) into a temporary folder and is measured by `synthtraj compare` against REAL_SHARDS (every
+future); the chain variants are refitted on KITTI train (--kitti, default $SYNTHTRAJ_KITTI) with the embedded
+chain's recipe and only the named setting changed. The lateral-jitter rows add Gaussian noise across each
+trajectory's direction to the measured tracks of the default set (scaled down below 2 m/s): a what-if on the
+statistics, not a generator feature. Prints one row per variant: the W1 (or difference) of each statistic
+and the real-vs-real reference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from synthtraj import compare, kitti
+from synthtraj.chain import MarkovChain, default_chain
+from synthtraj.engines import generate_dataset
+from synthtraj.samples import KITTI_LANES, GeneratorConfig
+
+HOLES_X13 = {"hole_cell2": 0.104, "hole_cell4": 0.091, "hole_cell8": 0.143}  # predictor.experiments.KITTI_MAPS
+ROWS = ["speed", "acceleration", "yaw_rate", "net_turn", "turn_persistence", "stop_and_go", "slow_past",
+        "road_share", "road_width", "hole_share_0_30", "hole_share_30_60", "hole_share_60_90"]
+# name: (generator overrides, chain: None = embedded, else (mirror, smooth))
+VARIANTS = {
+    "default": ({}, None),
+    "lanes kitti": ({"lane_probs": KITTI_LANES}, None),
+    "lanes kitti, holes x1.3": ({"lane_probs": KITTI_LANES, **HOLES_X13}, None),
+    "chain mirrored": ({}, (True, 9)),
+    "chain mirrored, smooth 3": ({}, (True, 3)),
+    "chain mirrored, smooth 1": ({}, (True, 1)),
+}
+JITTER = (0.002, 0.004, 0.006, 0.008)  # m
+
+
+def fit_variant(root: Path, mirror: bool, smooth: int) -> MarkovChain:
+    """The embedded chain's recipe (split, classes, config) refitted with `smooth`, on the tracks and, with
+    `mirror`, their mirror images (x -> -x: as many left as right turns)."""
+    base = default_chain()
+    prov = base.meta.get("provenance", {})
+    tracks = [t.xy for t in kitti.load_tracks(root, prov.get("split", "train"),
+                                              kitti.resolve_classes(prov.get("classes", "vehicles")))]
+    if mirror:
+        tracks += [xy * np.array([-1.0, 1.0]) for xy in tracks]
+    return MarkovChain.fit(tracks, replace(base.config, smooth=smooth), kitti.source_hashes(root),
+                           {**prov, "mirror": str(mirror).lower()})
+
+
+def jittered(measures: compare.Measures, tracks: np.ndarray, sigma: float, seed: int = 0) -> dict:
+    """Motion statistics of tracks (T, 60, 2) with lateral noise of `sigma` m (full from 2 m/s up)."""
+    rng = np.random.default_rng(seed)
+    d = np.gradient(tracks, axis=1)
+    v = np.linalg.norm(d, axis=-1, keepdims=True)
+    lateral = np.stack([-d[..., 1], d[..., 0]], -1) / np.maximum(v, 1e-9)
+    noisy = tracks + lateral * np.minimum(1.0, v * 10 / 2.0) * sigma * rng.standard_normal(tracks.shape[:2])[..., None]
+    return compare.motion(noisy, compare.CompareConfig())
+
+
+def row(rep: dict) -> dict[str, float | None]:
+    by = {e["name"]: e for e in rep["statistics"]}
+    return {k: by[k].get("w1", by[k].get("difference")) for k in ROWS if k in by}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("real", type=Path)
+    ap.add_argument("--kitti", type=Path, default=os.environ.get("SYNTHTRAJ_KITTI"))
+    ap.add_argument("--n", type=int, default=16000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--only", nargs="*", default=list(VARIANTS) + ["jitter"])
+    args = ap.parse_args()
+    cfg = compare.CompareConfig()
+    real = compare.measure_dir(args.real, cfg, None)
+    tmp = Path(tempfile.mkdtemp(prefix="synthtraj-realism-"))
+    print("| variant | " + " | ".join(ROWS) + " |")
+    print("|---|" + "---|" * len(ROWS))
+    try:
+        ref = None
+        for name in [v for v in VARIANTS if v in args.only]:
+            overrides, chain_spec = VARIANTS[name]
+            if chain_spec is not None and args.kitti is None:
+                print(f"| {name} | skipped: no --kitti / SYNTHTRAJ_KITTI |")
+                continue
+            t = time.perf_counter()
+            chain = default_chain() if chain_spec is None else fit_variant(args.kitti, *chain_spec)
+            out = tmp / name.replace(" ", "_").replace(",", "")
+            generate_dataset(out, args.n, replace(GeneratorConfig(), **overrides), chain, seed=args.seed)
+            syn = compare.measure_dir(out, cfg, None)
+            rep = compare.report(real, syn, cfg, str(args.real), str(out))
+            ref = ref or {e["name"]: e.get("reference_w1", e.get("reference_difference")) for e in rep["statistics"]}
+            print(f"| {name} | " + " | ".join(f"{v:.3f}" if v is not None else "–" for v in row(rep).values())
+                  + f" | ({time.perf_counter() - t:.0f} s)")
+            if name == "default" and "jitter" in args.only:
+                tracks = _tracks(out)
+                for sigma in JITTER:
+                    m = jittered(syn, tracks, sigma)
+                    w = {k: compare.w1(_flat(real.values[k]), _flat(m[k])) for k in ("speed", "acceleration", "yaw_rate")}
+                    print(f"| default + lateral jitter {sigma * 1000:.0f} mm | {w['speed']:.3f} | {w['acceleration']:.3f} | "
+                          f"{w['yaw_rate']:.3f} |" + " |" * (len(ROWS) - 3))
+            shutil.rmtree(out, ignore_errors=True)
+        if ref:
+            print("| real halves (reference) | " + " | ".join(f"{ref[k]:.3f}" if ref.get(k) is not None else "–"
+                                                          for k in ROWS) + " |")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _flat(v: np.ndarray) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64).ravel()
+    return np.sort(v[~np.isnan(v)])
+
+
+def _tracks(path: Path) -> np.ndarray:
+    """(T, 60, 2) metres: past + each future of every sample of a shard folder."""
+    from synthtraj.shards import ShardReader
+
+    return np.stack([np.concatenate([s.past, f]).astype(np.float64) for s in ShardReader(path) for f in s.futures])
+
+
+if __name__ == "__main__":
+    main()
