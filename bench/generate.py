@@ -226,7 +226,8 @@ def main() -> None:
         print(f"one process    {full:8.0f} us CPU/sample pipeline, {fl_cpu:.0f} us CPU/sample raster floor "
               f"(draw + zstd), medians of {len(ratios)} alternating rounds: {np.median(ratios):.2f} x floor "
               f"(rounds {min(ratios):.2f}-{max(ratios):.2f}; target <= 2)")
-        print(f"once a process {', '.join(f'{k} {v:.0f} ms' for k, v in once.items())} (outside the figures above; "
+        costs = ", ".join(f"{k} {v:.0f} ms" for k, v in once.items())
+        print(f"once a process {costs} (outside the figures above; "
               f"{sum(once.values()) * 1e3 / (args.n / args.workers):.0f} us/sample over --n on --workers)")
         print(f"projected      {2e6 / full:8.0f} samples/s on 2 cores (2 / CPU s per sample; target >= 2000)")
         e2e, manifest = end_to_end(args.n, args.workers, out / "shards")

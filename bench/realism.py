@@ -57,13 +57,14 @@ def fit_variant(root: Path, mirror: bool, smooth: int) -> MarkovChain:
                            {**prov, "mirror": str(mirror).lower()})
 
 
-def jittered(measures: compare.Measures, tracks: np.ndarray, sigma: float, seed: int = 0) -> dict:
+def jittered(tracks: np.ndarray, sigma: float, seed: int = 0) -> dict:
     """Motion statistics of tracks (T, 60, 2) with lateral noise of `sigma` m (full from 2 m/s up)."""
     rng = np.random.default_rng(seed)
     d = np.gradient(tracks, axis=1)
     v = np.linalg.norm(d, axis=-1, keepdims=True)
     lateral = np.stack([-d[..., 1], d[..., 0]], -1) / np.maximum(v, 1e-9)
-    noisy = tracks + lateral * np.minimum(1.0, v * 10 / 2.0) * sigma * rng.standard_normal(tracks.shape[:2])[..., None]
+    scale = np.minimum(1.0, v * 10 / 2.0) * sigma  # (T, 60, 1) m
+    noisy = tracks + lateral * scale * rng.standard_normal(tracks.shape[:2])[..., None]
     return compare.motion(noisy, compare.CompareConfig())
 
 
@@ -98,16 +99,17 @@ def main() -> None:
             generate_dataset(out, args.n, replace(GeneratorConfig(), **overrides), chain, seed=args.seed)
             syn = compare.measure_dir(out, cfg, None)
             rep = compare.report(real, syn, cfg, str(args.real), str(out))
-            ref = ref or {e["name"]: e.get("reference_w1", e.get("reference_difference")) for e in rep["statistics"]}
+            ref = ref or {e["name"]: e.get("reference_w1", e.get("reference_difference"))
+                          for e in rep["statistics"]}
             print(f"| {name} | " + " | ".join(f"{v:.3f}" if v is not None else "–" for v in row(rep).values())
                   + f" | ({time.perf_counter() - t:.0f} s)")
             if name == "default" and "jitter" in args.only:
                 tracks = _tracks(out)
                 for sigma in JITTER:
-                    m = jittered(syn, tracks, sigma)
-                    w = {k: compare.w1(_flat(real.values[k]), _flat(m[k])) for k in ("speed", "acceleration", "yaw_rate")}
-                    print(f"| default + lateral jitter {sigma * 1000:.0f} mm | {w['speed']:.3f} | {w['acceleration']:.3f} | "
-                          f"{w['yaw_rate']:.3f} |" + " |" * (len(ROWS) - 3))
+                    m = jittered(tracks, sigma)
+                    w = [compare.w1(_flat(real.values[k]), _flat(m[k])) for k in ("speed", "acceleration", "yaw_rate")]
+                    print(f"| default + lateral jitter {sigma * 1000:.0f} mm | "
+                          + " | ".join(f"{v:.3f}" for v in w) + " |" + " |" * (len(ROWS) - 3))
             shutil.rmtree(out, ignore_errors=True)
         if ref:
             print("| real halves (reference) | " + " | ".join(f"{ref[k]:.3f}" if ref.get(k) is not None else "–"

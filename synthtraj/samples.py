@@ -68,8 +68,8 @@ from synthtraj.maps import (
 )
 from synthtraj.sample import Sample
 
-__all__ = ["GeneratorConfig", "Sample", "build_sample", "build_samples", "generate_sample", "generate_samples", "iter_samples",
-           "make_bank"]
+__all__ = ["GeneratorConfig", "Sample", "build_sample", "build_samples", "generate_sample", "generate_samples",
+           "iter_samples", "make_bank"]
 
 
 @dataclass
@@ -445,8 +445,8 @@ def unreachable_roads(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Ve
     heading = np.pi * (2 * d["heading"].ravel() - 1)
     # the candidates: every fourth chain step (2-6 m apart at their 0.5-1.5 m/step: they cannot step over a
     # mask stroke, 15 m or wider) and the last one, each on the mask's 2 m grid; only the chosen are cut whole
-    probe = cut(bank, start[:, 0], start[:, 1], ROAD_STEPS, at, heading, np.r_[0 : ROAD_STEPS + 1 : 4, ROAD_STEPS])[0]
-    cell = np.floor(probe / COARSE_CELL + COARSE_SIZE / 2).astype(np.int64)
+    probe = cut(bank, start[:, 0], start[:, 1], ROAD_STEPS, at, heading, np.r_[0 : ROAD_STEPS + 1 : 4, ROAD_STEPS])
+    cell = np.floor(probe[0] / COARSE_CELL + COARSE_SIZE / 2).astype(np.int64)
     ok = ((cell >= 0) & (cell < COARSE_SIZE)).all(axis=2)  # points on the grid
     cell = np.clip(cell, 0, COARSE_SIZE - 1)
     free = ~(taken[o[:, None], cell[..., 1], cell[..., 0]].astype(bool) & ok).any(axis=1)
@@ -489,7 +489,8 @@ def noise_windows(config: GeneratorConfig, seed: int, d: dict) -> Callable[[np.n
     masks. Returns noise(map, r), applied to each map as it is drawn (so it is still in the CPU's cache)."""
     texture, masks = noise_texture(seed, config.holes)
     at = _floor_int(d["at"], TEXTURE - MAP_SIZE).tolist()  # (n, 2) window corners in the texture
-    cell_at = _floor_int(d["mask"], [len(masks), masks.shape[1] - MAP_SIZE + 1, masks.shape[1] - MAP_SIZE + 1]).tolist()
+    span = masks.shape[1] - MAP_SIZE + 1  # window offsets in a cell mask
+    cell_at = _floor_int(d["mask"], [len(masks), span, span]).tolist()  # (n, 3): mask, row, column
 
     def noise(m: np.ndarray, r: int) -> None:
         (y, x), (k, dy, dx) = at[r], cell_at[r]
@@ -542,7 +543,8 @@ def stage_draws(config: GeneratorConfig, seed: int, indices: list[int]) -> dict[
     return {stage: _stream(seed, stage, indices, fields, n_bytes) for stage, (fields, n_bytes) in spec.items()}
 
 
-def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, indices) -> Iterator[tuple[Sample, MapPlan]]:
+def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
+                 indices) -> Iterator[tuple[Sample, MapPlan]]:
     """Samples `indices` of run `seed` and the plans (strokes) of their maps: planned together, each map drawn
     and noised as its sample is yielded (one map at a time in the cache, not a batch of them in memory).
     Sample i draws only its own words of each stage's random stream and every array operation is per sample,

@@ -114,8 +114,8 @@ def test_sample_depends_only_on_seed_and_index(chain):
 
 def test_config_validation():
     for bad in [{"branching": 0}, {"max_futures": 0}, {"max_futures": 6}, {"lane_width": 0},
-                {"two_lane_prob": 1.5}, {"sidewalk_max": -1}, {"lane_probs": (0.5, 0.4)}, {"lane_probs": (1.5, -0.5)},
-                {"lane_probs": (1 / 17,) * 17}]:
+                {"two_lane_prob": 1.5}, {"sidewalk_max": -1}, {"lane_probs": (0.5, 0.4)},
+                {"lane_probs": (1.5, -0.5)}, {"lane_probs": (1 / 17,) * 17}]:
         with pytest.raises(SynthtrajError):
             replace(GeneratorConfig(), **bad).validate()
 
@@ -129,7 +129,8 @@ def test_vehicle_lanes_follow_lane_probs(chain):
     u = np.random.default_rng(0).random(200_000)
     cfg = replace(SMALL, lane_probs=(0.2, 0.0, 0.5, 0.3))
     lanes = _vehicle_lanes(cfg, u) / cfg.lane_width
-    np.testing.assert_allclose(np.bincount(lanes.astype(int), minlength=5)[1:] / len(u), [0.2, 0, 0.5, 0.3], atol=0.005)
+    shares = np.bincount(lanes.astype(int), minlength=5)[1:] / len(u)
+    np.testing.assert_allclose(shares, [0.2, 0, 0.5, 0.3], atol=0.005)
     assert set(np.unique(_lanes(cfg, u) / cfg.lane_width)) == {1, 2}
     np.testing.assert_array_equal(_vehicle_lanes(SMALL, u), _lanes(SMALL, u))
     assert "lane_probs" not in SMALL.to_dict() and cfg.to_dict()["lane_probs"] == [0.2, 0.0, 0.5, 0.3]
