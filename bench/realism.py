@@ -57,15 +57,15 @@ def fit_variant(root: Path, mirror: bool, smooth: int) -> MarkovChain:
                            {**prov, "mirror": str(mirror).lower()})
 
 
-def jittered(tracks: np.ndarray, sigma: float, seed: int = 0) -> dict:
-    """Motion statistics of tracks (T, 60, 2) with lateral noise of `sigma` m (full from 2 m/s up)."""
+def jittered(tracks: np.ndarray, sigma: float, seed: int = 0) -> compare.Measures:
+    """compare's motion statistics of tracks (T, 60, 2) with lateral noise of `sigma` m (full from 2 m/s up)."""
     rng = np.random.default_rng(seed)
     d = np.gradient(tracks, axis=1)
     v = np.linalg.norm(d, axis=-1, keepdims=True)
     lateral = np.stack([-d[..., 1], d[..., 0]], -1) / np.maximum(v, 1e-9)
     scale = np.minimum(1.0, v * 10 / 2.0) * sigma  # (T, 60, 1) m
     noisy = tracks + lateral * scale * rng.standard_normal(tracks.shape[:2])[..., None]
-    return compare.motion(noisy, compare.CompareConfig())
+    return compare.measure_tracks(noisy, [""] * len(noisy))
 
 
 def row(rep: dict) -> dict[str, float | None]:
@@ -107,7 +107,7 @@ def main() -> None:
                 tracks = _tracks(out)
                 for sigma in JITTER:
                     m = jittered(tracks, sigma)
-                    w = [compare.w1(_flat(real.values[k]), _flat(m[k])) for k in ("speed", "acceleration", "yaw_rate")]
+                    w = [compare.w1(real.values[k], m.values[k]) for k in ("speed", "acceleration", "yaw_rate")]
                     print(f"| default + lateral jitter {sigma * 1000:.0f} mm | "
                           + " | ".join(f"{v:.3f}" for v in w) + " |" + " |" * (len(ROWS) - 3))
             shutil.rmtree(out, ignore_errors=True)
@@ -116,11 +116,6 @@ def main() -> None:
                                                           for k in ROWS) + " |")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _flat(v: np.ndarray) -> np.ndarray:
-    v = np.asarray(v, dtype=np.float64).ravel()
-    return np.sort(v[~np.isnan(v)])
 
 
 def _tracks(path: Path) -> np.ndarray:

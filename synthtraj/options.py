@@ -44,7 +44,8 @@ class LaneProbs(click.ParamType):
     name = "lanes"
 
     def convert(self, value, param, ctx):
-        from synthtraj.samples import KITTI_LANES, MAX_LANES
+        from synthtraj.errors import SynthtrajError
+        from synthtraj.samples import KITTI_LANES, GeneratorConfig
 
         if isinstance(value, tuple):
             return value
@@ -56,9 +57,10 @@ class LaneProbs(click.ParamType):
             probs = tuple(float(v) for v in str(value).split(","))
         except ValueError:
             self.fail(f"{value!r} is not 'paper', 'kitti' or comma-separated probabilities.", param, ctx)
-        if not (len(probs) <= MAX_LANES and all(math.isfinite(p) and 0 <= p <= 1 for p in probs)
-                and abs(sum(probs) - 1) < 1e-6):
-            self.fail(f"{value!r}: give at most {MAX_LANES} probabilities in 0..1 that sum to 1.", param, ctx)
+        try:  # the rule lives in GeneratorConfig.validate
+            GeneratorConfig(lane_probs=probs).validate()
+        except SynthtrajError as e:
+            self.fail(str(e).removeprefix("--lanes: "), param, ctx)  # the flag is named by click
         return probs
 
 

@@ -117,7 +117,7 @@ class GeneratorConfig:
         checks = [
             (self.lane_width > 0, f"--lane-width must be > 0, got {self.lane_width}"),
             (0 <= self.two_lane_prob <= 1, f"--two-lane-prob must be in 0..1, got {self.two_lane_prob}"),
-            (len(self.lane_probs) <= MAX_LANES and all(0 <= p <= 1 for p in self.lane_probs)
+            (len(self.lane_probs) <= MAX_LANES and all(0 <= p <= 1 for p in self.lane_probs)  # NaN fails too
              and (not self.lane_probs or abs(sum(self.lane_probs) - 1) < 1e-6),
              f"--lanes: at most {MAX_LANES} probabilities in 0..1 that sum to 1, got {list(self.lane_probs)}"),
             (self.sidewalk_max >= 0, f"--sidewalk-max must be >= 0, got {self.sidewalk_max}"),
