@@ -183,21 +183,26 @@ class ChunkShuffleSampler(Sampler[int]):
 
 
 class BalancedBatchSampler(Sampler[list[int]]):
-    """Batches with half real and half synthetic samples (real gets `batch_size // 2`).
+    """Batches with a fixed share of real samples, the rest synthetic (real gets
+    `floor(batch_size * real_share)`, at least one of each; 0.5: half and half, `batch_size // 2` real).
 
     An epoch covers the larger group once; the smaller one is reshuffled and repeated as needed (the paper
     mixes ≈16k synthetic with ≈8.6k real). Seeded by (seed, epoch) via `set_epoch`; with `world` > 1, rank r
     takes batches r, r + world, … so every rank gets the same number of batches.
     """
 
-    def __init__(self, real: np.ndarray, batch_size: int, seed: int = 0, rank: int = 0, world: int = 1):
+    def __init__(self, real: np.ndarray, batch_size: int, seed: int = 0, rank: int = 0, world: int = 1,
+                 real_share: float = 0.5):
         self.real_idx = np.flatnonzero(real)
         self.syn_idx = np.flatnonzero(~np.asarray(real, bool))
         if len(self.real_idx) == 0 or len(self.syn_idx) == 0:
             raise ShardError("--mix balanced needs both real (kitti, av2, ...) and synthetic shard directories")
         if batch_size < 2:
             raise ShardError(f"--mix balanced needs --batch-size >= 2, got {batch_size}")
-        self.n_real, self.n_syn = batch_size // 2, batch_size - batch_size // 2
+        if not 0 < real_share < 1:
+            raise ShardError(f"--real-share must be in (0, 1), got {real_share}")
+        n_real = min(max(int(batch_size * real_share), 1), batch_size - 1)
+        self.n_real, self.n_syn = n_real, batch_size - n_real
         self.seed, self.rank, self.world, self.epoch = seed, rank, world, 0
         self.total = max(math.ceil(len(self.real_idx) / self.n_real), math.ceil(len(self.syn_idx) / self.n_syn))
 

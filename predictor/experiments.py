@@ -145,6 +145,8 @@ class Run:
     train_protocol: str = "mantra"  # KITTI train split protocol; "clean" keeps MANTRA's zeroed windows real
     steps_scale: int = 1  # times the budget's steps (2 with mixed data: as many real samples as real-only)
     order: str = "random"  # training order without mixing: "random" or "chunks" (predictor.train --order)
+    real_share: float = 0.5  # mixed: the real share of every batch (predictor.train --real-share)
+    pretrain: bool = False  # start from the synthetic-only run of the same settings (then train on real)
 
     def key(self) -> str:
         """Folder name of the run: its settings, not its name, so equal rows of two families share one run
@@ -158,8 +160,15 @@ class Run:
         if self.real:
             parts += [f"train-{self.train_protocol}"] * (self.train_protocol != "mantra")
         parts += [f"order-{self.order}"] * (self.order != "random")
+        parts += [f"rs{self.real_share:g}"] * (self.real_share != 0.5)
+        parts += [f"from-{self.data_key()}"] * self.pretrain
         parts += [f"x{self.steps_scale}"] * (self.steps_scale != 1)
         return "_".join(parts).replace("=", "-")
+
+    def pretraining(self) -> Run:
+        """The synthetic-only run a `pretrain` row starts from (main's "synthetic" row for default settings)."""
+        return replace(self, name=f"{self.name} (pre-training)", real=False, synthetic=True, pretrain=False,
+                       steps_scale=1, real_share=0.5)
 
     def data_key(self) -> str:
         """Name of the synthetic dataset this run needs (runs with equal keys share it). It carries synthtraj's
@@ -218,6 +227,8 @@ FAMILIES: dict[str, list[Run]] = {
         REAL,
         MIXED,
         replace(MIXED, name="mixed, per-sample weight", weighting="sample"),
+        replace(MIXED, name="mixed, 3/4 real per batch", real_share=0.75),
+        replace(REAL, name="synthetic pre-training, real fine-tuning", pretrain=True),
         replace(REAL, name="real, chunk-shuffled order", order="chunks"),
         replace(REAL, name="real, clean train", train_protocol="clean"),
         replace(MIXED, name="mixed, clean train", train_protocol="clean"),
@@ -306,6 +317,10 @@ def run_one(run: Run, family: str, budget: Budget, kitti: Path, work: Path, seed
     done = folder / "result.json"
     if done.exists():  # this run, or the same settings under another family's name, is finished
         return json.loads(done.read_text()) | {"name": run.name, "family": family}
+    init = None
+    if run.pretrain:  # train (or find) the synthetic-only run first, then fine-tune its last model
+        run_one(run.pretraining(), family, budget, kitti, work, seed, test, log)
+        init = str(run_folder(run.pretraining(), budget, work, seed) / "last.pt")
     shards = ([str(kitti_shards(kitti, work, "train", run.train_protocol))] if run.real else []) + (
         [str(synthetic_shards(run, budget, kitti, work, seed))] if run.synthetic else [])
     model_cfg = ModelConfig(width=budget.width, attention=run.attention, anchors=run.anchors,
@@ -316,7 +331,7 @@ def run_one(run: Run, family: str, budget: Budget, kitti: Path, work: Path, seed
     epochs = -(-steps // steps_per_epoch)
     last = folder / "last.pt"
     cfg = TrainConfig(shards=shards, out=str(folder), epochs=epochs, loss=run.loss,
-                      mix="balanced" if run.real and run.synthetic else "none",
+                      mix="balanced" if run.real and run.synthetic else "none", real_share=run.real_share, init=init,
                       batch_size=budget.batch_size, lr=budget.lr, schedule=run.schedule, seed=seed, max_steps=steps,
                       single_future=run.single_future, mirror=run.mirror, leftover=run.leftover,
                       weighting=run.weighting, order=run.order, workers=budget.workers, precision=budget.precision,

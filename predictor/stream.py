@@ -82,7 +82,7 @@ class SyntheticStream(IterableDataset):
 
     def __init__(self, per_epoch: int, batch_size: int, cfg: ModelConfig | None = None, seed: int = 0,
                  shards: ShardDataset | None = None, mix: str = "none", rank: int = 0, world: int = 1,
-                 config: GeneratorConfig | None = None, chain: MarkovChain | None = None):
+                 config: GeneratorConfig | None = None, chain: MarkovChain | None = None, real_share: float = 0.5):
         if per_epoch < 1:
             raise PredictorError(f"--synthetic-per-epoch must be >= 1, got {per_epoch}")
         if batch_size < 1:
@@ -102,7 +102,7 @@ class SyntheticStream(IterableDataset):
         self.real = np.concatenate([shards.real if shards is not None else np.zeros(0, bool),
                                     np.zeros(per_epoch, bool)])  # (R + per_epoch,) bool
         if mix == "balanced":
-            self.sampler = BalancedBatchSampler(self.real, batch_size, seed, rank, world)
+            self.sampler = BalancedBatchSampler(self.real, batch_size, seed, rank, world, real_share)
             self.n_batches = len(self.sampler)
         else:
             total = len(self.real) // batch_size
@@ -147,7 +147,7 @@ def stream_loader(cfg, model_cfg: ModelConfig, shards: ShardDataset | None = Non
     `shards` (the --shards directories, if any) mixed in by --mix, `cfg.synthetic_per_epoch` generated samples
     an epoch."""
     stream = SyntheticStream(cfg.synthetic_per_epoch, cfg.batch_size, model_cfg, cfg.seed, shards, cfg.mix,
-                             rank, world)
+                             rank, world, real_share=cfg.real_share)
     loader = DataLoader(stream, batch_size=cfg.batch_size, num_workers=cfg.workers, collate_fn=collate,
                         drop_last=True, persistent_workers=False)  # re-created per epoch: they see set_epoch
     return stream, loader

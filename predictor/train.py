@@ -63,7 +63,9 @@ class TrainConfig:
     out: str = "runs/default"
     epochs: int = 10
     loss: str = Loss.multimodality.value
-    mix: str = "none"  # "balanced": half real, half synthetic in every batch
+    mix: str = "none"  # "balanced": a fixed share of real samples in every batch, the rest synthetic
+    real_share: float = 0.5  # --mix balanced: the real share of every batch (0.5: the paper's half and half)
+    init: str | None = None  # a checkpoint whose weights (anchors included) start a fresh run: fine-tuning
     order: str = "random"  # --mix none: "random" or "chunks" (chunk-aware shuffle: sequential read speed, but
     #   batches of neighbouring KITTI windows; see README "Training notes")
     synthetic: str = "none"  # "on-the-fly": fresh generated samples every epoch (predictor.stream)
@@ -102,6 +104,8 @@ class TrainConfig:
             raise PredictorError(f"--batch-size must be >= 1, got {self.batch_size}")
         if self.mix not in ("none", "balanced"):
             raise PredictorError(f"--mix must be none or balanced, got {self.mix!r}")
+        if not (isinstance(self.real_share, (int, float)) and 0 < self.real_share < 1):
+            raise PredictorError(f"--real-share must be in (0, 1), got {self.real_share}")
         if self.max_steps is not None and self.max_steps < 1:
             raise PredictorError(f"--max-steps must be >= 1, got {self.max_steps}")
         if self.schedule not in ("cosine", "constant"):
@@ -212,7 +216,7 @@ def build_loader(cfg: TrainConfig, model_cfg: ModelConfig, train_ds: ShardDatase
 
         return stream_loader(cfg, model_cfg, train_ds, rank, world)
     if cfg.mix == "balanced":
-        batches = BalancedBatchSampler(train_ds.real, cfg.batch_size, cfg.seed, rank, world)
+        batches = BalancedBatchSampler(train_ds.real, cfg.batch_size, cfg.seed, rank, world, cfg.real_share)
     else:
         if len(train_ds) < cfg.batch_size * world:
             raise PredictorError(f"--shards: {len(train_ds)} samples, fewer than one batch of "
@@ -237,10 +241,15 @@ def _open_run(cfg: TrainConfig, model_cfg: ModelConfig, last: Path) -> dict | No
         raise PredictorError(f"--resume: {last} does not exist")
     if not cfg.resume:
         return None
-    _, ckpt = load_checkpoint(last)
+    return _load_same_model(last, model_cfg, str(last))
+
+
+def _load_same_model(path: Path | str, model_cfg: ModelConfig, name: str) -> dict:
+    """Checkpoint `path`; PredictorError (naming it as `name`) if it holds another model config."""
+    _, ckpt = load_checkpoint(path)
     if ckpt["config"] != model_cfg.to_dict():
         diff = sorted(k for k, v in ckpt["config"].items() if model_cfg.to_dict().get(k) != v)
-        raise PredictorError(f"{last}: checkpoint of another model config (differs in {', '.join(diff)})")
+        raise PredictorError(f"{name}: checkpoint of another model config (differs in {', '.join(diff)})")
     return ckpt
 
 
@@ -265,6 +274,8 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
     model = Predictor(model_cfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     start_epoch, skip, step, best_metric, partial, rng_after_iter = 0, 0, 0, math.inf, {}, None
+    if ckpt is None and cfg.init:  # fine-tuning: the weights (and anchors) of another run, a fresh optimiser
+        model.load_state_dict(_load_same_model(cfg.init, model_cfg, f"--init {cfg.init}")["model"])
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
@@ -286,7 +297,7 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
     sampler, loader = build_loader(cfg, model_cfg, train_ds, rank, world)
     if cfg.synthetic == "on-the-fly":
         train_ds = sampler
-    if ckpt is None and model_cfg.anchors:  # before DDP, which broadcasts rank 0's buffers
+    if ckpt is None and model_cfg.anchors and not cfg.init:  # before DDP, which broadcasts rank 0's buffers
         past, fut = _anchor_trajectories(cfg, model_cfg)
         try:
             anchors = fit_anchors(past, fut, model_cfg, seed=cfg.seed)
@@ -398,6 +409,10 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 @click.option("--loss", type=click.Choice([m.value for m in Loss]), default="multimodality", show_default=True)
 @click.option("--mix", type=click.Choice(["none", "balanced"]), default="none", show_default=True,
               help="balanced: every batch half real (any converted set: kitti, av2, ...), half synthetic.")
+@click.option("--real-share", default=0.5, show_default=True, type=Finite(0, 1, min_open=True, max_open=True),
+              help="--mix balanced: the share of real samples in every batch (0.5: half and half, the paper).")
+@click.option("--init", "init", type=InputPath(), help="Start from this checkpoint's weights (e.g. a run on "
+              "synthetic data, to fine-tune on real): new optimiser and schedule; --resume goes on from OUT.")
 @click.option("--order", type=click.Choice(["chunks", "random"]), default="random", show_default=True,
               help="--mix none: random: plain random access (a chunk decoded per sample); chunks shuffles the "
               "compressed chunks, then the samples within a few chunks (each chunk decoded once per epoch: "
@@ -440,14 +455,15 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 @click.option("--no-anchors", is_flag=True, help="Start the K futures from one baseline, not from K k-means "
               "anchors of the training futures.")
 @click.option("--dump-rank-weights", is_flag=True, hidden=True)
-def main(shards, val_shards, eval_shards, out, epochs, loss, mix, order, synthetic, synthetic_per_epoch,
-         batch_size, lr, schedule, seed, max_steps, limit, eval_limit, width, no_attention, no_velocity_prior, workers, device,
+def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, init, order, synthetic,
+         synthetic_per_epoch, batch_size, lr, schedule, seed, max_steps, limit, eval_limit, width, no_attention, no_velocity_prior, workers, device,
          precision, threads, resume, single_future, mirror, leftover, weighting, checkpoint_every, no_anchors,
          dump_rank_weights) -> None:
     """Train the paper's multi-future predictor on shard directories."""
     cfg = TrainConfig(shards=[str(s) for s in shards], val_shards=[str(s) for s in val_shards],
                       eval_shards=[str(s) for s in eval_shards], out=str(out),
-                      epochs=epochs, loss=loss, mix=mix, order=order, synthetic=synthetic,
+                      epochs=epochs, loss=loss, mix=mix, real_share=real_share,
+                      init=str(init) if init else None, order=order, synthetic=synthetic,
                       synthetic_per_epoch=synthetic_per_epoch, batch_size=batch_size, lr=lr, schedule=schedule, seed=seed,
                       max_steps=max_steps, limit=limit, eval_limit=eval_limit, workers=workers, device=device,
                       precision=precision, threads=threads, resume=resume, single_future=single_future,

@@ -112,6 +112,29 @@ def test_mixing_family_switches_and_seeds(tmp_path, tiny_data):
     assert "| ours: mixed | 0, 1 |" in text and "| 2.27 / 0.89 |" in text  # the paper's mixed row beside
 
 
+def test_real_share_and_pretraining_rows(tmp_path, tiny_data):
+    """"3/4 real per batch" trains balanced batches of 3 real + 1 synthetic; the fine-tuning row trains main's
+    synthetic-only run first (one run folder, shared with main's row) and starts from its last model."""
+    out, work = tiny_data["out"], tiny_data["work"]
+    rows = experiments.run_family("mixing", TINY, tmp_path, work, out, seed=0,
+                                  only=("mixed, 3/4 real per batch", "synthetic pre-training, real fine-tuning"))
+    by = {r["name"]: r for r in rows}
+    share = experiments.run_folder(experiments.FAMILIES["mixing"][3], TINY, work, 0) / "last.pt"
+    assert torch.load(share, weights_only=True)["train_config"]["real_share"] == 0.75
+    ft = by["synthetic pre-training, real fine-tuning"]
+    assert ft["steps"] == 3 and ft["train_samples"] == 10  # the real split only, after the synthetic run
+    synthetic = next(r for r in experiments.FAMILIES["main"] if r.name == "synthetic")
+    pre = experiments.run_folder(synthetic, TINY, work, 0)
+    assert (pre / "result.json").exists()  # main's synthetic row is now a finished run
+    ft_ckpt = torch.load(experiments.run_folder(experiments.FAMILIES["mixing"][4], TINY, work, 0) / "last.pt",
+                         weights_only=True)
+    assert ft_ckpt["train_config"]["init"] == str(pre / "last.pt")
+    assert torch.equal(ft_ckpt["model"]["anchors"], torch.load(pre / "last.pt", weights_only=True)["model"]["anchors"])
+    mtime = (pre / "last.pt").stat().st_mtime
+    row = experiments.run_family("main", TINY, tmp_path, work, out, seed=0, only=("synthetic",))[-1]
+    assert row["name"] == "synthetic" and (pre / "last.pt").stat().st_mtime == mtime  # reused, not retrained
+
+
 def test_report_loads_the_committed_results_and_cites_every_table(tmp_path):
     for path in (RESULTS / "v0.3").glob("*.json"):  # results written by earlier versions still load
         shutil.copy(path, tmp_path / path.name)

@@ -16,7 +16,7 @@ from test_predictor_data import make_shards
 
 from predictor import evaluate, train
 from predictor.checkpoint import save_checkpoint
-from predictor.data import ShardDataset
+from predictor.data import BalancedBatchSampler, ShardDataset
 from predictor.model import ModelConfig, fit_anchors
 
 FAST = ["--width", "8", "--batch-size", "4", "--workers", "0", "--precision", "fp32", "--threads", "1"]
@@ -149,6 +149,42 @@ def test_same_seed_same_weights_and_balanced_mix(shards, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
     r = run(train.main, ["--shards", shards["syn"], "--mix", "balanced", *FAST, "-o", tmp_path / "c"])
     assert r.exit_code == 2 and "both real" in r.output
+
+
+def test_init_fine_tunes_from_a_checkpoint(shards, tmp_path):
+    """--init starts a fresh run (step 0, new optimiser) from another run's weights and anchors: with a learning
+    rate too small to move them, the fine-tuned weights are the pre-trained ones; another width is refused."""
+    pre = tmp_path / "pre"
+    assert run(train.main, ["--shards", shards["syn"], "-o", pre, *FAST, "--max-steps", "2"]).exit_code == 0
+    ft_args = ["--shards", shards["real"], *FAST, "--max-steps", "1", "--lr", "1e-12", "--init", pre / "last.pt"]
+    r = run(train.main, [*ft_args, "-o", tmp_path / "ft"])
+    assert r.exit_code == 0, r.output
+    a = torch.load(pre / "last.pt", weights_only=True)
+    b = torch.load(tmp_path / "ft" / "last.pt", weights_only=True)
+    assert b["step"] == 1 and b["train_config"]["init"] == str(pre / "last.pt")
+    assert all(torch.allclose(a["model"][k].float(), b["model"][k].float(), atol=1e-6) for k in a["model"])
+    assert torch.equal(a["model"]["anchors"], b["model"]["anchors"])  # not refitted on the real futures
+    r = run(train.main, ["--shards", shards["real"], *FAST, "--max-steps", "1", "-o", tmp_path / "fresh"])
+    fresh = torch.load(tmp_path / "fresh" / "last.pt", weights_only=True)["model"]
+    assert not all(torch.allclose(a["model"][k].float(), fresh[k].float(), atol=1e-6) for k in fresh)
+    args = [*ft_args, "-o", tmp_path / "wide"]
+    args[args.index("--width") + 1] = "16"
+    r = run(train.main, args)
+    assert r.exit_code == 2 and "--init" in r.output and "width" in r.output
+    assert not (tmp_path / "wide" / "last.pt").exists()
+
+
+def test_real_share_reaches_the_sampler(shards, tmp_path, monkeypatch):
+    shares = []
+    monkeypatch.setattr(train, "BalancedBatchSampler", lambda *a: shares.append(a[-1]) or BalancedBatchSampler(*a))
+    r = run(train.main, ["--shards", shards["syn"], "--shards", shards["real"], "--mix", "balanced", *FAST,
+                         "--max-steps", "1", "--real-share", "0.75", "-o", tmp_path / "rs"])
+    assert r.exit_code == 0, r.output
+    assert shares == [0.75]
+    assert torch.load(tmp_path / "rs" / "last.pt", weights_only=True)["train_config"]["real_share"] == 0.75
+    for bad in ("1", "0", "nan"):
+        r = run(train.main, ["--shards", shards["syn"], *FAST, "--real-share", bad, "-o", tmp_path / "bad"])
+        assert r.exit_code == 2 and "--real-share" in r.output
 
 
 def corrupt_checkpoint(path: Path, tmp_path: Path) -> Path:

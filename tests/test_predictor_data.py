@@ -123,6 +123,19 @@ def test_balanced_sampler_keeps_the_ratio_in_every_batch():
     assert list(s) != batches
 
 
+def test_balanced_sampler_real_share_sets_the_real_count_of_every_batch():
+    real = np.array([True] * 40 + [False] * 60)
+    for share, n_real in [(0.75, 6), (0.5, 4), (0.3, 2), (0.01, 1), (0.99, 7)]:  # floor, at least one of each
+        batches = list(BalancedBatchSampler(real, batch_size=8, seed=1, real_share=share))
+        assert {int(real[b].sum()) for b in batches} == {n_real}, share
+        assert all(len(b) == 8 for b in batches)
+    assert list(BalancedBatchSampler(real, 7, seed=2)) == list(BalancedBatchSampler(real, 7, seed=2, real_share=0.5))
+    assert {int(real[b].sum()) for b in BalancedBatchSampler(real, 7, seed=2)} == {3}  # batch_size // 2, as before
+    for bad in (0.0, 1.0, -0.5, float("nan")):
+        with pytest.raises(ShardError, match="--real-share"):
+            BalancedBatchSampler(real, 8, real_share=bad)
+
+
 def test_balanced_sampler_splits_batches_between_ranks():
     real = np.array([True] * 30 + [False] * 30)
     ranks = [list(BalancedBatchSampler(real, 6, seed=0, rank=r, world=2)) for r in range(2)]
