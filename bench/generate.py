@@ -5,7 +5,8 @@
 Prints, measured in one run on this machine:
   1. one process, CPU time (time.process_time, robust to other load): microseconds per sample of the whole
      pipeline (batched generation, encode, MCAP + zstd, write one shard) and of the raster floor (only
-     drawing the same samples' strokes, planned beforehand and untimed, and zstd-compressing the maps),
+     drawing the same samples' strokes, planned beforehand and untimed, and zstd-compressing the maps as
+     shards store them, four labels a byte),
      alternated round by round (medians, and the range of the rounds' ratios; target <= 2), the projected
      2-core rate 2 / (CPU s/sample), and what a process computes once (chain bank, noise texture);
   2. end to end: generate_dataset with --workers processes (what `synthtraj generate --n N --branching 5`
@@ -39,6 +40,7 @@ import zstandard
 
 from synthtraj.bank import make_bank
 from synthtraj.chain import default_chain
+from synthtraj.codec import pack_map
 from synthtraj.engines import generate_dataset
 from synthtraj.maps import draw
 from synthtraj.samples import GeneratorConfig, build_samples
@@ -56,7 +58,7 @@ def _floor_task(args: tuple[int, int, int]) -> float:
     cctx = zstandard.ZstdCompressor(level=3)  # the level mcap's writer uses
     t = time.perf_counter()
     for plan in plans:
-        cctx.compress(draw(plan).tobytes())
+        cctx.compress(pack_map(draw(plan))[0])
     return time.perf_counter() - t
 
 
@@ -97,7 +99,7 @@ def cpu_per_sample(n: int, out: Path, seed: int = 1, rounds: int = 6) -> tuple[f
         full.append((time.process_time() - t) / n * 1e6)
         t = time.process_time()
         for plan in plans:
-            cctx.compress(draw(plan).tobytes())
+            cctx.compress(pack_map(draw(plan))[0])
         floor_t.append((time.process_time() - t) / n * 1e6)
     return float(np.median(full)), float(np.median(floor_t)), [a / b for a, b in zip(full, floor_t)], once
 

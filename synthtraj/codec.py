@@ -18,8 +18,12 @@ from synthtraj.errors import ShardError
 from synthtraj.geometry import FUTURE_LEN, MAP_RES, PAST_LEN
 from synthtraj.sample import Sample
 
-SCHEMA_VERSION = 1  # bump when the message layout changes; readers refuse other versions
+SCHEMA_VERSION = 2  # what writers write; bump when the message layout changes
+READ_VERSIONS = (1, 2)  # what readers read; 1: the map one byte a pixel, always; 2 adds map_bits (field 10)
 SCHEMA_NAME = "synthtraj.Sample"
+# map_bits 2: four labels a byte, pixel i in bits 2(i % 4)..2(i % 4)+1 of byte i // 4 (the first pixel lowest).
+# Maps hold labels 0..2, so a quarter of the bytes; zstd then stores them in about 0.7 of the space (bench/).
+_UNPACK2 = np.array([[(b >> (2 * k)) & 3 for k in range(4)] for b in range(256)], np.uint8).view("<u4").ravel()
 
 def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     """The protobuf schema, built in code (no protoc step)."""
@@ -38,10 +42,11 @@ def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
         ("height", 3, f.TYPE_UINT32, f.LABEL_OPTIONAL, None),  # map rows (360)
         ("width", 4, f.TYPE_UINT32, f.LABEL_OPTIONAL, None),  # map columns (360)
         ("resolution", 5, f.TYPE_FLOAT, f.LABEL_OPTIONAL, None),  # metres per pixel (0.5)
-        ("map", 6, f.TYPE_BYTES, f.LABEL_OPTIONAL, None),  # row-major uint8 labels 0 bg, 1 road, 2 sidewalk
+        ("map", 6, f.TYPE_BYTES, f.LABEL_OPTIONAL, None),  # row-major labels 0 bg, 1 road, 2 sidewalk
         ("past", 7, f.TYPE_MESSAGE, f.LABEL_OPTIONAL, ".synthtraj.Trajectory"),  # 20 points
         ("futures", 8, f.TYPE_MESSAGE, f.LABEL_REPEATED, ".synthtraj.Trajectory"),  # 1..5 x 40 points
         ("tags", 9, f.TYPE_MESSAGE, f.LABEL_REPEATED, ".synthtraj.Sample.TagsEntry"),
+        ("map_bits", 10, f.TYPE_UINT32, f.LABEL_OPTIONAL, None),  # 0 (absent): a byte a pixel; 2: packed
     ]
     for name, number, typ, label, type_name in fields:
         fd = msg.field.add(name=name, number=number, type=typ, label=label)
@@ -77,11 +82,33 @@ _SMALL_VARINTS = [_make_varint(v) for v in range(1 << 14)]  # every length below
 _RESOLUTION = b"\x2d" + struct.pack("<f", MAP_RES)  # field 5, fixed32
 
 
+def pack_map(m: np.ndarray) -> tuple[np.ndarray, int]:
+    """(map bytes, map_bits) of a uint8 map: four labels a byte (bits 2) when every label is below 4 and the
+    pixel count a multiple of 4, else the map itself (bits 0)."""
+    if m.size == 0 or m.size % 4 or m.max() >= 4:
+        return m, 0
+    v = m.reshape(-1).view("<u4")  # four pixels per word, the first in the lowest byte
+    return ((v | v >> 6 | v >> 12 | v >> 18) & 0xFF).astype(np.uint8), 2
+
+
+def unpack_map(data, bits: int, h: int, w: int, where: str) -> np.ndarray:
+    """The (h, w) uint8 map of a message's map bytes and map_bits; ShardError naming `where` if they do not
+    fit."""
+    if bits == 0 and len(data) == h * w and h:
+        return np.frombuffer(data, dtype=np.uint8).reshape(h, w).copy()
+    if bits == 2 and 4 * len(data) == h * w and h:
+        return np.take(_UNPACK2, np.frombuffer(data, dtype=np.uint8)).view(np.uint8).reshape(h, w)
+    if bits not in (0, 2):
+        raise ShardError(f"{where}: map_bits {bits} (this synthtraj reads 0 and 2)")
+    raise ShardError(f"{where}: map holds {len(data)} bytes at {bits or 8} bits a pixel, expected {h} x {w}")
+
+
 def _encode_upb(sample: Sample) -> bytes:
     """Serialize through the protobuf runtime (the reference the fast path must equal byte for byte)."""
     m = np.ascontiguousarray(sample.map, dtype=np.uint8)
+    packed, bits = pack_map(m)
     msg = SampleProto(index=int(sample.index), source=sample.source, height=m.shape[0], width=m.shape[1],
-                      resolution=MAP_RES, map=m.tobytes(), tags=dict(sample.tags))
+                      resolution=MAP_RES, map=packed.tobytes(), tags=dict(sample.tags), map_bits=bits)
     msg.past.xy.extend(np.asarray(sample.past, dtype=np.float32).ravel().tolist())
     for fut in np.asarray(sample.futures, dtype=np.float32):
         msg.futures.add().xy.extend(fut.ravel().tolist())
@@ -108,22 +135,25 @@ def encode_parts(sample: Sample) -> tuple[list, int]:
         data = _encode_upb(sample)
         return [data], len(data)
     index = int(sample.index)
-    head = (b"\x08" + _varint(index) if index else b"") + _map_head(sample.source, m.shape[0], m.shape[1])
+    packed, bits = pack_map(m)
+    head = (b"\x08" + _varint(index) if index else b"") + _map_head(sample.source, m.shape[0], m.shape[1],
+                                                                     packed.size)
     tail = [_traj_head(b"\x3a", past.size), past.tobytes()]
     fut_head = _traj_head(b"\x42", futures[0].size)
     for f in futures:
         tail += [fut_head, f.tobytes()]
     tail += [_tag_entry(k, v) for k, v in tags]
+    tail += [b"\x50" + _varint(bits)] if bits else []
     tail = b"".join(tail)
-    return [head, m, tail], len(head) + m.size + len(tail)
+    return [head, packed, tail], len(head) + packed.size + len(tail)
 
 
 @functools.lru_cache(maxsize=64)
-def _map_head(source: str, h: int, w: int) -> bytes:
-    """Fields 2-5 and the key and length of field 6 (the map) of a Sample message."""
+def _map_head(source: str, h: int, w: int, nbytes: int) -> bytes:
+    """Fields 2-5 and the key and length (nbytes) of field 6 (the map) of a Sample message."""
     src = source.encode()
     return b"".join([b"\x12", _varint(len(src)), src, b"\x18", _varint(h), b"\x20", _varint(w), _RESOLUTION,
-                     b"\x32", _varint(h * w)])
+                     b"\x32", _varint(nbytes)])
 
 
 @functools.lru_cache(maxsize=64)
@@ -157,9 +187,9 @@ def _read_varint(buf: bytes | memoryview, pos: int) -> tuple[int, int]:
 def _decode_fast(data: bytes | memoryview) -> tuple | None:
     """Parse the layout `encode` writes (fields in order, packed trajectories); None for any other layout,
     which the protobuf runtime then parses. Returns (index, source, h, w, map view, past view, future views,
-    tags)."""
+    tags, map_bits)."""
     pos, end = 0, len(data)
-    index, source, h, w, m, past, futures, tags = 0, "", 0, 0, b"", None, [], {}
+    index, source, h, w, m, past, futures, tags, bits = 0, "", 0, 0, b"", None, [], {}, 0
     last = 0
     while pos < end:
         key = data[pos]  # every key of this schema is one byte
@@ -170,14 +200,16 @@ def _decode_fast(data: bytes | memoryview) -> tuple | None:
         if field < last or (field == last and field not in (8, 9)):
             return None  # out of order or repeated: let the runtime apply protobuf's merge rules
         last = field
-        if wire == 0 and field in (1, 3, 4):
+        if wire == 0 and field in (1, 3, 4, 10):
             v, pos = _read_varint(data, pos)
             if field == 1:
                 index = v
             elif field == 3:
                 h = v
-            else:
+            elif field == 4:
                 w = v
+            else:
+                bits = v
         elif wire == 5 and field == 5:
             pos += 4
         elif wire == 2 and field in (2, 6, 7, 8, 9):
@@ -218,14 +250,14 @@ def _decode_fast(data: bytes | memoryview) -> tuple | None:
             return None
     if pos != end:
         raise ValueError("field beyond the message")
-    return index, source, h, w, m, past, futures, tags
+    return index, source, h, w, m, past, futures, tags, bits
 
 
 def _decode_upb(data: bytes) -> tuple:
     msg = SampleProto.FromString(data)
     past = np.array(msg.past.xy, dtype=np.float32) if msg.HasField("past") else None
     futures = [np.array(f.xy, dtype=np.float32) for f in msg.futures]
-    return msg.index, msg.source, msg.height, msg.width, msg.map, past, futures, dict(msg.tags)
+    return msg.index, msg.source, msg.height, msg.width, msg.map, past, futures, dict(msg.tags), msg.map_bits
 
 
 def decode(data: bytes | memoryview, where: str = "message") -> Sample:
@@ -240,9 +272,8 @@ def decode(data: bytes | memoryview, where: str = "message") -> Sample:
             fields = _decode_upb(bytes(data))
         except DecodeError as e:
             raise ShardError(f"{where}: corrupt sample message ({e})") from None
-    index, source, h, w, m, past, futures, tags = fields
-    if len(m) != h * w or h == 0:
-        raise ShardError(f"{where}: map holds {len(m)} bytes, expected {h} x {w}")
+    index, source, h, w, m, past, futures, tags, bits = fields
+    labels = unpack_map(m, bits, h, w, where)
     n_fut = len(futures)
     if past is None or past.size != 2 * PAST_LEN or not 1 <= n_fut <= 5:
         size = 0 if past is None else past.size
@@ -253,7 +284,7 @@ def decode(data: bytes | memoryview, where: str = "message") -> Sample:
     return Sample(
         index=int(index),
         source=source,
-        map=np.frombuffer(m, dtype=np.uint8).reshape(h, w).copy(),
+        map=labels,
         past=past.astype(np.float32).reshape(PAST_LEN, 2),
         futures=np.array(futures, dtype=np.float32).reshape(n_fut, FUTURE_LEN, 2),
         tags=tags,

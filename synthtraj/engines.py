@@ -247,19 +247,23 @@ def _check_size(n: int, shard_size: int, workers: int | None, seed: int) -> int:
 def _resume_check(metadata: dict):
     """The `prepare_output` check of --resume: the folder was written by a run with these options."""
     from synthtraj.outdir import read_plan
-    from synthtraj.shards import MANIFEST, load_manifest, shard_metadata
+    from synthtraj.shards import MANIFEST, SCHEMA_VERSION, load_manifest, shard_metadata
 
     def check(d: Path) -> None:
         if not any(p.name != ".lock" for p in d.iterdir()):
             return
-        plan = read_plan(d)
+        plan, version = read_plan(d), SCHEMA_VERSION
         if plan is not None:
-            old = plan["metadata"]
+            old, version = plan["metadata"], plan.get("schema_version", 1)  # plans before version 2 had none
         elif (d / MANIFEST).is_file():
-            old = load_manifest(d)["metadata"]
-        else:  # no plan left: the options recorded in the finished shards
+            manifest = load_manifest(d)
+            old, version = manifest["metadata"], manifest["schema_version"]
+        else:  # no plan left: the options recorded in the finished shards (unreadable ones are rewritten)
             found = [m for m in map(shard_metadata, sorted(d.glob("shard-*.mcap"))) if m is not None]
             old = found[0] if found else None
+        if version != SCHEMA_VERSION:  # one set, one message layout
+            raise ShardError(f"--resume: {d} holds shards of schema version {version}; this synthtraj writes "
+                             f"version {SCHEMA_VERSION}; use --overwrite (or finish it with that synthtraj)")
         if old != metadata:
             diff = sorted(k for k in set(metadata) | set(old or {}) if (old or {}).get(k) != metadata.get(k))
             raise ShardError(f"--resume: {d} was generated with other options (differs in "
@@ -306,7 +310,7 @@ def generate_dataset(out: str | os.PathLike, n: int, config, chain, seed: int = 
         remove_temps,
         write_plan,
     )
-    from synthtraj.shards import MANIFEST, make_manifest, write_json_atomic
+    from synthtraj.shards import MANIFEST, SCHEMA_VERSION, make_manifest, write_json_atomic
 
     n_shards = _check_size(n, shard_size, workers, seed)
     config.validate()
@@ -315,7 +319,7 @@ def generate_dataset(out: str | os.PathLike, n: int, config, chain, seed: int = 
         d = prepare_output(out, resume=resume, overwrite=overwrite,
                            check=_resume_check(metadata) if resume else None)
         entries = _finished(d, n_shards) if resume else {}
-        write_plan(d, metadata, n_shards)
+        write_plan(d, metadata, n_shards, SCHEMA_VERSION)
         for k in sorted(entries):
             append_journal(d, entries[k])
             if on_shard:

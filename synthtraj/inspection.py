@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 
-from synthtraj.codec import SCHEMA_VERSION
 from synthtraj.errors import ShardError
 from synthtraj.outdir import STATE_FILES, is_ours
 from synthtraj.shards import _READ_ERRORS, ShardReader, _OpenShard, load_manifest
@@ -37,7 +36,7 @@ def check_dir(path: str | os.PathLike) -> list[str]:
             continue
         try:
             meta = _file_metadata(s)
-            if meta.get("schema_version") != str(SCHEMA_VERSION) or meta.get("count") != str(e["count"]):
+            if meta.get("schema_version") != str(manifest["schema_version"]) or meta.get("count") != str(e["count"]):
                 problems.append(f"{f}: metadata record disagrees with the manifest")
             elif json.loads(meta.get("metadata", "null")) != manifest["metadata"]:
                 problems.append(f"{f}: generator metadata differs from the manifest's")

@@ -122,9 +122,10 @@ def remove_temps(directory: Path) -> None:
 
 
 # ------------------------------------------------------------------------------------------------- plan
-def write_plan(directory: Path, metadata: dict, shards: int) -> None:
+def write_plan(directory: Path, metadata: dict, shards: int, schema_version: int) -> None:
     """Start a run: the plan, and an empty journal."""
-    write_atomic(directory / PLAN, json.dumps({"metadata": metadata, "shards": shards}, sort_keys=True) + "\n")
+    plan = {"metadata": metadata, "shards": shards, "schema_version": schema_version}
+    write_atomic(directory / PLAN, json.dumps(plan, sort_keys=True) + "\n")
     write_atomic(directory / JOURNAL, "")
 
 

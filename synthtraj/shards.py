@@ -33,7 +33,7 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Schema
 
 from synthtraj import __version__
-from synthtraj.codec import SCHEMA_DATA, SCHEMA_NAME, SCHEMA_VERSION, decode, encode_parts
+from synthtraj.codec import READ_VERSIONS, SCHEMA_DATA, SCHEMA_NAME, SCHEMA_VERSION, decode, encode_parts
 from synthtraj.errors import ShardError
 from synthtraj.files import atomic_write, write_atomic
 from synthtraj.mcap_writer import McapWriter
@@ -207,9 +207,9 @@ def load_manifest(directory: str | os.PathLike) -> dict:
         raise ShardError(f"{path}: corrupt manifest ({e})") from None
     if not isinstance(m, dict) or m.get("format") != FORMAT:
         raise ShardError(f"{path}: not a synthtraj manifest (format {m.get('format') if isinstance(m, dict) else m!r})")
-    if m.get("schema_version") != SCHEMA_VERSION:
+    if m.get("schema_version") not in READ_VERSIONS:
         raise ShardError(f"{path}: schema version {m.get('schema_version')}; this synthtraj reads "
-                         f"version {SCHEMA_VERSION}")
+                         f"versions {', '.join(map(str, READ_VERSIONS))}")
     shards = m.get("shards")
     if not (isinstance(shards, list) and isinstance(m.get("metadata"), dict) and _is_count(m.get("count"))
             and _is_count(m.get("bytes"))):
@@ -256,8 +256,9 @@ class _OpenShard:
             if len(schemas) != 1 or len(channels) != 1 or channels[0].schema_id != schemas[0].id:
                 raise ShardError(f"{path}: no {TOPIC} channel with the {SCHEMA_NAME} protobuf schema")
             version = channels[0].metadata.get("schema_version")
-            if version != str(SCHEMA_VERSION):
-                raise ShardError(f"{path}: schema version {version}; this synthtraj reads version {SCHEMA_VERSION}")
+            if version not in map(str, READ_VERSIONS):
+                raise ShardError(f"{path}: schema version {version}; this synthtraj reads versions "
+                                 f"{', '.join(map(str, READ_VERSIONS))}")
             self.channel_id = channels[0].id
             self.chunks = sorted(summary.chunk_indexes, key=lambda c: c.message_start_time)
             self.starts = [c.message_start_time for c in self.chunks]

@@ -89,7 +89,10 @@ def test_resume_rewrites_a_corrupted_finished_shard(tmp_path):
     # an interrupted run: plan and journal as they were after every shard landed, manifest not yet written
     manifest = json.loads((b / MANIFEST).read_text())
     (b / MANIFEST).unlink()
-    (b / PLAN).write_text(json.dumps({"metadata": manifest["metadata"], "shards": 4}))
+    (b / PLAN).write_text(json.dumps({"metadata": manifest["metadata"], "shards": 4, "schema_version": 1}))
+    with pytest.raises(ShardError, match="schema version 1; this synthtraj writes version 2"):
+        generate_dataset(b, 40, SMALL, chain, seed=5, shard_size=10, workers=1, resume=True)  # never mixed
+    (b / PLAN).write_text(json.dumps({"metadata": manifest["metadata"], "shards": 4, "schema_version": 2}))
     (b / JOURNAL).write_text("".join(json.dumps(e) + "\n" for e in manifest["shards"]) + '{"torn')
     f = b / shard_name(2)
     data = bytearray(f.read_bytes())

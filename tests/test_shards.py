@@ -76,8 +76,12 @@ with open({str(d / shard_name(0))!r}, "rb") as f:
     r = make_reader(f, decoder_factories=[DecoderFactory()])
     out = []
     for schema, channel, message, msg in r.iter_decoded_messages(topics=["/sample"]):
-        m = np.frombuffer(msg.map, np.uint8).reshape(msg.height, msg.width)
-        out.append((msg.index, schema.name, len(msg.futures), len(msg.past.xy), int(m.sum()), msg.tags["k"]))
+        b = np.frombuffer(msg.map, np.uint8)
+        if msg.map_bits == 2:  # four labels a byte, the first pixel in the lowest two bits
+            b = np.stack([(b >> s) & 3 for s in (0, 2, 4, 6)], axis=1)
+        m = b.reshape(msg.height, msg.width)
+        out.append((msg.index, schema.name, len(msg.futures), len(msg.past.xy), int(m.sum()), msg.tags["k"],
+                    msg.map_bits))
     meta = [x.metadata for x in r.iter_metadata()]
 assert not any(k.startswith("synthtraj") for k in sys.modules), "synthtraj was imported"
 print(out)
@@ -89,7 +93,7 @@ print(meta[0]["schema_version"])
     assert all(o[1] == "synthtraj.Sample" and o[3] == 40 for o in out)
     assert [o[2] for o in out] == [1 + i % 5 for i in range(10)]
     assert out[3][4] == int(make_sample(3).map.astype(np.int64).sum()) and out[3][5] == "3"
-    assert res.stdout.splitlines()[1] == "1"
+    assert all(o[6] == 2 for o in out) and res.stdout.splitlines()[1] == "2"
 
 
 def test_size_per_sample_small(tmp_path):
@@ -195,3 +199,37 @@ def test_fast_encode_decode_match_protobuf_runtime():
     odd = make_sample(3)
     odd.tags = {"empty": ""}  # the runtime path: proto3 leaves defaults out
     assert decode(encode(odd)).tags == {"empty": ""} and encode(odd) == _encode_upb(odd)
+
+
+def test_maps_pack_four_labels_a_byte_and_version_1_messages_still_read():
+    """Schema 2 packs maps of labels 0..3 into 2 bits a pixel (a quarter of the bytes); a map with a label >= 4
+    (or a pixel count not a multiple of 4) stays one byte a pixel; a version 1 message (no map_bits, one byte a
+    pixel) decodes to the same sample; a map_bits this synthtraj does not know is a ShardError."""
+    from synthtraj.codec import SampleProto, decode, encode, pack_map
+
+    s = make_sample(4)
+    s.map[0, :4] = [3, 0, 1, 2]  # every label at every position in a byte
+    packed, bits = pack_map(s.map)
+    assert bits == 2 and packed.size == s.map.size // 4 and packed[0] == 3 | 0 << 2 | 1 << 4 | 2 << 6
+    data = encode(s)
+    np.testing.assert_array_equal(decode(data).map, s.map)
+    assert len(data) < s.map.size // 4 + 2000  # the map, then 5 x 40 + 20 points of 8 bytes
+    v1 = SampleProto.FromString(data)
+    v1.map, v1.map_bits = s.map.tobytes(), 0  # what synthtraj 0.5.0 and older wrote
+    old = decode(v1.SerializeToString(deterministic=True))
+    np.testing.assert_array_equal(old.map, s.map)
+    np.testing.assert_array_equal(old.futures, s.futures)
+    wide = make_sample(5)
+    wide.map[7, 9] = 200  # not a label: kept as it is
+    assert pack_map(wide.map)[1] == 0 and decode(encode(wide)).map[7, 9] == 200
+    odd = make_sample(6)
+    odd.map = np.ascontiguousarray(odd.map[:359, :359])  # 359 x 359 pixels: not a whole number of bytes
+    assert pack_map(odd.map)[1] == 0
+    np.testing.assert_array_equal(decode(encode(odd)).map, odd.map)
+    bad = SampleProto.FromString(data)
+    bad.map_bits = 4
+    with pytest.raises(ShardError, match="map_bits 4"):
+        decode(bad.SerializeToString(), where="x.mcap")
+    bad.map_bits = 0  # packed bytes read as one a pixel: the size says so
+    with pytest.raises(ShardError, match="map holds 32400 bytes at 8 bits"):
+        decode(bad.SerializeToString(), where="x.mcap")
