@@ -23,7 +23,6 @@ READ_VERSIONS = (1, 2)  # what readers read; 1: the map one byte a pixel, always
 SCHEMA_NAME = "synthtraj.Sample"
 # map_bits 2: four labels a byte, pixel i in bits 2(i % 4)..2(i % 4)+1 of byte i // 4 (the first pixel lowest).
 # Maps hold labels 0..2, so a quarter of the bytes; zstd then stores them in about 0.7 of the space (bench/).
-_UNPACK2 = np.array([[(b >> (2 * k)) & 3 for k in range(4)] for b in range(256)], np.uint8).view("<u4").ravel()
 
 def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     """The protobuf schema, built in code (no protoc step)."""
@@ -91,13 +90,23 @@ def pack_map(m: np.ndarray) -> tuple[np.ndarray, int]:
     return ((v | v >> 6 | v >> 12 | v >> 18) & 0xFF).astype(np.uint8), 2
 
 
+@functools.cache
+def _unpack_table(labels: int) -> np.ndarray:
+    """The `labels` 2-bit labels (4 or 8) of every byte (4) or little-endian 16-bit word (8), as one word each:
+    unpacking is then one gather (8 labels a lookup: 16200 lookups a map, the table 512 KiB)."""
+    v = np.arange(1 << (2 * labels), dtype=np.uint32)
+    return ((v[:, None] >> (2 * np.arange(labels, dtype=np.uint32))) & 3).astype(np.uint8).view(f"<u{labels}").ravel()
+
+
 def unpack_map(data, bits: int, h: int, w: int, where: str) -> np.ndarray:
     """The (h, w) uint8 map of a message's map bytes and map_bits; ShardError naming `where` if they do not
     fit."""
     if bits == 0 and len(data) == h * w and h:
         return np.frombuffer(data, dtype=np.uint8).reshape(h, w).copy()
     if bits == 2 and 4 * len(data) == h * w and h:
-        return np.take(_UNPACK2, np.frombuffer(data, dtype=np.uint8)).view(np.uint8).reshape(h, w)
+        word = 2 if len(data) % 2 == 0 else 1  # bytes per lookup
+        table = _unpack_table(4 * word)
+        return np.take(table, np.frombuffer(data, dtype=f"<u{word}")).view(np.uint8).reshape(h, w)
     if bits not in (0, 2):
         raise ShardError(f"{where}: map_bits {bits} (this synthtraj reads 0 and 2)")
     raise ShardError(f"{where}: map holds {len(data)} bytes at {bits or 8} bits a pixel, expected {h} x {w}")

@@ -205,7 +205,7 @@ def test_maps_pack_four_labels_a_byte_and_version_1_messages_still_read():
     """Schema 2 packs maps of labels 0..3 into 2 bits a pixel (a quarter of the bytes); a map with a label >= 4
     (or a pixel count not a multiple of 4) stays one byte a pixel; a version 1 message (no map_bits, one byte a
     pixel) decodes to the same sample; a map_bits this synthtraj does not know is a ShardError."""
-    from synthtraj.codec import SampleProto, decode, encode, pack_map
+    from synthtraj.codec import SampleProto, decode, encode, pack_map, unpack_map
 
     s = make_sample(4)
     s.map[0, :4] = [3, 0, 1, 2]  # every label at every position in a byte
@@ -226,6 +226,10 @@ def test_maps_pack_four_labels_a_byte_and_version_1_messages_still_read():
     odd.map = np.ascontiguousarray(odd.map[:359, :359])  # 359 x 359 pixels: not a whole number of bytes
     assert pack_map(odd.map)[1] == 0
     np.testing.assert_array_equal(decode(encode(odd)).map, odd.map)
+    tiny = np.random.default_rng(1).integers(0, 4, (2, 6)).astype(np.uint8)  # 3 bytes: looked up byte-wise
+    packed, bits = pack_map(tiny)
+    assert bits == 2 and packed.size == 3
+    np.testing.assert_array_equal(unpack_map(packed.tobytes(), 2, 2, 6, "x"), tiny)
     bad = SampleProto.FromString(data)
     bad.map_bits = 4
     with pytest.raises(ShardError, match="map_bits 4"):
