@@ -21,8 +21,9 @@ from synthtraj.sample import Sample
 SCHEMA_VERSION = 2  # what writers write; bump when the message layout changes
 READ_VERSIONS = (1, 2)  # what readers read; 1: the map one byte a pixel, always; 2 adds map_bits (field 10)
 SCHEMA_NAME = "synthtraj.Sample"
-# map_bits 2: four labels a byte, pixel i in bits 2(i % 4)..2(i % 4)+1 of byte i // 4 (the first pixel lowest).
-# Maps hold labels 0..2, so a quarter of the bytes; zstd then stores them in about 0.7 of the space (bench/).
+# map_bits 2: four labels a byte, the first pixel in the highest two bits (the order of np.packbits). Maps hold
+# labels 0..2, so a quarter of the bytes, which zstd then stores in about 0.7 of the space (data/README.md).
+_PACK = np.uint32(1 | 1 << 10 | 1 << 20 | 1 << 30)  # byte k of a word lands in bits 24 + 2(3 - k), no carries
 
 def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     """The protobuf schema, built in code (no protoc step)."""
@@ -86,8 +87,9 @@ def pack_map(m: np.ndarray) -> tuple[np.ndarray, int]:
     pixel count a multiple of 4, else the map itself (bits 0)."""
     if m.size == 0 or m.size % 4 or m.max() >= 4:
         return m, 0
-    v = m.reshape(-1).view("<u4")  # four pixels per word, the first in the lowest byte
-    return ((v | v >> 6 | v >> 12 | v >> 18) & 0xFF).astype(np.uint8), 2
+    word = m.reshape(-1).view("<u4") * _PACK  # four pixels a word, the first in the lowest byte
+    word >>= 24
+    return word.astype(np.uint8), 2
 
 
 @functools.cache
@@ -95,7 +97,9 @@ def _unpack_table(labels: int) -> np.ndarray:
     """The `labels` 2-bit labels (4 or 8) of every byte (4) or little-endian 16-bit word (8), as one word each:
     unpacking is then one gather (8 labels a lookup: 16200 lookups a map, the table 512 KiB)."""
     v = np.arange(1 << (2 * labels), dtype=np.uint32)
-    return ((v[:, None] >> (2 * np.arange(labels, dtype=np.uint32))) & 3).astype(np.uint8).view(f"<u{labels}").ravel()
+    k = np.arange(labels, dtype=np.uint32)
+    shift = 8 * (k // 4) + 2 * (3 - k % 4)  # label k: byte k // 4 (little-endian), highest bits first
+    return ((v[:, None] >> shift) & 3).astype(np.uint8).view(f"<u{labels}").ravel()
 
 
 def unpack_map(data, bits: int, h: int, w: int, where: str) -> np.ndarray:

@@ -77,8 +77,8 @@ with open({str(d / shard_name(0))!r}, "rb") as f:
     out = []
     for schema, channel, message, msg in r.iter_decoded_messages(topics=["/sample"]):
         b = np.frombuffer(msg.map, np.uint8)
-        if msg.map_bits == 2:  # four labels a byte, the first pixel in the lowest two bits
-            b = np.stack([(b >> s) & 3 for s in (0, 2, 4, 6)], axis=1)
+        if msg.map_bits == 2:  # four labels a byte, the first pixel in the highest two bits
+            b = np.stack([(b >> s) & 3 for s in (6, 4, 2, 0)], axis=1)
         m = b.reshape(msg.height, msg.width)
         out.append((msg.index, schema.name, len(msg.futures), len(msg.past.xy), int(m.sum()), msg.tags["k"],
                     msg.map_bits))
@@ -210,7 +210,9 @@ def test_maps_pack_four_labels_a_byte_and_version_1_messages_still_read():
     s = make_sample(4)
     s.map[0, :4] = [3, 0, 1, 2]  # every label at every position in a byte
     packed, bits = pack_map(s.map)
-    assert bits == 2 and packed.size == s.map.size // 4 and packed[0] == 3 | 0 << 2 | 1 << 4 | 2 << 6
+    assert bits == 2 and packed.size == s.map.size // 4 and packed[0] == 3 << 6 | 0 << 4 | 1 << 2 | 2
+    bits = np.unpackbits(s.map.reshape(-1, 1), axis=1)[:, 6:]  # (pixels, 2): each label's two low bits
+    np.testing.assert_array_equal(packed, np.packbits(bits))  # np.packbits' order: the first pixel highest
     data = encode(s)
     np.testing.assert_array_equal(decode(data).map, s.map)
     assert len(data) < s.map.size // 4 + 2000  # the map, then 5 x 40 + 20 points of 8 bytes
