@@ -5,7 +5,9 @@ python -m predictor.experiments main      --budget cpu -o results/   # Table 2: 
 python -m predictor.experiments losses    --budget cpu -o results/   # Table 3: MSE / Variety / Multimodality, mixed
 python -m predictor.experiments ablations --budget cpu -o results/   # Table 4: no noise / shift / unreachable, N=1, no attention
 python -m predictor.experiments clusters  --budget cpu -o results/   # Fig. 4: C = 20, 40, 60, 80
-python -m predictor.experiments mixing    --budget cpu -o results/   # fair mixing: per-sample weight, clean train, 2x steps
+python -m predictor.experiments mixing    --budget cpu -o results/   # fair mixing: per-sample weight, clean train, 2x steps,
+                                                                     # 3/4 real per batch, synthetic pre-training
+python -m predictor.experiments futures|maps|motion ...              # generator variants, mixed (data/README.md)
 python -m predictor.experiments report -o results/                   # results/README.md (+ README headline) from the JSON
 
 `--seed 0 --seed 1 --seed 2` runs a family for each seed in turn (its own synthetic set and training run);
@@ -221,6 +223,11 @@ FAMILIES: dict[str, list[Run]] = {
     "maps": [
         replace(MIXED, name="paper lanes (default)"),
         replace(MIXED, name="KITTI road widths, holes x1.3 (--lanes kitti)", generator=KITTI_MAPS),
+    ],
+    # Trajectories with the sideways tracker jitter of real tracks (yaw rates like KITTI's) against clean ones
+    "motion": [
+        replace(MIXED, name="clean trajectories (default)"),
+        replace(MIXED, name="tracker jitter (--jitter)", generator=(("jitter", True),)),
     ],
     # Is mixing weighed fairly? Each switch alone, then all together; "real" and "mixed" are main's runs.
     "mixing": [

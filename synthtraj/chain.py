@@ -32,7 +32,9 @@ from synthtraj.files import atomic_write
 from synthtraj.geometry import FUTURE_LEN, PAST_LEN, from_offsets, wrap_degrees
 from synthtraj.options import MAX_CLUSTERS
 
-FORMAT_VERSION = 2  # version of the .npz layout written by MarkovChain.save (2: initial-state weights)
+FORMAT_VERSION = 3  # version of the .npz layout written by MarkovChain.save (2: initial-state weights, 3: jitter)
+READ_VERSIONS = (2, 3)  # 2: no jitter bank
+JITTER_SMOOTH = 3  # points of the moving average a track's lateral jitter is measured against
 WINDOW = PAST_LEN + FUTURE_LEN  # points of a sample; chain walks start where real windows of this length start
 DEFAULT_CHAIN_PATH = Path(__file__).parent / "data" / "default_chain.npz"
 
@@ -131,6 +133,29 @@ def track_offsets(xy: np.ndarray, smooth: int = 9, still: float = 0.1) -> tuple[
     return np.stack([rho[1:], theta], axis=1), ~moving[1:]
 
 
+def lateral_jitter(tracks: list[np.ndarray], still: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """The tracker's sideways jitter of real tracks, to put back onto synthetic ones (samples.add_jitter):
+    each point's offset from the track's 3-point moving average, across the averaged track's direction (m),
+    0 where that averaged step is shorter than `still` m (no direction). Returns the values of every track
+    of at least WINDOW points, concatenated (P,) float32, and the start (W,) int32 in them of each window of
+    WINDOW consecutive points of one track (a synthetic sample draws one)."""
+    values, starts, pos = [], [], 0
+    for xy in tracks:
+        xy = np.asarray(xy, dtype=np.float64)
+        if len(xy) < WINDOW:
+            continue
+        mean = _moving_average(xy, JITTER_SMOOTH, "reflect")
+        d = np.gradient(mean, axis=0)  # (T, 2) the averaged direction, m/step
+        length = np.hypot(d[:, 0], d[:, 1])
+        normal = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.maximum(length, 1e-9)[:, None]
+        values.append(np.where(length >= still, ((xy - mean) * normal).sum(axis=1), 0.0))
+        starts.append(pos + np.arange(len(xy) - WINDOW + 1))
+        pos += len(xy)
+    if not values:
+        return np.zeros(0, np.float32), np.zeros(0, np.int32)
+    return np.concatenate(values).astype(np.float32), np.concatenate(starts).astype(np.int32)
+
+
 def _features(off: np.ndarray, config: ChainConfig) -> np.ndarray:
     """K-means coordinates of a track's offsets (M, 2) [rho m, theta deg] -> (M, 2 or 3): rho (its square root
     with sqrt_rho), theta, and with `regime` the step length averaged over that many points (m/step)."""
@@ -159,6 +184,7 @@ class MarkovChain:
         unigram: np.ndarray,
         initial: np.ndarray,
         meta: dict,
+        jitter: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         self.config = config
         self.centroids = centroids  # (C, 2) float64 [rho m, theta deg]
@@ -168,6 +194,9 @@ class MarkovChain:
         self.unigram = unigram  # (C,) int64 cluster frequencies, the last back-off
         self.initial = initial  # (S,) int64 weight of each order-N state as a walk's start (real window starts)
         self.meta = meta  # provenance: sources, counts, package version
+        # (P,) float32 lateral jitter of the real tracks (m) and (W,) int32 window starts in it; None in chain
+        # files before version 3 (lateral_jitter)
+        self.jitter = jitter
         self.sha256 = self._digest()
 
     # ---------------------------------------------------------------- fit
@@ -268,7 +297,10 @@ class MarkovChain:
             "inertia": float(km.inertia_),
             "dead_end_states": dead_ends,
         }
-        return cls(config, centroids, members, member_start, tables, unigram, initial.astype(np.int64), meta)
+        jitter = lateral_jitter(tracks, config.still)
+        meta["jitter_windows"] = len(jitter[1])
+        return cls(config, centroids, members, member_start, tables, unigram, initial.astype(np.int64), meta,
+                   jitter)
 
     # ---------------------------------------------------------------- sample
     def sample(
@@ -357,6 +389,8 @@ class MarkovChain:
             rows, cols = np.nonzero(table.counts)
             arrays[f"states{k}"] = table.states.astype(np.int16)
             arrays[f"trans{k}"] = np.stack([rows, cols, table.counts[rows, cols]], axis=1).astype(np.int32)
+        if self.jitter is not None:  # absent from version 2 files, whose digest stays what it was
+            arrays["jitter"], arrays["jitter_starts"] = self.jitter[0].astype(np.float32), self.jitter[1].astype(np.int32)
         return arrays
 
     def _digest(self) -> str:
@@ -373,8 +407,9 @@ class MarkovChain:
         if not path.parent.is_dir():
             raise ChainError(f"{path}: folder {path.parent} does not exist")
         meta = dict(self.meta, sha256=self.sha256)
+        version = FORMAT_VERSION if self.jitter is not None else 2  # a chain read from a version 2 file stays one
         with atomic_write(path) as f:
-            np.savez_compressed(f, version=np.int64(FORMAT_VERSION), meta=np.array(json.dumps(meta)), **self._arrays())
+            np.savez_compressed(f, version=np.int64(version), meta=np.array(json.dumps(meta)), **self._arrays())
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> MarkovChain:
@@ -389,10 +424,9 @@ class MarkovChain:
                 if "version" not in z.files:
                     raise ChainError(f"{path}: not a synthtraj chain file (no version)")
                 version = int(z["version"])
-                if version != FORMAT_VERSION:
-                    raise ChainError(
-                        f"{path}: chain file version {version}; this synthtraj reads version {FORMAT_VERSION}"
-                    )
+                if version not in READ_VERSIONS:
+                    raise ChainError(f"{path}: chain file version {version}; this synthtraj reads versions "
+                                     f"{', '.join(map(str, READ_VERSIONS))}")
                 data = {name: z[name] for name in z.files}
             meta = json.loads(str(data["meta"]))
             config = _checked_config(meta)
@@ -407,8 +441,9 @@ class MarkovChain:
             initial = data["initial"].astype(np.int64)
             if initial.shape != (len(tables[-1].codes),) or (initial < 0).any():
                 raise ChainError(f"{path}: corrupt chain file (initial weights do not match the states)")
+            jitter = _checked_jitter(data) if version >= 3 else None
             chain = cls(config, centroids, members, member_start, tables, unigram, initial,
-                        {k: v for k, v in meta.items() if k != "sha256"})
+                        {k: v for k, v in meta.items() if k != "sha256"}, jitter)
         except ChainError as e:
             msg = str(e)
             raise ChainError(msg if msg.startswith(f"{path}:") else f"{path}: corrupt chain file ({msg})") from None
@@ -435,6 +470,7 @@ class MarkovChain:
             "states": len(top.codes),
             "nonzero_transitions": nonzero,
             "dead_end_states": self.meta.get("dead_end_states"),  # seen only at a track's end: back off
+            "jitter_windows": len(self.jitter[1]) if self.jitter is not None else None,  # None: version 2 file
             "seed": self.config.seed,
             **self.meta.get("provenance", {}),
             "sources": self.meta.get("sources", {}),
@@ -488,6 +524,17 @@ def _checked_arrays(data: dict, c: int) -> tuple[np.ndarray, np.ndarray, np.ndar
         raise ChainError("unigram counts must be >= 0 and not all 0")
     return (centroids.astype(np.float64), members.astype(np.float32), member_start.astype(np.int64),
             unigram.astype(np.int64))
+
+
+def _checked_jitter(data: dict) -> tuple[np.ndarray, np.ndarray]:
+    """jitter (P,) finite floats under 1 m and jitter_starts (W,) window starts in 0..P - WINDOW (ChainError)."""
+    values, starts = data["jitter"], data["jitter_starts"]
+    if values.ndim != 1 or values.dtype.kind != "f" or not np.isfinite(values).all() or (np.abs(values) >= 1).any():
+        raise ChainError("jitter is not a vector of finite values under 1 m")
+    if (starts.ndim != 1 or starts.dtype.kind not in "iu"
+            or (len(starts) and (starts.min() < 0 or starts.max() > len(values) - WINDOW))):
+        raise ChainError(f"jitter_starts are not window starts in 0..{len(values) - WINDOW}")
+    return values.astype(np.float32), starts.astype(np.int32)
 
 
 def _checked_table(data: dict, k: int, c: int, n_members: int) -> tuple[np.ndarray, np.ndarray]:

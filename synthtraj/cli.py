@@ -307,6 +307,9 @@ class _Progress:
 @click.option("--no-lidar-noise", is_flag=True, help="Ablation: no LiDAR-like noise.")
 @click.option("--no-shift", is_flag=True, help="Ablation: no lateral shift of the trajectory on its road.")
 @click.option("--no-unreachable", is_flag=True, help="Ablation: no unreachable roads.")
+@click.option("--jitter", is_flag=True, help="Put the sideways tracker jitter of real tracks (the chain's jitter "
+              "bank, from the tracks it was fitted on) onto the trajectories and take the frame from the jittered "
+              "past, as for real samples (yaw rates like KITTI's; data/README.md).")
 @click.option("--engine", default="local", show_default=True, type=click.Choice(["local", "ray"]),
               help="local: a process pool here; ray: one Ray task per shard (pip install 'synthtraj[ray]'), "
                    "the same bytes. Ray nodes must all see OUTPUT.")
@@ -315,8 +318,7 @@ class _Progress:
 def generate(output: Path, n: int, branching: int, max_futures: int, fork_share: float, chain_path: Path | None, seed: int,
              workers: str, shard_size: int, resume: bool, overwrite: bool, lane_width: float,
              two_lane_prob: float, lane_probs: tuple[float, ...], sidewalk_max: float, no_lidar_noise: bool,
-             no_shift: bool,
-             no_unreachable: bool, engine: str, address: str | None) -> None:
+             no_shift: bool, no_unreachable: bool, jitter: bool, engine: str, address: str | None) -> None:
     """Generate synthetic samples (map, past, 1..5 futures) into MCAP shards in OUTPUT."""
     from synthtraj import engines
     from synthtraj.chain import MarkovChain, default_chain
@@ -330,7 +332,7 @@ def generate(output: Path, n: int, branching: int, max_futures: int, fork_share:
                              sidewalk_max=sidewalk_max,
                              branching=branching, max_futures=max_futures, fork_share=fork_share,
                              lidar_noise=not no_lidar_noise,
-                             shift=not no_shift, unreachable=not no_unreachable)
+                             shift=not no_shift, unreachable=not no_unreachable, jitter=jitter)
     engines.check(engine, address)
     progress = _Progress(n, "generate")
     manifest = engines.generate(output, n, config, chain, seed=seed, shard_size=shard_size, workers=n_workers,

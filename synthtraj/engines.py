@@ -310,10 +310,12 @@ def generate_dataset(out: str | os.PathLike, n: int, config, chain, seed: int = 
         remove_temps,
         write_plan,
     )
+    from synthtraj.samples import check_chain
     from synthtraj.shards import MANIFEST, SCHEMA_VERSION, make_manifest, write_json_atomic
 
     n_shards = _check_size(n, shard_size, workers, seed)
     config.validate()
+    check_chain(config, chain)
     metadata = run_metadata(config, chain, seed, n, shard_size)
     with OutputLock(out):
         d = prepare_output(out, resume=resume, overwrite=overwrite,

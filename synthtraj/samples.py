@@ -18,10 +18,12 @@ The recipe (paper, DESIGN.md "Maps and samples"), one function per stage, called
 6. `rasterise`: roads and sidewalks planned as strokes and drawn (maps).
 7. `noise_windows`: holes like those of KITTI's LiDAR maps (maps.apply_holes), applied to each map as it is
    drawn.
+8. `add_jitter` (--jitter, off by default): a real window's sideways tracker jitter on the trajectories, the
+   frame re-taken from the jittered past (the map stays, as with real tracks).
 
 Sample i depends only on (config, chain, seed, i). Each stage draws from its own random stream (`_stream`:
 sample i owns a fixed stretch of the stage's PCG64 stream, a function of seed and i only), so switching a
-stage off (--no-lidar-noise, --no-unreachable, --no-shift) leaves every other draw of every sample as it
+stage off (--no-lidar-noise, --no-unreachable, --no-shift) or on (--jitter) leaves every other draw of every sample as it
 was: the switches are paired. The bank is a function of (chain, seed, bank size); every array operation of
 a batch acts on each sample's own rows. So the same seed gives the same samples for any number of workers,
 and an interrupted run can resume.
@@ -111,6 +113,8 @@ class GeneratorConfig:
     bank_size: int = 1024  # chain trajectories drawn once per run and process (ours; see synthtraj.bank)
     bank_steps: int = 400  # steps per bank trajectory (ours)
     piece: int = 20  # steps of each bank piece a vehicle's motion is spliced from (ours)
+    jitter: bool = False  # the sideways tracker jitter of a real 6 s window (the chain's jitter bank) on the
+    #   trajectories, and the frame taken from the jittered past as for real tracks (ours; data/README.md)
 
     def validate(self) -> None:
         """Raise SynthtrajError naming the option for out-of-range values."""
@@ -146,6 +150,8 @@ class GeneratorConfig:
         """The run's settings as written into its shards; lane_probs only where set, so that a run with the
         paper's lanes writes the same bytes as before the option existed (and resumes alike)."""
         d = asdict(self)
+        if not self.jitter:  # the same bytes as before the option existed
+            del d["jitter"]
         if not self.lane_probs:
             del d["lane_probs"]
         else:
@@ -174,12 +180,13 @@ FORK_AHEAD = (2, 15)  # future steps before a fork ahead: it is 0.2-1.5 s ahead 
 LEVEL_COLUMNS = 96  # sidewalk stretches drawn per road (a longer road reuses them cyclically)
 COARSE_CELL, COARSE_SIZE = 2.0, 100  # metres per cell and cells per side of the unreachable-road check
 MASK_STEP = 16  # chain steps per mask stroke: ~5 m at the bank's median 0.33 m/step, 32 m at 2 m/step
+STILL = 0.1  # m/step: shorter (central-difference) steps get no jitter, as chain.lateral_jitter measures it
 QUANTUM = 1024  # synthetic positions are rounded to 1/1024 m (< 0.5 mm): float32 low bytes become zeros
 
 
 # ------------------------------------------------------------------------------------------------- draws
 SAMPLE_KEY = (0x5A3B, 0x1E5D)  # appended to the seed with a stage number: one random stream per stage
-STAGES = {"road": 1, "futures": 2, "forks": 3, "unreachable": 4, "shift": 5, "noise": 6}
+STAGES = {"road": 1, "futures": 2, "forks": 3, "unreachable": 4, "shift": 5, "noise": 6, "jitter": 7}
 
 
 def _draws(seed: int, stage: int, indices: list[int], size: int) -> np.ndarray:
@@ -468,6 +475,33 @@ def shift_offset(config: GeneratorConfig, vehicle: Vehicle, d: dict) -> np.ndarr
     return dd[:, None] * np.stack([-np.sin(h), np.cos(h)], axis=1)  # the driver's right: -x canonical
 
 
+def _normals(xy: np.ndarray) -> np.ndarray:
+    """Unit normals (left of the direction of travel) of trajectories (..., T, 2), 0 where the local step
+    (central difference) is shorter than STILL m: a standing vehicle has no sideways direction."""
+    d = np.gradient(xy, axis=-2)
+    length = np.hypot(d[..., 0], d[..., 1])
+    scale = np.where(length >= STILL, 1 / np.maximum(length, 1e-9), 0.0)
+    return np.stack([-d[..., 1], d[..., 0]], axis=-1) * scale[..., None]
+
+
+def add_jitter(chain: MarkovChain, past: np.ndarray, futures: np.ndarray, d: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Stage 8, trajectories only: a real window's sideways tracker jitter (the chain's bank,
+    chain.lateral_jitter) along the normals of the past + each future, (n, 20, 2) and (n, F, 40, 2) metres;
+    then past and futures re-expressed in the frame of the jittered past (origin past[-1], past[-5] on -y),
+    as `convert` takes a real track's frame from its noisy points. The map is not moved: like KITTI's, the
+    frame now carries the tracker's noise. Measured on 16k samples against KITTI train: data/README.md."""
+    values, starts = chain.jitter
+    w = values[starts[_floor_int(d["window"][:, 0], len(starts))][:, None] + np.arange(SEGMENT)]  # (n, 60)
+    tracks = np.concatenate([np.broadcast_to(past[:, None], (*futures.shape[:2], PAST_LEN, 2)), futures], axis=2)
+    tracks = tracks + w[:, None, :, None] * _normals(tracks)  # (n, F, 60, 2); the past from the own future's
+    origin, v = tracks[:, 0, PAST_LEN - 1], tracks[:, 0, PAST_LEN - 5] - tracks[:, 0, PAST_LEN - 1]
+    angle = np.where(np.hypot(v[:, 0], v[:, 1]) > 0, -np.pi / 2 - np.arctan2(v[:, 1], v[:, 0]), 0.0)  # (n,)
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (n, 2, 2) counter-clockwise
+    out = np.einsum("nij,nftj->nfti", rot, tracks - origin[:, None, None])
+    return out[:, 0, :PAST_LEN], out[:, :, PAST_LEN:]
+
+
 def rasterise(config: GeneratorConfig, vehicle: Vehicle, roads: Roads, offset: np.ndarray) -> list[MapPlan]:
     """Stage 6: every road moved by the shift (the map is centred on the shifted present), resampled within
     reach of the map and planned as road and sidewalk strokes, one plan per sample."""
@@ -540,7 +574,16 @@ def stage_draws(config: GeneratorConfig, seed: int, indices: list[int]) -> dict[
         spec["shift"] = ({"normal": 2}, 0)
     if config.lidar_noise:
         spec["noise"] = ({"at": 2, "mask": 3}, 0)
+    if config.jitter:
+        spec["jitter"] = ({"window": 1}, 0)
     return {stage: _stream(seed, stage, indices, fields, n_bytes) for stage, (fields, n_bytes) in spec.items()}
+
+
+def check_chain(config: GeneratorConfig, chain: MarkovChain) -> None:
+    """SynthtrajError unless `chain` holds what `config` draws from (the jitter bank of --jitter)."""
+    if config.jitter and (chain.jitter is None or len(chain.jitter[1]) == 0):
+        raise SynthtrajError("--jitter: the chain has no jitter bank (a chain file before version 3, or fitted on "
+                             f"no track of {SEGMENT} points); refit it with synthtraj fit-chain")
 
 
 def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
@@ -568,7 +611,11 @@ def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
     offset = shift_offset(config, vehicle, d["shift"]) if config.shift else np.zeros((n, 2))
     plans = rasterise(config, vehicle, roads, offset)
     noise = noise_windows(config, seed, d["noise"]) if config.lidar_noise else None
-    q_past, q_fut = _quantize(vehicle.past), _quantize(futures)
+    past = vehicle.past
+    if config.jitter:
+        check_chain(config, chain)
+        past, futures = add_jitter(chain, past, futures, d["jitter"])
+    q_past, q_fut = _quantize(past), _quantize(futures)
     tags = zip(branching.tolist(), n_unreach.tolist(), np.rint(vehicle.width / config.lane_width).astype(int).tolist())
     for r, (index, (b, m, k)) in enumerate(zip(indices, tags)):
         canvas = draw(plans[r])

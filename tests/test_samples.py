@@ -295,6 +295,50 @@ def test_paired_switches(chain):
         assert s.tags == centred.tags
 
 
+def test_jitter_moves_only_the_trajectories_and_keeps_the_frame(chain):
+    """--jitter: the same map, tags and futures count; trajectories within centimetres of the clean ones (the
+    frame turns by the jitter's angle, so the far points move most, as with real tracks); the present stays
+    at the origin and past[-5] on -y; the jitter spreads yaw rates, like KITTI's tracker (data/README.md)."""
+    from synthtraj.geometry import FUTURE_LEN
+
+    noisy_cfg = replace(SMALL, jitter=True)
+    clean, noisy = build_samples(SMALL, chain, 4, range(40)), build_samples(noisy_cfg, chain, 4, range(40))
+    moved = []
+    for (a, _), (b, _) in zip(clean, noisy):
+        np.testing.assert_array_equal(a.map, b.map)
+        assert a.tags == b.tags and a.futures.shape == b.futures.shape
+        np.testing.assert_array_equal(b.past[-1], [0, 0])
+        assert abs(b.past[-5, 0]) <= 1 / 1024 and b.past[-5, 1] <= 0
+        moved.append(np.abs(b.past - a.past).max())
+        assert np.abs(b.futures - a.futures).max() < 0.1 * (1 + np.abs(a.futures).max())  # a small rotation
+    moved = np.array(moved)  # still pasts (about half) get none: a standing vehicle has no sideways direction
+    assert (moved > 0).mean() > 0.25 and np.median(moved[moved > 0]) < 0.05 and moved.max() < 0.5  # mm to cm
+    yaw = []
+    for batch in (clean, noisy):
+        own = np.stack([np.concatenate([s.past, s.futures[0]]) for s, _ in batch])  # (40, 60, 2)
+        h = np.unwrap(np.arctan2(*np.diff(own, axis=1).transpose(2, 0, 1)[::-1]), axis=1)
+        fast = np.linalg.norm(np.diff(own, axis=1), axis=-1)[:, 1:] >= 0.2  # 2 m/s and faster
+        yaw.append(np.abs(np.diff(h, axis=1))[fast].std())
+    assert yaw[1] > 1.5 * yaw[0]
+    assert len(noisy[0][0].futures[0]) == FUTURE_LEN
+    # paired: the stage draws from its own stream, so every other stage's draws are those of the clean run
+    assert SMALL.to_dict() == {k: v for k, v in noisy_cfg.to_dict().items() if k != "jitter"}
+    assert "jitter" not in SMALL.to_dict()  # default runs write what they wrote before the option
+
+
+def test_jitter_needs_a_chain_with_its_bank(chain, tmp_path):
+    from synthtraj.chain import MarkovChain
+    from synthtraj.samples import check_chain
+
+    old = MarkovChain(chain.config, chain.centroids, chain.members, chain.member_start, chain.tables, chain.unigram,
+                      chain.initial, chain.meta)  # as read from a version 2 file
+    old.save(tmp_path / "v2.npz")
+    assert MarkovChain.load(tmp_path / "v2.npz").jitter is None
+    check_chain(SMALL, old)  # without --jitter any chain does
+    with pytest.raises(SynthtrajError, match="--jitter: the chain has no jitter bank"):
+        check_chain(replace(SMALL, jitter=True), old)
+
+
 def _sharing(ids: np.ndarray, least: int = 30) -> float:
     """Share of rows of ids (n, m) (bank steps of each sample's motion) that have `least` or more steps in
     common with one other row."""
