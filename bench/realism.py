@@ -1,5 +1,5 @@
 """Generator and chain variants against real data: the figures of data/README.md "Road widths (`--lanes`) and
-what the chain's motion still lacks", rerun side by side.
+what the chain's motion still lacks" and "Tracker jitter (`--jitter`)", rerun side by side.
 
     python bench/realism.py REAL_SHARDS [--kitti KITTI_DIR] [--n 16000] [--seed 0] [--only NAME ...]
 
@@ -8,7 +8,7 @@ REAL_SHARDS is a `synthtraj convert --split train --protocol clean` folder. Each
 future); the chain variants are refitted on KITTI train (--kitti, default $SYNTHTRAJ_KITTI) with the embedded
 chain's recipe and only the named setting changed. The lateral-jitter rows add Gaussian noise across each
 trajectory's direction to the measured tracks of the default set (scaled down below 2 m/s): a what-if on the
-statistics, not a generator feature. Prints one row per variant: the W1 (or difference) of each statistic
+statistics (the generator's `--jitter` transplants the real tracks' jitter instead). Prints one row per variant: the W1 (or difference) of each statistic
 and the real-vs-real reference.
 """
 
@@ -37,6 +37,8 @@ VARIANTS = {
     "default": ({}, None),
     "lanes kitti": ({"lane_probs": KITTI_LANES}, None),
     "lanes kitti, holes x1.3": ({"lane_probs": KITTI_LANES, **HOLES_X13}, None),
+    "tracker jitter (--jitter)": ({"jitter": True}, None),
+    "lanes kitti, holes x1.3, tracker jitter": ({"lane_probs": KITTI_LANES, **HOLES_X13, "jitter": True}, None),
     "chain mirrored": ({}, (True, 9)),
     "chain mirrored, smooth 3": ({}, (True, 3)),
     "chain mirrored, smooth 1": ({}, (True, 1)),
