@@ -228,6 +228,8 @@ FAMILIES: dict[str, list[Run]] = {
     "motion": [
         replace(MIXED, name="clean trajectories (default)"),
         replace(MIXED, name="tracker jitter (--jitter)", generator=(("jitter", True),)),
+        replace(MIXED, name="tracker jitter, KITTI road widths (--jitter --lanes kitti)",
+                generator=(*KITTI_MAPS, ("jitter", True))),
     ],
     # Is mixing weighed fairly? Each switch alone, then all together; "real" and "mixed" are main's runs.
     "mixing": [
