@@ -326,9 +326,9 @@ def run_one(run: Run, family: str, budget: Budget, kitti: Path, work: Path, seed
     done = folder / "result.json"
     if done.exists():  # this run, or the same settings under another family's name, is finished
         return json.loads(done.read_text()) | {"name": run.name, "family": family}
-    init = None
+    init, pre = None, None
     if run.pretrain:  # train (or find) the synthetic-only run first, then fine-tune its last model
-        run_one(run.pretraining(), family, budget, kitti, work, seed, test, log)
+        pre = run_one(run.pretraining(), family, budget, kitti, work, seed, test, log)
         init = str(run_folder(run.pretraining(), budget, work, seed) / "last.pt")
     shards = ([str(kitti_shards(kitti, work, "train", run.train_protocol))] if run.real else []) + (
         [str(synthetic_shards(run, budget, kitti, work, seed))] if run.synthetic else [])
@@ -357,6 +357,8 @@ def run_one(run: Run, family: str, budget: Budget, kitti: Path, work: Path, seed
               "train_samples": len(probe), "train_seconds": round(train_s, 1),
               "eval_seconds": round(time.perf_counter() - t1, 1), "hardware": hardware(),
               "load_avg": [round(x, 2) for x in os.getloadavg()], "commit": git_commit()}
+    if pre is not None:  # the run it started from
+        result["pretrain"] = {"steps": pre["steps"], "train_seconds": pre["train_seconds"]}
     write_text_atomic(done, json.dumps(result, indent=2) + "\n")
     log(f"[{family}] {run.name}: FDE@4s {metrics['fde_4s']:.2f} m, ADE@4s {metrics['ade_4s']:.2f} m "
         f"({train_s / 60:.1f} min training)")
@@ -480,14 +482,20 @@ def _row(name: str, m: dict, extra: str = "") -> str:
     return f"| {name} | {vals} | {extra} |"
 
 
+def _budget_text(r: dict) -> str:
+    """A trained row's budget and wall time, its pre-training run's included."""
+    pre = r.get("pretrain") or {"steps": 0, "train_seconds": 0}
+    steps = f"{pre['steps']} synthetic + {r['steps']} real steps" if pre["steps"] else f"{r['steps']} steps"
+    return (f"{r['budget']['name']}: width {r['budget']['width']}, {steps} × {r['budget']['batch_size']}, "
+            f"{(r['train_seconds'] + pre['train_seconds']) / 60:.1f} min")
+
+
 def family_table(data: dict) -> str:
     """One family's results (one seed) as a markdown table in the paper's layout, the paper's rows below ours."""
     head = "| method | " + " | ".join(f"{c[:3].upper()} {c[4:]}" for c in COLS) + " | budget, wall time |"
     lines = [head, "|---" * (len(COLS) + 2) + "|"]
     for r in data["rows"]:
-        extra = "–" if r.get("baseline") else (
-            f"{r['budget']['name']}: width {r['budget']['width']}, {r['steps']} steps × "
-            f"{r['budget']['batch_size']}, {r['train_seconds'] / 60:.1f} min")
+        extra = "–" if r.get("baseline") else _budget_text(r)
         lines.append(_row(f"ours: {r['name']}", r["metrics"], extra))
     paper = PAPER.get(data["family"], {})
     for name, m in paper.get("rows", {}).items():

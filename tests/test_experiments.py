@@ -123,6 +123,8 @@ def test_real_share_and_pretraining_rows(tmp_path, tiny_data):
     assert torch.load(share, weights_only=True)["train_config"]["real_share"] == 0.75
     ft = by["synthetic pre-training, real fine-tuning"]
     assert ft["steps"] == 3 and ft["train_samples"] == 10  # the real split only, after the synthetic run
+    assert ft["pretrain"]["steps"] == 3 and ft["pretrain"]["train_seconds"] > 0
+    assert "3 synthetic + 3 real steps × 4" in (out / "README.md").read_text()
     synthetic = next(r for r in experiments.FAMILIES["main"] if r.name == "synthetic")
     pre = experiments.run_folder(synthetic, TINY, work, 0)
     assert (pre / "result.json").exists()  # main's synthetic row is now a finished run
