@@ -239,3 +239,29 @@ def test_maps_pack_four_labels_a_byte_and_version_1_messages_still_read():
     bad.map_bits = 0  # packed bytes read as one a pixel: the size says so
     with pytest.raises(ShardError, match="map holds 32400 bytes at 8 bits"):
         decode(bad.SerializeToString(), where="x.mcap")
+
+
+def test_a_schema_1_set_still_reads_and_checks(tmp_path, monkeypatch):
+    """Sets written before schema 2 (maps one byte a pixel, version 1 in the manifest and every channel) open,
+    decode to the same samples and pass `inspect --check` (--resume refuses to add schema 2 shards to such a
+    set: tests/test_integrity.py)."""
+    from synthtraj import codec, shards
+
+    monkeypatch.setattr(codec, "pack_map", lambda m: (m, 0))  # what synthtraj 0.5.0 and older wrote
+    monkeypatch.setattr(shards, "SCHEMA_VERSION", 1)
+    d = write(tmp_path, n=12, shard_size=5)
+    monkeypatch.undo()
+    m = json.loads((d / MANIFEST).read_text())
+    assert m["schema_version"] == 1
+    r = ShardReader(d)
+    assert len(r) == 12 and check_dir(d) == []
+    for i in (0, 6, 11):
+        np.testing.assert_array_equal(r[i].map, make_sample(i).map)
+        np.testing.assert_array_equal(r[i].futures, make_sample(i).futures)
+    from mcap.reader import make_reader
+
+    from synthtraj.codec import SampleProto
+
+    with open(d / shard_name(0), "rb") as f:
+        msg = SampleProto.FromString(next(make_reader(f).iter_messages())[2].data)
+    assert len(msg.map) == 360 * 360 and msg.map_bits == 0  # one byte a pixel, as written then
