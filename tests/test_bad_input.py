@@ -37,7 +37,7 @@ from test_kitti import write_kitti_folder
 from test_predictor_data import make_shards
 
 from predictor import evaluate, experiments, train
-from synthtraj.chain import DEFAULT_CHAIN_PATH
+from synthtraj.chain import DEFAULT_CHAIN_PATH, MarkovChain, default_chain
 from synthtraj.cli import cli
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -173,6 +173,10 @@ def _chain_variants(base: Path) -> dict[str, Path]:
         "no_states": {"states2": None},
         "version_7": {"version": np.int64(7)},
         "no_version": {"version": None},
+        "jitter_nan": {"jitter": good["jitter"] + np.nan},
+        "jitter_huge": {"jitter": good["jitter"] + 5.0},
+        "jitter_starts_beyond": {"jitter_starts": good["jitter_starts"] + len(good["jitter"])},
+        "no_jitter": {"jitter": None},  # a version 3 file without its jitter bank
     }
     out = {}
     for name, change in edits.items():
@@ -186,6 +190,10 @@ def _chain_variants(base: Path) -> dict[str, Path]:
     garbage = folder / "garbage.npz"
     garbage.write_bytes(b"PK\x03\x04 not a zip")
     out["chain:garbage"] = garbage
+    c = default_chain()  # a valid version 2 chain (no jitter bank): fine, except for generate --jitter
+    MarkovChain(c.config, c.centroids, c.members, c.member_start, c.tables, c.unigram, c.initial,
+                c.meta).save(folder / "v2.npz")
+    out["chain:v2"] = folder / "v2.npz"
     return out
 
 
@@ -506,13 +514,16 @@ CHAIN_EDITS = ["no_sha", "wrong_sha", "meta_not_json", "meta_list", "no_config",
                "member_start_non_monotone", "member_start_beyond", "member_start_short", "member_start_float",
                "members_nan", "members_int", "members_1d", "centroids_inf", "centroids_shape", "unigram_negative",
                "states_out_of_range", "states_unsorted", "states_too_many", "trans_row_out_of_range",
-               "trans_negative_count", "trans_shape", "no_states", "version_7", "no_version", "truncated", "garbage"]
+               "trans_negative_count", "trans_shape", "no_states", "version_7", "no_version", "truncated", "garbage", "jitter_nan", "jitter_huge", "jitter_starts_beyond", "no_jitter"]
 for name in CHAIN_EDITS:
     add(f"inspect chain {name}", "synthtraj", lambda w, t, n=name: ["inspect", w.extra[f"chain:{n}"]],
         lambda w, t, n=name: (w.extra[f"chain:{n}"],))
     add(f"generate --chain {name}", "synthtraj",
         lambda w, t, n=name: ["generate", "-o", t / "out", *GEN, "--chain", w.extra[f"chain:{n}"]],
         lambda w, t, n=name: (w.extra[f"chain:{n}"],))
+
+add("generate --jitter with a version 2 chain", "synthtraj", lambda w, t: ["generate", "-o", t / "out", *GEN,
+    "--jitter", "--chain", w.extra["chain:v2"]], ("--jitter", "no jitter bank"))
 
 # generate: options
 GEN_BAD = {"--n": ["0", "-5", "2.5", "x"], "--branching": ["0", "21", "100000", "-1"], "--max-futures": ["0", "6"],
@@ -608,6 +619,13 @@ add("train --shards link outside", "train", _train(shards=lambda w: w.extra["sha
 add("train --eval-shards empty", "train", _train("--eval-shards", "", ), ("--eval-shards",))
 add("train --eval-shards missing", "train", lambda w, t: [*_train()(w, t), "--eval-shards", w.base / "gone"], ("gone",))
 add("train --mix balanced one source", "train", _train("--mix", "balanced"), ("both real",))
+for v in ("0", "1", "1.5", "-0.5", "nan", "inf", "x"):
+    add(f"train --real-share {v}", "train", _train("--real-share", v), ("--real-share",))
+add("train --init missing", "train", _train("--init", "gone.pt"), ("gone.pt",))
+add("train --init garbage", "train", lambda w, t: _train("--init", w.extra["run:garbage"] / "last.pt")(w, t),
+    ("last.pt", "not a readable checkpoint"))
+add("train --init another width", "train", lambda w, t: _train("--width", "16", "--init", w.ckpt)(w, t),
+    ("--init", "another model config"))
 add("train --resume nothing to resume", "train", _train("--resume"), ("--resume",))
 add("train existing run without --resume", "train",
     lambda w, t: ["--shards", w.shards, "-o", w.ckpt.parent, *FAST_TRAIN], ("--resume",))
