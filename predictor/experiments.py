@@ -69,8 +69,8 @@ PAPER = {
         "ours real": PAPER_REAL,
         "ours mixed": PAPER_MIXED},
         "match": {"Kalman": "Kalman", "linear": "Linear", "MLP (K=1)": "MLP", "synthetic": "ours synthetic",
-                  "real": "ours real", "mixed": "ours mixed", "paper recipe (real)": "ours real",
-                  "paper recipe (mixed)": "ours mixed"}},
+                  "real": "ours real", "mixed": "ours mixed", "synthetic, then real (fine-tuned)": "ours mixed",
+                  "paper recipe (real)": "ours real", "paper recipe (mixed)": "ours mixed"}},
     "losses": {"table": "Table 3", "rows": {
         "MSE": _m(0.35, 0.68, 1.16, 1.81, 0.59, 1.42, 2.75, 4.68),
         "Variety Loss": _m(0.34, 0.54, 0.80, 1.19, 0.53, 0.94, 1.70, 3.03),
@@ -183,6 +183,8 @@ class Run:
 
 MIXED = Run("mixed", real=True, synthetic=True)
 REAL = Run("real", real=True)
+# The synthetic-only run, then the real split from its last model (as many real steps as real-only)
+FINE_TUNED = Run("synthetic, then real (fine-tuned)", real=True, pretrain=True)
 # The paper's own recipe: its head (no anchors, leftovers to the nearest future), no velocity prior, no mirror,
 # a constant learning rate (the paper gives no schedule).
 PAPER_RECIPE = {"anchors": False, "leftover": "nearest", "velocity_prior": False, "mirror": False,
@@ -192,7 +194,7 @@ FAIR = {"weighting": "sample", "train_protocol": "clean"}
 # as wide as KITTI's at the present (--lanes kitti), cell holes x1.3 to keep KITTI's hole shares on wider roads
 KITTI_MAPS = (("lane_probs", KITTI_LANES), ("hole_cell2", 0.104), ("hole_cell4", 0.091), ("hole_cell8", 0.143))
 FAMILIES: dict[str, list[Run]] = {
-    "main": [REAL, Run("synthetic", real=False, synthetic=True), MIXED,
+    "main": [REAL, Run("synthetic", real=False, synthetic=True), MIXED, FINE_TUNED,
              replace(REAL, name="paper recipe (real)", **PAPER_RECIPE),
              replace(MIXED, name="paper recipe (mixed)", **PAPER_RECIPE)],
     "losses": [
@@ -237,7 +239,7 @@ FAMILIES: dict[str, list[Run]] = {
         MIXED,
         replace(MIXED, name="mixed, per-sample weight", weighting="sample"),
         replace(MIXED, name="mixed, 3/4 real per batch", real_share=0.75),
-        replace(REAL, name="synthetic pre-training, real fine-tuning", pretrain=True),
+        replace(FINE_TUNED, name="synthetic pre-training, real fine-tuning"),
         replace(REAL, name="real, chunk-shuffled order", order="chunks"),
         replace(REAL, name="real, clean train", train_protocol="clean"),
         replace(MIXED, name="mixed, clean train", train_protocol="clean"),

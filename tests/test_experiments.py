@@ -43,7 +43,7 @@ def test_main_family_runs_resumes_and_reports(tmp_path, tiny_data):
     rows = experiments.run_family("main", TINY, tmp_path, work, out, seed=0)
     names = [r["name"] for r in rows]
     assert names == ["constant velocity", "linear", "Kalman", "MLP", "MLP (K=1)", "real", "synthetic", "mixed",
-                     "paper recipe (real)", "paper recipe (mixed)"]
+                     "synthetic, then real (fine-tuned)", "paper recipe (real)", "paper recipe (mixed)"]
     saved = json.loads((out / "main-tiny.json").read_text())
     assert [r["name"] for r in saved["rows"]] == names
     for r in saved["rows"]:
