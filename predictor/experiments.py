@@ -539,8 +539,8 @@ def seed_table(out: Path, family: str = "main", budget: str = "cpu") -> str:
     if not any(len(v) > 1 for v in runs.values()):
         return ""
     paper = PAPER.get(family, {})
-    head = (f"| method | seeds | FDE 4s mean (min–max) | ADE 4s mean (min–max) | paper ({paper.get('table', '-')}): "
-            "FDE / ADE 4s |")
+    cite = f"paper ({paper['table']}): FDE / ADE 4s" if "table" in paper else "paper"  # generator variants: none
+    head = f"| method | seeds | FDE 4s mean (min–max) | ADE 4s mean (min–max) | {cite} |"
     lines = [head, "|---|---|---|---|---|"]
     for name, rows in runs.items():
         rows = sorted(rows, key=lambda r: r["seed"])
