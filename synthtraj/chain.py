@@ -29,7 +29,7 @@ from sklearn.cluster import KMeans
 from synthtraj import __version__
 from synthtraj.errors import ChainError
 from synthtraj.files import atomic_write
-from synthtraj.geometry import FUTURE_LEN, PAST_LEN, from_offsets, wrap_degrees
+from synthtraj.geometry import FUTURE_LEN, PAST_LEN, from_offsets, normals, wrap_degrees
 from synthtraj.options import MAX_CLUSTERS
 
 FORMAT_VERSION = 3  # version of the .npz layout written by MarkovChain.save (2: initial-state weights, 3: jitter)
@@ -145,10 +145,7 @@ def lateral_jitter(tracks: list[np.ndarray], still: float = 0.1) -> tuple[np.nda
         if len(xy) < WINDOW:
             continue
         mean = _moving_average(xy, JITTER_SMOOTH, "reflect")
-        d = np.gradient(mean, axis=0)  # (T, 2) the averaged direction, m/step
-        length = np.hypot(d[:, 0], d[:, 1])
-        normal = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.maximum(length, 1e-9)[:, None]
-        values.append(np.where(length >= still, ((xy - mean) * normal).sum(axis=1), 0.0))
+        values.append(((xy - mean) * normals(mean, still)).sum(axis=1))  # across the averaged direction
         starts.append(pos + np.arange(len(xy) - WINDOW + 1))
         pos += len(xy)
     if not values:

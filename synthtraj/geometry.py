@@ -66,6 +66,23 @@ def rotation(angle: float) -> np.ndarray:
     return np.array([[c, -s], [s, c]])
 
 
+def normals(xy: np.ndarray, still: float) -> np.ndarray:
+    """Unit normals, left of the direction of travel, of trajectories (..., T, 2) metres by central
+    differences: (..., T, 2), 0 where the local step is shorter than `still` m (a standing vehicle has no
+    sideways direction)."""
+    d = np.gradient(np.asarray(xy, dtype=np.float64), axis=-2)
+    length = np.hypot(d[..., 0], d[..., 1])
+    scale = np.where(length >= still, 1 / np.maximum(length, 1e-9), 0.0)
+    return np.stack([-d[..., 1], d[..., 0]], axis=-1) * scale[..., None]
+
+
+def canonical_angles(v: np.ndarray) -> np.ndarray:
+    """Rotations (...) radians that turn vectors v (..., 2) = past[-5] - present onto the negative y axis: the
+    angle of the canonical frame (0 for a zero vector, as MANTRA does)."""
+    v = np.asarray(v, dtype=np.float64)
+    return np.where(np.hypot(v[..., 0], v[..., 1]) > 0, -np.pi / 2 - np.arctan2(v[..., 1], v[..., 0]), 0.0)
+
+
 def canonical_transform(past: np.ndarray) -> tuple[np.ndarray, float]:
     """Origin and rotation of the canonical frame of a past (P >= 5, 2) metres.
 
@@ -74,10 +91,7 @@ def canonical_transform(past: np.ndarray) -> tuple[np.ndarray, float]:
     """
     past = np.asarray(past, dtype=np.float64)
     origin = past[-1].copy()
-    v = past[-5] - origin
-    if not np.any(v):
-        return origin, 0.0
-    return origin, float(-np.pi / 2 - np.arctan2(v[1], v[0]))
+    return origin, float(canonical_angles(past[-5] - origin))
 
 
 def to_canonical(points: np.ndarray, origin: np.ndarray, angle: float) -> np.ndarray:

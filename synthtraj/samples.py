@@ -54,7 +54,7 @@ from synthtraj.bank import (
 )
 from synthtraj.chain import MarkovChain
 from synthtraj.errors import SynthtrajError
-from synthtraj.geometry import FUTURE_LEN, MAP_SIZE, PAST_LEN
+from synthtraj.geometry import FUTURE_LEN, MAP_SIZE, PAST_LEN, canonical_angles, normals
 from synthtraj.maps import (
     HALF,
     SIDEWALK_LEVELS,
@@ -301,7 +301,7 @@ def vehicle_road(config: GeneratorConfig, bank: TrajectoryBank, d: dict) -> Vehi
     z = positions(speed, heading, np.zeros((n, 2))).view(np.complex128)[..., 0]  # (n, SPAN_MAX + 1)
     p0 = pre + PAST_LEN - 1  # the present
     v = z[rows, p0 - 4] - z[rows, p0]
-    angle = np.where(v != 0, -np.pi / 2 - np.angle(v), 0.0)  # turns past[-5] onto the -y axis
+    angle = canonical_angles(v[:, None].view(np.float64))  # (n,) turns past[-5] onto the -y axis
     z = (z - z[rows, p0][:, None]) * np.exp(1j * angle)[:, None]
     heading = heading + angle[:, None]
     z = z[rows[:, None], np.minimum(np.arange(SPAN_MAX + 1)[None, :], span[:, None])]
@@ -475,15 +475,6 @@ def shift_offset(config: GeneratorConfig, vehicle: Vehicle, d: dict) -> np.ndarr
     return dd[:, None] * np.stack([-np.sin(h), np.cos(h)], axis=1)  # the driver's right: -x canonical
 
 
-def _normals(xy: np.ndarray) -> np.ndarray:
-    """Unit normals (left of the direction of travel) of trajectories (..., T, 2), 0 where the local step
-    (central difference) is shorter than STILL m: a standing vehicle has no sideways direction."""
-    d = np.gradient(xy, axis=-2)
-    length = np.hypot(d[..., 0], d[..., 1])
-    scale = np.where(length >= STILL, 1 / np.maximum(length, 1e-9), 0.0)
-    return np.stack([-d[..., 1], d[..., 0]], axis=-1) * scale[..., None]
-
-
 def add_jitter(chain: MarkovChain, past: np.ndarray, futures: np.ndarray, d: dict) -> tuple[np.ndarray, np.ndarray]:
     """Stage 8, trajectories only: a real window's sideways tracker jitter (the chain's bank,
     chain.lateral_jitter) along the normals of the past + each future, (n, 20, 2) and (n, F, 40, 2) metres;
@@ -493,9 +484,9 @@ def add_jitter(chain: MarkovChain, past: np.ndarray, futures: np.ndarray, d: dic
     values, starts = chain.jitter
     w = values[starts[_floor_int(d["window"][:, 0], len(starts))][:, None] + np.arange(SEGMENT)]  # (n, 60)
     tracks = np.concatenate([np.broadcast_to(past[:, None], (*futures.shape[:2], PAST_LEN, 2)), futures], axis=2)
-    tracks = tracks + w[:, None, :, None] * _normals(tracks)  # (n, F, 60, 2); the past from the own future's
+    tracks = tracks + w[:, None, :, None] * normals(tracks, STILL)  # (n, F, 60, 2); the past from the own future's
     origin, v = tracks[:, 0, PAST_LEN - 1], tracks[:, 0, PAST_LEN - 5] - tracks[:, 0, PAST_LEN - 1]
-    angle = np.where(np.hypot(v[:, 0], v[:, 1]) > 0, -np.pi / 2 - np.arctan2(v[:, 1], v[:, 0]), 0.0)  # (n,)
+    angle = canonical_angles(v)  # (n,)
     c, s = np.cos(angle), np.sin(angle)
     rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (n, 2, 2) counter-clockwise
     out = np.einsum("nij,nftj->nfti", rot, tracks - origin[:, None, None])

@@ -11,11 +11,13 @@ from hypothesis.extra.numpy import arrays
 
 from synthtraj.geometry import (
     MAP_SIZE,
+    canonical_angles,
     canonical_transform,
     crop_map,
     from_canonical,
     from_offsets,
     heading,
+    normals,
     to_canonical,
     to_offsets,
     wrap_degrees,
@@ -103,6 +105,31 @@ def test_still_past_gets_angle_zero():
     origin, angle = canonical_transform(np.ones((20, 2)))
     assert angle == 0.0
     np.testing.assert_array_equal(origin, [1.0, 1.0])
+
+
+def test_canonical_angles_batch_the_transform():
+    """The batched angles (samples.py) equal canonical_transform's for every past, a still one included."""
+    rng = np.random.default_rng(0)
+    pasts = np.concatenate([rng.normal(0, 5, (50, 20, 2)), np.ones((1, 20, 2))])
+    angles = canonical_angles(pasts[:, -5] - pasts[:, -1])
+    np.testing.assert_array_equal(angles, [canonical_transform(p)[1] for p in pasts])
+    moved = np.einsum("nij,nj->ni", np.stack([np.stack([np.cos(angles), -np.sin(angles)], -1),
+                                              np.stack([np.sin(angles), np.cos(angles)], -1)], -2),
+                      pasts[:, -5] - pasts[:, -1])
+    np.testing.assert_allclose(moved[:-1, 0], 0, atol=1e-9)
+    assert (moved[:-1, 1] < 0).all()
+
+
+def test_normals_point_left_and_vanish_when_still():
+    """Along +x the left normal is +y, along +y it is -x; a standing stretch (steps < still) has none."""
+    xy = np.concatenate([np.c_[np.arange(10.0), np.zeros(10)], np.full((5, 2), [9.0, 0.0]),
+                         np.c_[np.full(10, 9.0), np.arange(1.0, 11)]])
+    n = normals(xy, still=0.1)
+    np.testing.assert_allclose(n[1:9], np.tile([0.0, 1.0], (8, 1)))
+    np.testing.assert_array_equal(n[11:14], 0)
+    np.testing.assert_allclose(n[17:-1], np.tile([-1.0, 0.0], (7, 1)))
+    length = np.linalg.norm(normals(np.random.default_rng(1).normal(0, 3, (4, 30, 2)), 0.1), axis=-1)
+    np.testing.assert_allclose(length[length > 0], 1.0)  # unit length wherever defined
 
 
 def test_crop_pixel_convention_on_random_map():
