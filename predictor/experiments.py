@@ -240,6 +240,8 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="mixed, per-sample weight", weighting="sample"),
         replace(MIXED, name="mixed, 3/4 real per batch", real_share=0.75),
         replace(FINE_TUNED, name="synthetic pre-training, real fine-tuning"),
+        # the same pre-training, then as many real steps as the long budget (its real row: 6000 steps)
+        replace(FINE_TUNED, name="synthetic pre-training, real fine-tuning at 4x steps", steps_scale=4),
         replace(REAL, name="real, chunk-shuffled order", order="chunks"),
         replace(REAL, name="real, clean train", train_protocol="clean"),
         replace(MIXED, name="mixed, clean train", train_protocol="clean"),
