@@ -524,6 +524,28 @@ def _results_files(out: Path) -> list[tuple[Path, dict]]:
     return sorted(found, key=order)
 
 
+# The row each family's others are measured against, seed by seed (the README's "which differences exceed the
+# spread"): real-only for the data families, the full/default setting for the ablations and generator variants.
+REFERENCE = {"main": "real", "mixing": "real", "losses": "multimodality", "ablations": "full model",
+             "clusters": "C=40", "futures": "continuations (default, --fork-share 0)",
+             "maps": "paper lanes (default)", "motion": "clean trajectories (default)"}
+
+
+def paired(rows: list[dict], ref: list[dict]) -> tuple[str, str]:
+    """FDE@4s of `rows` minus the reference row's on each seed both ran ("−0.21 / −0.33"), and whether the two
+    rows' seed ranges are apart ("yes": no overlap, each over >= 2 seeds; "no"; "–" below two seeds)."""
+    mine = {r["seed"]: r["metrics"]["fde_4s"] for r in rows}
+    theirs = {r["seed"]: r["metrics"]["fde_4s"] for r in ref}
+    common = sorted(set(mine) & set(theirs))
+    if not common:
+        return "–", "–"
+    diffs = " / ".join(f"{mine[k] - theirs[k]:+.2f}".replace("-", "−") for k in common)
+    if len(mine) < 2 or len(theirs) < 2:
+        return diffs, "–"
+    a, b = list(mine.values()), list(theirs.values())
+    return diffs, "yes" if max(a) < min(b) or min(a) > max(b) else "no"
+
+
 def _spread(v: list[float]) -> str:
     return f"{sum(v) / len(v):.2f} ({min(v):.2f}–{max(v):.2f})" if len(v) > 1 else f"{v[0]:.2f}"
 
@@ -542,15 +564,18 @@ def seed_table(out: Path, family: str = "main", budget: str = "cpu") -> str:
         return ""
     paper = PAPER.get(family, {})
     cite = f"paper ({paper['table']}): FDE / ADE 4s" if "table" in paper else "paper"  # generator variants: none
-    head = f"| method | seeds | FDE 4s mean (min–max) | ADE 4s mean (min–max) | {cite} |"
-    lines = [head, "|---|---|---|---|---|"]
+    base = REFERENCE.get(family, "")
+    head = (f"| method | seeds | FDE 4s mean (min–max) | ADE 4s mean (min–max) | FDE 4s − {base or 'reference'}, "
+            f"per seed | ranges apart | {cite} |")
+    lines = [head, "|---|---|---|---|---|---|---|"]
     for name, rows in runs.items():
         rows = sorted(rows, key=lambda r: r["seed"])
         cells = [_spread([r["metrics"][col] for r in rows]) for col in ("fde_4s", "ade_4s")]
+        diffs, apart = paired(rows, runs[base]) if base in runs and name != base else ("–", "–")
         p = paper.get("rows", {}).get(paper.get("match", {}).get(name, ""), {})
         ref = f"{p['fde_4s']:.2f} / {p['ade_4s']:.2f}" if p else "–"
         seeds = ", ".join(str(r["seed"]) for r in rows)
-        lines.append(f"| ours: {name} | {seeds} | {cells[0]} | {cells[1]} | {ref} |")
+        lines.append(f"| ours: {name} | {seeds} | {cells[0]} | {cells[1]} | {diffs} | {apart} | {ref} |")
     if paper.get("note"):
         lines.append(f"\n{paper['note']}")
     return "\n".join(lines)

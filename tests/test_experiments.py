@@ -168,6 +168,19 @@ def test_report_tables_come_from_the_json(tmp_path):
     text = experiments.report(tmp_path, readme)
     assert "| ours: mixed | 0, 1 | 5.00 (4.00–6.00) | 3.00 (2.00–4.00) |" in text
     assert "| ours: mixed | 0, 1 | 5.00 (4.00–6.00)" in readme.read_text()
+    # beside real-only over the same seeds: the paired differences, and whether the ranges are apart
+    real = [row | {"name": "real", "seed": s, "metrics": metrics | {"fde_4s": f}} for s, f in ((0, 4.5), (1, 6.5))]
+    for seed, r in enumerate(real):
+        path = tmp_path / ("main-cpu.json" if seed == 0 else "main-cpu-seed1.json")
+        data = json.loads(path.read_text())
+        path.write_text(json.dumps(data | {"rows": data["rows"] + [r]}))
+    text = experiments.report(tmp_path)
+    assert "| FDE 4s − real, per seed | ranges apart |" in text
+    assert "| ours: mixed | 0, 1 | 5.00 (4.00–6.00) | 3.00 (2.00–4.00) | −0.50 / −0.50 | no |" in text
+    assert "| ours: real | 0, 1 | 5.50 (4.50–6.50) | 4.00 (4.00–4.00) | – | – |" in text
+    assert experiments.paired([{"seed": s, "metrics": {"fde_4s": f}} for s, f in ((0, 2.4), (1, 2.5))],
+                              [{"seed": s, "metrics": {"fde_4s": f}} for s, f in ((0, 2.7), (1, 2.9), (2, 2.8))]
+                              ) == ("−0.30 / −0.40", "yes")
 
 
 def test_synthetic_sets_are_keyed_by_generator_version():
