@@ -449,21 +449,29 @@ def fmt_summary(d: dict | None, unit: str) -> str:
     return "n/a" if d is None else f"{fmt(d['median'], unit)} [{fmt(d['p5'], unit)}, {fmt(d['p95'], unit)}]"
 
 
+def times_reference(distance: float | None, reference: float | None) -> str:
+    """How many times the real-vs-real reference a distance is ("0.85x": synthetic is as close to real as real
+    data is to itself; "3.10x": three times farther); "n/a" where either is missing or the reference is 0."""
+    if distance is None or not reference:
+        return "n/a"
+    return f"{abs(distance) / reference:.2f}x"
+
+
 def table(rep: dict) -> str:
     """Markdown table of a report: one row per statistic; W1 (or the difference of shares, synthetic - real)
-    beside the real-vs-real reference."""
-    head = "| statistic | unit | real: median [p5, p95] or value | synthetic | W1 or difference | real halves |"
-    lines = [head, "|---|---|---|---|---|---|"]
+    beside the real-vs-real reference, and their ratio."""
+    head = ("| statistic | unit | real: median [p5, p95] or value | synthetic | W1 or difference | real halves "
+            "| x real halves |")
+    lines = [head, "|---|---|---|---|---|---|---|"]
     for e in rep["statistics"]:
         u = e["unit"]
         if e["kind"] == "distribution":
-            cells = [fmt_summary(e["real"], u), fmt_summary(e["synthetic"], u), fmt(e["w1"], u),
-                     fmt(e["reference_w1"], u)]
+            d, ref = e["w1"], e["reference_w1"]
+            cells = [fmt_summary(e["real"], u), fmt_summary(e["synthetic"], u), fmt(d, u), fmt(ref, u)]
         else:
-            d = e["difference"]
-            cells = [fmt(e["real"], u), fmt(e["synthetic"], u), "n/a" if d is None else f"{d:+.3f}",
-                     fmt(e["reference_difference"], u)]
-        lines.append(f"| {e['title']} | {u} | " + " | ".join(cells) + " |")
+            d, ref = e["difference"], e["reference_difference"]
+            cells = [fmt(e["real"], u), fmt(e["synthetic"], u), "n/a" if d is None else f"{d:+.3f}", fmt(ref, u)]
+        lines.append(f"| {e['title']} | {u} | " + " | ".join([*cells, times_reference(d, ref)]) + " |")
     return "\n".join(lines)
 
 

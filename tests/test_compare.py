@@ -182,6 +182,11 @@ def test_cli_json_png_and_schema(tmp_path):
     assert res.exit_code == 0, res.output
     assert "| speed |" in res.output and "drive halves" in res.output
     rep = json.loads((tmp_path / "r.json").read_text())
+    speed = stat(rep, "speed")  # the table's last column: the distance in units of the real-vs-real reference
+    row = next(line for line in res.output.splitlines() if line.startswith("| speed |"))
+    assert row.endswith(f"| {abs(speed['w1']) / speed['reference_w1']:.2f}x |")
+    assert cmp.times_reference(0.5, 0.25) == "2.00x" and cmp.times_reference(-0.01, 0.02) == "0.50x"
+    assert cmp.times_reference(None, 1.0) == cmp.times_reference(1.0, 0.0) == "n/a"
     assert rep["format"] == "synthtraj-compare" and rep["version"] == 1
     assert rep["real"]["samples"] == 24 and rep["synthetic"]["samples"] == 20
     assert set(rep["reference"]) == {"split", "samples", "drives"}
