@@ -5,8 +5,9 @@
 Prints, measured in one run on this machine:
   1. one process, CPU time (time.process_time, robust to other load): microseconds per sample of the whole
      pipeline (batched generation, encode, MCAP + zstd, write one shard) and of the raster floor (only
-     drawing the same samples' strokes, planned beforehand and untimed, and zstd-compressing the maps as
-     shards store them, four labels a byte),
+     drawing and packing the same samples' strokes, planned beforehand and untimed, and zstd-compressing the
+     maps as shards store them: with their LiDAR holes, four labels a byte; the ratio to the earlier floor,
+     which compressed the drawn maps without holes, is printed beside),
      alternated round by round (medians, and the range of the rounds' ratios; target <= 2), the projected
      2-core rate 2 / (CPU s/sample), and what a process computes once (chain bank, noise texture);
   2. end to end: generate_dataset with --workers processes (what `synthtraj generate --n N --branching 5`
@@ -49,16 +50,34 @@ from synthtraj.shards import ShardReader
 CONFIG = GeneratorConfig(branching=5)
 
 
+def planned(chain, seed: int, lo: int, hi: int) -> tuple[list, list[bytes]]:
+    """Samples lo..hi's map plans (strokes) and their maps as the shards store them (noised, packed): what the
+    floor draws and compresses, computed untimed."""
+    plans, stored = [], []
+    for start in range(lo, hi, 100):
+        for sample, plan in build_samples(CONFIG, chain, seed, range(start, min(hi, start + 100))):
+            plans.append(plan)
+            stored.append(pack_map(sample.map)[0].tobytes())
+    return plans, stored
+
+
+def floor_pass(plans: list, stored: list[bytes] | None, cctx: zstandard.ZstdCompressor) -> None:
+    """The raster floor of these samples: draw and pack each map, and zstd-compress the map the shard stores
+    (`stored`; None: the drawn map itself, without the LiDAR holes, cheaper to compress: the floor before)."""
+    for i, plan in enumerate(plans):
+        packed = pack_map(draw(plan))[0]
+        cctx.compress(packed if stored is None else stored[i])
+
+
 def _floor_task(args: tuple[int, int, int]) -> float:
-    """Plan samples lo..hi (untimed), then time drawing + compressing their strokes."""
+    """Plan samples lo..hi (untimed), then time their raster floor."""
     seed, lo, hi = args
     chain = default_chain()
     make_bank(chain, seed, CONFIG.bank_size, CONFIG.bank_steps)
-    plans = [p for _, p in build_samples(CONFIG, chain, seed, range(lo, hi))]
+    plans, stored = planned(chain, seed, lo, hi)
     cctx = zstandard.ZstdCompressor(level=3)  # the level mcap's writer uses
     t = time.perf_counter()
-    for plan in plans:
-        cctx.compress(pack_map(draw(plan))[0])
+    floor_pass(plans, stored, cctx)
     return time.perf_counter() - t
 
 
@@ -70,12 +89,14 @@ def floor(n: int, workers: int, seed: int = 0, block: int = 1000) -> float:
     return n / (sum(times) / workers)
 
 
-def cpu_per_sample(n: int, out: Path, seed: int = 1, rounds: int = 6) -> tuple[float, float, list[float], dict]:
+def cpu_per_sample(n: int, out: Path, seed: int = 1,
+                   rounds: int = 6) -> tuple[float, float, list[float], float, dict]:
     """CPU microseconds per sample in this process (time.process_time: robust to other load, unlike wall
     time): the whole pipeline into one shard (generate, encode, MCAP + zstd, write) and the raster floor on
     the same samples' strokes (planned beforehand, untimed). Rounds alternate so both see the same load; the
-    medians and each round's ratio are returned (this machine's speed drifts by tens of percent within a
-    minute). What a process computes once (the chain bank, the noise texture) is timed apart, in ms."""
+    medians, each round's ratio and the median ratio to the earlier floor (drawn maps compressed) are
+    returned (this machine's speed drifts by tens of percent within a minute). What a process computes once
+    (the chain bank, the noise texture) is timed apart, in ms."""
     from synthtraj.engines import run_metadata
     from synthtraj.maps import noise_texture
     from synthtraj.samples import generate_samples
@@ -90,18 +111,19 @@ def cpu_per_sample(n: int, out: Path, seed: int = 1, rounds: int = 6) -> tuple[f
     noise_texture(seed, CONFIG.holes)
     once["noise texture"] = (time.process_time() - t) * 1e3
     out.mkdir(parents=True, exist_ok=True)
-    plans = [p for lo in range(0, n, 100) for _, p in build_samples(CONFIG, chain, seed, range(lo, min(n, lo + 100)))]
+    plans, stored = planned(chain, seed, 0, n)
     cctx = zstandard.ZstdCompressor(level=3)
-    full, floor_t = [], []
+    full, floor_t, drawn_t = [], [], []
     for _ in range(rounds):
         t = time.process_time()
         write_shard(out, 0, generate_samples(CONFIG, chain, seed, 0, n), run_metadata(CONFIG, chain, seed, n, n))
         full.append((time.process_time() - t) / n * 1e6)
-        t = time.process_time()
-        for plan in plans:
-            cctx.compress(pack_map(draw(plan))[0])
-        floor_t.append((time.process_time() - t) / n * 1e6)
-    return float(np.median(full)), float(np.median(floor_t)), [a / b for a, b in zip(full, floor_t)], once
+        for spent, maps in ((floor_t, stored), (drawn_t, None)):
+            t = time.process_time()
+            floor_pass(plans, maps, cctx)
+            spent.append((time.process_time() - t) / n * 1e6)
+    before = float(np.median([a / b for a, b in zip(full, drawn_t)]))
+    return float(np.median(full)), float(np.median(floor_t)), [a / b for a, b in zip(full, floor_t)], before, once
 
 
 def read_cpu(path: Path, rounds: int = 3) -> float:
@@ -224,10 +246,11 @@ def main() -> None:
           f"n: {args.n}, branching 5, max futures 5, load average before: {os.getloadavg()[0]:.2f}")
     out = Path(tempfile.mkdtemp(prefix="synthtraj-bench-"))
     try:
-        full, fl_cpu, ratios, once = cpu_per_sample(args.cpu_n, out / "cpu")
+        full, fl_cpu, ratios, before, once = cpu_per_sample(args.cpu_n, out / "cpu")
         print(f"one process    {full:8.0f} us CPU/sample pipeline, {fl_cpu:.0f} us CPU/sample raster floor "
-              f"(draw + zstd), medians of {len(ratios)} alternating rounds: {np.median(ratios):.2f} x floor "
-              f"(rounds {min(ratios):.2f}-{max(ratios):.2f}; target <= 2)")
+              f"(draw + pack + zstd of the stored map), medians of {len(ratios)} alternating rounds: "
+              f"{np.median(ratios):.2f} x floor (rounds {min(ratios):.2f}-{max(ratios):.2f}; target <= 2); "
+              f"{before:.2f} x the floor that compresses the drawn maps (no holes) instead")
         costs = ", ".join(f"{k} {v:.0f} ms" for k, v in once.items())
         print(f"once a process {costs} (outside the figures above; "
               f"{sum(once.values()) * 1e3 / (args.n / args.workers):.0f} us/sample over --n on --workers)")
