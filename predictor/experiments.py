@@ -47,7 +47,7 @@ from predictor.metrics import evaluate_arrays
 from predictor.model import ModelConfig
 from predictor.train import MAX_SAMPLES, MAX_STEPS, TrainConfig, train
 from synthtraj.options import MAX_THREADS, SEED32_MAX, InputPath, OutputDir, OutputFile, seed_type
-from synthtraj.samples import KITTI_LANES
+from synthtraj.samples import KITTI_LANES, scaled_cell_holes
 
 
 # The paper's numbers (KITTI, K = 5, metres), per family: the table they come from, its rows (ADE and FDE at
@@ -192,7 +192,7 @@ PAPER_RECIPE = {"anchors": False, "leftover": "nearest", "velocity_prior": False
 FAIR = {"weighting": "sample", "train_protocol": "clean"}
 # Maps measured like KITTI's (synthtraj compare; data/README.md "Road widths"): the vehicle's road 1..8 lanes
 # as wide as KITTI's at the present (--lanes kitti), cell holes x1.3 to keep KITTI's hole shares on wider roads
-KITTI_MAPS = (("lane_probs", KITTI_LANES), ("hole_cell2", 0.104), ("hole_cell4", 0.091), ("hole_cell8", 0.143))
+KITTI_MAPS = (("lane_probs", KITTI_LANES), *scaled_cell_holes(1.3).items())  # generate --lanes kitti --cell-holes 1.3
 FAMILIES: dict[str, list[Run]] = {
     "main": [REAL, Run("synthetic", real=False, synthetic=True), MIXED, FINE_TUNED,
              replace(REAL, name="paper recipe (real)", **PAPER_RECIPE),

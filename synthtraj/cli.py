@@ -16,6 +16,7 @@ from synthtraj import __version__
 from synthtraj.errors import SynthtrajError, os_error_message
 from synthtraj.options import (
     MAX_BRANCHING,
+    MAX_CELL_HOLES,
     MAX_CLUSTERS,
     MAX_LANE_WIDTH,
     MAX_SIDEWALK,
@@ -304,6 +305,10 @@ class _Progress:
 @click.option("--sidewalk-max", default=1.5, show_default=True, type=Finite(0, MAX_SIDEWALK),
               help=f"Widest sidewalk in metres (paper: 1.5; at most {MAX_SIDEWALK:g}); the width varies along "
                    "each road.")
+@click.option("--cell-holes", default=1.0, show_default=True, type=Finite(0, MAX_CELL_HOLES),
+              help="Multiply the probabilities of the LiDAR noise's 1, 2 and 4 m cell holes (0.08, 0.07, 0.11) by "
+                   f"this (at most {MAX_CELL_HOLES:g}); 1.3 with --lanes kitti keeps KITTI's hole shares on the "
+                   "wider roads (data/README.md).")
 @click.option("--no-lidar-noise", is_flag=True, help="Ablation: no LiDAR-like noise.")
 @click.option("--no-shift", is_flag=True, help="Ablation: no lateral shift of the trajectory on its road.")
 @click.option("--no-unreachable", is_flag=True, help="Ablation: no unreachable roads.")
@@ -317,12 +322,13 @@ class _Progress:
                                 "local Ray with --workers CPUs.")
 def generate(output: Path, n: int, branching: int, max_futures: int, fork_share: float, chain_path: Path | None, seed: int,
              workers: str, shard_size: int, resume: bool, overwrite: bool, lane_width: float,
-             two_lane_prob: float, lane_probs: tuple[float, ...], sidewalk_max: float, no_lidar_noise: bool,
+             two_lane_prob: float, lane_probs: tuple[float, ...], sidewalk_max: float, cell_holes: float,
+             no_lidar_noise: bool,
              no_shift: bool, no_unreachable: bool, jitter: bool, engine: str, address: str | None) -> None:
     """Generate synthetic samples (map, past, 1..5 futures) into MCAP shards in OUTPUT."""
     from synthtraj import engines
     from synthtraj.chain import MarkovChain, default_chain
-    from synthtraj.samples import GeneratorConfig
+    from synthtraj.samples import GeneratorConfig, scaled_cell_holes
 
     if resume and overwrite:
         raise click.UsageError("--resume and --overwrite exclude each other")
@@ -332,7 +338,8 @@ def generate(output: Path, n: int, branching: int, max_futures: int, fork_share:
                              sidewalk_max=sidewalk_max,
                              branching=branching, max_futures=max_futures, fork_share=fork_share,
                              lidar_noise=not no_lidar_noise,
-                             shift=not no_shift, unreachable=not no_unreachable, jitter=jitter)
+                             shift=not no_shift, unreachable=not no_unreachable, jitter=jitter,
+                             **(scaled_cell_holes(cell_holes) if cell_holes != 1 else {}))
     engines.check(engine, address)
     progress = _Progress(n, "generate")
     manifest = engines.generate(output, n, config, chain, seed=seed, shard_size=shard_size, workers=n_workers,

@@ -17,6 +17,7 @@ MAX_CLUSTERS = 1000  # chain clusters C: the transition tables hold states x C c
 MAX_BRANCHING = 20  # forks/crossroads per map (paper: 5); memory grows with it
 MAX_LANE_WIDTH = 30.0  # m per lane; the map is 180 m wide
 MAX_SIDEWALK = 10.0  # m, widest sidewalk
+MAX_CELL_HOLES = 9.0  # x the cell-hole probabilities: the largest default (0.11) stays below 1
 MAX_WORKERS = 256  # processes of a local pool, DataLoader workers
 MAX_THREADS = 1024  # torch CPU threads
 

@@ -570,6 +570,12 @@ def stage_draws(config: GeneratorConfig, seed: int, indices: list[int]) -> dict[
     return {stage: _stream(seed, stage, indices, fields, n_bytes) for stage, (fields, n_bytes) in spec.items()}
 
 
+def scaled_cell_holes(scale: float) -> dict[str, float]:
+    """GeneratorConfig fields of the three cell-hole probabilities times `scale` (generate --cell-holes; 1.3 with
+    --lanes kitti keeps KITTI's hole shares on its wider roads: data/README.md "Road widths")."""
+    return {f: round(getattr(GeneratorConfig, f) * scale, 6) for f in ("hole_cell2", "hole_cell4", "hole_cell8")}
+
+
 def check_chain(config: GeneratorConfig, chain: MarkovChain) -> None:
     """SynthtrajError unless `chain` holds what `config` draws from (the jitter bank of --jitter)."""
     if config.jitter and (chain.jitter is None or len(chain.jitter[1]) == 0):

@@ -46,6 +46,8 @@ def assert_user_error(res, *words: str) -> None:
         (["--two-lane-prob", "1.5"], ["--two-lane-prob"]),
         (["--lanes", "0.5,0.4"], ["--lanes"]),
         (["--lanes", "wide"], ["--lanes"]),
+        (["--cell-holes", "-1"], ["--cell-holes"]),
+        (["--cell-holes", "10"], ["--cell-holes"]),
         (["--resume", "--overwrite"], ["--resume", "--overwrite"]),
     ],
 )
@@ -148,3 +150,24 @@ def test_workers_one_and_two_identical(tmp_path):
     assert run("generate", "-o", a, "--n", "60", "--shard-size", "20", "--workers", "1").exit_code == 0
     assert run("generate", "-o", b, "--n", "60", "--shard-size", "20", "--workers", "2").exit_code == 0
     assert listing(a) == listing(b)
+
+
+def test_cell_holes_scale_the_cell_probabilities_like_the_experiments(tmp_path):
+    """--lanes kitti --cell-holes 1.3 writes the samples of predictor.experiments' KITTI_MAPS row (the same
+    GeneratorConfig), with more holes than --lanes kitti alone; 1.0 is the default config itself."""
+    from dataclasses import replace
+
+    from synthtraj.chain import default_chain
+    from synthtraj.samples import KITTI_LANES, GeneratorConfig, generate_sample, scaled_cell_holes
+    from synthtraj.shards import ShardReader
+
+    assert scaled_cell_holes(1.3) == {"hole_cell2": 0.104, "hole_cell4": 0.091, "hole_cell8": 0.143}
+    assert GeneratorConfig(**scaled_cell_holes(1.0)) == GeneratorConfig()
+    out, plain = tmp_path / "holes", tmp_path / "plain"
+    assert run("generate", "-o", out, "--n", "6", *FAST, "--lanes", "kitti", "--cell-holes", "1.3").exit_code == 0
+    assert run("generate", "-o", plain, "--n", "6", *FAST, "--lanes", "kitti").exit_code == 0
+    cfg = replace(GeneratorConfig(), lane_probs=KITTI_LANES, hole_cell2=0.104, hole_cell4=0.091, hole_cell8=0.143)
+    got, base = list(ShardReader(out)), list(ShardReader(plain))
+    for i, s in enumerate(got):
+        assert np.array_equal(s.map, generate_sample(cfg, default_chain(), 0, i).map)
+    assert sum(int((s.map == 0).sum()) for s in got) > sum(int((s.map == 0).sum()) for s in base)
