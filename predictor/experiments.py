@@ -595,6 +595,9 @@ def report(out: Path, readme: Path | None = None) -> str:
             summaries.append(f"## {family} ({budget} budget), over seeds\n\n{seeds}\n")
     for path, data in files:
         hw = next((r["hardware"] for r in data["rows"] if "hardware" in r), {})
+        cpus = dict.fromkeys(r["hardware"].get("cpu") for r in data["rows"] if "hardware" in r)
+        if len(cpus) > 1:  # rows of one file trained on several machines (sessions): name them all
+            hw = hw | {"cpu": " / ".join(map(str, cpus)) + " (rows ran on different machines)"}
         load = next((r["load_avg"] for r in data["rows"] if "load_avg" in r), None)
         sections.append(f"## {data['family']} ({data['budget']} budget, seed {data.get('seed', 0)})\n\n"
                         f"KITTI test split, {data['rows'][0]['metrics']['n']} samples, protocol "
