@@ -339,7 +339,7 @@ def generate(output: Path, n: int, branching: int, max_futures: int, fork_share:
                              branching=branching, max_futures=max_futures, fork_share=fork_share,
                              lidar_noise=not no_lidar_noise,
                              shift=not no_shift, unreachable=not no_unreachable, jitter=jitter,
-                             **(scaled_cell_holes(cell_holes) if cell_holes != 1 else {}))
+                             **scaled_cell_holes(cell_holes))
     engines.check(engine, address)
     progress = _Progress(n, "generate")
     manifest = engines.generate(output, n, config, chain, seed=seed, shard_size=shard_size, workers=n_workers,
