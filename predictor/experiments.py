@@ -136,7 +136,7 @@ class Run:
     single_future: bool = False  # keep only the first ground truth of each sample (the paper's MSE/Variety)
     generator: tuple[tuple[str, object], ...] = ()  # GeneratorConfig overrides
     chain_order: int = 2
-    chain_clusters: int = 40
+    chain_clusters: int = 80  # the embedded chain's (0.5.0 and before: 40)
     attention: bool = True
     anchors: bool = True  # K k-means anchors of the training futures (ours; False: the paper's head)
     leftover: str = "none"  # multimodality's unmatched predictions: "none" (ours) or "nearest" (the paper)
@@ -176,7 +176,7 @@ class Run:
         """Name of the synthetic dataset this run needs (runs with equal keys share it). It carries synthtraj's
         version, so a new generator never reuses an older version's set or the runs trained on it."""
         parts = [f"{k}={'-'.join(f'{x:g}' for x in v) if isinstance(v, tuple) else v}" for k, v in self.generator]
-        if (self.chain_order, self.chain_clusters) != (2, 40):
+        if (self.chain_order, self.chain_clusters) != (2, 80):
             parts.append(f"chain-C{self.chain_clusters}-N{self.chain_order}")
         return "syn-" + ("-".join(parts) if parts else "default") + f"-v{synthtraj.__version__}"
 
@@ -286,11 +286,11 @@ def kitti_shards(kitti: Path, work: Path, split: str, protocol: str = "mantra") 
 
 
 def chain_for(run: Run, kitti: Path, work: Path):
-    """The embedded chain for C=40, N=2; other settings are fitted on the KITTI train split and cached."""
+    """The embedded chain for C=80, N=2; other settings are fitted on the KITTI train split and cached."""
     from synthtraj import kitti as kitti_mod
     from synthtraj.chain import MarkovChain, default_chain
 
-    if (run.chain_order, run.chain_clusters) == (2, 40):
+    if (run.chain_order, run.chain_clusters) == (2, 80):
         return default_chain()
     path = work / f"chain-C{run.chain_clusters}-N{run.chain_order}.npz"
     if not path.exists():  # the embedded chain's recipe (split, classes, seed) with this run's C and N

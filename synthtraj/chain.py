@@ -30,7 +30,7 @@ from synthtraj import __version__
 from synthtraj.errors import ChainError
 from synthtraj.files import atomic_write
 from synthtraj.geometry import FUTURE_LEN, PAST_LEN, from_offsets, normals, wrap_degrees
-from synthtraj.options import MAX_CLUSTERS
+from synthtraj.options import CLUSTERS, MAX_CLUSTERS
 
 FORMAT_VERSION = 3  # version of the .npz layout written by MarkovChain.save (2: initial-state weights, 3: jitter)
 READ_VERSIONS = (2, 3)  # 2: no jitter bank
@@ -41,10 +41,11 @@ DEFAULT_CHAIN_PATH = Path(__file__).parent / "data" / "default_chain.npz"
 
 @dataclass
 class ChainConfig:
-    """Fit parameters: C = 40 and N = 2 are the paper's; smooth, still, regime and sqrt_rho are ours
-    (data/README.md; smooth=1, still=0, regime=0, sqrt_rho=False cluster raw offsets as the paper does)."""
+    """Fit parameters: N = 2 is the paper's; C = 80 (the paper's is 40), smooth, still, regime and sqrt_rho
+    are ours (data/README.md; clusters=40, smooth=1, still=0, regime=0, sqrt_rho=False cluster raw offsets as
+    the paper does)."""
 
-    clusters: int = 40  # K-means clusters C
+    clusters: int = CLUSTERS  # K-means clusters C (paper: 40)
     order: int = 2  # states of N consecutive clusters, 1..3
     seed: int = 0  # K-means seed
     smooth: int = 9  # points (odd) of the moving average of positions that gives headings; 1 = raw headings
@@ -557,7 +558,7 @@ def _checked_table(data: dict, k: int, c: int, n_members: int) -> tuple[np.ndarr
 
 @functools.lru_cache(maxsize=1)
 def default_chain() -> MarkovChain:
-    """The embedded chain (synthtraj/data/default_chain.npz: KITTI train split, C = 40, N = 2, seed 0)."""
+    """The embedded chain (synthtraj/data/default_chain.npz: KITTI train split, C = 80, N = 2, seed 0)."""
     return MarkovChain.load(DEFAULT_CHAIN_PATH)
 
 

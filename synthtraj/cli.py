@@ -15,6 +15,7 @@ import click
 from synthtraj import __version__
 from synthtraj.errors import SynthtrajError, os_error_message
 from synthtraj.options import (
+    CLUSTERS,
     MAX_BRANCHING,
     MAX_CELL_HOLES,
     MAX_CLUSTERS,
@@ -124,8 +125,8 @@ def _dataset_options(f):
 @click.argument("path", type=InputPath())
 @click.option("-o", "--output", required=True, type=OutputFile(),
               help="Chain file to write (.npz); its folder must exist. Written atomically.")
-@click.option("--clusters", default=40, show_default=True, type=click.IntRange(1, MAX_CLUSTERS),
-              help=f"K-means clusters C over the (rho m, theta deg) offsets (1..{MAX_CLUSTERS}).")
+@click.option("--clusters", default=CLUSTERS, show_default=True, type=click.IntRange(1, MAX_CLUSTERS),
+              help=f"K-means clusters C over the (rho m, theta deg) offsets (1..{MAX_CLUSTERS}; the paper: 40).")
 @click.option("--order", default=2, show_default=True, type=click.IntRange(1, 3),
               help="States are N consecutive clusters (1..3).")
 @click.option("--split", type=click.Choice(["train", "test", "all"]),

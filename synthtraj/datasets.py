@@ -437,7 +437,7 @@ def fit_chain(
     """Fit a Markov chain on tracks held in memory: each a (T, 2) array (metres, 10 Hz) or a Track.
 
     `min_speed` m/s > 0 cuts still stretches first (see the module doc); `config` are ChainConfig fields
-    (clusters=40, order=2, seed=0, ...). Returns a MarkovChain (`.save(path)`, `.sample(...)`)."""
+    (clusters=80, order=2, seed=0, ...). Returns a MarkovChain (`.save(path)`, `.sample(...)`)."""
     from synthtraj.chain import ChainConfig, MarkovChain
 
     xys = [np.asarray(getattr(t, "xy", t), np.float64) for t in tracks]

@@ -14,6 +14,7 @@ import click
 
 # Documented maxima (also checked by the library's config dataclasses)
 MAX_CLUSTERS = 1000  # chain clusters C: the transition tables hold states x C counts
+CLUSTERS = 80  # the default C (the paper's is 40; data/README.md "Clusters" measures both)
 MAX_BRANCHING = 20  # forks/crossroads per map (paper: 5); memory grows with it
 MAX_LANE_WIDTH = 30.0  # m per lane; the map is 180 m wide
 MAX_SIDEWALK = 10.0  # m, widest sidewalk

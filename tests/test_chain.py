@@ -304,7 +304,7 @@ def test_load_errors_name_the_file(chain, tmp_path):
 def test_default_chain_is_embedded_and_cached():
     ch = default_chain()
     assert ch is default_chain()
-    assert ch.config.clusters == 40 and ch.config.order == 2 and ch.config.seed == 0
+    assert ch.config.clusters == 80 and ch.config.order == 2 and ch.config.seed == 0
     assert DEFAULT_CHAIN_PATH.stat().st_size < 1_000_000
     assert "kitti_dataset.json" in ch.summary()["sources"]
     assert ch.summary()["split"] == "train" and ch.summary()["classes"] == "vehicles"

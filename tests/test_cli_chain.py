@@ -195,7 +195,7 @@ def test_fit_chain_on_real_kitti(kitti_root, tmp_path):
     out = tmp_path / "chain.npz"
     res = run("fit-chain", kitti_root, "-o", out)
     assert res.exit_code == 0, res.output
-    assert "clusters:             40" in res.output and "order:                2" in res.output
+    assert "clusters:             80" in res.output and "order:                2" in res.output
     assert "tracks:               400" in res.output and "classes:              vehicles" in res.output
     res = run("fit-chain", kitti_root, "-o", out, "--classes", "all")
     assert res.exit_code == 0 and "tracks:               518" in res.output

@@ -275,7 +275,7 @@ def test_real_windows_match_mantra_loader(kitti_root):
 @pytest.mark.kitti
 def test_shipped_default_chain_matches_a_refit(kitti_root):
     tracks = kitti.load_tracks(kitti_root, "train", classes=kitti.VEHICLES)
-    refit = MarkovChain.fit([t.xy for t in tracks], ChainConfig(clusters=40, order=2, seed=0))
+    refit = MarkovChain.fit([t.xy for t in tracks], ChainConfig(clusters=80, order=2, seed=0))
     shipped = default_chain()
     assert shipped.config == refit.config
     np.testing.assert_allclose(shipped.centroids, refit.centroids, rtol=1e-6, atol=1e-9)

@@ -302,7 +302,7 @@ def test_jitter_moves_only_the_trajectories_and_keeps_the_frame(chain):
     from synthtraj.geometry import FUTURE_LEN
 
     noisy_cfg = replace(SMALL, jitter=True)
-    clean, noisy = build_samples(SMALL, chain, 4, range(40)), build_samples(noisy_cfg, chain, 4, range(40))
+    clean, noisy = build_samples(SMALL, chain, 4, range(120)), build_samples(noisy_cfg, chain, 4, range(120))
     moved = []
     for (a, _), (b, _) in zip(clean, noisy):
         np.testing.assert_array_equal(a.map, b.map)
@@ -311,8 +311,10 @@ def test_jitter_moves_only_the_trajectories_and_keeps_the_frame(chain):
         assert abs(b.past[-5, 0]) <= 1 / 1024 and b.past[-5, 1] <= 0
         moved.append(np.abs(b.past - a.past).max())
         assert np.abs(b.futures - a.futures).max() < 0.1 * (1 + np.abs(a.futures).max())  # a small rotation
-    moved = np.array(moved)  # still pasts (about half) get none: a standing vehicle has no sideways direction
-    assert (moved > 0).mean() > 0.25 and np.median(moved[moved > 0]) < 0.05 and moved.max() < 0.5  # mm to cm
+    # still pasts (about half) get none: a standing vehicle has no sideways direction; nor do windows drawn
+    # from a still real track (the bank's jitter is KITTI's, about half of whose windows stand)
+    moved = np.array(moved)
+    assert (moved > 0).mean() > 0.2 and np.median(moved[moved > 0]) < 0.05 and moved.max() < 0.5  # mm to cm
     yaw = []
     for batch in (clean, noisy):
         own = np.stack([np.concatenate([s.past, s.futures[0]]) for s, _ in batch])  # (40, 60, 2)
