@@ -1,0 +1,31 @@
+"""The bench scripts stay runnable: each imports (their imports are what rots when a module moves), and the
+KITTI ones run their cheapest setting. Timings are the benches' business, not asserted here."""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "bench"
+
+
+@pytest.mark.parametrize("script", sorted(p.name for p in BENCH.glob("*.py")))
+def test_bench_script_imports(script, monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCH))  # benches may import each other
+    spec = importlib.util.spec_from_file_location(f"bench_{script[:-3]}", BENCH / script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)  # runs the imports, not main()
+    assert callable(getattr(module, "main", None)), f"{script} has no main()"
+
+
+@pytest.mark.kitti
+def test_stationary_bench_runs_on_kitti(kitti_root):
+    res = subprocess.run([sys.executable, str(BENCH / "stationary.py"), str(kitti_root), "--generate", "0",
+                          "--clusters", "20"], check=False, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    rows = [line for line in res.stdout.splitlines() if line.startswith("| chain, --min-speed")]
+    assert len(rows) == 5 and "| chain, --min-speed 0 (21744 offsets) |" in rows[0]
