@@ -232,6 +232,8 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="tracker jitter (--jitter)", generator=(("jitter", True),)),
         replace(MIXED, name="tracker jitter, KITTI road widths (--jitter --lanes kitti)",
                 generator=(*KITTI_MAPS, ("jitter", True))),
+        # 4096 bank walks instead of 1024: the share of slow pasts steady over seeds (data/README.md)
+        replace(MIXED, name="bank of 4096 walks (--bank-size 4096)", generator=(("bank_size", 4096),)),
     ],
     # Is mixing weighed fairly? Each switch alone, then all together; "real" and "mixed" are main's runs.
     "mixing": [

@@ -16,6 +16,7 @@ from synthtraj import __version__
 from synthtraj.errors import SynthtrajError, os_error_message
 from synthtraj.options import (
     CLUSTERS,
+    MAX_BANK_SIZE,
     MAX_BRANCHING,
     MAX_CELL_HOLES,
     MAX_CLUSTERS,
@@ -310,6 +311,10 @@ class _Progress:
               help="Multiply the probabilities of the LiDAR noise's 1, 2 and 4 m cell holes (0.08, 0.07, 0.11) by "
                    f"this (at most {MAX_CELL_HOLES:g}); 1.3 with --lanes kitti keeps KITTI's hole shares on the "
                    "wider roads (data/README.md).")
+@click.option("--bank-size", default=1024, show_default=True, type=click.IntRange(16, MAX_BANK_SIZE),
+              help="Chain walks of 400 steps drawn once per run and process, that every sample's motion is "
+                   f"spliced from (16..{MAX_BANK_SIZE}). More walks: run statistics that vary less from seed to "
+                   "seed (4096: the share of slow pasts within 0.5 points over seeds; data/README.md).")
 @click.option("--no-lidar-noise", is_flag=True, help="Ablation: no LiDAR-like noise.")
 @click.option("--no-shift", is_flag=True, help="Ablation: no lateral shift of the trajectory on its road.")
 @click.option("--no-unreachable", is_flag=True, help="Ablation: no unreachable roads.")
@@ -324,7 +329,7 @@ class _Progress:
 def generate(output: Path, n: int, branching: int, max_futures: int, fork_share: float, chain_path: Path | None, seed: int,
              workers: str, shard_size: int, resume: bool, overwrite: bool, lane_width: float,
              two_lane_prob: float, lane_probs: tuple[float, ...], sidewalk_max: float, cell_holes: float,
-             no_lidar_noise: bool,
+             bank_size: int, no_lidar_noise: bool,
              no_shift: bool, no_unreachable: bool, jitter: bool, engine: str, address: str | None) -> None:
     """Generate synthetic samples (map, past, 1..5 futures) into MCAP shards in OUTPUT."""
     from synthtraj import engines
@@ -340,7 +345,7 @@ def generate(output: Path, n: int, branching: int, max_futures: int, fork_share:
                              branching=branching, max_futures=max_futures, fork_share=fork_share,
                              lidar_noise=not no_lidar_noise,
                              shift=not no_shift, unreachable=not no_unreachable, jitter=jitter,
-                             **scaled_cell_holes(cell_holes))
+                             bank_size=bank_size, **scaled_cell_holes(cell_holes))
     engines.check(engine, address)
     progress = _Progress(n, "generate")
     manifest = engines.generate(output, n, config, chain, seed=seed, shard_size=shard_size, workers=n_workers,

@@ -48,6 +48,7 @@ def assert_user_error(res, *words: str) -> None:
         (["--lanes", "wide"], ["--lanes"]),
         (["--cell-holes", "-1"], ["--cell-holes"]),
         (["--cell-holes", "10"], ["--cell-holes"]),
+        (["--bank-size", "8"], ["--bank-size"]),
         (["--resume", "--overwrite"], ["--resume", "--overwrite"]),
     ],
 )
@@ -171,3 +172,25 @@ def test_cell_holes_scale_the_cell_probabilities_like_the_experiments(tmp_path):
     for i, s in enumerate(got):
         assert np.array_equal(s.map, generate_sample(cfg, default_chain(), 0, i).map)
     assert sum(int((s.map == 0).sum()) for s in got) > sum(int((s.map == 0).sum()) for s in base)
+
+
+def test_bank_size_is_the_generators_and_recorded(tmp_path):
+    """--bank-size N writes the samples of GeneratorConfig(bank_size=N), records N in the shards' config (so a
+    resume with another size is refused), and changes the motion: the samples splice from other walks."""
+    import json
+
+    from synthtraj.chain import default_chain
+    from synthtraj.samples import GeneratorConfig, generate_sample
+    from synthtraj.shards import ShardReader
+
+    out, plain = tmp_path / "big", tmp_path / "plain"
+    assert run("generate", "-o", out, "--n", "4", *FAST, "--bank-size", "2048").exit_code == 0
+    assert run("generate", "-o", plain, "--n", "4", *FAST).exit_code == 0
+    got, base = list(ShardReader(out)), list(ShardReader(plain))
+    cfg = GeneratorConfig(bank_size=2048)
+    for i, s in enumerate(got):
+        np.testing.assert_array_equal(s.past, generate_sample(cfg, default_chain(), 0, i).past)
+    assert any(not np.array_equal(a.past, b.past) for a, b in zip(got, base, strict=True))
+    assert json.loads((out / MANIFEST).read_text())["metadata"]["generator_config"]["bank_size"] == 2048
+    res = run("generate", "-o", out, "--n", "4", *FAST, "--resume")
+    assert_user_error(res, "bank_size")
