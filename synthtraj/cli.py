@@ -313,8 +313,8 @@ class _Progress:
                    "wider roads (data/README.md).")
 @click.option("--bank-size", default=1024, show_default=True, type=click.IntRange(16, MAX_BANK_SIZE),
               help="Chain walks of 400 steps drawn once per run and process, that every sample's motion is "
-                   f"spliced from (16..{MAX_BANK_SIZE}). More walks: run statistics that vary less from seed to "
-                   "seed (4096: the share of slow pasts within 0.5 points over seeds; data/README.md).")
+                   f"spliced from (16..{MAX_BANK_SIZE}). More walks: motion statistics that vary less from seed "
+                   "to seed (4096: slow pasts within 2 points of KITTI's on each seed measured; data/README.md).")
 @click.option("--no-lidar-noise", is_flag=True, help="Ablation: no LiDAR-like noise.")
 @click.option("--no-shift", is_flag=True, help="Ablation: no lateral shift of the trajectory on its road.")
 @click.option("--no-unreachable", is_flag=True, help="Ablation: no unreachable roads.")
