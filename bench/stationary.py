@@ -4,10 +4,11 @@
 KITTI stands in for any dataset with parked cars (under MANTRA's protocol 3912 of the 8613 train windows
 have a still past). Chains are fitted on the train vehicle tracks (`--clusters`, default the embedded
 chain's C = 80; N = 2, seed 0) and sampled as 6 s trajectories (60 points); the real reference is every train
-vehicle window, and the moving ones (windows whose past MANTRA does not zero). Columns: mean speed, share of trajectories slower than 0.5 m/s on average ("parked"), W1
-(Wasserstein-1, bench/kinematics.py) of speed, acceleration and yaw rate against the moving windows, and
-stop-and-go. A second table: past speeds of generated samples (`--generate N`, default 2000;
-generate's default options) from chains fitted without and with the default filter, against the windows.
+vehicle window, and the moving ones (windows whose past MANTRA does not zero). Columns: mean speed, share of
+trajectories slower than 0.5 m/s on average ("parked"), W1 (Wasserstein-1, synthtraj.compare) of speed,
+acceleration and yaw rate against the moving windows, and stop-and-go. A second table: past speeds of
+generated samples (`--generate N`, default 2000; generate's default options) from chains fitted without and
+with the default filter, against the windows.
 
     python bench/stationary.py [KITTI_DIR] [--seed 0] [--generate 2000] [--clusters 80]
 """
@@ -40,7 +41,8 @@ def row(name: str, xy: np.ndarray, ref: dict) -> str:
     k = kinematics(xy)
     mean = np.linalg.norm(np.diff(xy, axis=1), axis=-1).mean(1) * 10  # (B,) m/s
     cells = [f"{k['speed'].mean():.2f}", f"{100 * (mean < 0.5).mean():.1f} %"]
-    cells += [f"{compare.w1(ref[q], k[q]):.3f}" if ref else "–" for q in ("speed", "acceleration", "yaw_rate")]
+    motion = ("speed", "acceleration", "yaw_rate")
+    cells += [f"{compare.w1(ref[q], k[q]):.3f}" if ref else "–" for q in motion]
     return f"| {name} | {' | '.join(cells)} | {100 * k['stop_and_go'].mean():.1f} % |"
 
 

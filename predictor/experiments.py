@@ -46,7 +46,7 @@ from predictor.evaluate import evaluate_model, write_text_atomic
 from predictor.metrics import evaluate_arrays
 from predictor.model import ModelConfig
 from predictor.train import MAX_SAMPLES, MAX_STEPS, TrainConfig, train
-from synthtraj.options import MAX_THREADS, SEED32_MAX, InputPath, OutputDir, OutputFile, seed_type
+from synthtraj.options import CLUSTERS, MAX_THREADS, SEED32_MAX, InputPath, OutputDir, OutputFile, seed_type
 from synthtraj.samples import KITTI_LANES, scaled_cell_holes
 
 
@@ -136,7 +136,7 @@ class Run:
     single_future: bool = False  # keep only the first ground truth of each sample (the paper's MSE/Variety)
     generator: tuple[tuple[str, object], ...] = ()  # GeneratorConfig overrides
     chain_order: int = 2
-    chain_clusters: int = 80  # the embedded chain's (0.5.0 and before: 40)
+    chain_clusters: int = CLUSTERS  # the embedded chain's (0.5.0 and before: 40)
     attention: bool = True
     anchors: bool = True  # K k-means anchors of the training futures (ours; False: the paper's head)
     leftover: str = "none"  # multimodality's unmatched predictions: "none" (ours) or "nearest" (the paper)
@@ -172,11 +172,15 @@ class Run:
         return replace(self, name=f"{self.name} (pre-training)", real=False, synthetic=True, pretrain=False,
                        steps_scale=1, real_share=0.5)
 
+    def embedded_chain(self) -> bool:
+        """Whether the run's chain settings are the embedded chain's (order 2, the default C)."""
+        return (self.chain_order, self.chain_clusters) == (2, CLUSTERS)
+
     def data_key(self) -> str:
         """Name of the synthetic dataset this run needs (runs with equal keys share it). It carries synthtraj's
         version, so a new generator never reuses an older version's set or the runs trained on it."""
         parts = [f"{k}={'-'.join(f'{x:g}' for x in v) if isinstance(v, tuple) else v}" for k, v in self.generator]
-        if (self.chain_order, self.chain_clusters) != (2, 80):
+        if not self.embedded_chain():
             parts.append(f"chain-C{self.chain_clusters}-N{self.chain_order}")
         return "syn-" + ("-".join(parts) if parts else "default") + f"-v{synthtraj.__version__}"
 
@@ -288,11 +292,12 @@ def kitti_shards(kitti: Path, work: Path, split: str, protocol: str = "mantra") 
 
 
 def chain_for(run: Run, kitti: Path, work: Path):
-    """The embedded chain for C=80, N=2; other settings are fitted on the KITTI train split and cached."""
+    """The embedded chain for its own settings (C = 80, N = 2); others are fitted on the KITTI train split and
+    cached."""
     from synthtraj import kitti as kitti_mod
     from synthtraj.chain import MarkovChain, default_chain
 
-    if (run.chain_order, run.chain_clusters) == (2, 80):
+    if run.embedded_chain():
         return default_chain()
     path = work / f"chain-C{run.chain_clusters}-N{run.chain_order}.npz"
     if not path.exists():  # the embedded chain's recipe (split, classes, seed) with this run's C and N

@@ -127,7 +127,8 @@ def _dataset_options(f):
 @click.option("-o", "--output", required=True, type=OutputFile(),
               help="Chain file to write (.npz); its folder must exist. Written atomically.")
 @click.option("--clusters", default=CLUSTERS, show_default=True, type=click.IntRange(1, MAX_CLUSTERS),
-              help=f"K-means clusters C over the (rho m, theta deg) offsets (1..{MAX_CLUSTERS}; the paper: 40).")
+              help=f"K-means clusters C over the (rho m, theta deg) offsets (1..{MAX_CLUSTERS}; the paper: "
+                   "40).")
 @click.option("--order", default=2, show_default=True, type=click.IntRange(1, 3),
               help="States are N consecutive clusters (1..3).")
 @click.option("--split", type=click.Choice(["train", "test", "all"]),
@@ -312,9 +313,10 @@ class _Progress:
                    f"this (at most {MAX_CELL_HOLES:g}); 1.3 with --lanes kitti keeps KITTI's hole shares on the "
                    "wider roads (data/README.md).")
 @click.option("--bank-size", default=1024, show_default=True, type=click.IntRange(16, MAX_BANK_SIZE),
-              help="Chain walks of 400 steps drawn once per run and process, that every sample's motion is "
-                   f"spliced from (16..{MAX_BANK_SIZE}). More walks: motion statistics that vary less from seed "
-                   "to seed (4096: slow pasts within 2 points of KITTI's on each seed measured; data/README.md).")
+              help="Chain walks of 400 steps drawn once per run and process, that every sample's motion "
+                   f"is spliced from (16..{MAX_BANK_SIZE}). More walks: motion statistics that vary less from "
+                   "seed to seed (4096: slow pasts within 2 points of KITTI's on each seed measured; "
+                   "data/README.md).")
 @click.option("--no-lidar-noise", is_flag=True, help="Ablation: no LiDAR-like noise.")
 @click.option("--no-shift", is_flag=True, help="Ablation: no lateral shift of the trajectory on its road.")
 @click.option("--no-unreachable", is_flag=True, help="Ablation: no unreachable roads.")

@@ -139,7 +139,8 @@ class GeneratorConfig:
                                        self.hole_cell8)) and self.hole_growth >= 0,
              "hole probabilities must be in 0..1 and hole_growth >= 0"),
             (self.shift_std >= 0, f"shift_std must be >= 0, got {self.shift_std}"),
-            (16 <= self.bank_size <= MAX_BANK_SIZE, f"--bank-size must be in 16..{MAX_BANK_SIZE}, got {self.bank_size}"),
+            (16 <= self.bank_size <= MAX_BANK_SIZE,
+             f"--bank-size must be in 16..{MAX_BANK_SIZE}, got {self.bank_size}"),
             (self.bank_steps >= 200, f"bank_steps must be >= 200, got {self.bank_steps}"),
             (TURN_STEPS < self.piece <= WINDOW, f"piece must be in {TURN_STEPS + 1}..{WINDOW}, got {self.piece}"),
         ]
