@@ -19,7 +19,9 @@ Prints, measured in one run on this machine:
   4. the integrity cost: CPU microseconds per sample of the zstd content checksum each chunk carries
      (compressing the same chunks with and without it) and of the MCAP chunk CRC32 that is not written
      (zlib.crc32 of the same chunks), next to the pipeline's CPU per sample;
-  5. peak RSS of the generating processes for growing n (flat = memory does not grow with n).
+  5. the hand decoder (synthtraj.codec._decode_fast) against the protobuf runtime (_decode_upb): CPU
+     microseconds per sample to parse the same messages, next to the whole read + decode per sample;
+  6. peak RSS of the generating processes for growing n (flat = memory does not grow with n).
 Run it pinned (taskset) and read the CPU figures; the wall-clock ones move with the machine's load.
 """
 
@@ -200,6 +202,23 @@ def integrity_cost(path: Path, rounds: int = 3) -> tuple[float, float]:
     return (spent[True] - spent[False]) * per, spent["crc"] * per
 
 
+def parse_cost(path: Path, n: int = 2000, rounds: int = 3) -> tuple[float, float]:
+    """CPU microseconds per sample to parse the first n messages of a set with the hand decoder and with the
+    protobuf runtime (the fallback it spares), the best of `rounds` each, alternated."""
+    from synthtraj import codec
+
+    reader = ShardReader(path)
+    msgs = [codec.encode(reader[i]) for i in range(min(n, len(reader)))]
+    best = {codec._decode_fast: float("inf"), codec._decode_upb: float("inf")}
+    for _ in range(rounds):
+        for parse in best:
+            t = time.process_time()
+            for m in msgs:
+                parse(m)
+            best[parse] = min(best[parse], (time.process_time() - t) * 1e6 / len(msgs))
+    return best[codec._decode_fast], best[codec._decode_upb]
+
+
 def _chunk_records(path: Path) -> list[bytes]:
     """The uncompressed records of every chunk of one shard (via its chunk index)."""
     import struct
@@ -269,6 +288,9 @@ def main() -> None:
         zck, crc = integrity_cost(out / "shards")
         print(f"integrity      {zck:8.1f} us CPU/sample zstd content checksum (written), {crc:.1f} us CPU/sample "
               f"a chunk CRC32 would add (not written); pipeline {full:.0f} us CPU/sample")
+        fast, upb = parse_cost(out / "shards")
+        print(f"parse          {fast:8.1f} us CPU/sample hand decoder, {upb:.1f} us the protobuf runtime "
+              f"({upb - fast:.1f} us, {(upb - fast) * cpu_rate / 1e4:.0f} % of read + decode spared)")
         if args.rss:
             for n in (int(v) for v in args.rss.split(",")):
                 print(f"peak RSS       {peak_rss_mb(n, args.workers):8.0f} MB   generate --n {n}")

@@ -633,8 +633,9 @@ def report(out: Path, readme: Path | None = None) -> str:
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("family", type=click.Choice([*FAMILIES, "report"]))
 @click.option("--budget", type=click.Choice(list(BUDGETS)), default="cpu", show_default=True,
-              help="cpu: width 128, 1500 steps (~8.5 min a run on one core); long: width 128, 4x the steps, for "
-              "a 2-core machine; full: paper-size, for a GPU.")
+              help="cpu: width 128, 1500 steps (15-30 min a run on one core of a 2-core Xeon or EPYC, two runs "
+              "at once); long: width 128, 4x the steps (~100 min), for a 2-core machine; full: paper-size, "
+              "for a GPU.")
 @click.option("-o", "--out", type=OutputDir(), default=Path("results"), show_default=True,
               help="Where <family>-<budget>.json and README.md go.")
 @click.option("--work", type=OutputDir(), default=Path("work"), show_default=True,

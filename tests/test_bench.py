@@ -29,3 +29,17 @@ def test_stationary_bench_runs_on_kitti(kitti_root):
     assert res.returncode == 0, res.stderr
     rows = [line for line in res.stdout.splitlines() if line.startswith("| chain, --min-speed")]
     assert len(rows) == 5 and "| chain, --min-speed 0 (21744 offsets) |" in rows[0]
+
+
+def test_generate_bench_parse_cost_times_both_parsers(tmp_path, monkeypatch):
+    """The "parse" line of bench/generate.py: both parsers run on the same messages and give finite times."""
+    monkeypatch.syspath_prepend(str(BENCH))
+    from synthtraj.chain import default_chain
+    from synthtraj.engines import generate_dataset
+
+    spec = importlib.util.spec_from_file_location("bench_generate", BENCH / "generate.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    generate_dataset(tmp_path / "s", 20, bench.CONFIG, default_chain(), seed=1, workers=1)
+    fast, upb = bench.parse_cost(tmp_path / "s", n=20, rounds=1)
+    assert 0 < fast < 1e5 and 0 < upb < 1e5
