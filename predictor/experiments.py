@@ -229,6 +229,8 @@ FAMILIES: dict[str, list[Run]] = {
     "maps": [
         replace(MIXED, name="paper lanes (default)"),
         replace(MIXED, name="KITTI road widths, holes x1.3 (--lanes kitti)", generator=KITTI_MAPS),
+        # cell holes x1.2 on the paper's roads: every band's hole share within 0.05 of KITTI's (data/README.md)
+        replace(MIXED, name="holes x1.2 (--cell-holes 1.2)", generator=tuple(scaled_cell_holes(1.2).items())),
     ],
     # Trajectories with the sideways tracker jitter of real tracks (yaw rates like KITTI's) against clean ones
     "motion": [
