@@ -200,8 +200,8 @@ def _read_varint(buf: bytes | memoryview, pos: int) -> tuple[int, int]:
 def _decode_fast(data: bytes | memoryview) -> tuple | None:
     """Parse the layout `encode` writes (fields in order, packed trajectories); None for any other layout,
     which the protobuf runtime then parses. Returns (index, source, h, w, map view, past view, future views,
-    tags, map_bits). Kept because it measures its keep: 26 against 36 us a sample to parse, about 7 % of
-    reading + decoding (`python bench/generate.py`, "parse" line; AMD EPYC, under load)."""
+    tags, map_bits). Kept because it measures its keep: 16-29 against 22-46 us a sample to parse, 7-12 %
+    of reading + decoding (`python bench/generate.py`, "parse" line; AMD EPYC, three runs)."""
     pos, end = 0, len(data)
     index, source, h, w, m, past, futures, tags, bits = 0, "", 0, 0, b"", None, [], {}, 0
     last = 0

@@ -13,12 +13,18 @@ import pytest
 BENCH = Path(__file__).resolve().parents[1] / "bench"
 
 
-@pytest.mark.parametrize("script", sorted(p.name for p in BENCH.glob("*.py")))
-def test_bench_script_imports(script, monkeypatch):
+def load_bench(script: str, monkeypatch):
+    """A bench script as a module: its imports run, not main()."""
     monkeypatch.syspath_prepend(str(BENCH))  # benches may import each other
     spec = importlib.util.spec_from_file_location(f"bench_{script[:-3]}", BENCH / script)
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)  # runs the imports, not main()
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("script", sorted(p.name for p in BENCH.glob("*.py")))
+def test_bench_script_imports(script, monkeypatch):
+    module = load_bench(script, monkeypatch)
     assert callable(getattr(module, "main", None)), f"{script} has no main()"
 
 
@@ -33,13 +39,10 @@ def test_stationary_bench_runs_on_kitti(kitti_root):
 
 def test_generate_bench_parse_cost_times_both_parsers(tmp_path, monkeypatch):
     """The "parse" line of bench/generate.py: both parsers run on the same messages and give finite times."""
-    monkeypatch.syspath_prepend(str(BENCH))
     from synthtraj.chain import default_chain
     from synthtraj.engines import generate_dataset
 
-    spec = importlib.util.spec_from_file_location("bench_generate", BENCH / "generate.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_bench("generate.py", monkeypatch)
     generate_dataset(tmp_path / "s", 20, bench.CONFIG, default_chain(), seed=1, workers=1)
     fast, upb = bench.parse_cost(tmp_path / "s", n=20, rounds=1)
     assert 0 < fast < 1e5 and 0 < upb < 1e5
