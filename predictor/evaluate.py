@@ -22,7 +22,7 @@ from predictor.checkpoint import load_checkpoint
 from predictor.cli import Command, Progress, pick_device, set_threads, use_bf16
 from predictor.data import ShardDataset, collate, crop_boxes, trajectories
 from predictor.errors import PredictorError
-from predictor.metrics import MetricAccumulator, format_markdown, format_table
+from predictor.metrics import MetricAccumulator, evaluate_arrays, format_markdown, format_table
 from predictor.model import ModelConfig, Predictor
 from synthtraj.files import write_atomic
 from synthtraj.options import (
@@ -117,6 +117,14 @@ def write_text_atomic(path: Path, text: str) -> None:
     write_atomic(path, text)
 
 
+def tag_groups(ds: ShardDataset, tag: str) -> dict[str, np.ndarray]:
+    """Indices of ds's samples per value of sample tag `tag` ("-" where a sample lacks it), values sorted."""
+    values = np.array([ds.sample(i).tags.get(tag, "-") for i in range(len(ds))])
+    if (values == "-").all():
+        raise PredictorError(f"--by-tag {tag}: no sample of the test shards carries this tag")
+    return {v: np.flatnonzero(values == v) for v in sorted(set(values.tolist()))}
+
+
 # ------------------------------------------------------------------------------------------------- CLI
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--checkpoint", type=InputPath(), help="A checkpoint written by predictor.train.")
@@ -136,13 +144,15 @@ def write_text_atomic(path: Path, text: str) -> None:
 @click.option("--png", type=OutputDir(), help="Draw predictions over maps into this folder.")
 @click.option("--png-count", default=8, show_default=True, type=click.IntRange(1, MAX_PNGS),
               help=f"Pictures for --png (1..{MAX_PNGS}).")
+@click.option("--by-tag", metavar="TAG", help="Also the metrics per value of this sample tag, e.g. zeroed (KITTI "
+              "windows MANTRA zeroed: zero past, zero future) or drive.")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:1 ...")
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True,
               help="auto: bf16 autocast on CPUs with AMX and on CUDA, else fp32.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(0, MAX_WORKERS))
 @click.option("--threads", type=click.IntRange(1, MAX_THREADS), help="Torch CPU threads (default: all cores).")
 def main(checkpoint, baseline, shards, train_shards, seed, batch_size, limit, json_path, markdown, png,
-         png_count, device, precision, workers, threads) -> None:
+         png_count, by_tag, device, precision, workers, threads) -> None:
     """ADE/FDE at 1-4 s of a checkpoint or baseline on test shards (MANTRA's best-of-K protocol)."""
     if (checkpoint is None) == (baseline is None):
         raise PredictorError("give exactly one of --checkpoint or --baseline")
@@ -156,6 +166,7 @@ def main(checkpoint, baseline, shards, train_shards, seed, batch_size, limit, js
     cfg = model.cfg if model else ModelConfig()
     ds = ShardDataset(list(shards), cfg, limit=limit)
     protocols = ds.protocols()
+    groups = tag_groups(ds, by_tag) if by_tag else {}  # checked before the work
     if baseline:
         past, future = trajectories(ds)
         train = trajectories(ShardDataset(list(train_shards), cfg)) if train_shards else (None, None)
@@ -168,16 +179,20 @@ def main(checkpoint, baseline, shards, train_shards, seed, batch_size, limit, js
     acc = MetricAccumulator()
     acc.add(pred, future)
     metrics = acc.result()
+    per_value = {v: evaluate_arrays(pred[sel], future[sel]) for v, sel in groups.items()}  # --by-tag
+    rows = {name: metrics} | {f"  {by_tag}={v} ({groups[v].size})": m for v, m in per_value.items()}
     click.echo(f"test shards: {', '.join(map(str, shards))}: {len(ds)} samples, protocol "
                f"{', '.join(sorted(set(protocols)))}; K = {pred.shape[1]}, metres")
-    click.echo(format_table({name: metrics}))
+    click.echo(format_table(rows))
     record = {"method": name, "baseline": baseline, "checkpoint": str(checkpoint) if checkpoint else None,
               "shards": [str(s) for s in shards], "protocol": protocols, "k": int(pred.shape[1]), **metrics}
+    if by_tag:
+        record["by_tag"] = {by_tag: per_value}
     if json_path:
         write_text_atomic(json_path, json.dumps(record, indent=2) + "\n")
     if markdown:
         write_text_atomic(markdown, f"Protocol {', '.join(sorted(set(protocols)))}, {len(ds)} samples, "
-                                    f"metres.\n\n{format_markdown({name: metrics})}\n")
+                                    f"metres.\n\n{format_markdown(rows)}\n")
     if png:
         paths = write_pngs(png, ds, pred, png_count, cfg)
         click.echo(f"wrote {len(paths)} pictures to {png}/")

@@ -6,18 +6,20 @@ import json
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-from test_predictor_data import make_shards
+from test_predictor_data import make_shards, toy_sample
 
 from predictor import evaluate, train
 from predictor.checkpoint import save_checkpoint
 from predictor.data import BalancedBatchSampler, ShardDataset
 from predictor.model import ModelConfig, fit_anchors
+from synthtraj.shards import ShardWriter
 
 FAST = ["--width", "8", "--batch-size", "4", "--workers", "0", "--precision", "fp32", "--threads", "1"]
 
@@ -121,6 +123,28 @@ def test_baselines(shards, tmp_path):
     assert "linear" in r.output
     r = run(evaluate.main, ["--baseline", "linear", "--shards", shards["test"]])
     assert r.exit_code == 2 and "--train-shards" in r.output
+
+
+def test_evaluate_by_tag(tmp_path):
+    """--by-tag: one row per tag value, each the metrics of its samples alone (here MANTRA-like zeroed windows,
+    where constant velocity misses by the whole 4 s of motion, and moving ones, where it is exact)."""
+    rng = np.random.default_rng(3)
+    (tmp_path / "t").mkdir()
+    with ShardWriter(tmp_path / "t", shard_size=4, metadata={"protocol": "mantra"}) as w:
+        for i in range(9):
+            s = toy_sample(i, rng, "kitti", 1)
+            if i % 3 == 0:
+                s.futures[:] = 0  # moving past, zero future: CV's 4 s error is 40 steps of its speed
+            w.write(replace(s, tags={"protocol": "mantra", **({"zeroed": "true"} if i % 3 == 0 else {})}))
+    r = run(evaluate.main, ["--baseline", "cv", "--shards", tmp_path / "t", "--by-tag", "zeroed",
+                            "--json", tmp_path / "m.json"])
+    assert r.exit_code == 0, r.output
+    assert "zeroed=true (3)" in r.output and "zeroed=- (6)" in r.output
+    m = json.loads((tmp_path / "m.json").read_text())
+    by = m["by_tag"]["zeroed"]
+    assert by["true"]["n"] == 3 and by["-"]["n"] == 6 and by["-"]["fde_4s"] == pytest.approx(0, abs=1e-4)
+    assert by["true"]["fde_4s"] > 10  # >= 0.3 m a step, 40 steps
+    assert m["fde_4s"] == pytest.approx(by["true"]["fde_4s"] * 3 / 9, rel=1e-6)
 
 
 def test_resume_continues_and_checks_the_config(shards, tmp_path):
