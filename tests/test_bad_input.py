@@ -659,8 +659,8 @@ add("evaluate linear without train shards", "evaluate", lambda w, t: ["--baselin
     ("--train-shards",))
 add("evaluate train shards with cv", "evaluate",
     lambda w, t: ["--baseline", "cv", "--shards", w.test, "--train-shards", w.shards], ("--train-shards",))
-add("evaluate --by-tag no sample carries", "evaluate", _eval("--by-tag", "zeroed", "--json", "m.json"),
-    ("--by-tag zeroed", "no sample"))
+add("evaluate --by-tag no sample carries", "evaluate",
+    lambda w, t: [*_eval("--by-tag", "zeroed")(w, t), "--json", t / "m.json"], ("--by-tag zeroed", "no sample"))
 add("evaluate --baseline x", "evaluate", lambda w, t: ["--baseline", "x", "--shards", w.test], ("--baseline",))
 add("evaluate --checkpoint missing", "evaluate", lambda w, t: ["--checkpoint", t / "none.pt", "--shards", w.test],
     ("none.pt",))
