@@ -241,6 +241,13 @@ FAMILIES: dict[str, list[Run]] = {
         # 4096 bank walks instead of 1024: the share of slow pasts steady over seeds (data/README.md)
         replace(MIXED, name="bank of 4096 walks (--bank-size 4096)", generator=(("bank_size", 4096),)),
     ],
+    # Every opt-in that measures closer to KITTI in `synthtraj compare` at once, against the default set:
+    # yaw rates (--jitter), hole bands (--cell-holes 1.2), slow pasts steady over seeds (--bank-size 4096)
+    "realism": [
+        replace(MIXED, name="default set"),
+        replace(MIXED, name="measured like KITTI (--jitter --cell-holes 1.2 --bank-size 4096)",
+                generator=(("jitter", True), *scaled_cell_holes(1.2).items(), ("bank_size", 4096))),
+    ],
     # Is mixing weighed fairly? Each switch alone, then all together; "real" and "mixed" are main's runs.
     "mixing": [
         REAL,
@@ -537,7 +544,8 @@ def _results_files(out: Path) -> list[tuple[Path, dict]]:
 # spread"): real-only for the data families, the full/default setting for the ablations and generator variants.
 REFERENCE = {"main": "real", "mixing": "real", "losses": "multimodality", "ablations": "full model",
              "clusters": "C=40", "futures": "continuations (default, --fork-share 0)",
-             "maps": "paper lanes (default)", "motion": "clean trajectories (default)"}
+             "maps": "paper lanes (default)", "motion": "clean trajectories (default)",
+             "realism": "default set"}
 
 
 def paired(rows: list[dict], ref: list[dict]) -> tuple[str, str]:
