@@ -477,22 +477,28 @@ def shift_offset(config: GeneratorConfig, vehicle: Vehicle, d: dict) -> np.ndarr
     return dd[:, None] * np.stack([-np.sin(h), np.cos(h)], axis=1)  # the driver's right: -x canonical
 
 
-def add_jitter(chain: MarkovChain, past: np.ndarray, futures: np.ndarray, d: dict) -> tuple[np.ndarray, np.ndarray]:
+def add_jitter(chain: MarkovChain, past: np.ndarray, futures: np.ndarray, kept: np.ndarray,
+               d: dict) -> tuple[np.ndarray, np.ndarray]:
     """Stage 8, trajectories only: a real window's sideways tracker jitter (the chain's bank,
-    chain.lateral_jitter) along the normals of the past + each future, (n, 20, 2) and (n, F, 40, 2) metres;
-    then past and futures re-expressed in the frame of the jittered past (origin past[-1], past[-5] on -y),
-    as `convert` takes a real track's frame from its noisy points. The map is not moved: like KITTI's, the
-    frame now carries the tracker's noise. Measured on 16k samples against KITTI train: data/README.md."""
+    chain.lateral_jitter) along the normals of the past + each kept future, (n, 20, 2) and (n, F, 40, 2)
+    metres (`kept` (n, F); the own future, column 0, always is); then past and futures re-expressed in the
+    frame of the jittered past (origin past[-1], past[-5] on -y), as `convert` takes a real track's frame from
+    its noisy points. The map is not moved: like KITTI's, the frame now carries the tracker's noise. Futures
+    not kept are returned as they came. Measured on 16k samples against KITTI train: data/README.md."""
     values, starts = chain.jitter
     w = values[starts[_floor_int(d["window"][:, 0], len(starts))][:, None] + np.arange(SEGMENT)]  # (n, 60)
-    tracks = np.concatenate([np.broadcast_to(past[:, None], (*futures.shape[:2], PAST_LEN, 2)), futures], axis=2)
-    tracks = tracks + w[:, None, :, None] * normals(tracks, STILL)  # (n, F, 60, 2); the past from the own future's
-    origin, v = tracks[:, 0, PAST_LEN - 1], tracks[:, 0, PAST_LEN - 5] - tracks[:, 0, PAST_LEN - 1]
-    angle = canonical_angles(v)  # (n,)
-    c, s = np.cos(angle), np.sin(angle)
-    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (n, 2, 2) counter-clockwise
-    out = np.einsum("nij,nftj->nfti", rot, tracks - origin[:, None, None])
-    return out[:, 0, :PAST_LEN], out[:, :, PAST_LEN:]
+    r, f = np.nonzero(kept)  # row-major: each sample's own future first
+    tracks = np.concatenate([past[r], futures[r, f]], axis=1)  # (m, 60, 2): past + one kept future
+    tracks = tracks + w[r, :, None] * normals(tracks, STILL)  # the past from the own future's track
+    own = tracks[f == 0]  # (n, 60, 2)
+    origin = own[:, PAST_LEN - 1]
+    angle = canonical_angles(own[:, PAST_LEN - 5] - origin)  # (n,)
+    c, s = np.cos(angle)[r, None], np.sin(angle)[r, None]
+    x, y = (tracks - origin[r, None]).transpose(2, 0, 1)  # (m, 60) each
+    out = np.stack([c * x - s * y, s * x + c * y], axis=-1)  # counter-clockwise by angle
+    jittered = futures.copy()
+    jittered[r, f] = out[:, PAST_LEN:]
+    return out[f == 0, :PAST_LEN], jittered
 
 
 def rasterise(config: GeneratorConfig, vehicle: Vehicle, roads: Roads, offset: np.ndarray) -> list[MapPlan]:
@@ -613,7 +619,7 @@ def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
     past = vehicle.past
     if config.jitter:
         check_chain(config, chain)
-        past, futures = add_jitter(chain, past, futures, d["jitter"])
+        past, futures = add_jitter(chain, past, futures, kept, d["jitter"])
     q_past, q_fut = _quantize(past), _quantize(futures)
     tags = zip(branching.tolist(), n_unreach.tolist(), np.rint(vehicle.width / config.lane_width).astype(int).tolist())
     for r, (index, (b, m, k)) in enumerate(zip(indices, tags)):
