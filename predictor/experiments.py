@@ -195,8 +195,9 @@ PAPER_RECIPE = {"anchors": False, "leftover": "nearest", "velocity_prior": False
                 "schedule": "constant"}
 FAIR = {"weighting": "sample", "train_protocol": "clean"}
 # Maps measured like KITTI's (synthtraj compare; data/README.md "Road widths"): the vehicle's road 1..8 lanes
-# as wide as KITTI's at the present (--lanes kitti), cell holes x1.3 to keep KITTI's hole shares on wider roads
-KITTI_MAPS = (("lane_probs", KITTI_LANES), *scaled_cell_holes(1.3).items())  # generate --lanes kitti --cell-holes 1.3
+# as wide as KITTI's at the present (--lanes kitti), cell holes x1.3 of 0.6.0's (x1.08 of 0.7.0's) to keep
+# KITTI's hole shares on wider roads
+KITTI_MAPS = (("lane_probs", KITTI_LANES), *scaled_cell_holes(1.3 / 1.2).items())  # --lanes kitti --cell-holes 1.08
 FAMILIES: dict[str, list[Run]] = {
     "main": [REAL, Run("synthetic", real=False, synthetic=True), MIXED, FINE_TUNED,
              replace(REAL, name="paper recipe (real)", **PAPER_RECIPE),
@@ -228,25 +229,18 @@ FAMILIES: dict[str, list[Run]] = {
     # Maps like KITTI's against the paper's one- or two-lane roads
     "maps": [
         replace(MIXED, name="paper lanes (default)"),
-        replace(MIXED, name="KITTI road widths, holes x1.3 (--lanes kitti)", generator=KITTI_MAPS),
-        # cell holes x1.2 on the paper's roads: every band's hole share within 0.05 of KITTI's (data/README.md)
-        replace(MIXED, name="holes x1.2 (--cell-holes 1.2)", generator=tuple(scaled_cell_holes(1.2).items())),
+        replace(MIXED, name="KITTI road widths, holes x1.08 (--lanes kitti --cell-holes 1.08)", generator=KITTI_MAPS),
+        # the cell holes of 0.6.0 (its 30-60 m band 0.06 short of KITTI's hole share; data/README.md)
+        replace(MIXED, name="0.6.0's holes (--cell-holes 0.833)",
+                generator=tuple(scaled_cell_holes(1 / 1.2).items())),
     ],
-    # Trajectories with the sideways tracker jitter of real tracks (yaw rates like KITTI's) against clean ones
+    # What each of 0.7.0's motion stages does, switched off alone (each switch changes only its own feature):
+    # speeds matched to the real windows', pull-away futures of standing vehicles, tracker jitter
     "motion": [
-        replace(MIXED, name="clean trajectories (default)"),
-        replace(MIXED, name="tracker jitter (--jitter)", generator=(("jitter", True),)),
-        replace(MIXED, name="tracker jitter, KITTI road widths (--jitter --lanes kitti)",
-                generator=(*KITTI_MAPS, ("jitter", True))),
-        # 4096 bank walks instead of 1024: the share of slow pasts steady over seeds (data/README.md)
-        replace(MIXED, name="bank of 4096 walks (--bank-size 4096)", generator=(("bank_size", 4096),)),
-    ],
-    # Every opt-in that measures closer to KITTI in `synthtraj compare` at once, against the default set:
-    # yaw rates (--jitter), hole bands (--cell-holes 1.2), slow pasts steady over seeds (--bank-size 4096)
-    "realism": [
-        replace(MIXED, name="default set"),
-        replace(MIXED, name="measured like KITTI (--jitter --cell-holes 1.2 --bank-size 4096)",
-                generator=(("jitter", True), *scaled_cell_holes(1.2).items(), ("bank_size", 4096))),
+        replace(MIXED, name="default"),
+        replace(MIXED, name="no speed matching (--no-match-speeds)", generator=(("match_speeds", False),)),
+        replace(MIXED, name="no pull-away (--no-pull-away)", generator=(("pull_away", False),)),
+        replace(MIXED, name="no tracker jitter (--no-jitter)", generator=(("jitter", False),)),
     ],
     # Is mixing weighed fairly? Each switch alone, then all together; "real" and "mixed" are main's runs.
     "mixing": [
@@ -544,8 +538,7 @@ def _results_files(out: Path) -> list[tuple[Path, dict]]:
 # spread"): real-only for the data families, the full/default setting for the ablations and generator variants.
 REFERENCE = {"main": "real", "mixing": "real", "losses": "multimodality", "ablations": "full model",
              "clusters": "C=40", "futures": "continuations (default, --fork-share 0)",
-             "maps": "paper lanes (default)", "motion": "clean trajectories (default)",
-             "realism": "default set"}
+             "maps": "paper lanes (default)", "motion": "default"}
 
 
 def paired(rows: list[dict], ref: list[dict]) -> tuple[str, str]:

@@ -22,7 +22,11 @@ TANGENT = 3.0  # metres over which a road's end direction is measured
 TURN_STEPS = 10  # steps (1 s) over which the turn before a start is measured
 TURN_BINS = 16  # starts are grouped by that turn into bins of equal count
 KEY_SPAN = 1000.0  # start key = turn bin * KEY_SPAN + speed before the start (speeds are < 100 m/step)
-WINDOW = 100  # longest window cut from one start (steps)
+WINDOW = 100  # longest window cut from one start (steps); also the span a start's speed is averaged over
+NEAREST = 32  # a speed-matched first start is one of the this many starts of closest mean speed
+GO_STILL = 0.1  # m/step (1 m/s, the chain's still steps): a vehicle this slow throughout stands
+GO_STEPS, GO_DISTANCE = 40, 5.0  # a pull-away start travels more than GO_DISTANCE m in GO_STEPS steps (4 s)
+GO_MOVING, GO_STOP = 0.2, 0.05  # m/step (2 and 0.5 m/s, compare's moving and stopped): once moving, no stop
 
 
 @dataclass
@@ -39,6 +43,10 @@ class TrajectoryBank:
     key: np.ndarray  # (S,) float64 ascending: turn bin * KEY_SPAN + speed of the step before the start
     turn_edges: np.ndarray  # (TURN_BINS - 1,) radians: bin edges of the 1 s turn before a start
     bin_start: np.ndarray  # (TURN_BINS + 1,) int64: bin k holds starts[bin_start[k]:bin_start[k + 1]]
+    mean_speed: np.ndarray  # (S,) float64 ascending: mean speed (m/step) of the WINDOW steps after a start
+    by_speed: np.ndarray  # (S,) int64: starts[by_speed[i]] has mean_speed[i]
+    go: np.ndarray  # (G,) int64 rows of starts where a standing vehicle pulls away (GO_STEPS), by go_speed
+    go_speed: np.ndarray  # (G,) float64 ascending: speed (m/step) of the step before each of them
 
 
 _BANKS: dict[tuple, TrajectoryBank] = {}
@@ -75,8 +83,17 @@ def make_bank(chain: MarkovChain, seed: int, size: int, steps: int) -> Trajector
     k = np.searchsorted(edges, turn) * KEY_SPAN + speed[b, t - 1]
     order = np.argsort(k, kind="stable")
     bin_start = np.searchsorted(k[order], np.arange(TURN_BINS + 1) * KEY_SPAN)
+    b, t = b[order], t[order]
+    mean = (arc[b, t + WINDOW] - arc[b, t]) / WINDOW
+    by_speed = np.argsort(mean, kind="stable")
+    go = np.flatnonzero((speed[b, t - 1] < GO_STILL) & (arc[b, t + GO_STEPS] - arc[b, t] > GO_DISTANCE))
+    window = speed[b[go, None], t[go, None] + np.arange(GO_STEPS)]  # (G, 40) m/step
+    moved = np.maximum.accumulate(window >= GO_MOVING, axis=1)  # from the first moving step on
+    go = go[~(moved & (window < GO_STOP)).any(axis=1)]  # goes, and does not stop again within 4 s
+    go = go[np.argsort(speed[b[go], t[go] - 1], kind="stable")]
     bank = TrajectoryBank(xy, heading, speed, np.clip(back, 0, steps), np.clip(ahead, 0, steps),
-                          np.stack([b[order], t[order]], axis=1), k[order], edges, bin_start)
+                          np.stack([b, t], axis=1), k[order], edges, bin_start, mean[by_speed], by_speed, go,
+                          speed[b[go], t[go] - 1])
     _BANKS.clear()  # one run at a time per process
     _BANKS[key] = bank
     return bank
@@ -93,6 +110,31 @@ def pick(bank: TrajectoryBank, speed: np.ndarray, turn: np.ndarray, u: np.ndarra
     return bank.starts[lo + np.minimum((u * (hi - lo)).astype(np.int64), hi - lo - 1)]
 
 
+def first_starts(bank: TrajectoryBank, target: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(n, 2) bank starts whose next WINDOW steps average about `target` (n,) m/step: one of the NEAREST
+    starts of closest mean speed, chosen by uniforms u (n,). With targets drawn from real windows' speeds
+    (chain.window_speeds), the samples' speeds follow the real distribution."""
+    i = np.searchsorted(bank.mean_speed, target)
+    lo = np.clip(i - NEAREST // 2, 0, max(len(bank.mean_speed) - NEAREST, 0))
+    j = np.minimum(lo + (u * NEAREST).astype(np.int64), len(bank.mean_speed) - 1)
+    return bank.starts[bank.by_speed[j]]
+
+
+def pull_away(bank: TrajectoryBank, start: np.ndarray, standing: np.ndarray, speed: np.ndarray,
+              u: np.ndarray) -> np.ndarray:
+    """Starts (n, 2) with those of the `standing` (n,) bool rows replaced by starts where the bank's vehicle
+    stands at about the given speed (n,) m/step (join_tol) and then pulls away, chosen by u (n,): a
+    standing vehicle's other future is to go."""
+    if not standing.any() or len(bank.go) == 0:
+        return start
+    v, w = speed[standing], u[standing]
+    lo = np.clip(np.searchsorted(bank.go_speed, v - join_tol(v)), 0, len(bank.go) - 1)
+    hi = np.clip(np.searchsorted(bank.go_speed, v + join_tol(v)), lo + 1, len(bank.go))
+    out = start.copy()
+    out[standing] = bank.starts[bank.go[lo + np.minimum((w * (hi - lo)).astype(np.int64), hi - lo - 1)]]
+    return out
+
+
 def join_tol(speed: np.ndarray) -> np.ndarray:
     """Speed tolerance (m/step) of a join: 0.05 m/s + 1 %, so a join adds under ~0.6 m/s2 of acceleration."""
     return 0.005 + 0.01 * speed
@@ -106,16 +148,17 @@ def motion(bank: TrajectoryBank, start: np.ndarray, length: int, heading: np.nda
     return bank.speed[b, s], bank.heading[b, s] + rot[:, None]
 
 
-def splice(bank: TrajectoryBank, u_first: np.ndarray, u_next: np.ndarray, length: int,
-           piece: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def splice(bank: TrajectoryBank, u_first: np.ndarray, u_next: np.ndarray, length: int, piece: int,
+           first: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Motion of `length` steps per row from pieces of `piece` steps: the first at a uniform bank start
-    (u_first (n,)), each next one (u_next (n, P-1)) at a start that matches the speed and the 1 s turn where
-    the last one ended. Returns speeds (n, length) m/step, headings (n, length) radians and the bank step
+    (u_first (n,)) or at the given starts `first` (n, 2), each next one (u_next (n, P-1)) at a start that
+    matches the speed and the 1 s turn where the last one ended. Returns speeds (n, length) m/step, headings (n, length) radians and the bank step
     each step was taken from (n, length) int64 (trajectory * L + step: what tells whether two samples share
     motion)."""
     n_pieces = -(-length // piece)
     n = len(u_first)
-    start = bank.starts[np.minimum((u_first * len(bank.starts)).astype(np.int64), len(bank.starts) - 1)]
+    start = (bank.starts[np.minimum((u_first * len(bank.starts)).astype(np.int64), len(bank.starts) - 1)]
+             if first is None else first)
     speed = np.empty((n, n_pieces * piece))
     heading = np.empty((n, n_pieces * piece))
     ids = np.empty((n, n_pieces * piece), np.int64)

@@ -32,8 +32,9 @@ from synthtraj.files import atomic_write
 from synthtraj.geometry import FUTURE_LEN, PAST_LEN, from_offsets, normals, wrap_degrees
 from synthtraj.options import CLUSTERS, MAX_CLUSTERS
 
-FORMAT_VERSION = 3  # version of the .npz layout written by MarkovChain.save (2: initial-state weights, 3: jitter)
-READ_VERSIONS = (2, 3)  # 2: no jitter bank
+FORMAT_VERSION = 4  # the .npz layout written by MarkovChain.save (2: initial-state weights, 3: jitter,
+#   4: window speeds)
+READ_VERSIONS = (2, 3, 4)  # 2: no jitter bank, 3: no window speeds
 JITTER_SMOOTH = 3  # points of the moving average a track's lateral jitter is measured against
 WINDOW = PAST_LEN + FUTURE_LEN  # points of a sample; chain walks start where real windows of this length start
 DEFAULT_CHAIN_PATH = Path(__file__).parent / "data" / "default_chain.npz"
@@ -154,6 +155,23 @@ def lateral_jitter(tracks: list[np.ndarray], still: float = 0.1) -> tuple[np.nda
     return np.concatenate(values).astype(np.float32), np.concatenate(starts).astype(np.int32)
 
 
+def window_speeds(tracks: list[np.ndarray], config: ChainConfig) -> np.ndarray:
+    """The mean step length (m/step) of every window of WINDOW consecutive points of the tracks (the windows
+    of lateral_jitter, in its order), with steps measured as the chain's offsets are (track_offsets: still
+    steps at their smoothed length): (W,) float32. A run picks its samples' motion so that their speeds follow
+    this distribution (bank.first_starts), not the chain's long-run one, which drifts away from it."""
+    out = []
+    for xy in tracks:
+        xy = np.asarray(xy, dtype=np.float64)
+        if len(xy) < WINDOW:
+            continue
+        rho = track_offsets(xy, config.smooth, config.still)[0][:, 0]  # (T-2,) steps 1..T-2
+        c = np.concatenate([[0.0], np.cumsum(rho)])
+        k = WINDOW - 2  # offsets inside a window of WINDOW points
+        out.append((c[k:] - c[:-k]) / k)  # (T - WINDOW + 1,)
+    return np.concatenate(out).astype(np.float32) if out else np.zeros(0, np.float32)
+
+
 def _features(off: np.ndarray, config: ChainConfig) -> np.ndarray:
     """K-means coordinates of a track's offsets (M, 2) [rho m, theta deg] -> (M, 2 or 3): rho (its square root
     with sqrt_rho), theta, and with `regime` the step length averaged over that many points (m/step)."""
@@ -183,6 +201,7 @@ class MarkovChain:
         initial: np.ndarray,
         meta: dict,
         jitter: tuple[np.ndarray, np.ndarray] | None = None,
+        speeds: np.ndarray | None = None,
     ) -> None:
         self.config = config
         self.centroids = centroids  # (C, 2) float64 [rho m, theta deg]
@@ -195,6 +214,9 @@ class MarkovChain:
         # (P,) float32 lateral jitter of the real tracks (m) and (W,) int32 window starts in it; None in chain
         # files before version 3 (lateral_jitter)
         self.jitter = jitter
+        # (W,) float32 mean step length (m/step) of each of those real windows (window_speeds); None in chain
+        # files before version 4
+        self.window_speeds = speeds
         self.sha256 = self._digest()
 
     # ---------------------------------------------------------------- fit
@@ -298,7 +320,7 @@ class MarkovChain:
         jitter = lateral_jitter(tracks, config.still)
         meta["jitter_windows"] = len(jitter[1])
         return cls(config, centroids, members, member_start, tables, unigram, initial.astype(np.int64), meta,
-                   jitter)
+                   jitter, window_speeds(tracks, config))
 
     # ---------------------------------------------------------------- sample
     def sample(
@@ -389,6 +411,8 @@ class MarkovChain:
             arrays[f"trans{k}"] = np.stack([rows, cols, table.counts[rows, cols]], axis=1).astype(np.int32)
         if self.jitter is not None:  # absent from version 2 files, whose digest stays what it was
             arrays["jitter"], arrays["jitter_starts"] = self.jitter[0].astype(np.float32), self.jitter[1].astype(np.int32)
+        if self.window_speeds is not None:  # absent from version 2 and 3 files
+            arrays["window_speeds"] = self.window_speeds.astype(np.float32)
         return arrays
 
     def _digest(self) -> str:
@@ -405,7 +429,8 @@ class MarkovChain:
         if not path.parent.is_dir():
             raise ChainError(f"{path}: folder {path.parent} does not exist")
         meta = dict(self.meta, sha256=self.sha256)
-        version = FORMAT_VERSION if self.jitter is not None else 2  # a chain read from a version 2 file stays one
+        # a chain read from an older file keeps its version (and its digest)
+        version = FORMAT_VERSION if self.window_speeds is not None else 3 if self.jitter is not None else 2
         with atomic_write(path) as f:
             np.savez_compressed(f, version=np.int64(version), meta=np.array(json.dumps(meta)), **self._arrays())
 
@@ -440,8 +465,9 @@ class MarkovChain:
             if initial.shape != (len(tables[-1].codes),) or (initial < 0).any():
                 raise ChainError(f"{path}: corrupt chain file (initial weights do not match the states)")
             jitter = _checked_jitter(data) if version >= 3 else None
+            speeds = _checked_speeds(data, len(jitter[1])) if version >= 4 else None
             chain = cls(config, centroids, members, member_start, tables, unigram, initial,
-                        {k: v for k, v in meta.items() if k != "sha256"}, jitter)
+                        {k: v for k, v in meta.items() if k != "sha256"}, jitter, speeds)
         except ChainError as e:
             msg = str(e)
             raise ChainError(msg if msg.startswith(f"{path}:") else f"{path}: corrupt chain file ({msg})") from None
@@ -469,6 +495,7 @@ class MarkovChain:
             "nonzero_transitions": nonzero,
             "dead_end_states": self.meta.get("dead_end_states"),  # seen only at a track's end: back off
             "jitter_windows": len(self.jitter[1]) if self.jitter is not None else None,  # None: version 2 file
+            "window_speeds": self.window_speeds is not None,  # False: a file before version 4
             "seed": self.config.seed,
             **self.meta.get("provenance", {}),
             "sources": self.meta.get("sources", {}),
@@ -533,6 +560,15 @@ def _checked_jitter(data: dict) -> tuple[np.ndarray, np.ndarray]:
             or (len(starts) and (starts.min() < 0 or starts.max() > len(values) - WINDOW))):
         raise ChainError(f"jitter_starts are not window starts in 0..{len(values) - WINDOW}")
     return values.astype(np.float32), starts.astype(np.int32)
+
+
+def _checked_speeds(data: dict, windows: int) -> np.ndarray:
+    """window_speeds (W,) finite floats in 0..10 m/step (100 m/s), one per jitter window (ChainError)."""
+    v = data["window_speeds"]
+    if (v.shape != (windows,) or v.dtype.kind != "f" or not np.isfinite(v).all() or (v < 0).any()
+            or (v > 10).any()):
+        raise ChainError(f"window_speeds is not a vector of {windows} speeds in 0..10 m/step")
+    return v.astype(np.float32)
 
 
 def _checked_table(data: dict, k: int, c: int, n_members: int) -> tuple[np.ndarray, np.ndarray]:

@@ -309,20 +309,25 @@ class _Progress:
               help=f"Widest sidewalk in metres (paper: 1.5; at most {MAX_SIDEWALK:g}); the width varies along "
                    "each road.")
 @click.option("--cell-holes", default=1.0, show_default=True, type=Finite(0, MAX_CELL_HOLES),
-              help="Multiply the probabilities of the LiDAR noise's 1, 2 and 4 m cell holes (0.08, 0.07, 0.11) by "
-                   f"this (at most {MAX_CELL_HOLES:g}); 1.3 with --lanes kitti keeps KITTI's hole shares on the "
-                   "wider roads (data/README.md).")
+              help="Multiply the probabilities of the LiDAR noise's 1, 2 and 4 m cell holes (0.096, 0.084, "
+                   f"0.132: fitted to KITTI's hole shares) by this (at most {MAX_CELL_HOLES:g}); 1.08 with --lanes "
+                   "kitti keeps KITTI's hole shares on the wider roads (data/README.md).")
 @click.option("--bank-size", default=1024, show_default=True, type=click.IntRange(16, MAX_BANK_SIZE),
               help="Chain walks of 400 steps drawn once per run and process, that every sample's motion "
-                   f"is spliced from (16..{MAX_BANK_SIZE}). More walks: motion statistics that vary less from "
-                   "seed to seed (4096: slow pasts within 2 points of KITTI's on each seed measured; "
-                   "data/README.md).")
+                   f"is spliced from (16..{MAX_BANK_SIZE}); more walks: more varied motion, slower to draw.")
 @click.option("--no-lidar-noise", is_flag=True, help="Ablation: no LiDAR-like noise.")
 @click.option("--no-shift", is_flag=True, help="Ablation: no lateral shift of the trajectory on its road.")
 @click.option("--no-unreachable", is_flag=True, help="Ablation: no unreachable roads.")
-@click.option("--jitter", is_flag=True, help="Put the sideways tracker jitter of real tracks (the chain's jitter "
-              "bank, from the tracks it was fitted on) onto the trajectories and take the frame from the jittered "
-              "past, as for real samples (yaw rates like KITTI's; data/README.md).")
+@click.option("--jitter/--no-jitter", default=True, show_default=True,
+              help="Put the sideways tracker jitter of real tracks (the chain's jitter bank, from the tracks it was "
+                   "fitted on) onto the trajectories and take the frame from the jittered past, as for real samples "
+                   "(yaw rates like KITTI's; data/README.md).")
+@click.option("--match-speeds/--no-match-speeds", default=True, show_default=True,
+              help="Start each vehicle's motion where the chain's next 10 s average the speed of a real window "
+                   "(the chain's window speeds): sample speeds like the real data's, not the chain's long run.")
+@click.option("--pull-away/--no-pull-away", default=True, show_default=True,
+              help="Let the extra futures of a vehicle that stands pull away (chain motion that stands, then "
+                   "goes), so standing vehicles get several futures too.")
 @click.option("--engine", default="local", show_default=True, type=click.Choice(["local", "ray"]),
               help="local: a process pool here; ray: one Ray task per shard (pip install 'synthtraj[ray]'), "
                    "the same bytes. Ray nodes must all see OUTPUT.")
@@ -332,7 +337,8 @@ def generate(output: Path, n: int, branching: int, max_futures: int, fork_share:
              workers: str, shard_size: int, resume: bool, overwrite: bool, lane_width: float,
              two_lane_prob: float, lane_probs: tuple[float, ...], sidewalk_max: float, cell_holes: float,
              bank_size: int, no_lidar_noise: bool,
-             no_shift: bool, no_unreachable: bool, jitter: bool, engine: str, address: str | None) -> None:
+             no_shift: bool, no_unreachable: bool, jitter: bool, match_speeds: bool, pull_away: bool, engine: str,
+             address: str | None) -> None:
     """Generate synthetic samples (map, past, 1..5 futures) into MCAP shards in OUTPUT."""
     from synthtraj import engines
     from synthtraj.chain import MarkovChain, default_chain
@@ -347,7 +353,8 @@ def generate(output: Path, n: int, branching: int, max_futures: int, fork_share:
                              branching=branching, max_futures=max_futures, fork_share=fork_share,
                              lidar_noise=not no_lidar_noise,
                              shift=not no_shift, unreachable=not no_unreachable, jitter=jitter,
-                             bank_size=bank_size, **scaled_cell_holes(cell_holes))
+                             match_speeds=match_speeds, pull_away=pull_away, bank_size=bank_size,
+                             **scaled_cell_holes(cell_holes))
     engines.check(engine, address)
     progress = _Progress(n, "generate")
     manifest = engines.generate(output, n, config, chain, seed=seed, shard_size=shard_size, workers=n_workers,

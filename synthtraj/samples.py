@@ -39,15 +39,18 @@ import cv2
 import numpy as np
 
 from synthtraj.bank import (
+    GO_STILL,
     TURN_STEPS,
     WINDOW,
     TrajectoryBank,
     cut,
+    first_starts,
     join_tol,
     make_bank,
     motion,
     pick,
     positions,
+    pull_away,
     splice,
     unit,
     wrap,
@@ -104,9 +107,9 @@ class GeneratorConfig:
     lidar_noise: bool = True  # LiDAR-like holes: road/sidewalk pixels turned to background (paper)
     hole_sidewalk: float = 0.3  # drop probability of a sidewalk pixel: ragged borders (ours, fitted to KITTI)
     hole_road: float = 0.01  # of a road pixel (ours, fitted to KITTI; see maps.Holes)
-    hole_cell2: float = 0.08  # of a 1 m cell (ours, fitted to KITTI)
-    hole_cell4: float = 0.07  # of a 2 m cell (ours, fitted to KITTI)
-    hole_cell8: float = 0.11  # of a 4 m cell (ours, fitted to KITTI)
+    hole_cell2: float = 0.096  # of a 1 m cell (ours, fitted to KITTI: every distance band's hole share
+    hole_cell4: float = 0.084  # of a 2 m cell    within 0.05 of KITTI's; 0.6.0: 0.08, 0.07, 0.11, the 30-60 m
+    hole_cell8: float = 0.132  # of a 4 m cell    band 0.06 short; data/README.md "Hole bands")
     hole_growth: float = 1.0  # relative growth of those per 180 m from the centre (ours, fitted to KITTI)
     shift: bool = True  # shift the trajectory orthogonally to its road (paper)
     shift_mean: float = 0.25  # mean lateral offset as a share of the road width, > 0 = right (ours)
@@ -114,8 +117,13 @@ class GeneratorConfig:
     bank_size: int = 1024  # chain trajectories drawn once per run and process (ours; see synthtraj.bank)
     bank_steps: int = 400  # steps per bank trajectory (ours)
     piece: int = 20  # steps of each bank piece a vehicle's motion is spliced from (ours)
-    jitter: bool = False  # the sideways tracker jitter of a real 6 s window (the chain's jitter bank) on the
-    #   trajectories, and the frame taken from the jittered past as for real tracks (ours; data/README.md)
+    jitter: bool = True  # the sideways tracker jitter of a real 6 s window (the chain's jitter bank) on the
+    #   trajectories, and the frame taken from the jittered past as for real tracks: yaw rates like KITTI's
+    #   (ours; data/README.md "Tracker jitter")
+    match_speeds: bool = True  # the vehicle's motion starts where the bank's next 10 s average the speed of a
+    #   real window (chain.window_speeds): sample speeds follow KITTI's, not the chain's long run (ours)
+    pull_away: bool = True  # a standing vehicle's extra futures pull away (bank starts where a vehicle stands,
+    #   then goes), where they would otherwise stand too and be dropped (ours; data/README.md "Speeds")
 
     def validate(self) -> None:
         """Raise SynthtrajError naming the option for out-of-range values."""
@@ -149,11 +157,8 @@ class GeneratorConfig:
                 raise SynthtrajError(message)
 
     def to_dict(self) -> dict:
-        """The run's settings as written into its shards; lane_probs only where set, so that a run with the
-        paper's lanes writes the same bytes as before the option existed (and resumes alike)."""
+        """The run's settings as written into its shards; lane_probs only where set (as before it existed)."""
         d = asdict(self)
-        if not self.jitter:  # the same bytes as before the option existed
-            del d["jitter"]
         if not self.lane_probs:
             del d["lane_probs"]
         else:
@@ -293,13 +298,17 @@ class Vehicle:
     motion_ids: np.ndarray  # (n, 59) int64 bank steps of the segment's 59 steps (see bank.splice)
 
 
-def vehicle_road(config: GeneratorConfig, bank: TrajectoryBank, d: dict) -> Vehicle:
-    """Stage 1: the vehicle's motion (spliced from the bank: its own, shared with no other sample) and road."""
+def vehicle_road(config: GeneratorConfig, bank: TrajectoryBank, d: dict, speeds: np.ndarray | None = None) -> Vehicle:
+    """Stage 1: the vehicle's motion (spliced from the bank: its own, shared with no other sample) and road.
+    With `speeds` (real windows' mean speeds, m/step; --match-speeds), the motion starts where the bank's
+    next 10 s average one of them, drawn uniformly: the samples' speeds follow the real windows'."""
     n = len(d["pre"])
     rows = np.arange(n)
     pre = PRE[0] + _floor_int(d["pre"][:, 0], PRE[1] - PRE[0])
     span = pre + SEGMENT + POST[0] + _floor_int(d["post"][:, 0], POST[1] - POST[0])
-    speed, heading, ids = splice(bank, d["first"][:, 0], d["joins"], SPAN_MAX, config.piece)
+    first = None if speeds is None else first_starts(bank, speeds[_floor_int(d["first"][:, 0], len(speeds))],
+                                                      d["near"][:, 0])
+    speed, heading, ids = splice(bank, d["first"][:, 0], d["joins"], SPAN_MAX, config.piece, first)
     z = positions(speed, heading, np.zeros((n, 2))).view(np.complex128)[..., 0]  # (n, SPAN_MAX + 1)
     p0 = pre + PAST_LEN - 1  # the present
     v = z[rows, p0 - 4] - z[rows, p0]
@@ -356,6 +365,11 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
     v, h = vehicle.speed[b_, q - 1], vehicle.heading[b_, q - 1]
     turn = wrap(h - vehicle.heading[b_, q - 1 - TURN_STEPS])
     start = pick(bank, v.ravel(), turn.ravel(), d["pick"].ravel(), join_tol(v.ravel()))
+    if config.pull_away:  # a vehicle that stood through its past up to the try's point may go instead
+        steps = vehicle.present[:, None] - PAST_LEN + 1 + np.arange(PAST_LEN - 1 + FORK_AHEAD[1])  # (n, 33)
+        fastest = np.maximum.accumulate(vehicle.speed[b_, steps], axis=1)  # (n, 33) m/step so far
+        standing = fastest[b_, PAST_LEN - 2 + j] < GO_STILL  # (n, NE): up to step q - 1
+        start = pull_away(bank, start, standing.ravel(), v.ravel(), d["pick"].ravel())
     # steer onto the fork: the heading ramps to +-alpha at a bounded lateral acceleration and yaw rate;
     # a continuation (alpha 0) keeps the chain's own headings
     fork = d["kind"] < config.fork_share  # (n, NE)
@@ -561,7 +575,7 @@ def stage_draws(config: GeneratorConfig, seed: int, indices: list[int]) -> dict[
     ne, nb, nu = config.max_futures - 1, config.branching - 1, 3 * config.max_unreachable
     joins = -(-SPAN_MAX // config.piece) - 1
     spec = {
-        "road": ({"pre": 1, "post": 1, "lanes": 1, "first": 1, "joins": joins}, LEVEL_COLUMNS),
+        "road": ({"pre": 1, "post": 1, "lanes": 1, "first": 1, "joins": joins, "near": 1}, LEVEL_COLUMNS),
         "futures": ({"want": 1, "j": ne, "side": 1, "angle": ne, "pick": ne, "lanes": ne, "kind": ne}, ne * LEVEL_COLUMNS),
         "forks": ({"branching": 1, "at": 4 * nb, "turn": nb, "sign": nb, "speed": nb, "pick": nb, "cross": nb,
                    "lanes": nb}, nb * LEVEL_COLUMNS),
@@ -585,10 +599,15 @@ def scaled_cell_holes(scale: float) -> dict[str, float]:
 
 
 def check_chain(config: GeneratorConfig, chain: MarkovChain) -> None:
-    """SynthtrajError unless `chain` holds what `config` draws from (the jitter bank of --jitter)."""
+    """SynthtrajError unless `chain` holds what `config` draws from (the jitter bank of --jitter, the real
+    window speeds of --match-speeds)."""
     if config.jitter and (chain.jitter is None or len(chain.jitter[1]) == 0):
         raise SynthtrajError("--jitter: the chain has no jitter bank (a chain file before version 3, or fitted on "
-                             f"no track of {SEGMENT} points); refit it with synthtraj fit-chain")
+                             f"no track of {SEGMENT} points); refit it with synthtraj fit-chain, or pass --no-jitter")
+    if config.match_speeds and (chain.window_speeds is None or len(chain.window_speeds) == 0):
+        raise SynthtrajError("--match-speeds: the chain has no real window speeds (a chain file before version 4, "
+                             f"or fitted on no track of {SEGMENT} points); refit it with synthtraj fit-chain, or "
+                             "pass --no-match-speeds")
 
 
 def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
@@ -605,7 +624,8 @@ def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
     bank = make_bank(chain, seed, config.bank_size, config.bank_steps)
     d = stage_draws(config, seed, indices)
     roads = Roads([], [], [], [])
-    vehicle = vehicle_road(config, bank, d["road"])
+    check_chain(config, chain)
+    vehicle = vehicle_road(config, bank, d["road"], chain.window_speeds if config.match_speeds else None)
     want = 1 + _floor_int(d["futures"]["want"][:, 0], config.max_futures)  # futures, uniform in 1..max
     low = np.minimum(want, config.branching)  # b: b - 1 intersections, room for the wanted futures if it can
     branching = low + _floor_int(d["forks"]["branching"][:, 0], config.branching - low + 1)
@@ -618,7 +638,6 @@ def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
     noise = noise_windows(config, seed, d["noise"]) if config.lidar_noise else None
     past = vehicle.past
     if config.jitter:
-        check_chain(config, chain)
         past, futures = add_jitter(chain, past, futures, kept, d["jitter"])
     q_past, q_fut = _quantize(past), _quantize(futures)
     tags = zip(branching.tolist(), n_unreach.tolist(), np.rint(vehicle.width / config.lane_width).astype(int).tolist())

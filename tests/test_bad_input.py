@@ -190,7 +190,8 @@ def _chain_variants(base: Path) -> dict[str, Path]:
     garbage = folder / "garbage.npz"
     garbage.write_bytes(b"PK\x03\x04 not a zip")
     out["chain:garbage"] = garbage
-    c = default_chain()  # a valid version 2 chain (no jitter bank): fine, except for generate --jitter
+    c = default_chain()  # a valid version 2 chain (no jitter bank, no window speeds): generate needs --no-jitter
+    #   --no-match-speeds
     MarkovChain(c.config, c.centroids, c.members, c.member_start, c.tables, c.unigram, c.initial,
                 c.meta).save(folder / "v2.npz")
     out["chain:v2"] = folder / "v2.npz"
@@ -524,6 +525,8 @@ for name in CHAIN_EDITS:
 
 add("generate --jitter with a version 2 chain", "synthtraj", lambda w, t: ["generate", "-o", t / "out", *GEN,
     "--jitter", "--chain", w.extra["chain:v2"]], ("--jitter", "no jitter bank"))
+add("generate --no-jitter with a version 2 chain", "synthtraj", lambda w, t: ["generate", "-o", t / "out", *GEN,
+    "--no-jitter", "--chain", w.extra["chain:v2"]], ("--match-speeds", "no real window speeds"))
 
 # generate: options
 GEN_BAD = {"--n": ["0", "-5", "2.5", "x"], "--branching": ["0", "21", "100000", "-1"], "--max-futures": ["0", "6"],

@@ -340,12 +340,30 @@ def test_lateral_jitter_is_the_sideways_offset_from_the_averaged_track(tmp_path)
     np.testing.assert_array_equal(back.jitter[0], fitted.jitter[0])
     with np.load(path) as z:
         arrays = {k: z[k] for k in z.files}
-    assert int(arrays["version"]) == 3
-    for name, bad in (("jitter_starts", arrays["jitter_starts"] + 10**6), ("jitter", arrays["jitter"] + np.inf)):
+    assert int(arrays["version"]) == 4
+    for name, bad in (("jitter_starts", arrays["jitter_starts"] + 10**6), ("jitter", arrays["jitter"] + np.inf),
+                      ("window_speeds", arrays["window_speeds"] - 1), ("window_speeds", arrays["window_speeds"][:-1])):
         edited = tmp_path / f"{name}.npz"
         np.savez(edited, **{**arrays, name: bad})
         with pytest.raises(ChainError, match=f"{name}.npz: corrupt chain file"):
             MarkovChain.load(edited)
+
+
+def test_window_speeds_are_the_mean_steps_of_real_windows():
+    """window_speeds: one value per window of WINDOW points (those of lateral_jitter), the mean of the chain's
+    step lengths over it: a track at 1 m/step gives 1, a standing one 0; the fitted chain carries them and they
+    round-trip through its file."""
+    from synthtraj.chain import WINDOW, lateral_jitter, window_speeds
+
+    t = np.arange(70.0)
+    tracks = [np.stack([np.zeros(70), t], axis=1), np.zeros((65, 2)), np.stack([np.zeros(30), t[:30]], axis=1)]
+    v = window_speeds(tracks, ChainConfig())
+    assert len(v) == len(lateral_jitter(tracks)[1]) == (70 - WINDOW + 1) + (65 - WINDOW + 1)
+    np.testing.assert_allclose(v[: 70 - WINDOW + 1], 1.0, rtol=1e-6)
+    assert (v[70 - WINDOW + 1 :] == 0).all()
+    chain = default_chain()
+    assert len(chain.window_speeds) == len(chain.jitter[1]) and chain.summary()["window_speeds"]
+    assert 0.2 < np.median(chain.window_speeds) < 0.5  # KITTI train: 3.3 m/s at the median
 
 
 def test_default_chain_carries_the_jitter_of_kitti_train():

@@ -154,20 +154,22 @@ def test_workers_one_and_two_identical(tmp_path):
 
 
 def test_cell_holes_scale_the_cell_probabilities_like_the_experiments(tmp_path):
-    """--lanes kitti --cell-holes 1.3 writes the samples of predictor.experiments' KITTI_MAPS row (the same
-    GeneratorConfig), with more holes than --lanes kitti alone; 1.0 is the default config itself."""
+    """--lanes kitti --cell-holes 1.3 scales the default cell holes (0.096, 0.084, 0.132) by 1.3 and writes
+    those samples, with more holes than --lanes kitti alone; 1.0 is the default config itself; 1.3 / 1.2 gives
+    predictor.experiments' KITTI_MAPS holes (0.6.0's x 1.3)."""
     from dataclasses import replace
 
     from synthtraj.chain import default_chain
     from synthtraj.samples import KITTI_LANES, GeneratorConfig, generate_sample, scaled_cell_holes
     from synthtraj.shards import ShardReader
 
-    assert scaled_cell_holes(1.3) == {"hole_cell2": 0.104, "hole_cell4": 0.091, "hole_cell8": 0.143}
+    assert scaled_cell_holes(1.3 / 1.2) == {"hole_cell2": 0.104, "hole_cell4": 0.091, "hole_cell8": 0.143}
+    assert scaled_cell_holes(1.3) == {"hole_cell2": 0.1248, "hole_cell4": 0.1092, "hole_cell8": 0.1716}
     assert GeneratorConfig(**scaled_cell_holes(1.0)) == GeneratorConfig()
     out, plain = tmp_path / "holes", tmp_path / "plain"
     assert run("generate", "-o", out, "--n", "6", *FAST, "--lanes", "kitti", "--cell-holes", "1.3").exit_code == 0
     assert run("generate", "-o", plain, "--n", "6", *FAST, "--lanes", "kitti").exit_code == 0
-    cfg = replace(GeneratorConfig(), lane_probs=KITTI_LANES, hole_cell2=0.104, hole_cell4=0.091, hole_cell8=0.143)
+    cfg = replace(GeneratorConfig(), lane_probs=KITTI_LANES, hole_cell2=0.1248, hole_cell4=0.1092, hole_cell8=0.1716)
     got, base = list(ShardReader(out)), list(ShardReader(plain))
     for i, s in enumerate(got):
         assert np.array_equal(s.map, generate_sample(cfg, default_chain(), 0, i).map)

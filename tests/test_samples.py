@@ -242,7 +242,7 @@ def test_continuations_are_other_speeds_of_the_chain(chain):
     mechanism): they keep its heading within a few degrees, differ from it by at least min_future_sep at
     the end, and stay on a road. fork_share 0.5 mixes both kinds: at least half of the extra futures leave
     on another road (issue #10's bar)."""
-    cont = _extra_futures(replace(SMALL, fork_share=0.0), chain, 200)
+    cont = _extra_futures(replace(SMALL, fork_share=0.0, pull_away=False), chain, 200)
     assert len(cont) > 10
     ends = np.array([np.linalg.norm(f[-1] - own[-1]) for f, own, _ in cont])
     assert (ends >= SMALL.min_future_sep - 1e-3).all()
@@ -301,8 +301,8 @@ def test_jitter_moves_only_the_trajectories_and_keeps_the_frame(chain):
     at the origin and past[-5] on -y; the jitter spreads yaw rates, like KITTI's tracker (data/README.md)."""
     from synthtraj.geometry import FUTURE_LEN
 
-    noisy_cfg = replace(SMALL, jitter=True)
-    clean, noisy = build_samples(SMALL, chain, 4, range(120)), build_samples(noisy_cfg, chain, 4, range(120))
+    noisy_cfg, clean_cfg = SMALL, replace(SMALL, jitter=False)  # the jitter is on by default (0.7.0)
+    clean, noisy = build_samples(clean_cfg, chain, 4, range(120)), build_samples(noisy_cfg, chain, 4, range(120))
     moved = []
     for (a, _), (b, _) in zip(clean, noisy):
         np.testing.assert_array_equal(a.map, b.map)
@@ -324,8 +324,7 @@ def test_jitter_moves_only_the_trajectories_and_keeps_the_frame(chain):
     assert yaw[1] > 1.5 * yaw[0]
     assert len(noisy[0][0].futures[0]) == FUTURE_LEN
     # paired: the stage draws from its own stream, so every other stage's draws are those of the clean run
-    assert SMALL.to_dict() == {k: v for k, v in noisy_cfg.to_dict().items() if k != "jitter"}
-    assert "jitter" not in SMALL.to_dict()  # default runs write what they wrote before the option
+    assert clean_cfg.to_dict() == {**noisy_cfg.to_dict(), "jitter": False}
 
 
 def test_jitter_needs_a_chain_with_its_bank(chain, tmp_path):
@@ -336,9 +335,16 @@ def test_jitter_needs_a_chain_with_its_bank(chain, tmp_path):
                       chain.initial, chain.meta)  # as read from a version 2 file
     old.save(tmp_path / "v2.npz")
     assert MarkovChain.load(tmp_path / "v2.npz").jitter is None
-    check_chain(SMALL, old)  # without --jitter any chain does
+    check_chain(replace(SMALL, jitter=False, match_speeds=False), old)  # without either any chain does
     with pytest.raises(SynthtrajError, match="--jitter: the chain has no jitter bank"):
-        check_chain(replace(SMALL, jitter=True), old)
+        check_chain(replace(SMALL, match_speeds=False), old)
+    v3 = MarkovChain(chain.config, chain.centroids, chain.members, chain.member_start, chain.tables, chain.unigram,
+                     chain.initial, chain.meta, chain.jitter)  # as read from a version 3 file: no window speeds
+    v3.save(tmp_path / "v3.npz")
+    assert MarkovChain.load(tmp_path / "v3.npz").window_speeds is None
+    check_chain(replace(SMALL, match_speeds=False), v3)
+    with pytest.raises(SynthtrajError, match="--match-speeds: the chain has no real window speeds"):
+        check_chain(SMALL, v3)
 
 
 def _sharing(ids: np.ndarray, least: int = 30) -> float:
@@ -386,8 +392,65 @@ def test_every_sample_has_its_own_motion(chain):
     from synthtraj.samples import SEGMENT, stage_draws, vehicle_road
 
     bank = make_bank(chain, 0, SMALL.bank_size, SMALL.bank_steps)
-    ids = vehicle_road(SMALL, bank, stage_draws(SMALL, 0, list(range(1000)))["road"]).motion_ids  # (n, 59)
-    assert ids.shape == (1000, SEGMENT - 1) and _sharing(ids) <= 0.05
+    draws = stage_draws(SMALL, 0, list(range(1000)))["road"]
+    for speeds in (chain.window_speeds, None):  # speed-matched first pieces (the default) and uniform ones
+        ids = vehicle_road(SMALL, bank, draws, speeds).motion_ids  # (n, 59)
+        assert ids.shape == (1000, SEGMENT - 1) and _sharing(ids) <= 0.05
     rng = np.random.default_rng(0)  # whole windows: 1000 starts over the same bank
     b, a = rng.integers(0, SMALL.bank_size, 1000), rng.integers(1, SMALL.bank_steps - 200, 1000)
     assert _sharing((b * SMALL.bank_steps + a)[:, None] + np.arange(SEGMENT - 1)) > 0.5
+
+
+def test_every_switch_keeps_the_other_draws():
+    """Paired switches: turning a stage off (or on) leaves the words of every other stage, and of every other
+    field of its own stage, as they were for every sample; a stage switched off draws nothing."""
+    from synthtraj.samples import stage_draws
+
+    base = stage_draws(SMALL, 3, list(range(50)))
+    for switch in ("lidar_noise", "shift", "unreachable", "jitter", "match_speeds", "pull_away"):
+        other = stage_draws(replace(SMALL, **{switch: False}), 3, list(range(50)))
+        assert set(base) - set(other) <= {"noise", "shift", "unreachable", "jitter"}
+        for stage, fields in other.items():
+            for name, values in fields.items():
+                np.testing.assert_array_equal(values, base[stage][name], err_msg=f"{switch}: {stage}.{name}")
+
+
+def _speeds(samples) -> np.ndarray:
+    """Mean speed (m/s) of each sample's past + own future."""
+    own = np.stack([np.concatenate([s.past, s.futures[0]]) for s in samples])
+    return np.linalg.norm(np.diff(own, axis=1), axis=-1).mean(axis=1) * 10
+
+
+def test_matched_speeds_follow_the_real_windows(chain):
+    """--match-speeds: the samples' 6 s mean speeds follow the chain's real window speeds (KITTI train's)
+    closer than the chain's long run does: the quantiles of 300 samples within a fraction of those of the
+    real windows, and closer to them than with uniform first pieces. Only the vehicle's motion changes: the
+    same lane tags, the same number of wanted futures."""
+    matched = [s for s, _ in build_samples(SMALL, chain, 5, range(300))]
+    uniform = [s for s, _ in build_samples(replace(SMALL, match_speeds=False), chain, 5, range(300))]
+    q = np.linspace(0.05, 0.95, 19)
+    real = np.quantile(chain.window_speeds * 10, q)
+    err = [np.abs(np.quantile(_speeds(x), q) - real).mean() for x in (matched, uniform)]
+    assert err[0] < 1.0 and err[0] < 0.7 * err[1]  # m/s
+    assert [s.tags["lanes"] for s in matched] == [s.tags["lanes"] for s in uniform]
+
+
+def test_standing_vehicles_get_futures_that_pull_away(chain):
+    """--pull-away: a vehicle that stands through its past gets extra futures that go (they end at least
+    min_future_sep from the standing own future) where without it its continuations stand too and are
+    dropped; moving vehicles keep the same futures either way."""
+    on = [s for s, _ in build_samples(SMALL, chain, 6, range(300))]
+    off = [s for s, _ in build_samples(replace(SMALL, pull_away=False), chain, 6, range(300))]
+    standing = [i for i, s in enumerate(on) if np.linalg.norm(np.diff(s.past, axis=0), axis=1).max() < 0.1]
+    assert len(standing) > 50
+    extra_on = sum(len(on[i].futures) - 1 for i in standing)
+    extra_off = sum(len(off[i].futures) - 1 for i in standing)
+    assert extra_on > 0.5 * len(standing) and extra_off < 0.1 * len(standing)
+    for i in standing:
+        for f in on[i].futures[1:]:
+            assert np.linalg.norm(f[-1] - on[i].futures[0, -1]) >= SMALL.min_future_sep - 1e-3
+    moving = [i for i, s in enumerate(on) if np.linalg.norm(np.diff(s.past, axis=0), axis=1).min() > 0.3]
+    assert len(moving) > 30
+    for i in moving:
+        np.testing.assert_array_equal(on[i].futures, off[i].futures)
+        np.testing.assert_array_equal(on[i].map, off[i].map)
