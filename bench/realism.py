@@ -1,15 +1,13 @@
-"""Generator and chain variants against real data: the figures of data/README.md "Road widths (`--lanes`) and
-what the chain's motion still lacks" and "Tracker jitter (`--jitter`)", rerun side by side.
+"""Generator and chain variants against real data, side by side: the figures of data/README.md "Synthetic
+samples" (what each of 0.7.0's motion stages does), "Road widths (`--lanes`)" and the chain variants.
 
     python bench/realism.py REAL_SHARDS [--kitti KITTI_DIR] [--n 16000] [--seed 0] [--only NAME ...]
 
 REAL_SHARDS is a `synthtraj convert --split train --protocol clean` folder. Each variant generates --n samples
 (seed --seed) into a temporary folder and is measured by `synthtraj compare` against REAL_SHARDS (every
 future); the chain variants are refitted on KITTI train (--kitti, default $SYNTHTRAJ_KITTI) with the embedded
-chain's recipe and only the named setting changed. The lateral-jitter rows add Gaussian noise across each
-trajectory's direction to the measured tracks of the default set (scaled down below 2 m/s): a what-if on the
-statistics (the generator's `--jitter` transplants the real tracks' jitter instead). Prints one row per variant: the W1 (or difference) of each statistic
-and the real-vs-real reference.
+chain's recipe and only the named setting changed. Prints one row per variant: the W1 (or difference) of each
+statistic, and the real-vs-real reference.
 """
 
 from __future__ import annotations
@@ -29,21 +27,23 @@ from synthtraj.chain import MarkovChain, default_chain
 from synthtraj.engines import generate_dataset
 from synthtraj.samples import KITTI_LANES, GeneratorConfig
 
-HOLES_X13 = {"hole_cell2": 0.104, "hole_cell4": 0.091, "hole_cell8": 0.143}  # predictor.experiments.KITTI_MAPS
+HOLES_X108 = {"hole_cell2": 0.104, "hole_cell4": 0.091, "hole_cell8": 0.143}  # predictor.experiments.KITTI_MAPS
+HOLES_060 = {"hole_cell2": 0.08, "hole_cell4": 0.07, "hole_cell8": 0.11}  # 0.6.0's cell holes
 ROWS = ["speed", "acceleration", "yaw_rate", "net_turn", "turn_persistence", "stop_and_go", "slow_past",
-        "road_share", "road_width", "hole_share_0_30", "hole_share_30_60", "hole_share_60_90"]
+        "road_share", "road_width", "hole_share_0_30", "hole_share_30_60", "hole_share_60_90", "other_road"]
 # name: (generator overrides, chain: None = embedded, else (mirror, smooth))
 VARIANTS = {
     "default": ({}, None),
-    "lanes kitti": ({"lane_probs": KITTI_LANES}, None),
-    "lanes kitti, holes x1.3": ({"lane_probs": KITTI_LANES, **HOLES_X13}, None),
-    "tracker jitter (--jitter)": ({"jitter": True}, None),
-    "lanes kitti, holes x1.3, tracker jitter": ({"lane_probs": KITTI_LANES, **HOLES_X13, "jitter": True}, None),
+    "no speed matching (--no-match-speeds)": ({"match_speeds": False}, None),
+    "no pull-away (--no-pull-away)": ({"pull_away": False}, None),
+    "no tracker jitter (--no-jitter)": ({"jitter": False}, None),
+    "0.6.0's holes (--cell-holes 0.833)": (HOLES_060, None),
+    "0.6.0's generator (all four off)": ({"match_speeds": False, "pull_away": False, "jitter": False, **HOLES_060},
+                                         None),
+    "lanes kitti, holes x1.08": ({"lane_probs": KITTI_LANES, **HOLES_X108}, None),
     "chain mirrored": ({}, (True, 9)),
     "chain mirrored, smooth 3": ({}, (True, 3)),
-    "chain mirrored, smooth 1": ({}, (True, 1)),
 }
-JITTER = (0.002, 0.004, 0.006, 0.008)  # m
 
 
 def fit_variant(root: Path, mirror: bool, smooth: int) -> MarkovChain:
@@ -59,20 +59,12 @@ def fit_variant(root: Path, mirror: bool, smooth: int) -> MarkovChain:
                            {**prov, "mirror": str(mirror).lower()})
 
 
-def jittered(tracks: np.ndarray, sigma: float, seed: int = 0) -> compare.Measures:
-    """compare's motion statistics of tracks (T, 60, 2) with lateral noise of `sigma` m (full from 2 m/s up)."""
-    rng = np.random.default_rng(seed)
-    d = np.gradient(tracks, axis=1)
-    v = np.linalg.norm(d, axis=-1, keepdims=True)
-    lateral = np.stack([-d[..., 1], d[..., 0]], -1) / np.maximum(v, 1e-9)
-    scale = np.minimum(1.0, v * 10 / 2.0) * sigma  # (T, 60, 1) m
-    noisy = tracks + lateral * scale * rng.standard_normal(tracks.shape[:2])[..., None]
-    return compare.measure_tracks(noisy, [""] * len(noisy))
-
-
 def row(rep: dict) -> dict[str, float | None]:
+    """Each statistic's W1 or difference; for a share real data lacks (other_road), the synthetic share."""
     by = {e["name"]: e for e in rep["statistics"]}
-    return {k: by[k].get("w1", by[k].get("difference")) for k in ROWS if k in by}
+    out = {k: by[k].get("w1", by[k].get("difference")) for k in ROWS if k in by}
+    return {k: by[k]["synthetic"] if v is None and isinstance(by[k].get("synthetic"), float) else v
+            for k, v in out.items()}
 
 
 def main() -> None:
@@ -81,7 +73,7 @@ def main() -> None:
     ap.add_argument("--kitti", type=Path, default=os.environ.get("SYNTHTRAJ_KITTI"))
     ap.add_argument("--n", type=int, default=16000)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--only", nargs="*", default=list(VARIANTS) + ["jitter"])
+    ap.add_argument("--only", nargs="*", default=list(VARIANTS))
     args = ap.parse_args()
     cfg = compare.CompareConfig()
     real = compare.measure_dir(args.real, cfg, None)
@@ -105,26 +97,12 @@ def main() -> None:
                           for e in rep["statistics"]}
             print(f"| {name} | " + " | ".join(f"{v:.3f}" if v is not None else "–" for v in row(rep).values())
                   + f" | ({time.perf_counter() - t:.0f} s)")
-            if name == "default" and "jitter" in args.only:
-                tracks = _tracks(out)
-                for sigma in JITTER:
-                    m = jittered(tracks, sigma)
-                    w = [compare.w1(real.values[k], m.values[k]) for k in ("speed", "acceleration", "yaw_rate")]
-                    print(f"| default + lateral jitter {sigma * 1000:.0f} mm | "
-                          + " | ".join(f"{v:.3f}" for v in w) + " |" + " |" * (len(ROWS) - 3))
             shutil.rmtree(out, ignore_errors=True)
         if ref:
             print("| real halves (reference) | " + " | ".join(f"{ref[k]:.3f}" if ref.get(k) is not None else "–"
                                                           for k in ROWS) + " |")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _tracks(path: Path) -> np.ndarray:
-    """(T, 60, 2) metres: past + each future of every sample of a shard folder."""
-    from synthtraj.shards import ShardReader
-
-    return np.stack([np.concatenate([s.past, f]).astype(np.float64) for s in ShardReader(path) for f in s.futures])
 
 
 if __name__ == "__main__":

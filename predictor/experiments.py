@@ -296,20 +296,23 @@ def kitti_shards(kitti: Path, work: Path, split: str, protocol: str = "mantra") 
 
 def chain_for(run: Run, kitti: Path, work: Path):
     """The embedded chain for its own settings (C = 80, N = 2); others are fitted on the KITTI train split and
-    cached."""
+    cached (a cached file from before chain version 4, without window speeds, is refitted)."""
     from synthtraj import kitti as kitti_mod
     from synthtraj.chain import MarkovChain, default_chain
 
     if run.embedded_chain():
         return default_chain()
     path = work / f"chain-C{run.chain_clusters}-N{run.chain_order}.npz"
-    if not path.exists():  # the embedded chain's recipe (split, classes, seed) with this run's C and N
-        base = default_chain()
-        prov = base.meta.get("provenance", {})
-        split, classes = prov.get("split", "train"), prov.get("classes", "vehicles")
-        tracks = [t.xy for t in kitti_mod.load_tracks(kitti, split, kitti_mod.resolve_classes(classes))]
-        cfg = replace(base.config, clusters=run.chain_clusters, order=run.chain_order)
-        MarkovChain.fit(tracks, cfg, kitti_mod.source_hashes(kitti), prov).save(path)
+    if path.exists():
+        chain = MarkovChain.load(path)
+        if chain.window_speeds is not None:  # else fitted by a synthtraj before 0.7.0: refit
+            return chain
+    base = default_chain()  # the embedded chain's recipe (split, classes, seed) with this run's C and N
+    prov = base.meta.get("provenance", {})
+    split, classes = prov.get("split", "train"), prov.get("classes", "vehicles")
+    tracks = [t.xy for t in kitti_mod.load_tracks(kitti, split, kitti_mod.resolve_classes(classes))]
+    cfg = replace(base.config, clusters=run.chain_clusters, order=run.chain_order)
+    MarkovChain.fit(tracks, cfg, kitti_mod.source_hashes(kitti), prov).save(path)
     return MarkovChain.load(path)
 
 
