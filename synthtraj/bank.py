@@ -5,8 +5,11 @@ their other roads from.
 trajectories fresh, so a run draws `size` trajectories once per process (a function of chain, seed and size
 only). A sample's own motion is spliced from `piece`-step pieces of the bank: each next piece starts where
 the bank's vehicle had the speed and the 1 s turn with which the last piece ended (`pick`), so the joins keep
-the chain's speed and turn and no two samples share their motion (a 16k run has 0.4 % of samples sharing 30
+the chain's speed and turn and no two samples share their motion (a 16k run has 1.2 % of samples sharing 30
 of their 59 segment steps with another, against 94.8 % for windows cut whole from a 1024-trajectory bank).
+Two more tables serve 0.7.0's motion: starts by the mean speed of the next WINDOW steps (`first_starts`: a
+sample's first piece at a real window's speed) and the starts where a standing vehicle pulls away
+(`pull_away`: a standing vehicle's extra futures).
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ TURN_STEPS = 10  # steps (1 s) over which the turn before a start is measured
 TURN_BINS = 16  # starts are grouped by that turn into bins of equal count
 KEY_SPAN = 1000.0  # start key = turn bin * KEY_SPAN + speed before the start (speeds are < 100 m/step)
 WINDOW = 100  # longest window cut from one start (steps); also the span a start's speed is averaged over
-NEAREST = 32  # a speed-matched first start is one of the this many starts of closest mean speed
+NEAREST = 32  # a speed-matched first start is one of this many starts of closest mean speed
 GO_STILL = 0.1  # m/step (1 m/s, the chain's still steps): a vehicle this slow throughout stands
 GO_STEPS, GO_DISTANCE = 40, 5.0  # a pull-away start travels more than GO_DISTANCE m in GO_STEPS steps (4 s)
 GO_MOVING, GO_STOP = 0.2, 0.05  # m/step (2 and 0.5 m/s, compare's moving and stopped): once moving, no stop
@@ -151,10 +154,10 @@ def motion(bank: TrajectoryBank, start: np.ndarray, length: int, heading: np.nda
 def splice(bank: TrajectoryBank, u_first: np.ndarray, u_next: np.ndarray, length: int, piece: int,
            first: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Motion of `length` steps per row from pieces of `piece` steps: the first at a uniform bank start
-    (u_first (n,)) or at the given starts `first` (n, 2), each next one (u_next (n, P-1)) at a start that
-    matches the speed and the 1 s turn where the last one ended. Returns speeds (n, length) m/step, headings (n, length) radians and the bank step
-    each step was taken from (n, length) int64 (trajectory * L + step: what tells whether two samples share
-    motion)."""
+    (u_first (n,)) or at the given starts `first` (n, 2; first_starts), each next one (u_next (n, P-1)) at a
+    start that matches the speed and the 1 s turn where the last one ended. Returns speeds (n, length)
+    m/step, headings (n, length) radians and the bank step each step was taken from (n, length) int64
+    (trajectory * L + step: what tells whether two samples share motion)."""
     n_pieces = -(-length // piece)
     n = len(u_first)
     start = (bank.starts[np.minimum((u_first * len(bank.starts)).astype(np.int64), len(bank.starts) - 1)]

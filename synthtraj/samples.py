@@ -2,29 +2,31 @@
 
 The recipe (paper, DESIGN.md "Maps and samples"), one function per stage, called in this order by
 `iter_samples`:
-1. `vehicle_road`: the vehicle's motion, spliced from pieces of the run's chain bank (bank.splice), holds
-   the 60-point segment (20 past + 40 future); its road is that motion prolonged straight at both ends so it
-   leaves the map ("roads are born from agents' paths"), one or two lanes wide. Everything is then in the
-   road frame: origin at the present, past[-5] on the -y axis.
-2. `extra_futures`: up to b - 1 forks ahead of the vehicle, within its 4 s reach, each with a future that
-   leaves on the fork's road (a chain continuation that steers off at a bounded lateral acceleration); a
-   future is kept when it ends farther than a lane width from the vehicle's own path (prolonged), so every
-   fork ahead carries a future and every future its own road. b = 1 is a road without intersections.
+1. `vehicle_road`: the vehicle's motion, spliced from pieces of the run's chain bank (bank.splice), its first
+   piece where the chain's next 10 s average a real window's speed (--match-speeds, bank.first_starts),
+   holds the 60-point segment (20 past + 40 future); its road is that motion prolonged straight at both ends
+   so it leaves the map ("roads are born from agents' paths"), one or two lanes wide. Everything is then in
+   the road frame: origin at the present, past[-5] on the -y axis.
+2. `extra_futures`: up to max_futures - 1 more futures leaving the own one 0.2-1.5 s ahead: chain
+   continuations from that point (the paper's mechanism; a standing vehicle's pull away, --pull-away), or
+   with --fork-share a share of them steering onto a fork road of their own. Kept when they end at least
+   min_future_sep from the others; one that ends off the vehicle's path gets its road.
 3. `forks`: the other intersections of the b - 1 (forks, T junctions and crossroads) start at points of the
-   vehicle's road away from its future: behind the vehicle or beyond its reach.
+   vehicle's road away from its future: behind the vehicle or beyond its reach. b = 1 is a road without
+   intersections.
 4. `unreachable_roads`: road fragments that touch no other road (checked on a coarse grid).
 5. `shift_offset`: the trajectory shifted across its road, biased to the driver's right (-x canonical, as
    measured on real KITTI samples): the map moves, the trajectory stays in the canonical frame.
 6. `rasterise`: roads and sidewalks planned as strokes and drawn (maps).
 7. `noise_windows`: holes like those of KITTI's LiDAR maps (maps.apply_holes), applied to each map as it is
    drawn.
-8. `add_jitter` (--jitter, off by default): a real window's sideways tracker jitter on the trajectories, the
-   frame re-taken from the jittered past (the map stays, as with real tracks).
+8. `add_jitter` (on by default, --no-jitter): a real window's sideways tracker jitter on the trajectories,
+   the frame re-taken from the jittered past (the map stays, as with real tracks).
 
 Sample i depends only on (config, chain, seed, i). Each stage draws from its own random stream (`_stream`:
 sample i owns a fixed stretch of the stage's PCG64 stream, a function of seed and i only), so switching a
-stage off (--no-lidar-noise, --no-unreachable, --no-shift) or on (--jitter) leaves every other draw of every sample as it
-was: the switches are paired. The bank is a function of (chain, seed, bank size); every array operation of
+stage off (--no-lidar-noise, --no-unreachable, --no-shift, --no-jitter, --no-match-speeds, --no-pull-away)
+leaves every other draw of every sample as it was: the switches are paired. The bank is a function of (chain, seed, bank size); every array operation of
 a batch acts on each sample's own rows. So the same seed gives the same samples for any number of workers,
 and an interrupted run can resume.
 """
