@@ -26,8 +26,8 @@ The recipe (paper, DESIGN.md "Maps and samples"), one function per stage, called
 Sample i depends only on (config, chain, seed, i). Each stage draws from its own random stream (`_stream`:
 sample i owns a fixed stretch of the stage's PCG64 stream, a function of seed and i only), so switching a
 stage off (--no-lidar-noise, --no-unreachable, --no-shift, --no-jitter, --no-match-speeds, --no-pull-away)
-leaves every other draw of every sample as it was: the switches are paired. The bank is a function of (chain, seed, bank size); every array operation of
-a batch acts on each sample's own rows. So the same seed gives the same samples for any number of workers,
+leaves every other draw of every sample as it was: the switches are paired. The bank is a function of (chain,
+seed, bank size); every array operation of a batch acts on each sample's own rows. So the same seed gives the same samples for any number of workers,
 and an interrupted run can resume.
 """
 
