@@ -167,8 +167,9 @@ def group_rows(owner: np.ndarray, thick: np.ndarray) -> tuple[np.ndarray, list[t
     order = np.argsort(key, kind="stable")
     key = key[order]
     starts = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
-    ends = [*starts[1:].tolist(), len(order)]
-    return order, [(v // span, v % span, slice(a, b)) for v, a, b in zip(key[starts].tolist(), starts.tolist(), ends)]
+    bounds = [*starts.tolist(), len(order)]
+    o, t = np.divmod(key[starts].astype(np.int64), span)
+    return order, list(zip(o.tolist(), t.tolist(), map(slice, bounds[:-1], bounds[1:])))
 
 
 def _group(plans: list[MapPlan], label: int, owner: np.ndarray, thick: np.ndarray, polys: np.ndarray) -> None:

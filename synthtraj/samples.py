@@ -332,10 +332,13 @@ def vehicle_road(config: GeneratorConfig, bank: TrajectoryBank, d: dict, speeds:
 
 def _distance_to_path(points: np.ndarray, path: np.ndarray) -> np.ndarray:
     """Distances (n, k) metres of points (n, k, 2) to the polylines path (n, m, 2)."""
-    a, ab = path[:, None, :-1], np.diff(path, axis=1)[:, None]  # (n, 1, m-1, 2)
-    ap = points[:, :, None] - a
-    t = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0, 1)
-    return np.linalg.norm(ap - t[..., None] * ab, axis=-1).min(axis=2)
+    # x and y apart (the same sums as over a last axis of 2, a third of the time): (n, k, m-1) each
+    ax, ay = path[:, None, :-1, 0], path[:, None, :-1, 1]
+    bx, by = np.diff(path[..., 0], axis=1)[:, None], np.diff(path[..., 1], axis=1)[:, None]
+    px, py = points[..., 0, None] - ax, points[..., 1, None] - ay
+    t = np.clip((px * bx + py * by) / np.maximum(bx * bx + by * by, 1e-12), 0, 1)
+    dx, dy = px - t * bx, py - t * by
+    return np.sqrt(dx * dx + dy * dy).min(axis=2)
 
 
 def own_path(vehicle: Vehicle) -> np.ndarray:
