@@ -6,8 +6,9 @@ Prints, measured in one run on this machine:
   1. one process, CPU time (time.process_time, robust to other load): microseconds per sample of the whole
      pipeline (batched generation, encode, MCAP + zstd, write one shard) and of the raster floor (only
      drawing and packing the same samples' strokes, planned beforehand and untimed, and zstd-compressing the
-     maps as shards store them: with their LiDAR holes, four labels a byte; the ratio to the earlier floor,
-     which compressed the drawn maps without holes, is printed beside),
+     maps as shards store them: with their LiDAR holes, four labels a byte, at level 3, the `mcap` writer's
+     default, a fixed reference; the ratio to the floor at our writer's own level, ZSTD_LEVEL, is printed
+     beside),
      alternated round by round (medians, and the range of the rounds' ratios; target <= 2), the projected
      2-core rate 2 / (CPU s/sample), and what a process computes once (chain bank, noise texture);
   2. end to end: generate_dataset with --workers processes (what `synthtraj generate --n N --branching 5`
@@ -46,6 +47,7 @@ from synthtraj.chain import default_chain
 from synthtraj.codec import pack_map
 from synthtraj.engines import generate_dataset
 from synthtraj.maps import draw
+from synthtraj.mcap_writer import zstd_params
 from synthtraj.samples import GeneratorConfig, build_samples
 from synthtraj.shards import ShardReader
 
@@ -63,12 +65,11 @@ def planned(chain, seed: int, lo: int, hi: int) -> tuple[list, list[bytes]]:
     return plans, stored
 
 
-def floor_pass(plans: list, stored: list[bytes] | None, cctx: zstandard.ZstdCompressor) -> None:
-    """The raster floor of these samples: draw and pack each map, and zstd-compress the map the shard stores
-    (`stored`; None: the drawn map itself, without the LiDAR holes, cheaper to compress: the floor before)."""
-    for i, plan in enumerate(plans):
-        packed = pack_map(draw(plan))[0]
-        cctx.compress(packed if stored is None else stored[i])
+def floor_pass(plans: list, stored: list[bytes], cctx: zstandard.ZstdCompressor) -> None:
+    """The raster floor of these samples: draw and pack each map, and zstd-compress the map the shard stores."""
+    for plan, kept in zip(plans, stored):
+        pack_map(draw(plan))
+        cctx.compress(kept)
 
 
 def _floor_task(args: tuple[int, int, int]) -> float:
@@ -96,7 +97,7 @@ def cpu_per_sample(n: int, out: Path, seed: int = 1,
     """CPU microseconds per sample in this process (time.process_time: robust to other load, unlike wall
     time): the whole pipeline into one shard (generate, encode, MCAP + zstd, write) and the raster floor on
     the same samples' strokes (planned beforehand, untimed). Rounds alternate so both see the same load; the
-    medians, each round's ratio and the median ratio to the earlier floor (drawn maps compressed) are
+    medians, each round's ratio and the median ratio to the floor compressed at the writer's level are
     returned (this machine's speed drifts by tens of percent within a minute). What a process computes once
     (the chain bank, the noise texture) is timed apart, in ms."""
     from synthtraj.engines import run_metadata
@@ -114,18 +115,19 @@ def cpu_per_sample(n: int, out: Path, seed: int = 1,
     once["noise texture"] = (time.process_time() - t) * 1e3
     out.mkdir(parents=True, exist_ok=True)
     plans, stored = planned(chain, seed, 0, n)
-    cctx = zstandard.ZstdCompressor(level=3)
-    full, floor_t, drawn_t = [], [], []
+    reference = zstandard.ZstdCompressor(level=3)
+    ours = zstandard.ZstdCompressor(compression_params=zstd_params())
+    full, floor_t, ours_t = [], [], []
     for _ in range(rounds):
         t = time.process_time()
         write_shard(out, 0, generate_samples(CONFIG, chain, seed, 0, n), run_metadata(CONFIG, chain, seed, n, n))
         full.append((time.process_time() - t) / n * 1e6)
-        for spent, maps in ((floor_t, stored), (drawn_t, None)):
+        for spent, cctx in ((floor_t, reference), (ours_t, ours)):
             t = time.process_time()
-            floor_pass(plans, maps, cctx)
+            floor_pass(plans, stored, cctx)
             spent.append((time.process_time() - t) / n * 1e6)
-    before = float(np.median([a / b for a, b in zip(full, drawn_t)]))
-    return float(np.median(full)), float(np.median(floor_t)), [a / b for a, b in zip(full, floor_t)], before, once
+    at_ours = float(np.median([a / b for a, b in zip(full, ours_t)]))
+    return float(np.median(full)), float(np.median(floor_t)), [a / b for a, b in zip(full, floor_t)], at_ours, once
 
 
 def read_cpu(path: Path, rounds: int = 3) -> float:
@@ -185,8 +187,7 @@ def integrity_cost(path: Path, rounds: int = 3) -> tuple[float, float]:
     chunks = _chunk_records(path / shard_name(0))
     with open(path / shard_name(0), "rb") as f:
         n = make_reader(f).get_summary().statistics.message_count
-    ctx = {ck: zstandard.ZstdCompressor(compression_params=zstandard.ZstdCompressionParameters.from_level(
-        3, source_size=1 << 17, write_checksum=ck)) for ck in (False, True)}
+    ctx = {ck: zstandard.ZstdCompressor(compression_params=zstd_params(checksum=ck)) for ck in (False, True)}
     spent = {False: 0.0, True: 0.0, "crc": 0.0}
     for _ in range(rounds):
         for ck in (False, True):
@@ -265,11 +266,11 @@ def main() -> None:
           f"n: {args.n}, branching 5, max futures 5, load average before: {os.getloadavg()[0]:.2f}")
     out = Path(tempfile.mkdtemp(prefix="synthtraj-bench-"))
     try:
-        full, fl_cpu, ratios, before, once = cpu_per_sample(args.cpu_n, out / "cpu")
+        full, fl_cpu, ratios, at_ours, once = cpu_per_sample(args.cpu_n, out / "cpu")
         print(f"one process    {full:8.0f} us CPU/sample pipeline, {fl_cpu:.0f} us CPU/sample raster floor "
-              f"(draw + pack + zstd of the stored map), medians of {len(ratios)} alternating rounds: "
+              f"(draw + pack + zstd level 3 of the stored map), medians of {len(ratios)} alternating rounds: "
               f"{np.median(ratios):.2f} x floor (rounds {min(ratios):.2f}-{max(ratios):.2f}; target <= 2); "
-              f"{before:.2f} x the floor that compresses the drawn maps (no holes) instead")
+              f"{at_ours:.2f} x the floor compressed at the writer's level instead")
         costs = ", ".join(f"{k} {v:.0f} ms" for k, v in once.items())
         print(f"once a process {costs} (outside the figures above; "
               f"{sum(once.values()) * 1e3 / (args.n / args.workers):.0f} us/sample over --n on --workers)")

@@ -4,9 +4,10 @@ caller's buffers, and are copied once, when the chunk is joined for compression.
 The file layout is the one `mcap.writer.Writer` writes with chunking, statistics, chunk and metadata indexes
 and summary offsets (header, chunks each followed by their message index, metadata, data end, summary with
 schemas, channels, statistics, chunk indexes, metadata indexes and summary offsets, footer), so any MCAP reader
-reads it. The non-message records are written with the `mcap` package's record classes. Chunks are zstd level 3
-with parameters for the size of one message (a map: ~128 KiB), which is both faster and a little smaller than
-the defaults for a 1 MiB input. Each chunk's zstd frame carries a content checksum (xxhash64 of the chunk's
+reads it. The non-message records are written with the `mcap` package's record classes. Chunks are zstd level 1
+(ZSTD_LEVEL) with parameters for a ~128 KiB input: on these packed maps that compresses faster than level 3
+(the `mcap` writer's default), decompresses ~2x faster and is ~3 % smaller (data/README.md "Sizes and
+speed"). Each chunk's zstd frame carries a content checksum (xxhash64 of the chunk's
 records), which every zstd decoder, and so every MCAP reader, checks when it decompresses the chunk: a changed
 byte in a chunk fails to decompress instead of decoding silently wrong. The MCAP chunk CRC (CRC32 of the same
 records) is left at 0 ("not computed" in the spec): zlib's CRC32 costs as much as the compression itself
@@ -40,6 +41,15 @@ from mcap.records import (
 MAGIC = b"\x89MCAP0\r\n"
 _MESSAGE = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 _MESSAGE_INDEX = struct.Struct("<BQHI")  # opcode, record length, channel id, entries length
+ZSTD_LEVEL = 1  # measured on 600 samples' chunks: 55 / 23 us per sample to compress / decompress and 3663
+# bytes, against 69 / 44 us and 3777 bytes at level 3
+
+
+def zstd_params(message_size: int = 1 << 17, checksum: bool = True) -> zstandard.ZstdCompressionParameters:
+    """The chunk compressor's parameters: ZSTD_LEVEL tuned for inputs of `message_size` bytes, with the
+    frame's content checksum unless `checksum` is False (bench/generate.py measures its cost)."""
+    return zstandard.ZstdCompressionParameters.from_level(ZSTD_LEVEL, source_size=message_size,
+                                                          write_checksum=checksum)
 
 
 class McapWriter:
@@ -53,8 +63,7 @@ class McapWriter:
         self.stream = stream
         self.schema, self.channel = schema, channel
         self.chunk_size = chunk_size
-        params = zstandard.ZstdCompressionParameters.from_level(3, source_size=message_size, write_checksum=True)
-        self._zstd = zstandard.ZstdCompressor(compression_params=params)
+        self._zstd = zstandard.ZstdCompressor(compression_params=zstd_params(message_size))
         self._chunk_indexes: list[ChunkIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
         self._count = 0
