@@ -5,13 +5,13 @@ The file layout is the one `mcap.writer.Writer` writes with chunking, statistics
 and summary offsets (header, chunks each followed by their message index, metadata, data end, summary with
 schemas, channels, statistics, chunk indexes, metadata indexes and summary offsets, footer), so any MCAP reader
 reads it. The non-message records are written with the `mcap` package's record classes. Chunks are zstd level 1
-(ZSTD_LEVEL) with parameters for a ~128 KiB input: on these packed maps that compresses faster than level 3
-(the `mcap` writer's default), decompresses ~2x faster and is ~3 % smaller (data/README.md "Sizes and
-speed"). Each chunk's zstd frame carries a content checksum (xxhash64 of the chunk's
-records), which every zstd decoder, and so every MCAP reader, checks when it decompresses the chunk: a changed
-byte in a chunk fails to decompress instead of decoding silently wrong. The MCAP chunk CRC (CRC32 of the same
-records) is left at 0 ("not computed" in the spec): zlib's CRC32 costs as much as the compression itself
-(bench/generate.py measures both), and the zstd checksum already covers those bytes.
+(ZSTD_LEVEL) with parameters for a ~128 KiB input: on these packed maps that writes faster than level 3
+(the `mcap` writer's default) and ~3 % smaller, and decompresses as fast (data/README.md "Sizes and speed").
+Each chunk's zstd frame carries a content checksum (xxhash64 of the chunk's records), which every zstd
+decoder, and so every MCAP reader, checks when it decompresses the chunk: a changed byte in a chunk fails to
+decompress instead of decoding silently wrong. The MCAP chunk CRC (CRC32 of the same records) is left at 0
+("not computed" in the spec): zlib's CRC32 costs as much as the compression itself (bench/generate.py
+measures both), and the zstd checksum already covers those bytes.
 """
 
 from __future__ import annotations
@@ -41,8 +41,8 @@ from mcap.records import (
 MAGIC = b"\x89MCAP0\r\n"
 _MESSAGE = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 _MESSAGE_INDEX = struct.Struct("<BQHI")  # opcode, record length, channel id, entries length
-ZSTD_LEVEL = 1  # measured on 600 samples' chunks: 55 / 23 us per sample to compress / decompress and 3663
-# bytes, against 69 / 44 us and 3777 bytes at level 3
+ZSTD_LEVEL = 1  # one 2000-sample shard: 107 us CPU per sample to write and 3727 B, against 123 us and 3841 B at
+# level 3; decompression the same (20.5 against 20.9 us per sample)
 
 
 def zstd_params(message_size: int = 1 << 17, checksum: bool = True) -> zstandard.ZstdCompressionParameters:
