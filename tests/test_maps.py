@@ -12,6 +12,7 @@ from synthtraj.maps import (
     Holes,
     cell_masks,
     draw,
+    group_rows,
     lidar_noise,
     pixel_keep,
     plan_roads,
@@ -113,3 +114,21 @@ def test_render_grid_colours(tmp_path):
     assert red.any() and green.any()
     # the vehicle drives up the picture: the future (green) lies above the past (red)
     assert np.flatnonzero(green.any(1)).mean() < np.flatnonzero(red.any(1)).mean()
+
+
+def test_group_rows_partitions_rows_by_owner_and_thickness():
+    rng = np.random.default_rng(0)
+    for owner, thick in [(rng.integers(0, 5, 300), rng.integers(1, 9, 300)),  # 16-bit keys: a radix sort
+                         (rng.integers(0, 3, 200), rng.integers(1, 40000, 200))]:  # wider keys
+        order, groups = group_rows(owner, thick)
+        assert sorted(order.tolist()) == list(range(len(owner)))  # a permutation
+        assert len(groups) == len(set(zip(owner.tolist(), thick.tolist())))
+        covered = []
+        for o, t, rows in groups:
+            members = order[rows]
+            assert (owner[members] == o).all() and (thick[members] == t).all()
+            assert (np.diff(members) > 0).all()  # stable: each group keeps the rows' order
+            covered += members.tolist()
+        assert sorted(covered) == list(range(len(owner)))
+    order, groups = group_rows(np.zeros(0, np.int64), np.zeros(0, np.int64))
+    assert len(order) == 0 and groups == []

@@ -454,3 +454,23 @@ def test_standing_vehicles_get_futures_that_pull_away(chain):
     for i in moving:
         np.testing.assert_array_equal(on[i].futures, off[i].futures)
         np.testing.assert_array_equal(on[i].map, off[i].map)
+
+
+def test_distance_to_path_is_the_nearest_segment_distance():
+    from synthtraj.samples import _distance_to_path
+
+    rng = np.random.default_rng(3)
+    path = np.cumsum(rng.normal(size=(4, 12, 2)), axis=1)  # (n, m, 2) metres
+    points = rng.normal(scale=4.0, size=(4, 5, 2))
+    got = _distance_to_path(points, path)
+    for i in range(4):
+        for k in range(5):
+            p, best = points[i, k], np.inf
+            for a, b in zip(path[i, :-1], path[i, 1:]):  # point-to-segment, one segment at a time
+                t = np.clip(np.dot(p - a, b - a) / max(np.dot(b - a, b - a), 1e-12), 0, 1)
+                best = min(best, float(np.linalg.norm(p - (a + t * (b - a)))))
+            assert got[i, k] == pytest.approx(best, abs=1e-9)
+    # a point on the path is at distance 0; one beside a straight path at its offset
+    line = np.stack([np.zeros(5), np.arange(5.0)], axis=1)[None]
+    np.testing.assert_allclose(_distance_to_path(np.array([[[0.0, 2.5], [3.0, 1.0], [0.0, 7.0]]]), line),
+                               [[0.0, 3.0, 3.0]], atol=1e-12)
