@@ -27,8 +27,8 @@ Sample i depends only on (config, chain, seed, i). Each stage draws from its own
 sample i owns a fixed stretch of the stage's PCG64 stream, a function of seed and i only), so switching a
 stage off (--no-lidar-noise, --no-unreachable, --no-shift, --no-jitter, --no-match-speeds, --no-pull-away)
 leaves every other draw of every sample as it was: the switches are paired. The bank is a function of (chain,
-seed, bank size); every array operation of a batch acts on each sample's own rows. So the same seed gives the same samples for any number of workers,
-and an interrupted run can resume.
+seed, bank size); every array operation of a batch acts on each sample's own rows. So the same seed gives the
+same samples for any number of workers, and an interrupted run can resume.
 """
 
 from __future__ import annotations
