@@ -142,9 +142,9 @@ def encode_parts(sample: Sample) -> tuple[list, int]:
     m = np.ascontiguousarray(sample.map, dtype=np.uint8)
     past = np.ascontiguousarray(sample.past, dtype="<f4")
     futures = np.ascontiguousarray(sample.futures, dtype="<f4")
-    tags = sorted((k.encode(), v.encode()) for k, v in sample.tags.items())
-    if m.ndim != 2 or m.size == 0 or past.size == 0 or futures.ndim < 2 or futures[0].size == 0 or not all(
-            k and v for k, v in tags) or not sample.source:
+    tags = _tag_entries(tuple(sorted(sample.tags.items())))
+    if m.ndim != 2 or m.size == 0 or past.size == 0 or futures.ndim < 2 or futures[0].size == 0 or tags is None \
+            or not sample.source:
         data = _encode_upb(sample)
         return [data], len(data)
     index = int(sample.index)
@@ -155,8 +155,7 @@ def encode_parts(sample: Sample) -> tuple[list, int]:
     fut_head = _traj_head(b"\x42", futures[0].size)
     for f in futures:
         tail += [fut_head, f.tobytes()]
-    tail += [_tag_entry(k, v) for k, v in tags]
-    tail += [b"\x50" + _varint(bits)] if bits else []
+    tail += [tags, b"\x50" + _varint(bits)] if bits else [tags]
     tail = b"".join(tail)
     return [head, packed, tail], len(head) + packed.size + len(tail)
 
@@ -177,6 +176,15 @@ def _traj_head(tag: bytes, floats: int) -> bytes:
 
 
 @functools.lru_cache(maxsize=4096)
+@functools.lru_cache(maxsize=4096)
+def _tag_entries(items: tuple[tuple[str, str], ...]) -> bytes | None:
+    """Field 9 of tags (key, value) sorted by key (a sample's tags repeat: cached); None when a key or a value
+    is empty (the protobuf runtime encodes those)."""
+    if not all(k and v for k, v in items):
+        return None
+    return b"".join(_tag_entry(k.encode(), v.encode()) for k, v in items)
+
+
 def _tag_entry(k: bytes, v: bytes) -> bytes:
     """One map<string, string> entry of field 9."""
     entry = b"\x0a" + _varint(len(k)) + k + b"\x12" + _varint(len(v)) + v

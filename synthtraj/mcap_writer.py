@@ -43,13 +43,15 @@ _MESSAGE = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequen
 _MESSAGE_INDEX = struct.Struct("<BQHI")  # opcode, record length, channel id, entries length
 ZSTD_LEVEL = 1  # one 2000-sample shard: 107 us CPU per sample to write and 3727 B, against 123 us and 3841 B at
 # level 3; decompression the same (20.5 against 20.9 us per sample)
+ZSTD_TUNING = {"hash_log": 11, "min_match": 7}  # level 1's hash table (13) and match length (6) changed: on the
+# packed maps ~8 % less CPU to compress and ~2 % smaller synthetic chunks, KITTI's within 1 % (data/README.md)
 
 
 def zstd_params(message_size: int = 1 << 17, checksum: bool = True) -> zstandard.ZstdCompressionParameters:
     """The chunk compressor's parameters: ZSTD_LEVEL tuned for inputs of `message_size` bytes, with the
     frame's content checksum unless `checksum` is False (bench/generate.py measures its cost)."""
     return zstandard.ZstdCompressionParameters.from_level(ZSTD_LEVEL, source_size=message_size,
-                                                          write_checksum=checksum)
+                                                          write_checksum=checksum, **ZSTD_TUNING)
 
 
 class McapWriter:
