@@ -9,7 +9,9 @@ Prints, measured in one run on this machine:
      maps as shards store them: with their LiDAR holes, four labels a byte, at level 3, the `mcap` writer's
      default, a fixed reference; the ratio to the floor at our writer's own level, ZSTD_LEVEL, is printed
      beside),
-     alternated round by round (medians, and the range of the rounds' ratios; target <= 2), the projected
+     alternated round by round (medians, and the range of the rounds' ratios; target <= 2), and interleaved
+     block by block (the floor of each 100-sample batch timed just before the pipeline makes that batch, and
+     taken out of the pipeline's time: both see the same moment of this machine's drifting speed), the projected
      2-core rate 2 / (CPU s/sample), and what a process computes once (chain bank, noise texture);
   2. end to end: generate_dataset with --workers processes (what `synthtraj generate --n N --branching 5`
      runs), wall-clock samples/s and the floor's wall-clock rate over the same processes: measured under
@@ -92,18 +94,44 @@ def floor(n: int, workers: int, seed: int = 0, block: int = 1000) -> float:
     return n / (sum(times) / workers)
 
 
+def interleaved_ratio(chain, n: int, out: Path, plans: list, stored: list[bytes], cctx: zstandard.ZstdCompressor,
+                      seed: int = 1) -> float:
+    """Pipeline / floor CPU of one shard of n samples with the floor of each batch of BATCH samples timed just
+    before the pipeline makes that batch (and taken out of the shard's time): the two share every moment of
+    this machine's drift, which alternating whole rounds does not."""
+    from synthtraj.engines import run_metadata
+    from synthtraj.samples import BATCH, generate_samples
+    from synthtraj.shards import shard_name, write_shard
+
+    spent = 0.0
+
+    def batches():
+        nonlocal spent
+        for lo in range(0, n, BATCH):
+            t = time.process_time()
+            floor_pass(plans[lo : lo + BATCH], stored[lo : lo + BATCH], cctx)
+            spent += time.process_time() - t
+            yield from generate_samples(CONFIG, chain, seed, lo, min(n, lo + BATCH))
+
+    (out / shard_name(0)).unlink(missing_ok=True)  # a run writes new files: no old one to free in the rename
+    t = time.process_time()
+    write_shard(out, 0, batches(), run_metadata(CONFIG, chain, seed, n, n))
+    return (time.process_time() - t - spent) / spent
+
+
 def cpu_per_sample(n: int, out: Path, seed: int = 1,
-                   rounds: int = 6) -> tuple[float, float, list[float], float, dict]:
+                   rounds: int = 6) -> tuple[float, float, list[float], float, list[float], dict]:
     """CPU microseconds per sample in this process (time.process_time: robust to other load, unlike wall
     time): the whole pipeline into one shard (generate, encode, MCAP + zstd, write) and the raster floor on
     the same samples' strokes (planned beforehand, untimed). Rounds alternate so both see the same load; the
     medians, each round's ratio and the median ratio to the floor compressed at the writer's level are
-    returned (this machine's speed drifts by tens of percent within a minute). What a process computes once
-    (the chain bank, the noise texture) is timed apart, in ms."""
+    returned (this machine's speed drifts by tens of percent within a minute), then each round's
+    interleaved ratio (`interleaved_ratio`). What a process computes once (the chain bank, the noise texture)
+    is timed apart, in ms."""
     from synthtraj.engines import run_metadata
     from synthtraj.maps import noise_texture
     from synthtraj.samples import generate_samples
-    from synthtraj.shards import write_shard
+    from synthtraj.shards import shard_name, write_shard
 
     chain = default_chain()
     once = {}
@@ -117,8 +145,10 @@ def cpu_per_sample(n: int, out: Path, seed: int = 1,
     plans, stored = planned(chain, seed, 0, n)
     reference = zstandard.ZstdCompressor(level=3)
     ours = zstandard.ZstdCompressor(compression_params=zstd_params())
-    full, floor_t, ours_t = [], [], []
+    full, floor_t, ours_t, mixed = [], [], [], []
     for _ in range(rounds):
+        mixed.append(interleaved_ratio(chain, n, out, plans, stored, reference, seed))
+        (out / shard_name(0)).unlink(missing_ok=True)
         t = time.process_time()
         write_shard(out, 0, generate_samples(CONFIG, chain, seed, 0, n), run_metadata(CONFIG, chain, seed, n, n))
         full.append((time.process_time() - t) / n * 1e6)
@@ -127,7 +157,8 @@ def cpu_per_sample(n: int, out: Path, seed: int = 1,
             floor_pass(plans, stored, cctx)
             spent.append((time.process_time() - t) / n * 1e6)
     at_ours = float(np.median([a / b for a, b in zip(full, ours_t)]))
-    return float(np.median(full)), float(np.median(floor_t)), [a / b for a, b in zip(full, floor_t)], at_ours, once
+    return (float(np.median(full)), float(np.median(floor_t)), [a / b for a, b in zip(full, floor_t)], at_ours,
+            mixed, once)
 
 
 def read_cpu(path: Path, rounds: int = 3) -> float:
@@ -212,11 +243,11 @@ def parse_cost(path: Path, n: int = 2000, rounds: int = 3) -> tuple[float, float
     msgs = [codec.encode(reader[i]) for i in range(min(n, len(reader)))]
     best = {codec._decode_fast: float("inf"), codec._decode_upb: float("inf")}
     for _ in range(rounds):
-        for parse in best:
+        for parse, so_far in best.items():
             t = time.process_time()
             for m in msgs:
                 parse(m)
-            best[parse] = min(best[parse], (time.process_time() - t) * 1e6 / len(msgs))
+            best[parse] = min(so_far, (time.process_time() - t) * 1e6 / len(msgs))
     return best[codec._decode_fast], best[codec._decode_upb]
 
 
@@ -266,11 +297,13 @@ def main() -> None:
           f"n: {args.n}, branching 5, max futures 5, load average before: {os.getloadavg()[0]:.2f}")
     out = Path(tempfile.mkdtemp(prefix="synthtraj-bench-"))
     try:
-        full, fl_cpu, ratios, at_ours, once = cpu_per_sample(args.cpu_n, out / "cpu")
+        full, fl_cpu, ratios, at_ours, mixed, once = cpu_per_sample(args.cpu_n, out / "cpu")
         print(f"one process    {full:8.0f} us CPU/sample pipeline, {fl_cpu:.0f} us CPU/sample raster floor "
               f"(draw + pack + zstd level 3 of the stored map), medians of {len(ratios)} alternating rounds: "
               f"{np.median(ratios):.2f} x floor (rounds {min(ratios):.2f}-{max(ratios):.2f}; target <= 2); "
               f"{at_ours:.2f} x the floor compressed at the writer's level instead")
+        print(f"interleaved    {np.median(mixed):8.2f} x floor, the floor timed batch by batch inside the pipeline's "
+              f"run (rounds {min(mixed):.2f}-{max(mixed):.2f}; target <= 2)")
         costs = ", ".join(f"{k} {v:.0f} ms" for k, v in once.items())
         print(f"once a process {costs} (outside the figures above; "
               f"{sum(once.values()) * 1e3 / (args.n / args.workers):.0f} us/sample over --n on --workers)")
