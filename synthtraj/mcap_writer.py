@@ -5,8 +5,9 @@ The file layout is the one `mcap.writer.Writer` writes with chunking, statistics
 and summary offsets (header, chunks each followed by their message index, metadata, data end, summary with
 schemas, channels, statistics, chunk indexes, metadata indexes and summary offsets, footer), so any MCAP reader
 reads it. The non-message records are written with the `mcap` package's record classes. Chunks are zstd level 1
-(ZSTD_LEVEL) with parameters for a ~128 KiB input: on these packed maps that writes faster than level 3
-(the `mcap` writer's default) and ~3 % smaller, and decompresses as fast (data/README.md "Sizes and speed").
+(ZSTD_LEVEL) with parameters for a ~128 KiB input and a smaller hash table and longer matches (ZSTD_TUNING): on
+these packed maps that writes faster than level 3 (the `mcap` writer's default) and ~5 % smaller, and
+decompresses as fast (data/README.md "Sizes and speed").
 Each chunk's zstd frame carries a content checksum (xxhash64 of the chunk's records), which every zstd
 decoder, and so every MCAP reader, checks when it decompresses the chunk: a changed byte in a chunk fails to
 decompress instead of decoding silently wrong. The MCAP chunk CRC (CRC32 of the same records) is left at 0
