@@ -46,3 +46,24 @@ def test_generate_bench_parse_cost_times_both_parsers(tmp_path, monkeypatch):
     generate_dataset(tmp_path / "s", 20, bench.CONFIG, default_chain(), seed=1, workers=1)
     fast, upb = bench.parse_cost(tmp_path / "s", n=20, rounds=1)
     assert 0 < fast < 1e5 and 0 < upb < 1e5
+
+
+def test_generate_bench_interleaved_ratio_writes_the_runs_own_samples(tmp_path, monkeypatch):
+    """The "interleaved" line of bench/generate.py: the floor timed between the pipeline's batches leaves the
+    shard as the pipeline alone writes it (the same samples, in order), and the ratio is a finite positive."""
+    import zstandard
+
+    from synthtraj.chain import default_chain
+    from synthtraj.engines import run_metadata
+    from synthtraj.samples import generate_samples
+    from synthtraj.shards import shard_name, write_shard
+
+    bench = load_bench("generate.py", monkeypatch)
+    chain = default_chain()
+    plans, stored = bench.planned(chain, 1, 0, 150)  # two batches: 100 + 50
+    ratio = bench.interleaved_ratio(chain, 150, tmp_path, plans, stored, zstandard.ZstdCompressor(level=3))
+    assert 0 < ratio < 1e3
+    (tmp_path / "alone").mkdir()
+    write_shard(tmp_path / "alone", 0, generate_samples(bench.CONFIG, chain, 1, 0, 150),
+                run_metadata(bench.CONFIG, chain, 1, 150, 150))
+    assert (tmp_path / shard_name(0)).read_bytes() == (tmp_path / "alone" / shard_name(0)).read_bytes()
