@@ -176,7 +176,6 @@ def _traj_head(tag: bytes, floats: int) -> bytes:
 
 
 @functools.lru_cache(maxsize=4096)
-@functools.lru_cache(maxsize=4096)
 def _tag_entries(items: tuple[tuple[str, str], ...]) -> bytes | None:
     """Field 9 of tags (key, value) sorted by key (a sample's tags repeat: cached); None when a key or a value
     is empty (the protobuf runtime encodes those)."""

@@ -43,9 +43,9 @@ MAGIC = b"\x89MCAP0\r\n"
 _MESSAGE = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 _MESSAGE_INDEX = struct.Struct("<BQHI")  # opcode, record length, channel id, entries length
 ZSTD_LEVEL = 1  # one 2000-sample shard: 107 us CPU per sample to write and 3727 B, against 123 us and 3841 B at
-# level 3; decompression the same (20.5 against 20.9 us per sample)
-ZSTD_TUNING = {"hash_log": 11, "min_match": 7}  # level 1's hash table (13) and match length (6) changed: on the
-# packed maps ~8 % less CPU to compress and ~2 % smaller synthetic chunks, KITTI's within 1 % (data/README.md)
+# level 3 (both untuned); decompression the same (20.5 against 20.9 us per sample)
+ZSTD_TUNING = {"hash_log": 11, "min_match": 7}  # level 1's hash table (13) and match length (6) changed: the same
+# shard 101 against 108 us and 3643 against 3727 B; KITTI's converted maps within 1 % (data/README.md)
 
 
 def zstd_params(message_size: int = 1 << 17, checksum: bool = True) -> zstandard.ZstdCompressionParameters:
