@@ -94,14 +94,24 @@ def floor(n: int, workers: int, seed: int = 0, block: int = 1000) -> float:
     return n / (sum(times) / workers)
 
 
+def timed_shard(out: Path, samples, chain, seed: int, n: int) -> float:
+    """CPU seconds to write `samples` (n of run `seed`) as out's shard 0, the pipeline's own write. The previous
+    round's shard is unlinked first, untimed: a run writes new files and never frees an old one in its rename."""
+    from synthtraj.engines import run_metadata
+    from synthtraj.shards import shard_name, write_shard
+
+    (out / shard_name(0)).unlink(missing_ok=True)
+    t = time.process_time()
+    write_shard(out, 0, samples, run_metadata(CONFIG, chain, seed, n, n))
+    return time.process_time() - t
+
+
 def interleaved_ratio(chain, n: int, out: Path, plans: list, stored: list[bytes], cctx: zstandard.ZstdCompressor,
                       seed: int = 1) -> float:
     """Pipeline / floor CPU of one shard of n samples with the floor of each batch of BATCH samples timed just
     before the pipeline makes that batch (and taken out of the shard's time): the two share every moment of
     this machine's drift, which alternating whole rounds does not."""
-    from synthtraj.engines import run_metadata
     from synthtraj.samples import BATCH, generate_samples
-    from synthtraj.shards import shard_name, write_shard
 
     spent = 0.0
 
@@ -113,10 +123,8 @@ def interleaved_ratio(chain, n: int, out: Path, plans: list, stored: list[bytes]
             spent += time.process_time() - t
             yield from generate_samples(CONFIG, chain, seed, lo, min(n, lo + BATCH))
 
-    (out / shard_name(0)).unlink(missing_ok=True)  # a run writes new files: no old one to free in the rename
-    t = time.process_time()
-    write_shard(out, 0, batches(), run_metadata(CONFIG, chain, seed, n, n))
-    return (time.process_time() - t - spent) / spent
+    total = timed_shard(out, batches(), chain, seed, n)
+    return (total - spent) / spent
 
 
 def cpu_per_sample(n: int, out: Path, seed: int = 1,
@@ -128,10 +136,8 @@ def cpu_per_sample(n: int, out: Path, seed: int = 1,
     returned (this machine's speed drifts by tens of percent within a minute), then each round's
     interleaved ratio (`interleaved_ratio`). What a process computes once (the chain bank, the noise texture)
     is timed apart, in ms."""
-    from synthtraj.engines import run_metadata
     from synthtraj.maps import noise_texture
     from synthtraj.samples import generate_samples
-    from synthtraj.shards import shard_name, write_shard
 
     chain = default_chain()
     once = {}
@@ -148,10 +154,7 @@ def cpu_per_sample(n: int, out: Path, seed: int = 1,
     full, floor_t, ours_t, mixed = [], [], [], []
     for _ in range(rounds):
         mixed.append(interleaved_ratio(chain, n, out, plans, stored, reference, seed))
-        (out / shard_name(0)).unlink(missing_ok=True)
-        t = time.process_time()
-        write_shard(out, 0, generate_samples(CONFIG, chain, seed, 0, n), run_metadata(CONFIG, chain, seed, n, n))
-        full.append((time.process_time() - t) / n * 1e6)
+        full.append(timed_shard(out, generate_samples(CONFIG, chain, seed, 0, n), chain, seed, n) / n * 1e6)
         for spent, cctx in ((floor_t, reference), (ours_t, ours)):
             t = time.process_time()
             floor_pass(plans, stored, cctx)
