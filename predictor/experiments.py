@@ -198,6 +198,9 @@ FAIR = {"weighting": "sample", "train_protocol": "clean"}
 # as wide as KITTI's at the present (--lanes kitti), cell holes x1.3 of 0.6.0's (x1.08 of 0.7.0's) to keep
 # KITTI's hole shares on wider roads
 KITTI_MAPS = (("lane_probs", KITTI_LANES), *scaled_cell_holes(1.3 / 1.2).items())  # --lanes kitti --cell-holes 1.08
+# Every kept extra future turned onto a fork where that leaves the path; which futures are kept is decided as for
+# continuations, so the number of futures per sample (and the speeds over every future) stay the default's
+FORKS_MATCHED = (("fork_share", 1.0), ("fork_fallback", True), ("lateral_accel", 2.0))
 FAMILIES: dict[str, list[Run]] = {
     "main": [REAL, Run("synthetic", real=False, synthetic=True), MIXED, FINE_TUNED,
              replace(REAL, name="paper recipe (real)", **PAPER_RECIPE),
@@ -225,6 +228,7 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="continuations (default, --fork-share 0)"),
         replace(MIXED, name="half forks (--fork-share 0.5)", generator=(("fork_share", 0.5),)),
         replace(MIXED, name="forks only (--fork-share 1)", generator=(("fork_share", 1.0),)),
+        replace(MIXED, name="forks where they leave the path, at 2 m/s2", generator=FORKS_MATCHED),
     ],
     # Maps like KITTI's against the paper's one- or two-lane roads
     "maps": [

@@ -21,6 +21,7 @@ from synthtraj.options import (
     MAX_CELL_HOLES,
     MAX_CLUSTERS,
     MAX_LANE_WIDTH,
+    MAX_LATERAL_ACCEL,
     MAX_SIDEWALK,
     MAX_WORKERS,
     SEED32_MAX,
@@ -286,6 +287,12 @@ class _Progress:
               help="Share of extra futures that turn onto a fork road (0..1); the others continue the chain "
                    "from their point of the future with other transitions (the paper's way: mostly other "
                    "speeds). Default 0: forks made mixed training worse (data/README.md).")
+@click.option("--fork-fallback/--no-fork-fallback", default=False, show_default=True,
+              help="Keep the extra futures that continuations would keep, each on its fork where the fork ends "
+                   "more than a lane off the vehicle's path, else the continuation (futures per sample and speeds "
+                   "as with --fork-share 0); without it a fork that stays near the path is dropped.")
+@click.option("--lateral-accel", default=3.0, show_default=True, type=Finite(0, MAX_LATERAL_ACCEL, min_open=True),
+              help=f"Most lateral acceleration in m/s2 of a future turning onto its fork (at most {MAX_LATERAL_ACCEL:g}).")
 @click.option("--chain", "chain_path", type=InputPath(),
               help="Chain file from fit-chain (default: the embedded KITTI chain). An order-1 chain gives the "
                    "paper's single-state ablation.")
@@ -333,7 +340,8 @@ class _Progress:
                    "the same bytes. Ray nodes must all see OUTPUT.")
 @click.option("--address", help="--engine ray: 'auto' (this machine's cluster) or HOST:PORT; default: start a "
                                 "local Ray with --workers CPUs.")
-def generate(output: Path, n: int, branching: int, max_futures: int, fork_share: float, chain_path: Path | None, seed: int,
+def generate(output: Path, n: int, branching: int, max_futures: int, fork_share: float, fork_fallback: bool,
+             lateral_accel: float, chain_path: Path | None, seed: int,
              workers: str, shard_size: int, resume: bool, overwrite: bool, lane_width: float,
              two_lane_prob: float, lane_probs: tuple[float, ...], sidewalk_max: float, cell_holes: float,
              bank_size: int, no_lidar_noise: bool,
@@ -351,6 +359,7 @@ def generate(output: Path, n: int, branching: int, max_futures: int, fork_share:
     config = GeneratorConfig(lane_width=lane_width, two_lane_prob=two_lane_prob, lane_probs=lane_probs,
                              sidewalk_max=sidewalk_max,
                              branching=branching, max_futures=max_futures, fork_share=fork_share,
+                             fork_fallback=fork_fallback, lateral_accel=lateral_accel,
                              lidar_noise=not no_lidar_noise,
                              shift=not no_shift, unreachable=not no_unreachable, jitter=jitter,
                              match_speeds=match_speeds, pull_away=pull_away, bank_size=bank_size,

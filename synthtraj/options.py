@@ -20,6 +20,7 @@ MAX_LANE_WIDTH = 30.0  # m per lane; the map is 180 m wide
 MAX_SIDEWALK = 10.0  # m, widest sidewalk
 MAX_BANK_SIZE = 16384  # chain walks of a run's bank: 16384 x 400 steps is ~410 MiB per process
 MAX_CELL_HOLES = 9.0  # x the cell-hole probabilities: the largest default (0.11) stays below 1
+MAX_LATERAL_ACCEL = 20.0  # m/s2, most lateral acceleration of a turn onto a fork (2 g: any car is below)
 MAX_WORKERS = 256  # processes of a local pool, DataLoader workers
 MAX_THREADS = 1024  # torch CPU threads
 

@@ -100,6 +100,9 @@ class GeneratorConfig:
     fork_share: float = 0.0  # share of extra futures that steer onto a fork road; the others continue the
     #   chain from a point of the future (the paper's mechanism: mostly other speeds on the same road). 0 by
     #   measurement: forks cost mixed training accuracy (data/README.md, "Futures") (ours)
+    fork_fallback: bool = False  # the tries kept are those continuations would keep, each on its fork where
+    #   that ends a lane width off the own path, else the continuation: futures per sample (and the speeds over
+    #   every future) stay those of fork_share 0; False: a fork near the path is dropped (0.4.0) (ours)
     turn_min: float = 30.0  # degrees, least turn of a fork ahead off the vehicle's heading (ours)
     turn_max: float = 90.0  # degrees, largest turn of a fork ahead (ours)
     lateral_accel: float = 3.0  # m/s2, most lateral acceleration when a future steers onto its fork (ours)
@@ -352,11 +355,13 @@ def own_path(vehicle: Vehicle) -> np.ndarray:
 
 def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicle, want: np.ndarray, d: dict,
                   roads: Roads) -> tuple[np.ndarray, np.ndarray]:
-    """Stage 2: want - 1 (n,) extra futures tried, each leaving the own future 0.2-1.5 s ahead. A share
-    `fork_share` steer onto a fork road (alternate sides) and are kept when they end farther than a lane width
-    from the own path (prolonged); the others continue the chain from that point with other transitions (the
-    paper's "new trajectories initialised from points in the future segment"). Every kept future ends at
-    least min_future_sep from the other futures' ends; the ones that end off the own path get a road.
+    """Stage 2: want - 1 (n,) extra futures tried, each leaving the own future 0.2-1.5 s ahead and continuing
+    the chain from that point with other transitions (the paper's "new trajectories initialised from points
+    in the future segment"). A share `fork_share` of the tries steer onto a fork road (alternate sides). With
+    `fork_fallback` the tries kept are those a continuation would keep, each taking its fork where the fork
+    ends farther than a lane width from the own path (prolonged), else its continuation; without it a fork
+    that stays near the path is dropped. Every kept future ends at least min_future_sep from the other
+    futures' ends; the ones that end off the own path get a road.
     Returns the futures (n, max_futures, 40, 2) metres (own first) and which are kept (n, max_futures)."""
     n, ne = len(vehicle.future), config.max_futures - 1
     futures = np.repeat(vehicle.future[:, None], ne + 1, axis=1)
@@ -382,29 +387,52 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
     side = (np.where(d["side"][:, :1] < 0.5, -1.0, 1.0) * (-1.0) ** np.arange(ne)).ravel()  # alternate sides
     at = vehicle.road[b_, q].reshape(-1, 2)
 
-    def steer(r: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
-        """Points (len(r), steps + 1, 2) and headings (len(r), steps) of the tries r (flat n * NE indices):
-        the futures need their first steps only, a road the whole ROAD_STEPS (a prefix is computed alike)."""
+    def steer(r: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Speeds (len(r), steps), chain headings and the fork's added heading (both (len(r), steps)) of the
+        tries r (flat n * NE indices): the futures need their first steps only, a road the whole ROAD_STEPS
+        (a prefix is computed alike)."""
         speed, heading = motion(bank, start[r], steps, h.ravel()[r])
         rate = np.minimum(config.lateral_accel / np.maximum(10 * speed, 0.1), np.radians(config.max_yaw_rate)) / 10
-        heading = heading + side[r, None] * np.minimum(np.cumsum(rate, axis=1), alpha[r, None])
-        return positions(speed, heading, at[r]), heading
+        return speed, heading, side[r, None] * np.minimum(np.cumsum(rate, axis=1), alpha[r, None])
 
-    pts = steer(np.arange(n * ne), FUTURE_LEN - FORK_AHEAD[0])[0].reshape(n, ne, -1, 2)
     t = np.arange(FUTURE_LEN)[None, None, :]
     own = t + 1 <= j[..., None]  # (n, NE, 40): still on the vehicle's road
-    cand = np.where(own[..., None], vehicle.future[:, None],
-                    pts[b_[..., None], np.arange(ne)[None, :, None], np.maximum(t + 1 - j[..., None], 0)])
+
+    def candidates(speed: np.ndarray, heading: np.ndarray) -> np.ndarray:
+        """(n, NE, 40, 2): the own future up to each try's point, then the try's motion."""
+        pts = positions(speed, heading, at).reshape(n, ne, -1, 2)
+        return np.where(own[..., None], vehicle.future[:, None],
+                        pts[b_[..., None], np.arange(ne)[None, :, None], np.maximum(t + 1 - j[..., None], 0)])
+
+    def separate(end: np.ndarray, others: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """(n,): end (n, 2) at least min_future_sep from the own future's end and the kept `others` (n, NE, 2)."""
+        prev = np.linalg.norm(end[:, None] - np.concatenate([vehicle.future[:, None, -1], others], axis=1), axis=-1)
+        return np.where(ok, prev, np.inf).min(axis=1) >= config.min_future_sep
+
+    speed, heading, ramp = steer(np.arange(n * ne), FUTURE_LEN - FORK_AHEAD[0])
+    path = own_path(vehicle)
+    cand = candidates(speed, heading + ramp)  # forks where `fork`, continuations elsewhere
     ends = cand[:, :, -1]  # (n, NE, 2)
-    off = _distance_to_path(ends, own_path(vehicle)) > config.lane_width
-    for k in range(ne):
-        prev = np.linalg.norm(ends[:, k, None] - np.concatenate([vehicle.future[:, None, -1], ends], axis=1),
-                              axis=-1)  # (n, 1 + NE)
-        prev = np.where(kept, prev, np.inf).min(axis=1)
-        kept[:, k + 1] = (k < want - 1) & (off[:, k] | ~fork[:, k]) & (prev >= config.min_future_sep)
+    off = _distance_to_path(ends, path) > config.lane_width
+    if not config.fork_fallback:
+        for k in range(ne):
+            kept[:, k + 1] = (k < want - 1) & (off[:, k] | ~fork[:, k]) & separate(ends[:, k], ends, kept)
+    else:  # keep as continuations would be kept; each kept try takes its fork where that leaves the path
+        cont = candidates(speed, heading) if fork.any() else cand
+        c_end, c_kept = cont[:, :, -1], kept.copy()
+        chosen = np.zeros((n, ne), bool)
+        for k in range(ne):
+            c_kept[:, k + 1] = (k < want - 1) & separate(c_end[:, k], c_end, c_kept)
+            chosen[:, k] = c_kept[:, k + 1] & fork[:, k] & off[:, k] & separate(ends[:, k], ends, kept)
+            ends[:, k] = np.where(chosen[:, k, None], ends[:, k], c_end[:, k])
+            kept[:, k + 1] = c_kept[:, k + 1] & separate(ends[:, k], ends, kept)
+        cand = np.where(chosen[..., None, None], cand, cont)
+        off = np.where(chosen, True, _distance_to_path(c_end, path) > config.lane_width)
+        alpha = alpha * chosen.ravel()  # a road drawn for a continuation that ends off the path goes straight on
     futures[:, 1:] = cand
     owner, slot = np.nonzero(kept[:, 1:] & off)
-    seg, fh = steer(owner * ne + slot, ROAD_STEPS)
+    speed, heading, ramp = steer(owner * ne + slot, ROAD_STEPS)
+    seg, fh = positions(speed, heading + ramp, at[owner * ne + slot]), heading + ramp
     out_e = _direction(seg[:, -11], seg[:, -1], fh[:, -1])
     roads.add(_with_ends(seg, out_e, out_e, False, True), owner, _lanes(config, d["lanes"][owner, slot]),
               _levels(d["bytes"], ne)[owner, slot])

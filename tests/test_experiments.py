@@ -194,4 +194,4 @@ def test_synthetic_sets_are_keyed_by_generator_version():
     assert mixed.data_key() in mixed.key() and "-v" not in real.key()
     names = {r.name for r in experiments.FAMILIES["futures"]}
     keys = {r.data_key() for r in experiments.FAMILIES["futures"]}
-    assert len(keys) == len(names) == 4  # each kind of extra futures its own set
+    assert len(keys) == len(names) == len(experiments.FAMILIES["futures"])  # each kind of extra futures its own set

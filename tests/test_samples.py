@@ -260,6 +260,28 @@ def test_continuations_are_other_speeds_of_the_chain(chain):
     assert 0.5 <= off < 1.0
 
 
+def test_fork_fallback_keeps_the_continuations_count(chain):
+    """With fork_fallback the tries kept are the ones continuations would keep, each on its fork where that
+    leaves the path, else the continuation itself: futures per sample as without forks (so the speeds over
+    every future stay), the past and own future paired, most extra futures on another road, every future on
+    a road of the noise-free map."""
+    base = replace(SMALL, fork_share=0.0)
+    fb = replace(SMALL, fork_share=1.0, fork_fallback=True)
+    a = [s for s, _ in build_samples(base, chain, 0, range(200))]
+    b = [s for s, _ in build_samples(fb, chain, 0, range(200))]
+    assert all(np.array_equal(x.past, y.past) and np.array_equal(x.futures[0], y.futures[0]) for x, y in zip(a, b))
+    same = np.mean([len(x.futures) == len(y.futures) for x, y in zip(a, b)])
+    assert same > 0.97 and sum(len(s.futures) for s in b) > 250
+    extra = _extra_futures(fb, chain, 200)
+    off = np.array([_off_own_path(f, own) > SMALL.lane_width for f, own, _ in extra])
+    assert off.mean() > 0.5
+    by_slot = {(i, tuple(np.round(f[-1], 3))) for i, s in enumerate(a) for f in s.futures[1:]}
+    stayed = [(i, f) for i, s in enumerate(b) for f in s.futures[1:] if _off_own_path(f, s.futures[0]) <= SMALL.lane_width]
+    assert stayed and all((i, tuple(np.round(f[-1], 3))) in by_slot for i, f in stayed)  # continuations, as without forks
+    on, total = np.sum([_on_road(f, m) for f, _, m in extra], axis=0)
+    assert on / total > 0.97
+
+
 def test_branching_one_is_a_road_without_intersections(chain):
     cfg = replace(SMALL, branching=1, unreachable=False)
     for i in range(20):
