@@ -228,7 +228,8 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="continuations (default, --fork-share 0)"),
         replace(MIXED, name="half forks (--fork-share 0.5)", generator=(("fork_share", 0.5),)),
         replace(MIXED, name="forks only (--fork-share 1)", generator=(("fork_share", 1.0),)),
-        replace(MIXED, name="forks where they leave the path, at 2 m/s2", generator=FORKS_MATCHED),
+        replace(MIXED, name="forks where they leave the path (--fork-share 1 --fork-fallback --lateral-accel 2)",
+                generator=FORKS_MATCHED),
     ],
     # Maps like KITTI's against the paper's one- or two-lane roads
     "maps": [

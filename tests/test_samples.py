@@ -223,9 +223,10 @@ def _on_road(f: np.ndarray, m: np.ndarray) -> tuple[int, int]:
 
 
 def test_extra_futures_leave_on_another_road(chain):
-    """With fork_share 1 every extra future turns onto a fork: it ends more than a lane width off the own
-    future's path, on a road of the noise-free map; moving vehicles mostly have several futures."""
-    cfg = replace(SMALL, fork_share=1.0)
+    """With fork_share 1 and no fallback (0.4.0's forks) every extra future turns onto a fork: it ends more
+    than a lane width off the own future's path, on a road of the noise-free map; moving vehicles mostly have
+    several futures."""
+    cfg = replace(SMALL, fork_share=1.0, fork_fallback=False)
     samples = [s for s, _ in build_samples(cfg, chain, 0, range(120))]
     moving = [s for s in samples if np.linalg.norm(s.futures[0, -1]) > 20]  # > 5 m/s
     assert len(moving) > 20
@@ -240,8 +241,8 @@ def test_extra_futures_leave_on_another_road(chain):
 def test_continuations_are_other_speeds_of_the_chain(chain):
     """With fork_share 0 the extra futures continue the chain from a point of the own future (the paper's
     mechanism): they keep its heading within a few degrees, differ from it by at least min_future_sep at
-    the end, and stay on a road. fork_share 0.5 mixes both kinds: at least half of the extra futures leave
-    on another road (issue #10's bar)."""
+    the end, and stay on a road. fork_share 0.5 without fallback mixes both kinds: at least half of the
+    extra futures leave on another road."""
     cont = _extra_futures(replace(SMALL, fork_share=0.0, pull_away=False), chain, 200)
     assert len(cont) > 10
     ends = np.array([np.linalg.norm(f[-1] - own[-1]) for f, own, _ in cont])
@@ -255,7 +256,7 @@ def test_continuations_are_other_speeds_of_the_chain(chain):
     assert np.median(turn) < 10
     on, total = np.sum([_on_road(f, m) for f, _, m in cont], axis=0)
     assert on / total > 0.97
-    mixed = _extra_futures(replace(SMALL, fork_share=0.5), chain)
+    mixed = _extra_futures(replace(SMALL, fork_share=0.5, fork_fallback=False), chain)
     off = np.mean([_off_own_path(f, own) > SMALL.lane_width for f, own, _ in mixed])
     assert 0.5 <= off < 1.0
 
