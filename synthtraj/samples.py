@@ -387,13 +387,13 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
     side = (np.where(d["side"][:, :1] < 0.5, -1.0, 1.0) * (-1.0) ** np.arange(ne)).ravel()  # alternate sides
     at = vehicle.road[b_, q].reshape(-1, 2)
 
-    def steer(r: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Speeds (len(r), steps), chain headings and the fork's added heading (both (len(r), steps)) of the
-        tries r (flat n * NE indices): the futures need their first steps only, a road the whole ROAD_STEPS
-        (a prefix is computed alike)."""
+    def steer(r: np.ndarray, steps: int, turn_to: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Speeds (len(r), steps), chain headings and the added heading of a turn by turn_to (len(r),) radians
+        (both (len(r), steps)) of the tries r (flat n * NE indices): the futures need their first steps only,
+        a road the whole ROAD_STEPS (a prefix is computed alike)."""
         speed, heading = motion(bank, start[r], steps, h.ravel()[r])
         rate = np.minimum(config.lateral_accel / np.maximum(10 * speed, 0.1), np.radians(config.max_yaw_rate)) / 10
-        return speed, heading, side[r, None] * np.minimum(np.cumsum(rate, axis=1), alpha[r, None])
+        return speed, heading, side[r, None] * np.minimum(np.cumsum(rate, axis=1), turn_to[:, None])
 
     t = np.arange(FUTURE_LEN)[None, None, :]
     own = t + 1 <= j[..., None]  # (n, NE, 40): still on the vehicle's road
@@ -409,10 +409,10 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
         prev = np.linalg.norm(end[:, None] - np.concatenate([vehicle.future[:, None, -1], others], axis=1), axis=-1)
         return np.where(ok, prev, np.inf).min(axis=1) >= config.min_future_sep
 
-    speed, heading, ramp = steer(np.arange(n * ne), FUTURE_LEN - FORK_AHEAD[0])
+    speed, heading, ramp = steer(np.arange(n * ne), FUTURE_LEN - FORK_AHEAD[0], alpha)
     path = own_path(vehicle)
     cand = candidates(speed, heading + ramp)  # forks where `fork`, continuations elsewhere
-    ends = cand[:, :, -1]  # (n, NE, 2)
+    ends = cand[:, :, -1].copy()  # (n, NE, 2)
     off = _distance_to_path(ends, path) > config.lane_width
     if not config.fork_fallback:
         for k in range(ne):
@@ -431,7 +431,7 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
         alpha = alpha * chosen.ravel()  # a road drawn for a continuation that ends off the path goes straight on
     futures[:, 1:] = cand
     owner, slot = np.nonzero(kept[:, 1:] & off)
-    speed, heading, ramp = steer(owner * ne + slot, ROAD_STEPS)
+    speed, heading, ramp = steer(owner * ne + slot, ROAD_STEPS, alpha[owner * ne + slot])
     seg, fh = positions(speed, heading + ramp, at[owner * ne + slot]), heading + ramp
     out_e = _direction(seg[:, -11], seg[:, -1], fh[:, -1])
     roads.add(_with_ends(seg, out_e, out_e, False, True), owner, _lanes(config, d["lanes"][owner, slot]),
