@@ -149,6 +149,7 @@ class Run:
     order: str = "random"  # training order without mixing: "random" or "chunks" (predictor.train --order)
     real_share: float = 0.5  # mixed: the real share of every batch (predictor.train --real-share)
     pretrain: bool = False  # start from the synthetic-only run of the same settings (then train on real)
+    lr: float | None = None  # peak learning rate; None: the budget's (1e-3)
 
     def key(self) -> str:
         """Folder name of the run: its settings, not its name, so equal rows of two families share one run
@@ -165,6 +166,7 @@ class Run:
         parts += [f"rs{self.real_share:g}"] * (self.real_share != 0.5)
         parts += [f"from-{self.data_key()}"] * self.pretrain
         parts += [f"x{self.steps_scale}"] * (self.steps_scale != 1)
+        parts += [f"lr{self.lr:g}"] if self.lr is not None else []
         return "_".join(parts).replace("=", "-")
 
     def pretraining(self) -> Run:
@@ -263,6 +265,9 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="mixed, 2x steps (real exposure of real)", steps_scale=2),
         replace(REAL, name="real, fair (clean train, 2x steps)", train_protocol="clean", steps_scale=2),
         replace(MIXED, name="mixed, fair (per-sample, clean train, 2x steps)", steps_scale=2, **FAIR),
+        # twice the peak learning rate (weighed on validation drives 9, 17, 51, 60 of KITTI train: data/README.md)
+        replace(REAL, name="real, lr 2e-3", lr=2e-3),
+        replace(MIXED, name="mixed, lr 2e-3", lr=2e-3),
     ],
 }
 
@@ -363,7 +368,7 @@ def run_one(run: Run, family: str, budget: Budget, kitti: Path, work: Path, seed
     last = folder / "last.pt"
     cfg = TrainConfig(shards=shards, out=str(folder), epochs=epochs, loss=run.loss,
                       mix="balanced" if run.real and run.synthetic else "none", real_share=run.real_share, init=init,
-                      batch_size=budget.batch_size, lr=budget.lr, schedule=run.schedule, seed=seed, max_steps=steps,
+                      batch_size=budget.batch_size, lr=run.lr or budget.lr, schedule=run.schedule, seed=seed, max_steps=steps,
                       single_future=run.single_future, mirror=run.mirror, leftover=run.leftover,
                       weighting=run.weighting, order=run.order, workers=budget.workers, precision=budget.precision,
                       threads=budget.threads, checkpoint_every=budget.checkpoint_every, resume=last.exists())

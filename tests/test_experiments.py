@@ -195,3 +195,15 @@ def test_synthetic_sets_are_keyed_by_generator_version():
     names = {r.name for r in experiments.FAMILIES["futures"]}
     keys = {r.data_key() for r in experiments.FAMILIES["futures"]}
     assert len(keys) == len(names) == len(experiments.FAMILIES["futures"])  # each kind of extra futures its own set
+
+
+def test_learning_rate_rows_train_at_their_rate(tmp_path, tiny_data):
+    """A row's own peak learning rate reaches the optimiser and names its run folder (runs at the budget's
+    rate keep theirs)."""
+    out, work = tiny_data["out"], tiny_data["work"]
+    rows = experiments.run_family("mixing", TINY, tmp_path, work, out, seed=0, only=("mixed, lr 2e-3",))
+    run = next(r for r in experiments.FAMILIES["mixing"] if r.name == "mixed, lr 2e-3")
+    folder = experiments.run_folder(run, TINY, work, 0)
+    assert folder.name.endswith("_lr0.002") and "lr" not in experiments.MIXED.key()
+    assert torch.load(folder / "last.pt", weights_only=True)["train_config"]["lr"] == 2e-3
+    assert rows[-1]["run"]["lr"] == 2e-3
