@@ -265,7 +265,7 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="mixed, 2x steps (real exposure of real)", steps_scale=2),
         replace(REAL, name="real, fair (clean train, 2x steps)", train_protocol="clean", steps_scale=2),
         replace(MIXED, name="mixed, fair (per-sample, clean train, 2x steps)", steps_scale=2, **FAIR),
-        # twice the peak learning rate (weighed on validation drives 9, 17, 51, 60 of KITTI train: data/README.md)
+        # twice the peak learning rate (weighed on validation drives 9, 17, 51, 60 of KITTI train: README, Results)
         replace(REAL, name="real, lr 2e-3", lr=2e-3),
         replace(MIXED, name="mixed, lr 2e-3", lr=2e-3),
     ],

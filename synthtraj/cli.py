@@ -292,7 +292,8 @@ class _Progress:
                    "more than a lane off the vehicle's path, else the continuation (futures per sample and speeds "
                    "as with --fork-share 0); without it a fork that stays near the path is dropped.")
 @click.option("--lateral-accel", default=3.0, show_default=True, type=Finite(0, MAX_LATERAL_ACCEL, min_open=True),
-              help=f"Most lateral acceleration in m/s2 of a future turning onto its fork (at most {MAX_LATERAL_ACCEL:g}).")
+              help="Most lateral acceleration in m/s2 of a future turning onto its fork; 2 keeps the yaw rates "
+                   f"KITTI-like with --fork-share 1 --fork-fallback (data/README.md; at most {MAX_LATERAL_ACCEL:g}).")
 @click.option("--chain", "chain_path", type=InputPath(),
               help="Chain file from fit-chain (default: the embedded KITTI chain). An order-1 chain gives the "
                    "paper's single-state ablation.")

@@ -162,8 +162,11 @@ class GeneratorConfig:
                 raise SynthtrajError(message)
 
     def to_dict(self) -> dict:
-        """The run's settings as written into its shards; lane_probs only where set (as before it existed)."""
+        """The run's settings as written into its shards; lane_probs only where set and fork_fallback only where
+        on (as before they existed)."""
         d = asdict(self)
+        if not self.fork_fallback:  # off: the shards and resume metadata of runs begun before it existed
+            del d["fork_fallback"]
         if not self.lane_probs:
             del d["lane_probs"]
         else:

@@ -271,6 +271,7 @@ def test_fork_fallback_keeps_the_continuations_count(chain):
     a = [s for s, _ in build_samples(base, chain, 0, range(200))]
     b = [s for s, _ in build_samples(fb, chain, 0, range(200))]
     assert all(np.array_equal(x.past, y.past) and np.array_equal(x.futures[0], y.futures[0]) for x, y in zip(a, b))
+    assert "fork_fallback" not in base.to_dict() and fb.to_dict()["fork_fallback"] is True  # old runs resume
     same = np.mean([len(x.futures) == len(y.futures) for x, y in zip(a, b)])
     assert same > 0.97 and sum(len(s.futures) for s in b) > 250
     extra = _extra_futures(fb, chain, 200)
