@@ -232,6 +232,8 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="forks only (--fork-share 1)", generator=(("fork_share", 1.0),)),
         replace(MIXED, name="forks where they leave the path (--fork-share 1 --fork-fallback --lateral-accel 2)",
                 generator=FORKS_MATCHED),
+        replace(MIXED, name="the same forks, per-sample loss weight (--weighting sample)", generator=FORKS_MATCHED,
+                weighting="sample"),
     ],
     # Maps like KITTI's against the paper's one- or two-lane roads
     "maps": [
