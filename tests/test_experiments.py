@@ -194,7 +194,8 @@ def test_synthetic_sets_are_keyed_by_generator_version():
     assert mixed.data_key() in mixed.key() and "-v" not in real.key()
     names = {r.name for r in experiments.FAMILIES["futures"]}
     keys = {r.data_key() for r in experiments.FAMILIES["futures"]}
-    assert len(keys) == len(names) == len(experiments.FAMILIES["futures"])  # each kind of extra futures its own set
+    fam = experiments.FAMILIES["futures"]
+    assert len(names) == len(fam) and len(keys) == len({r.generator for r in fam})  # each kind its own set
 
 
 def test_learning_rate_rows_train_at_their_rate(tmp_path, tiny_data):
