@@ -435,7 +435,8 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
     futures[:, 1:] = cand
     owner, slot = np.nonzero(kept[:, 1:] & off)
     speed, heading, ramp = steer(owner * ne + slot, ROAD_STEPS, alpha[owner * ne + slot])
-    seg, fh = positions(speed, heading + ramp, at[owner * ne + slot]), heading + ramp
+    fh = heading + ramp
+    seg = positions(speed, fh, at[owner * ne + slot])
     out_e = _direction(seg[:, -11], seg[:, -1], fh[:, -1])
     roads.add(_with_ends(seg, out_e, out_e, False, True), owner, _lanes(config, d["lanes"][owner, slot]),
               _levels(d["bytes"], ne)[owner, slot])
