@@ -52,6 +52,14 @@ def evaluate_arrays(pred: np.ndarray, future: np.ndarray) -> dict[str, float]:
     return acc.result()
 
 
+def slope_weights(points: int) -> np.ndarray:
+    """Weights (points,) that give the least-squares velocity (metres per step) of the last `points` past
+    points as a weighted sum of them: s_i / sum(s^2), s the centred step indices. 2 points: (-1, 1), exactly
+    the last step, past[-1] - past[-2]; more points average out the tracker's noise."""
+    s = np.arange(points, dtype=np.float64) - (points - 1) / 2
+    return s / (s ** 2).sum()
+
+
 def constant_velocity(past: np.ndarray, steps: int = 40) -> np.ndarray:
     """Constant-velocity baseline: past (N, P, 2) -> (N, 1, steps, 2).
 

@@ -5,7 +5,8 @@ crops (B, 3, S, S) uint8 ──one-hot──▶ CNN (4 conv blocks, ELU, FC) per
 controller GRU cell (W): h₀ = context, input = past code, run K times; σ(W·h_k) ⊙ context = attended code k
 decoder GRU 3×W (dropout 0.2) over 40 steps, the K codes batched as B·K sequences ──linear──▶ offsets ──cumsum──▶
 positions (B, K, 40, 2), metres, canonical frame. With `velocity_prior` (ours, default) the offsets are
-residuals over the last observed step, so an untrained model starts at the constant-velocity baseline.
+residuals over the last observed step (or, with `velocity_points` > 2, the least-squares velocity of the last
+points), so an untrained model starts at the constant-velocity baseline.
 With `anchors` (ours, default) future k is also offset by a fixed anchor trajectory (K, 40, 2), the k-th
 k-means centre of the training futures around that baseline (`fit_anchors`, set by `predictor.train`): the K
 heads start apart (slower, faster, left, right, ...) instead of as K copies of one guess.
@@ -22,7 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from predictor.metrics import constant_velocity
+from predictor.metrics import constant_velocity, slope_weights
 
 
 @dataclass
@@ -38,6 +39,7 @@ class ModelConfig:
     dropout: float = 0.2  # between decoder GRU layers
     attention: bool = True  # False: the controller state is the code itself (the paper's ablation)
     velocity_prior: bool = True  # decoded offsets are residuals over the last observed step (ours)
+    velocity_points: int = 2  # the prior's velocity: least-squares slope of the last N past points (2: last step)
     anchors: bool = True  # future k starts from anchor k: k-means of the training futures (ours, `fit_anchors`)
     classes: int = 3  # map labels 0 background, 1 road, 2 sidewalk
     crop: int = 120  # side of each square crop, pixels (0.5 m/px: 60 m, 4 s at 54 km/h) (ours)
@@ -135,6 +137,8 @@ class Predictor(nn.Module):
     def __init__(self, cfg: ModelConfig | None = None):
         super().__init__()
         self.cfg = cfg = cfg or ModelConfig()
+        if not 2 <= cfg.velocity_points <= cfg.past_len:
+            raise ValueError(f"velocity_points must be in 2..{cfg.past_len}, got {cfg.velocity_points}")
         w = cfg.width
         self.traj = TrajectoryEncoder(cfg)
         self.context = ContextEncoder(cfg)
@@ -144,6 +148,8 @@ class Predictor(nn.Module):
         self.decoder = Decoder(cfg)
         self.out = nn.Linear(w, 2)
         self.register_buffer("anchors", torch.zeros(cfg.k, cfg.future_len, 2))  # (K, 40, 2) m; zeros: none
+        self.register_buffer("slope", torch.from_numpy(slope_weights(cfg.velocity_points)).float(),
+                             persistent=False)  # (N,), the prior velocity's weights over the last N points
 
     def forward(self, past: torch.Tensor, crops: torch.Tensor) -> torch.Tensor:
         cfg = self.cfg
@@ -161,17 +167,29 @@ class Predictor(nn.Module):
         with torch.autocast(device_type=y.device.type, enabled=False):
             offsets = self.out(y.float()).reshape(b, cfg.k, cfg.future_len, 2)  # metres per step, float32
             if cfg.velocity_prior:  # start from constant velocity: the net learns the change
-                offsets = offsets + (past[:, -1] - past[:, -2]).float()[:, None, None, :]
+                offsets = offsets + prior_velocity(past.float(), self.slope)[:, None, None, :]
             positions = offsets.cumsum(dim=2)  # (B, K, 40, 2)
             return positions + self.anchors if cfg.anchors else positions
 
 
-def base_path(past: np.ndarray, steps: int, velocity_prior: bool) -> np.ndarray:
+def prior_velocity(past: torch.Tensor, slope: torch.Tensor) -> torch.Tensor:
+    """The velocity prior, metres per step: past (B, P, 2), slope (N,) weights -> (B, 2). Two points: the last
+    step, past[-1] - past[-2], as before `velocity_points` existed (the same floats)."""
+    if len(slope) == 2:
+        return past[:, -1] - past[:, -2]
+    return (past[:, -len(slope):] * slope[:, None]).sum(1)
+
+
+def base_path(past: np.ndarray, steps: int, velocity_prior: bool, velocity_points: int = 2) -> np.ndarray:
     """What the model predicts before it learns anything: past (N, P, 2) -> (N, steps, 2) metres, constant
-    velocity from the last observed step (`velocity_prior`) or standing still."""
-    if velocity_prior:
+    velocity (`velocity_prior`: the last step, or the least-squares slope of the last `velocity_points`
+    points) or standing still."""
+    if not velocity_prior:
+        return np.repeat(past[:, -1:], steps, axis=1)
+    if velocity_points == 2:
         return constant_velocity(past, steps)[:, 0]
-    return np.repeat(past[:, -1:], steps, axis=1)
+    v = (past[:, -velocity_points:] * slope_weights(velocity_points)[:, None]).sum(1).astype(past.dtype)  # (N, 2)
+    return past[:, -1:] + v[:, None] * np.arange(1, steps + 1, dtype=past.dtype)[None, :, None]
 
 
 def fit_anchors(past: np.ndarray, futures: np.ndarray, cfg: ModelConfig, seed: int = 0,
@@ -184,7 +202,7 @@ def fit_anchors(past: np.ndarray, futures: np.ndarray, cfg: ModelConfig, seed: i
     from sklearn.cluster import KMeans
 
     moving = np.abs(past).reshape(len(past), -1).sum(1) > 0
-    dev = (futures - base_path(past, futures.shape[1], cfg.velocity_prior))[moving]
+    dev = (futures - base_path(past, futures.shape[1], cfg.velocity_prior, cfg.velocity_points))[moving]
     if len(dev) < cfg.k:
         raise ValueError(f"fit_anchors: {len(dev)} moving windows, fewer than K = {cfg.k}")
     if len(dev) > max_samples:

@@ -246,9 +246,10 @@ def _open_run(cfg: TrainConfig, model_cfg: ModelConfig, last: Path) -> dict | No
 
 def _load_same_model(path: Path | str, model_cfg: ModelConfig, name: str) -> dict:
     """Checkpoint `path`; PredictorError (naming it as `name`) if it holds another model config."""
-    _, ckpt = load_checkpoint(path)
-    if ckpt["config"] != model_cfg.to_dict():
-        diff = sorted(k for k, v in ckpt["config"].items() if model_cfg.to_dict().get(k) != v)
+    model, ckpt = load_checkpoint(path)
+    saved = model.cfg.to_dict()  # keys newer than the checkpoint at their defaults (the behaviour it had)
+    if saved != model_cfg.to_dict():
+        diff = sorted(k for k, v in saved.items() if model_cfg.to_dict().get(k) != v)
         raise PredictorError(f"{name}: checkpoint of another model config (differs in {', '.join(diff)})")
     return ckpt
 
@@ -434,6 +435,8 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 @click.option("--no-attention", is_flag=True, help="Ablation: the controller state is the code itself.")
 @click.option("--no-velocity-prior", is_flag=True, help="Decode plain offsets, not residuals over the last "
               "observed step.")
+@click.option("--velocity-points", default=2, show_default=True, type=click.IntRange(2, 20),
+              help="The velocity prior: least-squares slope of the last N past points (2: the last step).")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(0, MAX_WORKERS))
 @click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:1 ...")
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True,
@@ -456,7 +459,8 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
               "anchors of the training futures.")
 @click.option("--dump-rank-weights", is_flag=True, hidden=True)
 def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, init, order, synthetic,
-         synthetic_per_epoch, batch_size, lr, schedule, seed, max_steps, limit, eval_limit, width, no_attention, no_velocity_prior, workers, device,
+         synthetic_per_epoch, batch_size, lr, schedule, seed, max_steps, limit, eval_limit, width, no_attention, no_velocity_prior, velocity_points,
+         workers, device,
          precision, threads, resume, single_future, mirror, leftover, weighting, checkpoint_every, no_anchors,
          dump_rank_weights) -> None:
     """Train the paper's multi-future predictor on shard directories."""
@@ -470,7 +474,7 @@ def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, in
                       mirror=mirror, leftover=leftover, weighting=weighting, checkpoint_every=checkpoint_every,
                       dump_rank_weights=dump_rank_weights)
     model_cfg = ModelConfig(width=width, attention=not no_attention, velocity_prior=not no_velocity_prior,
-                            anchors=not no_anchors)
+                            velocity_points=velocity_points, anchors=not no_anchors)
     train(cfg, model_cfg, log=lambda s: print(s, flush=True))
 
 

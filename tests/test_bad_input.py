@@ -609,7 +609,8 @@ TRAIN_BAD = {"--epochs": ["0", "-1", "x", str(10**9)], "--batch-size": ["0", "-1
              "--max-steps": ["0", "-1", str(10**12)], "--limit": ["0", "-1"], "--width": ["3", str(10**6)],
              "--workers": ["-1", "1000"], "--threads": ["0", str(10**6)], "--loss": ["huber"], "--mix": ["x"],
              "--synthetic": ["x"], "--precision": ["fp8"], "--synthetic-per-epoch": ["0", str(10**12)],
-             "--schedule": ["linear"], "--leftover": ["x"], "--eval-limit": ["0"]}
+             "--schedule": ["linear"], "--leftover": ["x"], "--eval-limit": ["0"],
+             "--velocity-points": ["1", "21", "x"]}
 for flag, values in TRAIN_BAD.items():
     for v in values:
         add(f"train {flag} {v!r}", "train", _train(flag, v), (flag,))
