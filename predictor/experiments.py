@@ -141,7 +141,6 @@ class Run:
     anchors: bool = True  # K k-means anchors of the training futures (ours; False: the paper's head)
     leftover: str = "none"  # multimodality's unmatched predictions: "none" (ours) or "nearest" (the paper)
     velocity_prior: bool = True  # decode residuals over constant velocity (ours; False: the paper)
-    velocity_points: int = 2  # the prior's velocity: least-squares slope of the last N past points
     mirror: bool = True  # mirror half the training samples (ours; False: the paper)
     schedule: str = "cosine"  # learning rate (ours; "constant": the paper, which gives none)
     weighting: str = "pair"  # loss over all matched pairs (the paper) or per "sample" first
@@ -159,8 +158,7 @@ class Run:
         parts = [self.data_key() if self.synthetic else "nosyn", "real" if self.real else "noreal", self.loss]
         parts += ["single"] * self.single_future + ["noattn"] * (not self.attention)
         parts += ["noanchors"] * (not self.anchors) + [f"left-{self.leftover}"] * (self.leftover != "none")
-        parts += ["novel"] * (not self.velocity_prior) + [f"vp{self.velocity_points}"] * (self.velocity_points != 2)
-        parts += ["nomirror"] * (not self.mirror)
+        parts += ["novel"] * (not self.velocity_prior) + ["nomirror"] * (not self.mirror)
         parts += [f"lr-{self.schedule}"] * (self.schedule != "cosine") + ["wsample"] * (self.weighting != "pair")
         if self.real:
             parts += [f"train-{self.train_protocol}"] * (self.train_protocol != "mantra")
@@ -272,10 +270,6 @@ FAMILIES: dict[str, list[Run]] = {
         # twice the peak learning rate (weighed on validation drives 9, 17, 51, 60 of KITTI train: README, Results)
         replace(REAL, name="real, lr 2e-3", lr=2e-3),
         replace(MIXED, name="mixed, lr 2e-3", lr=2e-3),
-        # the velocity prior from the last 3 points (least squares), not the last step: n = 3 chosen by a
-        # drive-level 5-fold cross-validation on KITTI train, then weighed on validation drives (README, Results)
-        replace(REAL, name="real, velocity over 3 points", velocity_points=3),
-        replace(MIXED, name="mixed, velocity over 3 points", velocity_points=3),
     ],
 }
 
@@ -368,7 +362,7 @@ def run_one(run: Run, family: str, budget: Budget, kitti: Path, work: Path, seed
     shards = ([str(kitti_shards(kitti, work, "train", run.train_protocol))] if run.real else []) + (
         [str(synthetic_shards(run, budget, kitti, work, seed))] if run.synthetic else [])
     model_cfg = ModelConfig(width=budget.width, attention=run.attention, anchors=run.anchors,
-                            velocity_prior=run.velocity_prior, velocity_points=run.velocity_points)
+                            velocity_prior=run.velocity_prior)
     probe = ShardDataset(shards, model_cfg)
     steps = budget.steps * run.steps_scale
     steps_per_epoch = max(1, len(probe) // budget.batch_size)

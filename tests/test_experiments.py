@@ -208,15 +208,3 @@ def test_learning_rate_rows_train_at_their_rate(tmp_path, tiny_data):
     assert folder.name.endswith("_lr0.002") and "lr" not in experiments.MIXED.key()
     assert torch.load(folder / "last.pt", weights_only=True)["train_config"]["lr"] == 2e-3
     assert rows[-1]["run"]["lr"] == 2e-3
-
-
-def test_velocity_points_rows_train_with_their_prior(tmp_path, tiny_data):
-    """A row's velocity prior over 3 points reaches the model config and names its run folder (the default
-    rows keep their folders)."""
-    out, work = tiny_data["out"], tiny_data["work"]
-    rows = experiments.run_family("mixing", TINY, tmp_path, work, out, seed=0, only=("mixed, velocity over 3 points",))
-    run = next(r for r in experiments.FAMILIES["mixing"] if r.name == "mixed, velocity over 3 points")
-    folder = experiments.run_folder(run, TINY, work, 0)
-    assert folder.name.endswith("_vp3") and "vp" not in experiments.MIXED.key()
-    assert torch.load(folder / "last.pt", weights_only=True)["config"]["velocity_points"] == 3
-    assert rows[-1]["run"]["velocity_points"] == 3
