@@ -193,12 +193,13 @@ def base_path(past: np.ndarray, steps: int, velocity_prior: bool, velocity_point
 
 
 def fit_anchors(past: np.ndarray, futures: np.ndarray, cfg: ModelConfig, seed: int = 0,
-                max_samples: int = 20000) -> np.ndarray:
+                max_samples: int = 20000, mirror: bool = False) -> np.ndarray:
     """The K anchors: k-means centres of the futures' deviations from `base_path` -> (K, 40, 2) metres.
 
     past (N, 20, 2), futures (N, 40, 2), metres. Windows whose past is all zero (MANTRA's zeroed KITTI
-    windows) carry no motion and are left out. Sorted by final lateral then forward position, so a seed
-    gives the same anchors in every process."""
+    windows) carry no motion and are left out. `mirror`: the deviations and their left-right mirror images
+    (x -> -x) together, the distribution a model trained with mirroring sees. Sorted by final lateral then
+    forward position, so a seed gives the same anchors in every process."""
     from sklearn.cluster import KMeans
 
     moving = np.abs(past).reshape(len(past), -1).sum(1) > 0
@@ -207,6 +208,8 @@ def fit_anchors(past: np.ndarray, futures: np.ndarray, cfg: ModelConfig, seed: i
         raise ValueError(f"fit_anchors: {len(dev)} moving windows, fewer than K = {cfg.k}")
     if len(dev) > max_samples:
         dev = dev[np.random.default_rng(seed).choice(len(dev), max_samples, replace=False)]
+    if mirror:
+        dev = np.concatenate([dev, dev * np.array([-1, 1], dev.dtype)])
     km = KMeans(cfg.k, n_init=4, random_state=seed).fit(dev.reshape(len(dev), -1).astype(np.float64))
     centres = km.cluster_centers_.reshape(cfg.k, -1, 2)
     order = np.lexsort((centres[:, -1, 1], centres[:, -1, 0]))

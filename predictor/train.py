@@ -85,6 +85,7 @@ class TrainConfig:
     resume: bool = False
     single_future: bool = False  # train on the first ground truth only (the paper's MSE and Variety rows)
     mirror: bool = True  # left-right mirror half the training samples at random (ours)
+    mirror_anchors: bool = False  # fit the anchors on the samples and their mirror images (ours)
     leftover: str = "none"  # multimodality: predictions left unmatched: "nearest" (paper) or "none" (ours)
     weighting: str = "pair"  # loss terms averaged over all (prediction, future) pairs, or per "sample" first
     checkpoint_every: int | None = None  # also write last.pt every N optimiser steps (mid-epoch, resumable)
@@ -301,7 +302,7 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
     if ckpt is None and model_cfg.anchors and not cfg.init:  # before DDP, which broadcasts rank 0's buffers
         past, fut = _anchor_trajectories(cfg, model_cfg)
         try:
-            anchors = fit_anchors(past, fut, model_cfg, seed=cfg.seed)
+            anchors = fit_anchors(past, fut, model_cfg, seed=cfg.seed, mirror=cfg.mirror_anchors)
         except ValueError as e:
             raise PredictorError(f"--shards: {e} to fit the anchors on (more samples, or --no-anchors)") from None
         model.anchors.copy_(torch.from_numpy(anchors))
@@ -447,6 +448,9 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
               help="Train on the first ground truth of each sample only (the paper's MSE and Variety rows).")
 @click.option("--mirror/--no-mirror", default=True, show_default=True,
               help="Augment: mirror half the training samples left-right at random.")
+@click.option("--mirror-anchors/--no-mirror-anchors", default=False, show_default=True,
+              help="Fit the K anchors on the training futures and their left-right mirror images (the "
+              "distribution --mirror trains on), not on the futures as stored.")
 @click.option("--leftover", type=click.Choice(LEFTOVER), default="none", show_default=True,
               help="Multimodality loss: predictions left unmatched go to their nearest future (the paper) or "
               "are not trained (none: with one ground truth, only the best prediction learns).")
@@ -461,7 +465,7 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, init, order, synthetic,
          synthetic_per_epoch, batch_size, lr, schedule, seed, max_steps, limit, eval_limit, width, no_attention, no_velocity_prior, velocity_points,
          workers, device,
-         precision, threads, resume, single_future, mirror, leftover, weighting, checkpoint_every, no_anchors,
+         precision, threads, resume, single_future, mirror, mirror_anchors, leftover, weighting, checkpoint_every, no_anchors,
          dump_rank_weights) -> None:
     """Train the paper's multi-future predictor on shard directories."""
     cfg = TrainConfig(shards=[str(s) for s in shards], val_shards=[str(s) for s in val_shards],
@@ -471,7 +475,7 @@ def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, in
                       synthetic_per_epoch=synthetic_per_epoch, batch_size=batch_size, lr=lr, schedule=schedule, seed=seed,
                       max_steps=max_steps, limit=limit, eval_limit=eval_limit, workers=workers, device=device,
                       precision=precision, threads=threads, resume=resume, single_future=single_future,
-                      mirror=mirror, leftover=leftover, weighting=weighting, checkpoint_every=checkpoint_every,
+                      mirror=mirror, mirror_anchors=mirror_anchors, leftover=leftover, weighting=weighting, checkpoint_every=checkpoint_every,
                       dump_rank_weights=dump_rank_weights)
     model_cfg = ModelConfig(width=width, attention=not no_attention, velocity_prior=not no_velocity_prior,
                             velocity_points=velocity_points, anchors=not no_anchors)

@@ -55,6 +55,8 @@ class ChainConfig:
     sqrt_rho: bool = True  # K-means on sqrt(rho): finer clusters at low speed, where tracker noise is
     n_init: int = 4  # K-means restarts (the best inertia wins)
     standardize: bool = True  # K-means coordinates divided by their standard deviations
+    max_jump: float = 1.0  # m/step: a step this much longer than the step before or after is a tracker
+    #   glitch (10 m/s in 0.1 s), cut out of its track before fitting (`cut_glitches`); 0 = keep every step
 
     def validate(self) -> None:
         """Raise ChainError naming the option for values outside their range."""
@@ -68,6 +70,8 @@ class ChainConfig:
             raise ChainError(f"regime must be 0 or an odd number of points, got {self.regime}")
         if self.still < 0:
             raise ChainError(f"still must be >= 0 (m/step), got {self.still}")
+        if not (np.isfinite(self.max_jump) and self.max_jump >= 0):
+            raise ChainError(f"--max-jump must be >= 0 (m/step), got {self.max_jump}")
 
 
 @dataclass
@@ -133,6 +137,26 @@ def track_offsets(xy: np.ndarray, smooth: int = 9, still: float = 0.1) -> tuple[
     h = np.arctan2(s[:, 1], s[:, 0])[np.where(last >= 0, last, first)]
     theta = wrap_degrees(np.rad2deg(np.diff(h)))
     return np.stack([rho[1:], theta], axis=1), ~moving[1:]
+
+
+def glitch_offsets(xy: np.ndarray, max_jump: float) -> np.ndarray:
+    """Which of the offsets `track_offsets` gives for a track (T, 2) metres at 10 Hz are tracker glitches ->
+    (T-2,) bool. Where consecutive step lengths differ by more than `max_jump` m (1.0: 10 m/s gained or lost
+    in 0.1 s, which no car does; KITTI's track identity switches and position jumps do), the longer of the two
+    steps is a glitch. Without this a chain learns them as moves: a standing car 2.7 m further in one step,
+    then driving on. max_jump 0: none."""
+    step = np.hypot(*np.diff(xy, axis=0).T)  # (T-1,) metres
+    bad = np.zeros(len(step), bool)
+    if max_jump > 0:
+        i = np.flatnonzero(np.abs(np.diff(step)) > max_jump)  # a jump between steps i and i + 1
+        bad[np.where(step[i] > step[i + 1], i, i + 1)] = True
+    return bad[1:]  # offset k is step k + 1
+
+
+def split_at(seq: np.ndarray, cut: np.ndarray) -> list[np.ndarray]:
+    """The runs of seq (n,) between the elements where cut (n,) bool is set, those elements left out."""
+    idx = np.flatnonzero(cut)
+    return [p[1:] if k else p for k, p in enumerate(np.split(seq, idx))] if len(idx) else [seq]
 
 
 def lateral_jitter(tracks: list[np.ndarray], still: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
@@ -233,7 +257,7 @@ class MarkovChain:
         are recorded in the file. Raises ChainError on bad input."""
         config = config or ChainConfig()
         config.validate()
-        seqs, feats, n_skipped, n_still = [], [], 0, 0
+        seqs, feats, glitches, n_skipped, n_still = [], [], [], 0, 0
         for i, xy in enumerate(tracks):
             xy = np.asarray(xy, dtype=np.float64)
             if xy.ndim != 2 or xy.shape[1] != 2:
@@ -247,6 +271,7 @@ class MarkovChain:
             n_still += int(still.sum())
             seqs.append(off)
             feats.append(_features(off, config))
+            glitches.append(glitch_offsets(xy, config.max_jump))
         if not seqs:
             raise ChainError("no offsets to fit: every track is shorter than 3 points")
         offsets = np.concatenate(seqs)  # (M, 2) [rho m, theta deg]
@@ -269,14 +294,19 @@ class MarkovChain:
         labels = rank[labels]
         centroids = centers[order].astype(np.float64)  # (C, 2) mean member [rho m, theta deg]
 
-        by_cluster = np.argsort(labels, kind="stable")
-        members = offsets[by_cluster].astype(np.float32)
-        member_start = np.concatenate([[0], np.cumsum(np.bincount(labels, minlength=c))]).astype(np.int64)
-        unigram = np.bincount(labels, minlength=c).astype(np.int64)
+        # Glitch steps are clustered (the clusters stay those of every real step) but never drawn: they are
+        # no cluster's members (but of a cluster that only they fill, which no count leads to), no unigram
+        # count, and the tracks are split at them, so no transition runs through one.
+        glitch = np.concatenate(glitches)  # (M,) bool
+        keep = ~glitch | ~np.isin(labels, labels[~glitch])
+        by_cluster = np.argsort(labels[keep], kind="stable")
+        members = offsets[keep][by_cluster].astype(np.float32)
+        member_start = np.concatenate([[0], np.cumsum(np.bincount(labels[keep], minlength=c))]).astype(np.int64)
+        unigram = np.bincount(labels[~glitch], minlength=c).astype(np.int64)
 
-        # Cluster sequences per track, then (k+1)-gram counts for every order k = 1..N.
+        # Cluster sequences per track (split at glitches), then (k+1)-gram counts for every order k = 1..N.
         bounds = np.cumsum([0] + [len(s) for s in seqs])
-        label_seqs = [labels[a:b] for a, b in itertools.pairwise(bounds)]
+        label_seqs = [run for a, b in itertools.pairwise(bounds) for run in split_at(labels[a:b], glitch[a:b])]
         tables = []
         for k in range(1, config.order + 1):
             grams = [np.lib.stride_tricks.sliding_window_view(s, k + 1) for s in label_seqs if len(s) > k]
@@ -311,6 +341,7 @@ class MarkovChain:
             "tracks": len(tracks),
             "tracks_used": len(seqs),
             "tracks_skipped_short": n_skipped,
+            "glitch_steps": int(glitch.sum()),
             "offsets": len(offsets),
             "offsets_still": n_still,
             "window_starts": len(starts),
@@ -417,7 +448,10 @@ class MarkovChain:
 
     def _digest(self) -> str:
         h = hashlib.sha256()
-        h.update(json.dumps(asdict(self.config), sort_keys=True).encode())
+        config = asdict(self.config)
+        if config["max_jump"] == 0:  # as in files before the glitch cut: their digests stay valid
+            del config["max_jump"]
+        h.update(json.dumps(config, sort_keys=True).encode())
         for name, arr in sorted(self._arrays().items()):
             h.update(name.encode())
             h.update(np.ascontiguousarray(arr).tobytes())
@@ -511,7 +545,7 @@ def _checked_config(meta) -> ChainConfig:
     if not isinstance(meta.get("sha256"), str):
         raise ChainError("meta holds no sha256")
     fields = ChainConfig.__dataclass_fields__
-    raw = meta["config"]
+    raw = {"max_jump": 0.0, **meta["config"]}  # files before 0.8.0 were fitted without the glitch cut
     if set(raw) != set(fields):
         raise ChainError(f"config fields {sorted(raw)} differ from {sorted(fields)}")
     for name, value in raw.items():

@@ -136,13 +136,16 @@ def _dataset_options(f):
               help="kitti: drives to fit on (DESIRE split; default train).")
 @click.option("--seed", default=0, show_default=True, type=seed_type(SEED32_MAX),
               help=f"K-means seed (0..{SEED32_MAX}).")
+@click.option("--max-jump", default=1.0, show_default=True, type=Finite(0, 100),
+              help="m/step: a step this much longer than the step before or after it is a tracker glitch "
+                   "(1.0: 10 m/s in 0.1 s), never drawn; 0 keeps every step (0.7.0's chain).")
 @click.option("--classes",
               help="Tracks to fit on: vehicles (default; kitti Car, Van, Truck, the embedded chain's choice; "
                    "av2 vehicle, bus; tracks car, van, truck, bus, vehicle, any case), all, or a comma list "
                    "such as Car,Van. A table without a class column keeps every track.")
 @_dataset_options
 def fit_chain(path: Path, output: Path, clusters: int, order: int, split: str | None, seed: int,
-              classes: str | None, fmt: str, hz: float | None, min_speed: float | None, still_time: float,
+              max_jump: float, classes: str | None, fmt: str, hz: float | None, min_speed: float | None, still_time: float,
               focal_only: bool) -> None:
     """Fit the Markov chain of polar offsets on the real tracks in PATH.
 
@@ -154,7 +157,7 @@ def fit_chain(path: Path, output: Path, clusters: int, order: int, split: str | 
     from synthtraj.datasets import Filters, fit_tracks
 
     t0 = time.perf_counter()
-    config = ChainConfig(clusters=clusters, order=order, seed=seed)
+    config = ChainConfig(clusters=clusters, order=order, seed=seed, max_jump=max_jump)
     tracks, sources, provenance = fit_tracks(path, fmt, split, Filters(classes, min_speed, still_time,
                                                                        focal_only), hz)
     chain = MarkovChain.fit(tracks, config, sources, provenance)

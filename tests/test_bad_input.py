@@ -445,7 +445,8 @@ def add(id, command, args, needles=lambda w, t: (), ro=False) -> None:
 
 # fit-chain: options
 for flag, values in {"--clusters": ["0", "-3", "1001", "100000", "x", "1.5", ""], "--order": ["0", "4", "x"],
-                     "--seed": ["-1", str(2**32), str(2**40), "x", "1e3"], "--split": ["val", "", "ALL"]}.items():
+                     "--seed": ["-1", str(2**32), str(2**40), "x", "1e3"], "--split": ["val", "", "ALL"],
+                     "--max-jump": ["-1", "nan", "inf", "x", "101"]}.items():
     for v in values:
         add(f"fit-chain {flag} {v!r}", "synthtraj", _fit(flag, v), (flag,))
 add("fit-chain --classes Bogus", "synthtraj", _fit("--classes", "Bogus"), ("--classes Bogus",))

@@ -8,7 +8,14 @@ import zipfile
 import numpy as np
 import pytest
 
-from synthtraj.chain import DEFAULT_CHAIN_PATH, ChainConfig, MarkovChain, default_chain, track_offsets
+from synthtraj.chain import (
+    DEFAULT_CHAIN_PATH,
+    ChainConfig,
+    MarkovChain,
+    default_chain,
+    glitch_offsets,
+    track_offsets,
+)
 from synthtraj.errors import ChainError
 from synthtraj.geometry import from_offsets, to_offsets
 
@@ -205,7 +212,7 @@ def test_orders_sample_long_without_stalling(order):
 def test_back_off_for_state_never_left():
     # Cluster of 3 m steps appears only as the last offset: its state is never left, sampling must go on.
     rho = np.r_[np.ones(30), 3.0]
-    ch = MarkovChain.fit([_track(rho, np.zeros(30))], ChainConfig(clusters=2, order=2))
+    ch = MarkovChain.fit([_track(rho, np.zeros(30))], ChainConfig(clusters=2, order=2, max_jump=0))  # 1 -> 3 m: no glitch cut
     assert ch.summary()["dead_end_states"] == 1
     off = to_offsets(ch.sample(200, 100, np.random.default_rng(0)))
     assert np.isfinite(off).all()
@@ -237,6 +244,56 @@ def test_single_point_tracks_are_skipped():
     tracks = [*_random_tracks(3), np.zeros((1, 2))]
     ch = MarkovChain.fit(tracks, ChainConfig(clusters=4))
     assert ch.summary()["tracks"] == 4 and ch.summary()["tracks_used"] == 3
+
+
+def _teleporting_tracks(n: int = 30) -> list[np.ndarray]:
+    """`_random_tracks` with a tracker glitch in each: one step 3 m longer than its neighbours."""
+    out = []
+    for xy in _random_tracks(n):
+        xy = xy.copy()
+        d = xy[21] - xy[20]
+        xy[21:] += 3.0 * d / np.linalg.norm(d)  # step 20 -> 21 jumps 3 m ahead, the rest moves with it
+        out.append(xy)
+    return out
+
+
+def test_glitch_offsets_flag_the_jump_only():
+    xy = _teleporting_tracks(1)[0]
+    g = glitch_offsets(xy, 1.0)
+    assert g.shape == (len(xy) - 2,) and np.flatnonzero(g).tolist() == [19]  # offset k is step k + 1 (20 -> 21)
+    assert not glitch_offsets(xy, 0.0).any()
+    ramp = _track(np.linspace(0.0, 2.0, 60), np.zeros(59))  # 0 -> 20 m/s over 6 s: hard, but a car's
+    assert not glitch_offsets(ramp, 1.0).any()
+
+
+def test_glitches_are_clustered_but_never_drawn():
+    """The glitch steps of real tracks shape the clusters as before but are no member, no count: a walk never
+    jumps, where a chain fitted with --max-jump 0 (0.7.0's) draws the jumps as moves."""
+    tracks = _teleporting_tracks()
+    cut = MarkovChain.fit(tracks, ChainConfig(clusters=12, order=2))
+    kept = MarkovChain.fit(tracks, ChainConfig(clusters=12, order=2, max_jump=0))
+    assert cut.meta["glitch_steps"] == 30 and kept.meta["glitch_steps"] == 0
+    np.testing.assert_allclose(cut.centroids, kept.centroids)  # the same K-means on the same steps
+    jump = cut.centroids[:, 0] > 3.0  # the glitches' own cluster: kept (a file's clusters all have members),
+    assert jump.any() and cut.unigram[jump].sum() == 0 < kept.unigram[jump].sum()  # but never reached
+    for ch, jumps in ((cut, False), (kept, True)):
+        rho = to_offsets(ch.sample(400, 200, np.random.default_rng(0)))[..., 0]
+        assert bool((np.abs(np.diff(rho, axis=1)) > 2.0).any()) is jumps
+
+
+def test_chain_files_before_the_glitch_cut_load_as_they_were(chain, tmp_path):
+    """A file written before max_jump existed (no such config key) loads as fitted without the cut, its
+    recorded sha256 still valid."""
+    old = MarkovChain.fit(_random_tracks(), ChainConfig(clusters=12, order=2, max_jump=0))
+    old.save(tmp_path / "old.npz")
+    with np.load(tmp_path / "old.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays["meta"]))
+    del meta["config"]["max_jump"]
+    np.savez(tmp_path / "old.npz", **{**arrays, "meta": np.array(json.dumps(meta))})
+    loaded = MarkovChain.load(tmp_path / "old.npz")
+    assert loaded.config.max_jump == 0 and loaded.sha256 == old.sha256 == meta["sha256"]
+    assert chain.config.max_jump == 1.0 and chain.sha256 != old.sha256  # the cut is part of the digest
 
 
 def test_save_load_round_trip(chain, tmp_path):

@@ -182,3 +182,22 @@ def test_checkpoints_saved_before_velocity_points_keep_their_prior(tmp_path):
     assert _load_same_model(tmp_path / "old.pt", SMALL, "old.pt")["config"] == old
     with pytest.raises(PredictorError, match="differs in velocity_points"):
         _load_same_model(tmp_path / "old.pt", ModelConfig(**{**SMALL.to_dict(), "velocity_points": 3}), "old.pt")
+
+
+def test_mirrored_anchors_are_left_right_symmetric():
+    """Futures that only ever turn right: as-is anchors have no left turn, mirrored ones turn both ways, each
+    anchor's mirror image among them (the distribution `--mirror` trains on)."""
+    rng = np.random.default_rng(0)
+    p = np.zeros((600, 20, 2), np.float32)
+    p[:, :, 1] = np.arange(-19, 1, dtype=np.float32)  # 10 m/s straight ahead, the present at the origin
+    t = np.arange(1, 41, dtype=np.float32)[None, :, None]
+    kinds = np.array([[0, -0.2], [0, 0], [0, 0.2], [0.3, 0], [0.3, -0.1]], np.float32)  # per step, m: right only
+    f = base_path(p, 40, True) + kinds[np.arange(600) % 5][:, None] * t + rng.normal(0, 0.05, (600, 40, 2))
+    f = f.astype(np.float32)
+    as_is = fit_anchors(p, f, SMALL)
+    assert as_is[:, -1, 0].min() > -1.0  # no anchor turns left
+    both = fit_anchors(p, f, SMALL, mirror=True)
+    ends = both[:, -1]  # (5, 2)
+    assert ends[:, 0].min() < -5 < 5 < ends[:, 0].max()
+    mirrored = ends * np.array([-1, 1], np.float32)
+    assert np.abs(mirrored[:, None] - ends[None]).sum(-1).min(1).max() < 0.5  # each anchor's mirror is one too

@@ -278,7 +278,10 @@ def test_fork_fallback_keeps_the_continuations_count(chain):
     off = np.array([_off_own_path(f, own) > SMALL.lane_width for f, own, _ in extra])
     assert off.mean() > 0.5
     by_slot = {(i, tuple(np.round(f[-1], 3))) for i, s in enumerate(a) for f in s.futures[1:]}
-    stayed = [(i, f) for i, s in enumerate(b) for f in s.futures[1:] if _off_own_path(f, s.futures[0]) <= SMALL.lane_width]
+    # near the own path, by this test's straight prolongation of it (the generator measures against the
+    # vehicle's road, which may bend: a 20 % margin)
+    stayed = [(i, f) for i, s in enumerate(b) for f in s.futures[1:]
+              if _off_own_path(f, s.futures[0]) <= 0.8 * SMALL.lane_width]
     assert stayed and all((i, tuple(np.round(f[-1], 3))) in by_slot for i, f in stayed)  # continuations, as without forks
     on, total = np.sum([_on_road(f, m) for f, _, m in extra], axis=0)
     assert on / total > 0.97
