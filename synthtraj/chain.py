@@ -522,6 +522,7 @@ class MarkovChain:
             "tracks_used": self.meta.get("tracks_used"),
             "offsets": self.meta.get("offsets"),
             "offsets_still": self.meta.get("offsets_still"),  # heading held, smoothed length
+            "glitch_steps": self.meta.get("glitch_steps"),  # clustered, never drawn (None: fitted before 0.8.0)
             "window_starts": self.meta.get("window_starts"),  # where walks start
             "clusters": self.config.clusters,
             "order": self.config.order,
