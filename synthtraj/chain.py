@@ -56,7 +56,7 @@ class ChainConfig:
     n_init: int = 4  # K-means restarts (the best inertia wins)
     standardize: bool = True  # K-means coordinates divided by their standard deviations
     max_jump: float = 1.0  # m/step: a step this much longer than the step before or after is a tracker
-    #   glitch (10 m/s in 0.1 s), cut out of its track before fitting (`cut_glitches`); 0 = keep every step
+    #   glitch (10 m/s in 0.1 s), clustered but never drawn (`glitch_offsets`); 0 = draw every step
 
     def validate(self) -> None:
         """Raise ChainError naming the option for values outside their range."""
