@@ -97,9 +97,10 @@ PAPER = {
 }
 
 
-RECIPE = 3  # the training recipe's version (model head, loss rule, augmentation, schedule): in run folder names,
+RECIPE = 4  # the training recipe's version (model head, loss rule, augmentation, schedule): in run folder names,
 # so runs of an older recipe are never mistaken for finished runs of this one. 2: anchors, leftover none,
 # mirror, cosine schedule. 3: the mirror is exact (column c -> 360 - c; 2 put the map 0.5 m off the track).
+# 4: the anchors are fitted on the futures and their mirror images (predictor.train --mirror-anchors).
 
 
 @dataclass(frozen=True)

@@ -85,7 +85,7 @@ class TrainConfig:
     resume: bool = False
     single_future: bool = False  # train on the first ground truth only (the paper's MSE and Variety rows)
     mirror: bool = True  # left-right mirror half the training samples at random (ours)
-    mirror_anchors: bool = False  # fit the anchors on the samples and their mirror images (ours)
+    mirror_anchors: bool = True  # fit the anchors on the samples and their mirror images (ours, recipe 4)
     leftover: str = "none"  # multimodality: predictions left unmatched: "nearest" (paper) or "none" (ours)
     weighting: str = "pair"  # loss terms averaged over all (prediction, future) pairs, or per "sample" first
     checkpoint_every: int | None = None  # also write last.pt every N optimiser steps (mid-epoch, resumable)
@@ -448,9 +448,9 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
               help="Train on the first ground truth of each sample only (the paper's MSE and Variety rows).")
 @click.option("--mirror/--no-mirror", default=True, show_default=True,
               help="Augment: mirror half the training samples left-right at random.")
-@click.option("--mirror-anchors/--no-mirror-anchors", default=False, show_default=True,
+@click.option("--mirror-anchors/--no-mirror-anchors", default=True, show_default=True,
               help="Fit the K anchors on the training futures and their left-right mirror images (the "
-              "distribution --mirror trains on), not on the futures as stored.")
+              "distribution --mirror trains on: left and right turns alike), or on the futures as stored.")
 @click.option("--leftover", type=click.Choice(LEFTOVER), default="none", show_default=True,
               help="Multimodality loss: predictions left unmatched go to their nearest future (the paper) or "
               "are not trained (none: with one ground truth, only the best prediction learns).")

@@ -54,7 +54,7 @@ def test_train_then_evaluate(shards, tmp_path):
     past = np.stack([ds.sample(i).past for i in range(8)]).astype(np.float32)
     fut = np.stack([ds.sample(i).futures[0] for i in range(8)]).astype(np.float32)
     cfg = ModelConfig.from_dict(ckpt["config"])
-    np.testing.assert_allclose(ckpt["model"]["anchors"].numpy(), fit_anchors(past, fut, cfg), rtol=1e-5)
+    np.testing.assert_allclose(ckpt["model"]["anchors"].numpy(), fit_anchors(past, fut, cfg, mirror=True), rtol=1e-5)
     best = torch.load(out / "best.pt", weights_only=True)  # chosen on validation, not on the test shards
     assert best["metric"] == "val_fde_4s" and best["best_metric"] == min(x["val_fde_4s"] for x in lines)
     assert best["epoch"] == min(lines, key=lambda x: x["val_fde_4s"])["epoch"]
