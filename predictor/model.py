@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from predictor.metrics import constant_velocity, slope_weights
+from predictor.metrics import slope_weights
 
 
 @dataclass
@@ -173,10 +173,8 @@ class Predictor(nn.Module):
 
 
 def prior_velocity(past: torch.Tensor, slope: torch.Tensor) -> torch.Tensor:
-    """The velocity prior, metres per step: past (B, P, 2), slope (N,) weights -> (B, 2). Two points: the last
-    step, past[-1] - past[-2], as before `velocity_points` existed (the same floats)."""
-    if len(slope) == 2:
-        return past[:, -1] - past[:, -2]
+    """The velocity prior, metres per step: past (B, P, 2), slope (N,) weights -> (B, 2). Two points, weights
+    (-1, 1): the last step, past[-1] - past[-2], bit for bit."""
     return (past[:, -len(slope):] * slope[:, None]).sum(1)
 
 
@@ -186,8 +184,6 @@ def base_path(past: np.ndarray, steps: int, velocity_prior: bool, velocity_point
     points) or standing still."""
     if not velocity_prior:
         return np.repeat(past[:, -1:], steps, axis=1)
-    if velocity_points == 2:
-        return constant_velocity(past, steps)[:, 0]
     v = (past[:, -velocity_points:] * slope_weights(velocity_points)[:, None]).sum(1).astype(past.dtype)  # (N, 2)
     return past[:, -1:] + v[:, None] * np.arange(1, steps + 1, dtype=past.dtype)[None, :, None]
 

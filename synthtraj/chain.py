@@ -155,8 +155,7 @@ def glitch_offsets(xy: np.ndarray, max_jump: float) -> np.ndarray:
 
 def split_at(seq: np.ndarray, cut: np.ndarray) -> list[np.ndarray]:
     """The runs of seq (n,) between the elements where cut (n,) bool is set, those elements left out."""
-    idx = np.flatnonzero(cut)
-    return [p[1:] if k else p for k, p in enumerate(np.split(seq, idx))] if len(idx) else [seq]
+    return [p[1:] if k else p for k, p in enumerate(np.split(seq, np.flatnonzero(cut)))]
 
 
 def lateral_jitter(tracks: list[np.ndarray], still: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
