@@ -51,6 +51,7 @@ MAX_BATCH = 65536
 MAX_SAMPLES = 10**8
 MAX_WIDTH = 4096
 MAX_LR = 10.0
+ANCHOR_SOURCES = ("all", "real")  # --anchor-source
 
 
 @dataclass
@@ -86,6 +87,7 @@ class TrainConfig:
     single_future: bool = False  # train on the first ground truth only (the paper's MSE and Variety rows)
     mirror: bool = True  # left-right mirror half the training samples at random (ours)
     mirror_anchors: bool = True  # fit the anchors on the samples and their mirror images (ours, recipe 4)
+    anchor_source: str = "all"  # fit the anchors on "all" training samples, or on the "real" ones where any (ours)
     leftover: str = "none"  # multimodality: predictions left unmatched: "nearest" (paper) or "none" (ours)
     weighting: str = "pair"  # loss terms averaged over all (prediction, future) pairs, or per "sample" first
     checkpoint_every: int | None = None  # also write last.pt every N optimiser steps (mid-epoch, resumable)
@@ -122,6 +124,9 @@ class TrainConfig:
         Loss(self.loss)
         if self.leftover not in LEFTOVER:
             raise PredictorError(f"--leftover must be one of {', '.join(LEFTOVER)}, got {self.leftover!r}")
+        if self.anchor_source not in ANCHOR_SOURCES:
+            raise PredictorError(f"--anchor-source must be one of {', '.join(ANCHOR_SOURCES)}, got "
+                                 f"{self.anchor_source!r}")
         if self.weighting not in WEIGHTS:
             raise PredictorError(f"--weighting must be one of {', '.join(WEIGHTS)}, got {self.weighting!r}")
         if self.checkpoint_every is not None and self.checkpoint_every < 1:
@@ -151,15 +156,19 @@ def _distributed() -> tuple[int, int, int]:
 
 def _anchor_trajectories(cfg: TrainConfig, model_cfg: ModelConfig, n: int = 20000) -> tuple[np.ndarray, np.ndarray]:
     """Past (N, 20, 2) and first future (N, 40, 2) of up to n training samples, metres, to fit the anchors on:
-    evenly spread over the training shards, or the stream's first samples when training on-the-fly only."""
+    evenly spread over the training shards (over their real samples only with `anchor_source` "real", where
+    there are any), or the stream's first samples when training on-the-fly only."""
     if cfg.shards:
         ds = ShardDataset(cfg.shards, model_cfg, limit=cfg.limit)
-    else:
-        from predictor.stream import GeneratedSamples
+        pool = np.flatnonzero(ds.real) if cfg.anchor_source == "real" else np.zeros(0, np.int64)
+        if len(pool) == 0:
+            pool = np.arange(len(ds))
+        return trajectories(ds, pool[np.unique(np.linspace(0, len(pool) - 1, min(n, len(pool))).astype(int))])
+    from predictor.stream import GeneratedSamples
 
-        ds = GeneratedSamples(min(n, 2000), model_cfg, seed=cfg.seed)
-        ds.prefetch(list(range(len(ds))))
-    return trajectories(ds, np.unique(np.linspace(0, len(ds) - 1, min(n, len(ds))).astype(int)))
+    ds = GeneratedSamples(min(n, 2000), model_cfg, seed=cfg.seed)
+    ds.prefetch(list(range(len(ds))))
+    return trajectories(ds)
 
 
 def train(cfg: TrainConfig, model_cfg: ModelConfig, log=print) -> dict:
@@ -451,6 +460,9 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 @click.option("--mirror-anchors/--no-mirror-anchors", default=True, show_default=True,
               help="Fit the K anchors on the training futures and their left-right mirror images (the "
               "distribution --mirror trains on: left and right turns alike), or on the futures as stored.")
+@click.option("--anchor-source", type=click.Choice(ANCHOR_SOURCES), default="all", show_default=True,
+              help="Fit the K anchors on all training samples, or on the real ones only (the test domain's "
+              "futures; all of them where the training set has no real samples).")
 @click.option("--leftover", type=click.Choice(LEFTOVER), default="none", show_default=True,
               help="Multimodality loss: predictions left unmatched go to their nearest future (the paper) or "
               "are not trained (none: with one ground truth, only the best prediction learns).")
@@ -465,7 +477,7 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, init, order, synthetic,
          synthetic_per_epoch, batch_size, lr, schedule, seed, max_steps, limit, eval_limit, width, no_attention, no_velocity_prior, velocity_points,
          workers, device,
-         precision, threads, resume, single_future, mirror, mirror_anchors, leftover, weighting, checkpoint_every, no_anchors,
+         precision, threads, resume, single_future, mirror, mirror_anchors, anchor_source, leftover, weighting, checkpoint_every, no_anchors,
          dump_rank_weights) -> None:
     """Train the paper's multi-future predictor on shard directories."""
     cfg = TrainConfig(shards=[str(s) for s in shards], val_shards=[str(s) for s in val_shards],
@@ -475,7 +487,7 @@ def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, in
                       synthetic_per_epoch=synthetic_per_epoch, batch_size=batch_size, lr=lr, schedule=schedule, seed=seed,
                       max_steps=max_steps, limit=limit, eval_limit=eval_limit, workers=workers, device=device,
                       precision=precision, threads=threads, resume=resume, single_future=single_future,
-                      mirror=mirror, mirror_anchors=mirror_anchors, leftover=leftover, weighting=weighting, checkpoint_every=checkpoint_every,
+                      mirror=mirror, mirror_anchors=mirror_anchors, anchor_source=anchor_source, leftover=leftover, weighting=weighting, checkpoint_every=checkpoint_every,
                       dump_rank_weights=dump_rank_weights)
     model_cfg = ModelConfig(width=width, attention=not no_attention, velocity_prior=not no_velocity_prior,
                             velocity_points=velocity_points, anchors=not no_anchors)

@@ -71,6 +71,24 @@ def test_train_then_evaluate(shards, tmp_path):
     assert len(list(png.glob("sample_*.png"))) == 2
 
 
+def test_anchor_source_real_fits_on_the_real_samples_only(shards, tmp_path):
+    """--anchor-source real: a mixed run's anchors are those of its real samples alone; a run without real
+    samples falls back to all of them (the default's anchors)."""
+    def anchors(out, *extra):
+        r = run(train.main, ["--shards", shards["syn"], *extra, "-o", out, *FAST, "--epochs", "1", "--max-steps", "1"])
+        assert r.exit_code == 0, r.output
+        return torch.load(out / "last.pt", weights_only=True)["model"]["anchors"].numpy()
+
+    ds = ShardDataset([shards["real"]])
+    past, fut = (np.stack([getattr(ds.sample(i), k) if k == "past" else ds.sample(i).futures[0]
+                           for i in range(len(ds))]).astype(np.float32) for k in ("past", "future"))
+    mixed = ["--shards", shards["real"], "--mix", "balanced"]
+    got = anchors(tmp_path / "real", *mixed, "--anchor-source", "real")
+    np.testing.assert_allclose(got, fit_anchors(past, fut, ModelConfig(width=8), mirror=True), rtol=1e-5)
+    assert not np.allclose(got, anchors(tmp_path / "all", *mixed))  # the default also fits the synthetic ones
+    assert np.array_equal(anchors(tmp_path / "syn-real", "--anchor-source", "real"), anchors(tmp_path / "syn-all"))
+
+
 def test_without_val_shards_there_is_no_best(shards, tmp_path):
     out = tmp_path / "run"
     r = run(train.main, train_args(shards, out, "--epochs", "2", "--limit", "8"))  # test shards: report only
@@ -237,6 +255,8 @@ def test_bad_input_is_one_line_exit_2(shards, tmp_path):
         (train.main, ["--shards", manifest_dir, "-o", tmp_path / "x"], "schema version"),
         (train.main, ["--shards", shards["syn"], "--epochs", "0", "-o", tmp_path / "x"], "--epochs"),
         (train.main, ["--shards", shards["syn"], "--loss", "huber", "-o", tmp_path / "x"], "--loss"),
+        (train.main, ["--shards", shards["syn"], "--anchor-source", "synthetic", "-o", tmp_path / "x"],
+         "--anchor-source"),
         (train.main, ["-o", tmp_path / "x"], "--shards"),
         (train.main, ["--shards", shards["syn"], "--eval-shards", empty, "-o", tmp_path / "x"], "manifest"),
         (evaluate.main, ["--checkpoint", garbage, "--shards", shards["test"]], "garbage.pt"),
