@@ -17,7 +17,7 @@ from test_predictor_data import make_shards, toy_sample
 
 from predictor import evaluate, train
 from predictor.checkpoint import save_checkpoint
-from predictor.data import BalancedBatchSampler, ShardDataset
+from predictor.data import BalancedBatchSampler, ShardDataset, trajectories
 from predictor.model import ModelConfig, fit_anchors
 from synthtraj.shards import ShardWriter
 
@@ -79,9 +79,7 @@ def test_anchor_source_real_fits_on_the_real_samples_only(shards, tmp_path):
         assert r.exit_code == 0, r.output
         return torch.load(out / "last.pt", weights_only=True)["model"]["anchors"].numpy()
 
-    ds = ShardDataset([shards["real"]])
-    past, fut = (np.stack([getattr(ds.sample(i), k) if k == "past" else ds.sample(i).futures[0]
-                           for i in range(len(ds))]).astype(np.float32) for k in ("past", "future"))
+    past, fut = trajectories(ShardDataset([shards["real"]]))  # every real sample
     mixed = ["--shards", shards["real"], "--mix", "balanced"]
     got = anchors(tmp_path / "real", *mixed, "--anchor-source", "real")
     np.testing.assert_allclose(got, fit_anchors(past, fut, ModelConfig(width=8), mirror=True), rtol=1e-5)
