@@ -160,9 +160,8 @@ def _anchor_trajectories(cfg: TrainConfig, model_cfg: ModelConfig, n: int = 2000
     there are any), or the stream's first samples when training on-the-fly only."""
     if cfg.shards:
         ds = ShardDataset(cfg.shards, model_cfg, limit=cfg.limit)
-        pool = np.flatnonzero(ds.real) if cfg.anchor_source == "real" else np.zeros(0, np.int64)
-        if len(pool) == 0:
-            pool = np.arange(len(ds))
+        real = np.flatnonzero(ds.real)
+        pool = real if cfg.anchor_source == "real" and len(real) else np.arange(len(ds))
         return trajectories(ds, pool[np.unique(np.linspace(0, len(pool) - 1, min(n, len(pool))).astype(int))])
     from predictor.stream import GeneratedSamples
 
