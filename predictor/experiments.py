@@ -201,9 +201,10 @@ FAIR = {"weighting": "sample", "train_protocol": "clean"}
 # as wide as KITTI's at the present (--lanes kitti), cell holes x1.3 of 0.6.0's (x1.08 of 0.7.0's) to keep
 # KITTI's hole shares on wider roads
 KITTI_MAPS = (("lane_probs", KITTI_LANES), *scaled_cell_holes(1.3 / 1.2).items())  # --lanes kitti --cell-holes 1.08
-# Every kept extra future turned onto a fork where that leaves the path; which futures are kept is decided as for
-# continuations, so the number of futures per sample (and the speeds over every future) stay the default's
-FORKS_MATCHED = (("fork_share", 1.0), ("fork_fallback", True), ("lateral_accel", 2.0))
+# 0.8.0's default futures: every extra future continues the chain from a point of the own future (mostly other
+# speeds on the same road). Since 0.9.0 the default turns every kept extra future onto a fork where that leaves
+# the path (--fork-share 1 --fork-fallback --lateral-accel 2; data/README.md, "Futures")
+CONTINUATIONS = (("fork_share", 0.0), ("fork_fallback", False), ("lateral_accel", 3.0))
 FAMILIES: dict[str, list[Run]] = {
     "main": [REAL, Run("synthetic", real=False, synthetic=True), MIXED, FINE_TUNED,
              replace(REAL, name="paper recipe (real)", **PAPER_RECIPE),
@@ -224,17 +225,17 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="full model"),
     ],
     "clusters": [replace(MIXED, name=f"C={c}", chain_clusters=c) for c in (20, 40, 60, 80)],
-    # What kind of extra futures helps: none, the chain's continuations only (the paper's way, the default),
-    # half of them turning onto forks, every one turning onto a fork (0.4.0)
+    # What kind of extra futures helps: none, every kept extra future on a fork where that leaves the path (the
+    # default since 0.9.0), the chain's continuations only (0.4.0-0.8.0's default), half of them on forks, every
+    # one on a fork with the near-path forks dropped (0.4.0's forks)
     "futures": [
         replace(MIXED, name="one future (--max-futures 1)", generator=(("max_futures", 1),)),
-        replace(MIXED, name="continuations (default, --fork-share 0)"),
+        replace(MIXED, name="forks where they leave the path (default since 0.9.0)"),
+        replace(MIXED, name="continuations (0.8.0's default: --fork-share 0)", generator=CONTINUATIONS),
         replace(MIXED, name="half forks (--fork-share 0.5)", generator=(("fork_share", 0.5),)),
-        replace(MIXED, name="forks only (--fork-share 1)", generator=(("fork_share", 1.0),)),
-        replace(MIXED, name="forks where they leave the path (--fork-share 1 --fork-fallback --lateral-accel 2)",
-                generator=FORKS_MATCHED),
-        replace(MIXED, name="the same forks, per-sample loss weight (--weighting sample)", generator=FORKS_MATCHED,
-                weighting="sample"),
+        replace(MIXED, name="forks only, near-path forks dropped (--no-fork-fallback)",
+                generator=(("fork_fallback", False),)),
+        replace(MIXED, name="the default's forks, per-sample loss weight (--weighting sample)", weighting="sample"),
     ],
     # Maps like KITTI's against the paper's one- or two-lane roads
     "maps": [
@@ -553,7 +554,7 @@ def _results_files(out: Path) -> list[tuple[Path, dict]]:
 # The row each family's others are measured against, seed by seed (the README's "which differences exceed the
 # spread"): real-only for the data families, the full/default setting for the ablations and generator variants.
 REFERENCE = {"main": "real", "mixing": "real", "losses": "multimodality", "ablations": "full model",
-             "clusters": "C=40", "futures": "continuations (default, --fork-share 0)",
+             "clusters": "C=40", "futures": "forks where they leave the path (default since 0.9.0)",
              "maps": "paper lanes (default)", "motion": "default"}
 
 

@@ -286,17 +286,18 @@ class _Progress:
 @click.option("--max-futures", default=5, show_default=True, type=click.IntRange(1, 5),
               help="Futures wanted per sample: uniform in 1..F, each extra one leaving the own future 0.2-1.5 s "
                    "ahead (paper: 5).")
-@click.option("--fork-share", default=0.0, show_default=True, type=Finite(0, 1),
+@click.option("--fork-share", default=1.0, show_default=True, type=Finite(0, 1),
               help="Share of extra futures that turn onto a fork road (0..1); the others continue the chain "
-                   "from their point of the future with other transitions (the paper's way: mostly other "
-                   "speeds). Default 0: forks made mixed training worse (data/README.md).")
-@click.option("--fork-fallback/--no-fork-fallback", default=False, show_default=True,
+                   "from their point of the future with other transitions (mostly other speeds on the same "
+                   "road). Default 1 since 0.9.0, adopted on validation drives; 0.8.0 and before: 0 "
+                   "(data/README.md, \"Futures\").")
+@click.option("--fork-fallback/--no-fork-fallback", default=True, show_default=True,
               help="Keep the extra futures that continuations would keep, each on its fork where the fork ends "
                    "more than a lane off the vehicle's path, else the continuation (futures per sample and speeds "
                    "as with --fork-share 0); without it a fork that stays near the path is dropped.")
-@click.option("--lateral-accel", default=3.0, show_default=True, type=Finite(0, MAX_LATERAL_ACCEL, min_open=True),
+@click.option("--lateral-accel", default=2.0, show_default=True, type=Finite(0, MAX_LATERAL_ACCEL, min_open=True),
               help="Most lateral acceleration in m/s2 of a future turning onto its fork; 2 keeps the yaw rates "
-                   f"KITTI-like with --fork-share 1 --fork-fallback (data/README.md; at most {MAX_LATERAL_ACCEL:g}).")
+                   f"over every future KITTI-like (0.8.0 and before: 3; data/README.md; at most {MAX_LATERAL_ACCEL:g}).")
 @click.option("--chain", "chain_path", type=InputPath(),
               help="Chain file from fit-chain (default: the embedded KITTI chain). An order-1 chain gives the "
                    "paper's single-state ablation.")

@@ -97,15 +97,16 @@ class GeneratorConfig:
     crossroad_prob: float = 0.5  # an intersection off the future crosses its road (else a T / fork) (ours)
     max_futures: int = 5  # futures wanted per sample: uniform in 1..max_futures, at most b (paper)
     min_future_sep: float = 4.0  # m, final points of two futures at least this far apart (ours)
-    fork_share: float = 0.0  # share of extra futures that steer onto a fork road; the others continue the
-    #   chain from a point of the future (the paper's mechanism: mostly other speeds on the same road). 0 by
-    #   measurement: forks cost mixed training accuracy (data/README.md, "Futures") (ours)
-    fork_fallback: bool = False  # the tries kept are those continuations would keep, each on its fork where
+    fork_share: float = 1.0  # share of extra futures that steer onto a fork road; the others continue the
+    #   chain from a point of the future (mostly other speeds on the same road). 1 since 0.9.0, adopted on
+    #   validation drives (data/README.md, "Futures"); 0.4.0-0.8.0: 0 (ours)
+    fork_fallback: bool = True  # the tries kept are those continuations would keep, each on its fork where
     #   that ends a lane width off the own path, else the continuation: futures per sample (and the speeds over
-    #   every future) stay those of fork_share 0; False: a fork near the path is dropped (0.4.0) (ours)
+    #   every future) stay those of fork_share 0; False: a fork near the path is dropped (0.4.0-0.8.0) (ours)
     turn_min: float = 30.0  # degrees, least turn of a fork ahead off the vehicle's heading (ours)
     turn_max: float = 90.0  # degrees, largest turn of a fork ahead (ours)
-    lateral_accel: float = 3.0  # m/s2, most lateral acceleration when a future steers onto its fork (ours)
+    lateral_accel: float = 2.0  # m/s2, most lateral acceleration when a future steers onto its fork: 2 keeps
+    #   the yaw rates over every future KITTI-like (0.4.0-0.8.0: 3) (ours)
     max_yaw_rate: float = 30.0  # degrees/s, fastest turn onto a fork (ours)
     unreachable: bool = True  # roads not connected to the vehicle's road, or behind it (paper)
     max_unreachable: int = 2  # unreachable roads: uniform in 1..max_unreachable (ours)

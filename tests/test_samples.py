@@ -266,7 +266,7 @@ def test_fork_fallback_keeps_the_continuations_count(chain):
     leaves the path, else the continuation itself: futures per sample as without forks (so the speeds over
     every future stay), the past and own future paired, most extra futures on another road, every future on
     a road of the noise-free map."""
-    base = replace(SMALL, fork_share=0.0)
+    base = replace(SMALL, fork_share=0.0, fork_fallback=False)
     fb = replace(SMALL, fork_share=1.0, fork_fallback=True)
     a = [s for s, _ in build_samples(base, chain, 0, range(200))]
     b = [s for s, _ in build_samples(fb, chain, 0, range(200))]
