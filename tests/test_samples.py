@@ -238,6 +238,25 @@ def test_extra_futures_leave_on_another_road(chain):
     assert on / total > 0.97
 
 
+def test_default_futures_leave_on_another_road(chain):
+    """Since 0.9.0 the default turns every kept extra future onto a fork where that leaves the path (#10:
+    at least half of the extra futures on another road), and `synthtraj generate` has the config's defaults."""
+    from synthtraj.cli import generate
+
+    cfg = GeneratorConfig()
+    assert (cfg.fork_share, cfg.fork_fallback, cfg.lateral_accel) == (1.0, True, 2.0)
+    flags = {p.name: p.default for p in generate.params}
+    for name in ("branching", "max_futures", "fork_share", "fork_fallback", "lateral_accel", "lane_width",
+                 "two_lane_prob", "sidewalk_max", "bank_size", "jitter", "match_speeds", "pull_away"):
+        assert flags[name] == getattr(cfg, name), name
+    extra = _extra_futures(SMALL, chain, 200)
+    assert len(extra) > 50
+    off = np.mean([_off_own_path(f, own) > SMALL.lane_width for f, own, _ in extra])
+    assert off > 0.5
+    on, total = np.sum([_on_road(f, m) for f, _, m in extra], axis=0)
+    assert on / total > 0.97
+
+
 def test_continuations_are_other_speeds_of_the_chain(chain):
     """With fork_share 0 the extra futures continue the chain from a point of the own future (the paper's
     mechanism): they keep its heading within a few degrees, differ from it by at least min_future_sep at
