@@ -8,9 +8,10 @@ The recipe (paper, DESIGN.md "Maps and samples"), one function per stage, called
    so it leaves the map ("roads are born from agents' paths"), one or two lanes wide. Everything is then in
    the road frame: origin at the present, past[-5] on the -y axis.
 2. `extra_futures`: up to max_futures - 1 more futures leaving the own one 0.2-1.5 s ahead: chain
-   continuations from that point (the paper's mechanism; a standing vehicle's pull away, --pull-away), or
-   with --fork-share a share of them steering onto a fork road of their own. Kept when they end at least
-   min_future_sep from the others; one that ends off the vehicle's path gets its road.
+   continuations from that point (the paper's mechanism; a standing vehicle's pull away, --pull-away), each
+   kept one steering onto a fork road of its own where that fork leaves the path (the default since 0.9.0:
+   --fork-share 1 --fork-fallback). Kept when they end at least min_future_sep from the others; one that
+   ends off the vehicle's path gets its road.
 3. `forks`: the other intersections of the b - 1 (forks, T junctions and crossroads) start at points of the
    vehicle's road away from its future: behind the vehicle or beyond its reach. b = 1 is a road without
    intersections.
