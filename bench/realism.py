@@ -1,5 +1,5 @@
 """Generator and chain variants against real data, side by side: the figures of data/README.md "Synthetic
-samples" (what each of 0.7.0's motion stages does), "Road widths (`--lanes`)" and the chain variants.
+samples" (what each of 0.7.0's motion stages does, 0.9.0's futures against 0.8.0's), "Road widths (`--lanes`)" and the chain variants.
 
     python bench/realism.py REAL_SHARDS [--kitti KITTI_DIR] [--n 16000] [--seed 0] [--only NAME ...]
 
@@ -29,17 +29,19 @@ from synthtraj.samples import KITTI_LANES, GeneratorConfig, scaled_cell_holes
 
 HOLES_X108 = scaled_cell_holes(1.3 / 1.2)  # predictor.experiments.KITTI_MAPS: 0.6.0's holes x 1.3
 HOLES_060 = scaled_cell_holes(1 / 1.2)  # 0.6.0's cell holes (0.08, 0.07, 0.11)
+CONTINUATIONS = {"fork_share": 0.0}  # 0.5.0-0.8.0's futures (no fork: the fallback and lateral accel idle)
 ROWS = ["speed", "acceleration", "yaw_rate", "net_turn", "turn_persistence", "stop_and_go", "slow_past",
         "road_share", "road_width", "hole_share_0_30", "hole_share_30_60", "hole_share_60_90", "other_road"]
 # name: (generator overrides, chain: None = embedded, else (mirror, smooth))
 VARIANTS = {
     "default": ({}, None),
+    "0.8.0's futures (continuations, --fork-share 0)": (CONTINUATIONS, None),
     "no speed matching (--no-match-speeds)": ({"match_speeds": False}, None),
     "no pull-away (--no-pull-away)": ({"pull_away": False}, None),
     "no tracker jitter (--no-jitter)": ({"jitter": False}, None),
     "0.6.0's holes (--cell-holes 0.833)": (HOLES_060, None),
-    "0.6.0's generator (all four off)": ({"match_speeds": False, "pull_away": False, "jitter": False, **HOLES_060},
-                                         None),
+    "0.6.0's generator (all four off, continuations)": ({"match_speeds": False, "pull_away": False, "jitter": False,
+                                                          **HOLES_060, **CONTINUATIONS}, None),
     "lanes kitti, holes x1.08": ({"lane_probs": KITTI_LANES, **HOLES_X108}, None),
     "chain mirrored": ({}, (True, 9)),
     "chain mirrored, smooth 3": ({}, (True, 3)),

@@ -204,7 +204,7 @@ KITTI_MAPS = (("lane_probs", KITTI_LANES), *scaled_cell_holes(1.3 / 1.2).items()
 # 0.8.0's default futures: every extra future continues the chain from a point of the own future (mostly other
 # speeds on the same road). Since 0.9.0 the default turns every kept extra future onto a fork where that leaves
 # the path (--fork-share 1 --fork-fallback --lateral-accel 2; data/README.md, "Futures")
-CONTINUATIONS = (("fork_share", 0.0), ("fork_fallback", False), ("lateral_accel", 3.0))
+CONTINUATIONS = (("fork_share", 0.0),)  # no fork, so --fork-fallback and --lateral-accel change nothing
 FAMILIES: dict[str, list[Run]] = {
     "main": [REAL, Run("synthetic", real=False, synthetic=True), MIXED, FINE_TUNED,
              replace(REAL, name="paper recipe (real)", **PAPER_RECIPE),
@@ -226,7 +226,7 @@ FAMILIES: dict[str, list[Run]] = {
     ],
     "clusters": [replace(MIXED, name=f"C={c}", chain_clusters=c) for c in (20, 40, 60, 80)],
     # What kind of extra futures helps: none, every kept extra future on a fork where that leaves the path (the
-    # default since 0.9.0), the chain's continuations only (0.4.0-0.8.0's default), half of them on forks, every
+    # default since 0.9.0), the chain's continuations only (0.5.0-0.8.0's default), half of them on forks, every
     # one on a fork with the near-path forks dropped (0.4.0's forks)
     "futures": [
         replace(MIXED, name="one future (--max-futures 1)", generator=(("max_futures", 1),)),

@@ -100,7 +100,7 @@ class GeneratorConfig:
     min_future_sep: float = 4.0  # m, final points of two futures at least this far apart (ours)
     fork_share: float = 1.0  # share of extra futures that steer onto a fork road; the others continue the
     #   chain from a point of the future (mostly other speeds on the same road). 1 since 0.9.0, adopted on
-    #   validation drives (data/README.md, "Futures"); 0.4.0-0.8.0: 0 (ours)
+    #   validation drives (data/README.md, "Futures"); 0.5.0-0.8.0: 0 (ours)
     fork_fallback: bool = True  # the tries kept are those continuations would keep, each on its fork where
     #   that ends a lane width off the own path, else the continuation: futures per sample (and the speeds over
     #   every future) stay those of fork_share 0; False: a fork near the path is dropped (0.4.0-0.8.0) (ours)

@@ -255,6 +255,11 @@ def test_default_futures_leave_on_another_road(chain):
     assert off > 0.5
     on, total = np.sum([_on_road(f, m) for f, _, m in extra], axis=0)
     assert on / total > 0.97
+    # --fork-share 0 alone gives 0.8.0's continuations: without forks the fallback and the turn limit are idle
+    cont = [generate_sample(replace(SMALL, fork_share=0.0, **kw), chain, 0, i) for i in range(40)
+            for kw in ({}, {"fork_fallback": False, "lateral_accel": 3.0})]
+    assert all(np.array_equal(a.futures, b.futures) and np.array_equal(a.map, b.map) for a, b in zip(cont[::2], cont[1::2]))
+    assert sum(len(s.futures) for s in cont) > len(cont)
 
 
 def test_continuations_are_other_speeds_of_the_chain(chain):
