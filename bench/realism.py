@@ -26,11 +26,10 @@ import numpy as np
 from synthtraj import compare, kitti
 from synthtraj.chain import MarkovChain, default_chain
 from synthtraj.engines import generate_dataset
-from synthtraj.samples import KITTI_LANES, GeneratorConfig, scaled_cell_holes
+from synthtraj.samples import CONTINUATIONS, KITTI_LANES, GeneratorConfig, scaled_cell_holes
 
 HOLES_X108 = scaled_cell_holes(1.3 / 1.2)  # predictor.experiments.KITTI_MAPS: 0.6.0's holes x 1.3
 HOLES_060 = scaled_cell_holes(1 / 1.2)  # 0.6.0's cell holes (0.08, 0.07, 0.11)
-CONTINUATIONS = {"fork_share": 0.0}  # 0.5.0-0.8.0's futures (no fork: the fallback and lateral accel idle)
 ROWS = ["speed", "acceleration", "yaw_rate", "net_turn", "turn_persistence", "stop_and_go", "slow_past",
         "road_share", "road_width", "hole_share_0_30", "hole_share_30_60", "hole_share_60_90", "other_road"]
 # name: (generator overrides, chain: None = embedded, else (mirror, smooth))

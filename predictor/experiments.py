@@ -47,7 +47,7 @@ from predictor.metrics import evaluate_arrays
 from predictor.model import ModelConfig
 from predictor.train import MAX_SAMPLES, MAX_STEPS, TrainConfig, train
 from synthtraj.options import CLUSTERS, MAX_THREADS, SEED32_MAX, InputPath, OutputDir, OutputFile, seed_type
-from synthtraj.samples import KITTI_LANES, scaled_cell_holes
+from synthtraj.samples import CONTINUATIONS, KITTI_LANES, scaled_cell_holes
 
 
 # The paper's numbers (KITTI, K = 5, metres), per family: the table they come from, its rows (ADE and FDE at
@@ -201,10 +201,6 @@ FAIR = {"weighting": "sample", "train_protocol": "clean"}
 # as wide as KITTI's at the present (--lanes kitti), cell holes x1.3 of 0.6.0's (x1.08 of 0.7.0's) to keep
 # KITTI's hole shares on wider roads
 KITTI_MAPS = (("lane_probs", KITTI_LANES), *scaled_cell_holes(1.3 / 1.2).items())  # --lanes kitti --cell-holes 1.08
-# 0.8.0's default futures: every extra future continues the chain from a point of the own future (mostly other
-# speeds on the same road). Since 0.9.0 the default turns every kept extra future onto a fork where that leaves
-# the path (--fork-share 1 --fork-fallback --lateral-accel 2; data/README.md, "Futures")
-CONTINUATIONS = (("fork_share", 0.0),)  # no fork, so --fork-fallback and --lateral-accel change nothing
 FAMILIES: dict[str, list[Run]] = {
     "main": [REAL, Run("synthetic", real=False, synthetic=True), MIXED, FINE_TUNED,
              replace(REAL, name="paper recipe (real)", **PAPER_RECIPE),
@@ -231,7 +227,8 @@ FAMILIES: dict[str, list[Run]] = {
     "futures": [
         replace(MIXED, name="one future (--max-futures 1)", generator=(("max_futures", 1),)),
         replace(MIXED, name="forks where they leave the path (default since 0.9.0)"),
-        replace(MIXED, name="continuations (0.8.0's default: --fork-share 0)", generator=CONTINUATIONS),
+        replace(MIXED, name="continuations (0.8.0's default: --fork-share 0)",
+                generator=tuple(CONTINUATIONS.items())),
         replace(MIXED, name="half forks (--fork-share 0.5)", generator=(("fork_share", 0.5),)),
         replace(MIXED, name="forks only, near-path forks dropped (--no-fork-fallback)",
                 generator=(("fork_fallback", False),)),

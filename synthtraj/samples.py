@@ -186,6 +186,9 @@ MAX_LANES = 16  # longest lane_probs
 # maps (compare's road_width, clean protocol, 7965 windows whose present is on the road; width w ->
 # round((w - 0.5) / 6) lanes, clipped to 1..8)
 KITTI_LANES = (0.11, 0.23, 0.15, 0.16, 0.12, 0.08, 0.04, 0.11)
+# 0.5.0-0.8.0's default futures, the chain's continuations only (mostly other speeds on the same road): with no
+# fork, fork_fallback and lateral_accel change nothing, so this alone gives 0.8.0's samples
+CONTINUATIONS = {"fork_share": 0.0}
 
 PRE = (10, 60)  # road steps before the past (uniform range)
 POST = (20, 80)  # road steps after the future
