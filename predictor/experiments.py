@@ -97,10 +97,11 @@ PAPER = {
 }
 
 
-RECIPE = 4  # the training recipe's version (model head, loss rule, augmentation, schedule): in run folder names,
+RECIPE = 5  # the training recipe's version (model head, loss rule, augmentation, schedule): in run folder names,
 # so runs of an older recipe are never mistaken for finished runs of this one. 2: anchors, leftover none,
 # mirror, cosine schedule. 3: the mirror is exact (column c -> 360 - c; 2 put the map 0.5 m off the track).
 # 4: the anchors are fitted on the futures and their mirror images (predictor.train --mirror-anchors).
+# 5: the loss is averaged per sample first (--weighting sample; 4 and before: over all pairs, the paper's).
 
 
 @dataclass(frozen=True)
@@ -144,7 +145,7 @@ class Run:
     velocity_prior: bool = True  # decode residuals over constant velocity (ours; False: the paper)
     mirror: bool = True  # mirror half the training samples (ours; False: the paper)
     schedule: str = "cosine"  # learning rate (ours; "constant": the paper, which gives none)
-    weighting: str = "pair"  # loss over all matched pairs (the paper) or per "sample" first
+    weighting: str = "sample"  # loss per "sample" first (ours, recipe 5) or over all matched pairs (the paper)
     train_protocol: str = "mantra"  # KITTI train split protocol; "clean" keeps MANTRA's zeroed windows real
     steps_scale: int = 1  # times the budget's steps (2 with mixed data: as many real samples as real-only)
     order: str = "random"  # training order without mixing: "random" or "chunks" (predictor.train --order)
@@ -160,7 +161,7 @@ class Run:
         parts += ["single"] * self.single_future + ["noattn"] * (not self.attention)
         parts += ["noanchors"] * (not self.anchors) + [f"left-{self.leftover}"] * (self.leftover != "none")
         parts += ["novel"] * (not self.velocity_prior) + ["nomirror"] * (not self.mirror)
-        parts += [f"lr-{self.schedule}"] * (self.schedule != "cosine") + ["wsample"] * (self.weighting != "pair")
+        parts += [f"lr-{self.schedule}"] * (self.schedule != "cosine") + ["wpair"] * (self.weighting != "sample")
         if self.real:
             parts += [f"train-{self.train_protocol}"] * (self.train_protocol != "mantra")
         parts += [f"order-{self.order}"] * (self.order != "random")
@@ -195,7 +196,7 @@ FINE_TUNED = Run("synthetic, then real (fine-tuned)", real=True, pretrain=True)
 # The paper's own recipe: its head (no anchors, leftovers to the nearest future), no velocity prior, no mirror,
 # a constant learning rate (the paper gives no schedule).
 PAPER_RECIPE = {"anchors": False, "leftover": "nearest", "velocity_prior": False, "mirror": False,
-                "schedule": "constant"}
+                "schedule": "constant", "weighting": "pair"}
 FAIR = {"weighting": "sample", "train_protocol": "clean"}
 # Maps measured like KITTI's (synthtraj compare; data/README.md "Road widths"): the vehicle's road 1..8 lanes
 # as wide as KITTI's at the present (--lanes kitti), cell holes x1.3 of 0.6.0's (x1.08 of 0.7.0's) to keep
@@ -232,7 +233,6 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="half forks (--fork-share 0.5)", generator=(("fork_share", 0.5),)),
         replace(MIXED, name="forks only, near-path forks dropped (--no-fork-fallback)",
                 generator=(("fork_fallback", False),)),
-        replace(MIXED, name="the default's forks, per-sample loss weight (--weighting sample)", weighting="sample"),
     ],
     # Maps like KITTI's against the paper's one- or two-lane roads
     "maps": [
@@ -254,7 +254,7 @@ FAMILIES: dict[str, list[Run]] = {
     "mixing": [
         REAL,
         MIXED,
-        replace(MIXED, name="mixed, per-sample weight", weighting="sample"),
+        replace(MIXED, name="mixed, pair weight (the paper's; recipe 4 and before)", weighting="pair"),
         replace(MIXED, name="mixed, 3/4 real per batch", real_share=0.75),
         replace(FINE_TUNED, name="synthetic pre-training, real fine-tuning"),
         # the same pre-training, then as many real steps as the long budget (its real row: 6000 steps)

@@ -89,7 +89,8 @@ class TrainConfig:
     mirror_anchors: bool = True  # fit the anchors on the samples and their mirror images (ours, recipe 4)
     anchor_source: str = "all"  # fit the anchors on "all" training samples, or on the "real" ones where any (ours)
     leftover: str = "none"  # multimodality: predictions left unmatched: "nearest" (paper) or "none" (ours)
-    weighting: str = "pair"  # loss terms averaged over all (prediction, future) pairs, or per "sample" first
+    weighting: str = "sample"  # loss terms averaged per sample first (ours, since recipe 5), or over all
+    #   (prediction, future) pairs of the batch ("pair", the paper's: a sample with F futures weighs F times)
     checkpoint_every: int | None = None  # also write last.pt every N optimiser steps (mid-epoch, resumable)
     dump_rank_weights: bool = False  # write rank{r}.pt at the end (the distributed test compares them)
 
@@ -465,9 +466,11 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 @click.option("--leftover", type=click.Choice(LEFTOVER), default="none", show_default=True,
               help="Multimodality loss: predictions left unmatched go to their nearest future (the paper) or "
               "are not trained (none: with one ground truth, only the best prediction learns).")
-@click.option("--weighting", type=click.Choice(WEIGHTS), default="pair", show_default=True,
-              help="Loss terms averaged over all trained (prediction, future) pairs of the batch, or per sample "
-              "first (every sample weighs the same whatever its number of futures).")
+@click.option("--weighting", type=click.Choice(WEIGHTS), default="sample", show_default=True,
+              help="Loss terms averaged per sample first (every sample weighs the same whatever its number of "
+              "futures; the default since recipe 5, adopted on validation drives), or over all trained "
+              "(prediction, future) pairs of the batch (pair: the paper's; a synthetic sample with three "
+              "futures then weighs three KITTI windows).")
 @click.option("--checkpoint-every", type=click.IntRange(min=1), help="Also write last.pt every N steps "
               "(mid-epoch; --resume continues from there).")
 @click.option("--no-anchors", is_flag=True, help="Start the K futures from one baseline, not from K k-means "

@@ -289,3 +289,17 @@ def test_two_processes_end_with_identical_weights(shards, tmp_path):
     recs = [json.loads(s) for s in (out / "metrics.jsonl").read_text().splitlines()]  # written by rank 0 only
     # 12 samples, 2 ranks x batch 4 (drop_last): one step per epoch, 8 samples seen
     assert [r["step"] for r in recs] == [1, 2, 3] and recs[0]["train_samples"] == 8
+
+
+def test_train_flag_defaults_are_the_config_defaults():
+    """`python -m predictor.train` and TrainConfig train the same recipe: every flag with a default has the
+    config field's (the per-sample loss weight of recipe 5 included)."""
+    from dataclasses import fields
+
+    from predictor.train import TrainConfig, main
+
+    config = {f.name: f.default for f in fields(TrainConfig)}
+    flags = {p.name: p.default for p in main.params if p.name in config}
+    set_ = {k: v for k, v in flags.items() if v is not None and type(v).__name__ != "Sentinel"}  # click's UNSET
+    assert "weighting" in set_ and set_["weighting"] == config["weighting"] == "sample"
+    assert {k: config[k] for k in set_} == set_
