@@ -5,7 +5,7 @@ python -m predictor.experiments main      --budget cpu -o results/   # Table 2: 
 python -m predictor.experiments losses    --budget cpu -o results/   # Table 3: MSE / Variety / Multimodality, mixed
 python -m predictor.experiments ablations --budget cpu -o results/   # Table 4: no noise / shift / unreachable, N=1, no attention
 python -m predictor.experiments clusters  --budget cpu -o results/   # Fig. 4: C = 20, 40, 60, 80
-python -m predictor.experiments mixing    --budget cpu -o results/   # fair mixing: per-sample weight, clean train, 2x steps,
+python -m predictor.experiments mixing    --budget cpu -o results/   # fair mixing: pair weight (the paper's), clean train, 2x steps,
                                                                      # 3/4 real per batch, synthetic pre-training
 python -m predictor.experiments futures|maps|motion ...              # generator variants, mixed (data/README.md)
 python -m predictor.experiments report -o results/                   # results/README.md (+ README headline) from the JSON
