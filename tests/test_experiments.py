@@ -98,17 +98,18 @@ def test_a_run_killed_mid_epoch_resumes_to_its_budget(tmp_path, tiny_data, monke
 
 def test_mixing_family_switches_and_seeds(tmp_path, tiny_data):
     out, work = tiny_data["out"], tiny_data["work"]
-    names = ("mixed", "mixed, pair weight (the paper's; recipe 4 and before)", "real, clean train", "mixed, 2x steps (real exposure of real)")
+    pair = "mixed, pair weight (the paper's; recipe 4 and before)"
+    names = ("mixed", pair, "real, clean train", "mixed, 2x steps (real exposure of real)")
     for seed in (0, 1):
         rows = experiments.run_family("mixing", TINY, tmp_path, work, out, seed=seed, only=names)
     by = {r["name"]: r for r in rows}
     assert by["mixed, 2x steps (real exposure of real)"]["steps"] == 6 and by["mixed"]["steps"] == 3
-    assert by["mixed, pair weight (the paper's; recipe 4 and before)"]["run"]["weighting"] == "pair"
+    assert by[pair]["run"]["weighting"] == "pair" and by["mixed"]["run"]["weighting"] == "sample"
     assert ("train", "clean") in tiny_data["asked"]  # the clean train split, and the test split stays mantra
     assert all(p == "mantra" for split, p in tiny_data["asked"] if split == "test")
     text = (out / "README.md").read_text()
     assert "## mixing (tiny budget), over seeds" in text
-    assert "| ours: mixed, pair weight (the paper's; recipe 4 and before) | 0, 1 |" in text
+    assert f"| ours: {pair} | 0, 1 |" in text
     assert "| ours: mixed | 0, 1 |" in text and "| 2.27 / 0.89 |" in text  # the paper's mixed row beside
 
 
