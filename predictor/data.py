@@ -189,6 +189,10 @@ class BalancedBatchSampler(Sampler[list[int]]):
     An epoch covers the larger group once; the smaller one is reshuffled and repeated as needed (the paper
     mixes ≈16k synthetic with ≈8.6k real). Seeded by (seed, epoch) via `set_epoch`; with `world` > 1, rank r
     takes batches r, r + world, … so every rank gets the same number of batches.
+
+    `ramp_to(end, steps)` makes the share a curriculum: it rises (or falls) linearly from `real_share` at the
+    first optimiser step to `end` at step `steps` - 1 (1.0: the last batches all real), rounded to whole
+    samples; the epoch keeps the length the starting share gives it.
     """
 
     def __init__(self, real: np.ndarray, batch_size: int, seed: int = 0, rank: int = 0, world: int = 1,
@@ -203,8 +207,15 @@ class BalancedBatchSampler(Sampler[list[int]]):
             raise ShardError(f"--real-share must be in (0, 1), got {real_share}")
         n_real = min(max(int(batch_size * real_share), 1), batch_size - 1)
         self.n_real, self.n_syn = n_real, batch_size - n_real
+        self.batch_size, self.share, self.ramp = batch_size, real_share, None  # ramp: (end share, steps)
         self.seed, self.rank, self.world, self.epoch = seed, rank, world, 0
         self.total = max(math.ceil(len(self.real_idx) / self.n_real), math.ceil(len(self.syn_idx) / self.n_syn))
+
+    def ramp_to(self, end: float, steps: int) -> None:
+        """Move the real share linearly from `real_share` (step 0) to `end` (step `steps` - 1, and after)."""
+        if not 0 < end <= 1:
+            raise ShardError(f"--real-share-end must be in (0, 1], got {end}")
+        self.ramp = (float(end), int(steps))
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -212,18 +223,28 @@ class BalancedBatchSampler(Sampler[list[int]]):
     def __len__(self) -> int:
         return self.total // self.world
 
+    def real_counts(self) -> np.ndarray:
+        """Real samples in each of the epoch's `total` batches (all ranks'), (total,) int."""
+        if self.ramp is None:
+            return np.full(self.total, self.n_real)
+        end, steps = self.ramp
+        step = self.epoch * len(self) + np.arange(self.total) // self.world  # the optimiser step of each batch
+        share = self.share + (end - self.share) * np.minimum(step / max(steps - 1, 1), 1.0)
+        return np.clip(np.rint(self.batch_size * share).astype(int), 1, self.batch_size)
+
     def __iter__(self) -> Iterator[list[int]]:
         rng = np.random.default_rng([self.seed, self.epoch])
 
         def stream(idx: np.ndarray, n: int) -> np.ndarray:
             reps = math.ceil(n / len(idx))
-            return np.concatenate([rng.permutation(idx) for _ in range(reps)])[:n]
+            return np.concatenate([idx[:0]] + [rng.permutation(idx) for _ in range(reps)])[:n]
 
-        real = stream(self.real_idx, self.total * self.n_real).reshape(self.total, self.n_real)
-        syn = stream(self.syn_idx, self.total * self.n_syn).reshape(self.total, self.n_syn)
-        batches = np.concatenate([real, syn], axis=1)
+        n_real = self.real_counts()  # (total,)
+        real = np.split(stream(self.real_idx, int(n_real.sum())), np.cumsum(n_real)[:-1])
+        n_syn = self.batch_size - n_real
+        syn = np.split(stream(self.syn_idx, int(n_syn.sum())), np.cumsum(n_syn)[:-1])
         for b in range(self.rank, len(self) * self.world, self.world):
-            yield rng.permutation(batches[b]).tolist()
+            yield rng.permutation(np.concatenate([real[b], syn[b]])).tolist()
 
 
 def mirror(past: torch.Tensor, crops: torch.Tensor, futures: torch.Tensor, flip: torch.Tensor):

@@ -66,6 +66,7 @@ class TrainConfig:
     loss: str = Loss.multimodality.value
     mix: str = "none"  # "balanced": a fixed share of real samples in every batch, the rest synthetic
     real_share: float = 0.5  # --mix balanced: the real share of every batch (0.5: the paper's half and half)
+    real_share_end: float | None = None  # --mix balanced: the share at the last step, linear from real_share (ours)
     init: str | None = None  # a checkpoint whose weights (anchors included) start a fresh run: fine-tuning
     order: str = "random"  # --mix none: "random" or "chunks" (chunk-aware shuffle: sequential read speed, but
     #   batches of neighbouring KITTI windows; see README "Training notes")
@@ -110,6 +111,11 @@ class TrainConfig:
             raise PredictorError(f"--mix must be none or balanced, got {self.mix!r}")
         if not (isinstance(self.real_share, (int, float)) and 0 < self.real_share < 1):
             raise PredictorError(f"--real-share must be in (0, 1), got {self.real_share}")
+        if self.real_share_end is not None:
+            if self.mix != "balanced":
+                raise PredictorError("--real-share-end needs --mix balanced (it ramps the real share of a batch)")
+            if not (isinstance(self.real_share_end, (int, float)) and 0 < self.real_share_end <= 1):
+                raise PredictorError(f"--real-share-end must be in (0, 1], got {self.real_share_end}")
         if self.max_steps is not None and self.max_steps < 1:
             raise PredictorError(f"--max-steps must be >= 1, got {self.max_steps}")
         if self.schedule not in ("cosine", "constant"):
@@ -217,6 +223,11 @@ class SkipBatches(Sampler[list[int]]):
                 yield b
 
 
+def run_steps(cfg: TrainConfig, epoch_batches: int) -> int | float:
+    """Optimiser steps of the whole run: --epochs of `epoch_batches` each, or --max-steps if fewer."""
+    return min(cfg.epochs * epoch_batches, cfg.max_steps or math.inf)
+
+
 def build_loader(cfg: TrainConfig, model_cfg: ModelConfig, train_ds: ShardDataset | None, rank: int, world: int):
     """The training (sampler, loader) for cfg: balanced or shuffled batches over the shard directories, or
     the on-the-fly stream. sampler has `set_epoch` and `skip` (batches of the epoch not loaded);
@@ -224,9 +235,14 @@ def build_loader(cfg: TrainConfig, model_cfg: ModelConfig, train_ds: ShardDatase
     if cfg.synthetic == "on-the-fly":  # generated in the loader workers; --mix as over shard directories
         from predictor.stream import stream_loader
 
-        return stream_loader(cfg, model_cfg, train_ds, rank, world)
+        stream, loader = stream_loader(cfg, model_cfg, train_ds, rank, world)
+        if cfg.mix == "balanced" and cfg.real_share_end is not None:
+            stream.sampler.ramp_to(cfg.real_share_end, run_steps(cfg, stream.n_batches))
+        return stream, loader
     if cfg.mix == "balanced":
         batches = BalancedBatchSampler(train_ds.real, cfg.batch_size, cfg.seed, rank, world, cfg.real_share)
+        if cfg.real_share_end is not None:
+            batches.ramp_to(cfg.real_share_end, run_steps(cfg, len(batches)))
     else:
         if len(train_ds) < cfg.batch_size * world:
             raise PredictorError(f"--shards: {len(train_ds)} samples, fewer than one batch of "
@@ -335,7 +351,7 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
                 "rng": torch.get_rng_state(), **extra}
 
     record: dict = {}
-    total_steps = min(cfg.epochs * len(loader), cfg.max_steps or math.inf)
+    total_steps = run_steps(cfg, len(loader))
     for epoch in range(start_epoch, cfg.epochs):
         flips = torch.Generator().manual_seed((cfg.seed * 100_003 + epoch) * 1024 + rank)  # resumes alike
         for _ in range(skip if cfg.mirror else 0):  # the flips of the batches done before the resume
@@ -422,6 +438,9 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
               help="balanced: every batch half real (any converted set: kitti, av2, ...), half synthetic.")
 @click.option("--real-share", default=0.5, show_default=True, type=Finite(0, 1, min_open=True, max_open=True),
               help="--mix balanced: the share of real samples in every batch (0.5: half and half, the paper).")
+@click.option("--real-share-end", type=Finite(0, 1, min_open=True),
+              help="--mix balanced: a curriculum: the real share moves linearly from --real-share at the first "
+              "step to this at the last (1: the run ends on real batches only).")
 @click.option("--init", "init", type=InputPath(), help="Start from this checkpoint's weights (e.g. a run on "
               "synthetic data, to fine-tune on real): new optimiser and schedule; --resume goes on from OUT.")
 @click.option("--order", type=click.Choice(["chunks", "random"]), default="random", show_default=True,
@@ -476,7 +495,7 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 @click.option("--no-anchors", is_flag=True, help="Start the K futures from one baseline, not from K k-means "
               "anchors of the training futures.")
 @click.option("--dump-rank-weights", is_flag=True, hidden=True)
-def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, init, order, synthetic,
+def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, real_share_end, init, order, synthetic,
          synthetic_per_epoch, batch_size, lr, schedule, seed, max_steps, limit, eval_limit, width, no_attention, no_velocity_prior, velocity_points,
          workers, device,
          precision, threads, resume, single_future, mirror, mirror_anchors, anchor_source, leftover, weighting, checkpoint_every, no_anchors,
@@ -485,6 +504,7 @@ def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, in
     cfg = TrainConfig(shards=[str(s) for s in shards], val_shards=[str(s) for s in val_shards],
                       eval_shards=[str(s) for s in eval_shards], out=str(out),
                       epochs=epochs, loss=loss, mix=mix, real_share=real_share,
+                      real_share_end=real_share_end,
                       init=str(init) if init else None, order=order, synthetic=synthetic,
                       synthetic_per_epoch=synthetic_per_epoch, batch_size=batch_size, lr=lr, schedule=schedule, seed=seed,
                       max_steps=max_steps, limit=limit, eval_limit=eval_limit, workers=workers, device=device,

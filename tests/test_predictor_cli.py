@@ -227,6 +227,21 @@ def test_real_share_reaches_the_sampler(shards, tmp_path, monkeypatch):
         assert r.exit_code == 2 and "--real-share" in r.output
 
 
+def test_real_share_end_ramps_the_sampler_over_the_run(shards, tmp_path, monkeypatch):
+    ramps = []
+    real_ramp = BalancedBatchSampler.ramp_to
+    monkeypatch.setattr(BalancedBatchSampler, "ramp_to", lambda self, *a: ramps.append(a) or real_ramp(self, *a))
+    r = run(train.main, ["--shards", shards["syn"], "--shards", shards["real"], "--mix", "balanced", *FAST,
+                         "--max-steps", "2", "--real-share-end", "1", "-o", tmp_path / "ramp"])
+    assert r.exit_code == 0, r.output
+    assert ramps == [(1.0, 2)]  # to all real at the run's last step (--max-steps)
+    assert torch.load(tmp_path / "ramp" / "last.pt", weights_only=True)["train_config"]["real_share_end"] == 1.0
+    for args, bad in [(["--mix", "balanced", "--shards", shards["real"]], "0"), ([], "1")]:
+        r = run(train.main, ["--shards", shards["syn"], *args, *FAST, "--real-share-end", bad, "-o", tmp_path / "bad"])
+        assert r.exit_code == 2 and "--real-share-end" in r.output, r.output
+        assert not (tmp_path / "bad" / "last.pt").exists()
+
+
 def corrupt_checkpoint(path: Path, tmp_path: Path) -> Path:
     ckpt = torch.load(path, weights_only=True)
     ckpt["config"]["width"] = 16

@@ -123,6 +123,29 @@ def test_balanced_sampler_keeps_the_ratio_in_every_batch():
     assert list(s) != batches
 
 
+def test_balanced_sampler_ramp_moves_the_real_share_step_by_step():
+    real = np.array([True] * 40 + [False] * 60)
+    flat = BalancedBatchSampler(real, batch_size=8, seed=1)
+    level = BalancedBatchSampler(real, batch_size=8, seed=1)
+    level.ramp_to(0.5, 30)  # a ramp from 0.5 to 0.5 is the fixed share: the same batches, draw for draw
+    assert list(level) == list(flat)
+    s = BalancedBatchSampler(real, batch_size=8, seed=1)
+    s.ramp_to(1.0, 30)
+    counts = []
+    for epoch in range(3):  # 15 batches an epoch (the starting share's length): steps 0..44
+        s.set_epoch(epoch)
+        batches = list(s)
+        assert len(batches) == len(flat) and all(len(b) == 8 and len(set(b)) == 8 for b in batches)
+        counts += [int(real[b].sum()) for b in batches]
+    assert counts[0] == 4 and counts[29:] == [8] * 16  # half real at step 0, all real from step 29 on
+    assert counts == sorted(counts) and counts[14] == 6  # linear: step 14 of 29 is 0.5 + 0.5 * 14 / 29 -> 6
+    down = BalancedBatchSampler(real, batch_size=8, seed=1, real_share=0.75)
+    down.ramp_to(0.25, 15)
+    assert [int(real[b].sum()) for b in down][:22:7] == [6, 4, 2, 2]  # steps 0, 7, 14 (the end), 21
+    with pytest.raises(ShardError, match="--real-share-end"):
+        s.ramp_to(0.0, 10)
+
+
 def test_balanced_sampler_real_share_sets_the_real_count_of_every_batch():
     real = np.array([True] * 40 + [False] * 60)
     for share, n_real in [(0.75, 6), (0.5, 4), (0.3, 2), (0.01, 1), (0.99, 7)]:  # floor, at least one of each

@@ -12,7 +12,7 @@ from test_predictor_data import make_shards
 from torch.utils.data import DataLoader
 
 from predictor.cli import PredictorError
-from predictor.data import ShardDataset, collate
+from predictor.data import BalancedBatchSampler, ShardDataset, collate
 from predictor.model import ModelConfig
 from predictor.stream import GeneratedSamples, SyntheticStream, run_seed
 from synthtraj.chain import default_chain
@@ -114,7 +114,7 @@ def test_bad_arguments(tmp_path):
         SyntheticStream(per_epoch=8, batch_size=4, cfg=CFG, mix="balanced")
 
 
-def test_train_with_on_the_fly_stream(tmp_path):
+def test_train_with_on_the_fly_stream(tmp_path, monkeypatch):
     from click.testing import CliRunner
 
     from predictor import train
@@ -136,6 +136,12 @@ def test_train_with_on_the_fly_stream(tmp_path):
     r = CliRunner().invoke(train.main, [str(a) for a in args])
     assert r.exit_code == 0, r.output
     assert json.loads((mixed / "metrics.jsonl").read_text())["train_samples"] == 16  # 4 batches of 2 + 2
+    ramped, ramps, ramp_to = tmp_path / "ramped", [], BalancedBatchSampler.ramp_to  # the curriculum reaches it too
+    monkeypatch.setattr(BalancedBatchSampler, "ramp_to", lambda self, *a: ramps.append(a) or ramp_to(self, *a))
+    r = CliRunner().invoke(train.main, [str(a) for a in args[:4] + ["-o", ramped] + args[6:] + ["--real-share-end", "1"]])
+    assert r.exit_code == 0, r.output
+    assert json.loads((ramped / "metrics.jsonl").read_text())["train_samples"] == 16 and ramps == [(1.0, 4)]
+    assert torch.load(ramped / "last.pt", weights_only=True)["train_config"]["real_share_end"] == 1.0
 
     r = CliRunner().invoke(train.main, [str(a) for a in ["-o", tmp_path / "bad", "--synthetic", "on-the-fly",
                                                          "--synthetic-per-epoch", "2", *fast]])
