@@ -235,7 +235,7 @@ class BalancedBatchSampler(Sampler[list[int]]):
     def __iter__(self) -> Iterator[list[int]]:
         rng = np.random.default_rng([self.seed, self.epoch])
 
-        def stream(idx: np.ndarray, n: int) -> np.ndarray:
+        def stream(idx: np.ndarray, n: int) -> np.ndarray:  # n indices, reshuffled per pass (n = 0: none)
             reps = math.ceil(n / len(idx))
             return np.concatenate([idx[:0]] + [rng.permutation(idx) for _ in range(reps)])[:n]
 
