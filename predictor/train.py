@@ -236,7 +236,7 @@ def build_loader(cfg: TrainConfig, model_cfg: ModelConfig, train_ds: ShardDatase
         from predictor.stream import stream_loader
 
         stream, loader = stream_loader(cfg, model_cfg, train_ds, rank, world)
-        if cfg.mix == "balanced" and cfg.real_share_end is not None:
+        if cfg.real_share_end is not None:  # validate(): only with --mix balanced
             stream.sampler.ramp_to(cfg.real_share_end, run_steps(cfg, stream.n_batches))
         return stream, loader
     if cfg.mix == "balanced":
