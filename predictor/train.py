@@ -88,6 +88,8 @@ class TrainConfig:
     single_future: bool = False  # train on the first ground truth only (the paper's MSE and Variety rows)
     mirror: bool = True  # left-right mirror half the training samples at random (ours)
     mirror_anchors: bool = True  # fit the anchors on the samples and their mirror images (ours, recipe 4)
+    map_dropout: float = 0.0  # blank the map crops (all background) of this share of training samples (ours;
+    #   1: a past-only network, the diagnostic of what the map gives)
     anchor_source: str = "all"  # fit the anchors on "all" training samples, or on the "real" ones where any (ours)
     leftover: str = "none"  # multimodality: predictions left unmatched: "nearest" (paper) or "none" (ours)
     weighting: str = "sample"  # loss terms averaged per sample first (ours, since recipe 5), or over all
@@ -136,6 +138,8 @@ class TrainConfig:
                                  f"{self.anchor_source!r}")
         if self.weighting not in WEIGHTS:
             raise PredictorError(f"--weighting must be one of {', '.join(WEIGHTS)}, got {self.weighting!r}")
+        if not (isinstance(self.map_dropout, (int, float)) and 0 <= self.map_dropout <= 1):
+            raise PredictorError(f"--map-dropout must be in [0, 1], got {self.map_dropout}")
         if self.checkpoint_every is not None and self.checkpoint_every < 1:
             raise PredictorError(f"--checkpoint-every must be >= 1, got {self.checkpoint_every}")
 
@@ -354,8 +358,11 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
     total_steps = run_steps(cfg, len(loader))
     for epoch in range(start_epoch, cfg.epochs):
         flips = torch.Generator().manual_seed((cfg.seed * 100_003 + epoch) * 1024 + rank)  # resumes alike
+        blanks = torch.Generator().manual_seed(int(np.random.SeedSequence([cfg.seed, epoch, rank, 1]).generate_state(1)[0]))
         for _ in range(skip if cfg.mirror else 0):  # the flips of the batches done before the resume
             torch.rand(cfg.batch_size, generator=flips)
+        for _ in range(skip if cfg.map_dropout > 0 else 0):  # and their blanked maps
+            torch.rand(cfg.batch_size, generator=blanks)
         sampler.set_epoch(epoch)
         sampler.skip = skip
         model.train()
@@ -374,6 +381,9 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
             if cfg.mirror:
                 flip = torch.rand(len(past), generator=flips) < 0.5
                 past, crops, futures = mirror(past, crops, futures, flip.to(device))
+            if cfg.map_dropout > 0:  # these samples' maps say nothing: the past alone must carry them
+                blank = torch.rand(len(past), generator=blanks) < cfg.map_dropout
+                crops = torch.where(blank.to(device)[:, None, None, None], torch.zeros_like(crops), crops)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                 pred = net(past, crops)
             loss = criterion(pred.float(), futures, mask)
@@ -490,6 +500,10 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
               "futures; the default since recipe 5, adopted on validation drives), or over all trained "
               "(prediction, future) pairs of the batch (pair: the paper's; a synthetic sample with three "
               "futures then weighs three KITTI windows).")
+@click.option("--map-dropout", default=0.0, show_default=True, type=Finite(0, 1),
+              help="Blank the map crops (all background) of this share of the training samples, drawn per "
+              "sample from the seed: a regulariser against learning the training maps by heart (1: a "
+              "past-only network, what the map is worth).")
 @click.option("--checkpoint-every", type=click.IntRange(min=1), help="Also write last.pt every N steps "
               "(mid-epoch; --resume continues from there).")
 @click.option("--no-anchors", is_flag=True, help="Start the K futures from one baseline, not from K k-means "
@@ -498,8 +512,8 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, real_share_end, init, order, synthetic,
          synthetic_per_epoch, batch_size, lr, schedule, seed, max_steps, limit, eval_limit, width, no_attention, no_velocity_prior, velocity_points,
          workers, device,
-         precision, threads, resume, single_future, mirror, mirror_anchors, anchor_source, leftover, weighting, checkpoint_every, no_anchors,
-         dump_rank_weights) -> None:
+         precision, threads, resume, single_future, mirror, mirror_anchors, anchor_source, leftover, weighting, map_dropout, checkpoint_every,
+         no_anchors, dump_rank_weights) -> None:
     """Train the paper's multi-future predictor on shard directories."""
     cfg = TrainConfig(shards=[str(s) for s in shards], val_shards=[str(s) for s in val_shards],
                       eval_shards=[str(s) for s in eval_shards], out=str(out),
@@ -509,7 +523,8 @@ def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, re
                       synthetic_per_epoch=synthetic_per_epoch, batch_size=batch_size, lr=lr, schedule=schedule, seed=seed,
                       max_steps=max_steps, limit=limit, eval_limit=eval_limit, workers=workers, device=device,
                       precision=precision, threads=threads, resume=resume, single_future=single_future,
-                      mirror=mirror, mirror_anchors=mirror_anchors, anchor_source=anchor_source, leftover=leftover, weighting=weighting, checkpoint_every=checkpoint_every,
+                      mirror=mirror, mirror_anchors=mirror_anchors, anchor_source=anchor_source, leftover=leftover, weighting=weighting, map_dropout=map_dropout,
+                      checkpoint_every=checkpoint_every,
                       dump_rank_weights=dump_rank_weights)
     model_cfg = ModelConfig(width=width, attention=not no_attention, velocity_prior=not no_velocity_prior,
                             velocity_points=velocity_points, anchors=not no_anchors)

@@ -95,15 +95,16 @@ def test_without_val_shards_there_is_no_best(shards, tmp_path):
     assert torch.load(out / "last.pt", weights_only=True)["metric"] is None
 
 
-@pytest.mark.parametrize("crash_at", [2, 4])
-def test_mid_epoch_resume_equals_an_uninterrupted_run(shards, tmp_path, monkeypatch, crash_at):
+@pytest.mark.parametrize("crash_at, map_dropout", [(2, 0.0), (4, 0.0), (2, 0.5)])
+def test_mid_epoch_resume_equals_an_uninterrupted_run(shards, tmp_path, monkeypatch, crash_at, map_dropout):
     """Killed right after a mid-epoch checkpoint (epoch 0 at step 4, or epoch 1 at step 8), a resumed run
-    ends with the weights of one never stopped: the same batches, mirror flips, dropout and learning rates."""
+    ends with the weights of one never stopped: the same batches, mirror flips, blanked maps, dropout and
+    learning rates."""
     def cfg(name: str, resume: bool = False) -> train.TrainConfig:
         # 12 synthetic + 10 real, balanced batches of 4: 6 steps an epoch; last.pt at steps 2, 4, 6 (epoch end)
         return train.TrainConfig(shards=[str(shards["syn"]), str(shards["real"])], mix="balanced", epochs=2,
                                  batch_size=4, workers=0, precision="fp32", threads=1, checkpoint_every=2,
-                                 out=str(tmp_path / name), resume=resume)
+                                 map_dropout=map_dropout, out=str(tmp_path / name), resume=resume)
 
     model_cfg = ModelConfig(width=8)
     train.train(cfg("whole"), model_cfg, log=lambda s: None)
@@ -239,6 +240,35 @@ def test_real_share_end_ramps_the_sampler_over_the_run(shards, tmp_path, monkeyp
     for args, bad in [(["--mix", "balanced", "--shards", shards["real"]], "0"), ([], "1")]:
         r = run(train.main, ["--shards", shards["syn"], *args, *FAST, "--real-share-end", bad, "-o", tmp_path / "bad"])
         assert r.exit_code == 2 and "--real-share-end" in r.output, r.output
+        assert not (tmp_path / "bad" / "last.pt").exists()
+
+
+def test_map_dropout_blanks_the_share_of_maps_it_names(shards, tmp_path, monkeypatch):
+    """--map-dropout P: each training sample's three crops become all background (label 0) with probability P,
+    drawn from the seed; 0 leaves every map as it is, 1 gives a past-only network."""
+    from predictor.model import Predictor
+
+    seen = []
+    real_forward = Predictor.forward
+    monkeypatch.setattr(Predictor, "forward", lambda self, past, crops: seen.append(crops.flatten(1).amax(1))
+                        or real_forward(self, past, crops))
+
+    def blank_share(p: str, out: str) -> float:
+        seen.clear()
+        r = run(train.main, ["--shards", shards["syn"], *FAST, "--epochs", "3", "--map-dropout", p, "-o", tmp_path / out])
+        assert r.exit_code == 0, r.output
+        assert len(seen) == 9  # 12 samples / batch 4, 3 epochs; nothing evaluated
+        return float((torch.cat(seen) == 0).float().mean())
+
+    assert blank_share("0", "p0") == 0  # every toy map has road in its crops
+    assert blank_share("1", "p1") == 1
+    half = blank_share("0.5", "p05")
+    assert 0.2 < half < 0.8  # 36 draws
+    assert blank_share("0.5", "p05b") == half  # the same seed blanks the same samples
+    assert torch.load(tmp_path / "p05" / "last.pt", weights_only=True)["train_config"]["map_dropout"] == 0.5
+    for bad in ("1.5", "-0.1", "nan"):
+        r = run(train.main, train_args(shards, tmp_path / "bad", "--map-dropout", bad))
+        assert r.exit_code == 2 and "--map-dropout" in r.output, r.output
         assert not (tmp_path / "bad" / "last.pt").exists()
 
 
