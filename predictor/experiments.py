@@ -152,6 +152,8 @@ class Run:
     real_share: float = 0.5  # mixed: the real share of every batch (predictor.train --real-share)
     pretrain: bool = False  # start from the synthetic-only run of the same settings (then train on real)
     lr: float | None = None  # peak learning rate; None: the budget's (1e-3)
+    map_dropout: float = 0.0  # share of training samples whose map is blanked (predictor.train --map-dropout;
+    #   1: a past-only network, what the map is worth)
 
     def key(self) -> str:
         """Folder name of the run: its settings, not its name, so equal rows of two families share one run
@@ -169,6 +171,7 @@ class Run:
         parts += [f"from-{self.data_key()}"] * self.pretrain
         parts += [f"x{self.steps_scale}"] * (self.steps_scale != 1)
         parts += [f"lr{self.lr:g}"] if self.lr is not None else []
+        parts += [f"md{self.map_dropout:g}"] * (self.map_dropout != 0)
         return "_".join(parts).replace("=", "-")
 
     def pretraining(self) -> Run:
@@ -205,7 +208,9 @@ KITTI_MAPS = (("lane_probs", KITTI_LANES), *scaled_cell_holes(1.3 / 1.2).items()
 FAMILIES: dict[str, list[Run]] = {
     "main": [REAL, Run("synthetic", real=False, synthetic=True), MIXED, FINE_TUNED,
              replace(REAL, name="paper recipe (real)", **PAPER_RECIPE),
-             replace(MIXED, name="paper recipe (mixed)", **PAPER_RECIPE)],
+             replace(MIXED, name="paper recipe (mixed)", **PAPER_RECIPE),
+             # the same network with every map blanked: what the map is worth on real data alone (ours)
+             replace(REAL, name="real, no map (past only: --map-dropout 1)", map_dropout=1.0)],
     "losses": [
         replace(MIXED, name="mse", loss="mse", single_future=True),
         replace(MIXED, name="variety", loss="variety", single_future=True),
@@ -216,6 +221,7 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="no shift", generator=(("shift", False),)),
         replace(MIXED, name="no unreachable roads", generator=(("unreachable", False),)),
         replace(MIXED, name="single chain states (N=1)", chain_order=1),
+        replace(MIXED, name="no map (past only: --map-dropout 1)", map_dropout=1.0),
         replace(MIXED, name="no attention", attention=False),
         replace(MIXED, name="no anchors", anchors=False),
         replace(MIXED, name="paper's head (no anchors, leftover nearest)", anchors=False, leftover="nearest"),
@@ -371,7 +377,7 @@ def run_one(run: Run, family: str, budget: Budget, kitti: Path, work: Path, seed
                       mix="balanced" if run.real and run.synthetic else "none", real_share=run.real_share, init=init,
                       batch_size=budget.batch_size, lr=run.lr or budget.lr, schedule=run.schedule, seed=seed, max_steps=steps,
                       single_future=run.single_future, mirror=run.mirror, leftover=run.leftover,
-                      weighting=run.weighting, order=run.order, workers=budget.workers, precision=budget.precision,
+                      weighting=run.weighting, map_dropout=run.map_dropout, order=run.order, workers=budget.workers, precision=budget.precision,
                       threads=budget.threads, checkpoint_every=budget.checkpoint_every, resume=last.exists())
     log(f"[{family}] {run.name}: {len(probe)} training samples, {steps} steps of {budget.batch_size}")
     if not (last.exists() and load_checkpoint(last)[1].get("step", 0) >= steps):  # else: killed after training
