@@ -8,6 +8,7 @@ python -m predictor.experiments clusters  --budget cpu -o results/   # Fig. 4: C
 python -m predictor.experiments mixing    --budget cpu -o results/   # fair mixing: pair weight (the paper's), clean train, 2x steps,
                                                                      # 3/4 real per batch, synthetic pre-training
 python -m predictor.experiments futures|maps|motion ...              # generator variants, mixed (data/README.md)
+python -m predictor.experiments map       --budget cpu -o results/   # real / mixed with and without the map (past only)
 python -m predictor.experiments report -o results/                   # results/README.md (+ README headline) from the JSON
 
 `--seed 0 --seed 1 --seed 2` runs a family for each seed in turn (its own synthetic set and training run);
@@ -208,9 +209,7 @@ KITTI_MAPS = (("lane_probs", KITTI_LANES), *scaled_cell_holes(1.3 / 1.2).items()
 FAMILIES: dict[str, list[Run]] = {
     "main": [REAL, Run("synthetic", real=False, synthetic=True), MIXED, FINE_TUNED,
              replace(REAL, name="paper recipe (real)", **PAPER_RECIPE),
-             replace(MIXED, name="paper recipe (mixed)", **PAPER_RECIPE),
-             # the same network with every map blanked: what the map is worth on real data alone (ours)
-             replace(REAL, name="real, no map (past only: --map-dropout 1)", map_dropout=1.0)],
+             replace(MIXED, name="paper recipe (mixed)", **PAPER_RECIPE)],
     "losses": [
         replace(MIXED, name="mse", loss="mse", single_future=True),
         replace(MIXED, name="variety", loss="variety", single_future=True),
@@ -221,7 +220,6 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="no shift", generator=(("shift", False),)),
         replace(MIXED, name="no unreachable roads", generator=(("unreachable", False),)),
         replace(MIXED, name="single chain states (N=1)", chain_order=1),
-        replace(MIXED, name="no map (past only: --map-dropout 1)", map_dropout=1.0),
         replace(MIXED, name="no attention", attention=False),
         replace(MIXED, name="no anchors", anchors=False),
         replace(MIXED, name="paper's head (no anchors, leftover nearest)", anchors=False, leftover="nearest"),
@@ -255,6 +253,14 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="no speed matching (--no-match-speeds)", generator=(("match_speeds", False),)),
         replace(MIXED, name="no pull-away (--no-pull-away)", generator=(("pull_away", False),)),
         replace(MIXED, name="no tracker jitter (--no-jitter)", generator=(("jitter", False),)),
+    ],
+    # What the map is worth: the same network with every training map blanked (past only), on real data alone
+    # and mixed; the synthetic half then adds trajectories only. "real" and "mixed" are main's runs.
+    "map": [
+        REAL,
+        replace(REAL, name="real, no map (past only: --map-dropout 1)", map_dropout=1.0),
+        MIXED,
+        replace(MIXED, name="mixed, no map (past only: --map-dropout 1)", map_dropout=1.0),
     ],
     # Is mixing weighed fairly? Each switch alone, then all together; "real" and "mixed" are main's runs.
     "mixing": [
@@ -556,7 +562,7 @@ def _results_files(out: Path) -> list[tuple[Path, dict]]:
 
 # The row each family's others are measured against, seed by seed (the README's "which differences exceed the
 # spread"): real-only for the data families, the full/default setting for the ablations and generator variants.
-REFERENCE = {"main": "real", "mixing": "real", "losses": "multimodality", "ablations": "full model",
+REFERENCE = {"main": "real", "mixing": "real", "map": "real", "losses": "multimodality", "ablations": "full model",
              "clusters": "C=40", "futures": "forks where they leave the path (default since 0.9.0)",
              "maps": "paper lanes (default)", "motion": "default"}
 

@@ -43,8 +43,7 @@ def test_main_family_runs_resumes_and_reports(tmp_path, tiny_data):
     rows = experiments.run_family("main", TINY, tmp_path, work, out, seed=0)
     names = [r["name"] for r in rows]
     assert names == ["constant velocity", "linear", "Kalman", "MLP", "MLP (K=1)", "real", "synthetic", "mixed",
-                     "synthetic, then real (fine-tuned)", "paper recipe (real)", "paper recipe (mixed)",
-                     "real, no map (past only: --map-dropout 1)"]
+                     "synthetic, then real (fine-tuned)", "paper recipe (real)", "paper recipe (mixed)"]
     saved = json.loads((out / "main-tiny.json").read_text())
     assert [r["name"] for r in saved["rows"]] == names
     for r in saved["rows"]:
@@ -54,7 +53,7 @@ def test_main_family_runs_resumes_and_reports(tmp_path, tiny_data):
     assert all(r["steps"] == 3 and r["train_seconds"] > 0 and r["hardware"]["cores"] for r in trained)
     assert all(len(r["load_avg"]) == 3 for r in trained)
     assert trained[0]["train_samples"] == 10 and trained[2]["train_samples"] == 22  # real; real + synthetic
-    paper = trained[-2]["run"]  # the paper's recipe: its head, no velocity prior, no mirror, constant lr
+    paper = trained[-1]["run"]  # the paper's recipe: its head, no velocity prior, no mirror, constant lr
     assert (paper["anchors"], paper["leftover"], paper["velocity_prior"], paper["mirror"], paper["schedule"]) == (
         False, "nearest", False, False, "constant")
     assert saved["rows"][3]["seeded"] and saved["rows"][3]["metrics"]["n"] == 9  # the MLP, trained with seed 0
@@ -215,12 +214,15 @@ def test_learning_rate_rows_train_at_their_rate(tmp_path, tiny_data):
 def test_no_map_rows_blank_every_map(tmp_path, tiny_data):
     """The past-only rows train with --map-dropout 1 in a folder of their own; the other rows keep theirs."""
     out, work = tiny_data["out"], tiny_data["work"]
-    rows = experiments.run_family("ablations", TINY, tmp_path, work, out, seed=0,
-                                  only=("no map (past only: --map-dropout 1)",))
-    run = next(r for r in experiments.FAMILIES["ablations"] if r.name.startswith("no map"))
-    folder = experiments.run_folder(run, TINY, work, 0)
-    assert folder.name.endswith("_md1") and "md" not in experiments.MIXED.key()
-    assert torch.load(folder / "last.pt", weights_only=True)["train_config"]["map_dropout"] == 1.0
-    assert rows[-1]["run"]["map_dropout"] == 1.0 and rows[-1]["run"]["synthetic"]
-    real = next(r for r in experiments.FAMILIES["main"] if r.name.startswith("real, no map"))
-    assert real.real and not real.synthetic and real.map_dropout == 1.0
+    rows = experiments.run_family("map", TINY, tmp_path, work, out, seed=0)
+    by = {r["name"]: r for r in rows}
+    for name, synthetic in [("real, no map (past only: --map-dropout 1)", False),
+                            ("mixed, no map (past only: --map-dropout 1)", True)]:
+        run = next(r for r in experiments.FAMILIES["map"] if r.name == name)
+        folder = experiments.run_folder(run, TINY, work, 0)
+        assert folder.name.endswith("_md1") and run.synthetic == synthetic
+        assert torch.load(folder / "last.pt", weights_only=True)["train_config"]["map_dropout"] == 1.0
+        assert by[name]["run"]["map_dropout"] == 1.0
+    for name, run in [("real", experiments.REAL), ("mixed", experiments.MIXED)]:  # main's runs, their folders
+        assert "md" not in run.key() and by[name]["run"]["map_dropout"] == 0.0
+    assert "## map (tiny budget" in (out / "README.md").read_text()
