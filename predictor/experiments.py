@@ -286,15 +286,23 @@ FAMILIES: dict[str, list[Run]] = {
 
 
 def hardware() -> dict:
-    """What the numbers were measured on."""
-    cpu = platform.processor() or platform.machine()
+    """What the numbers were measured on. `cpu_id` (Linux: CPU family, model, AVX-512 or not) tells apart CPUs
+    that share a model name: two "AMD EPYC" generations trained the same code and seed to FDEs 0.2-0.3 m apart."""
+    cpu, info = platform.processor() or platform.machine(), {}
     try:
         with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
+            for line in f:
+                key, _, value = line.partition(":")
+                info.setdefault(key.strip(), value.strip())
+    except OSError:
         pass
+    cpu = info.get("model name", cpu)
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-    return {"cpu": cpu, "cores": os.cpu_count(), "gpu": gpu, "torch": torch.__version__}
+    row = {"cpu": cpu, "cores": os.cpu_count(), "gpu": gpu, "torch": torch.__version__}
+    if "cpu family" in info:
+        avx = "avx512" if "avx512f" in info.get("flags", "").split() else "no avx512"
+        row["cpu_id"] = f"family {info['cpu family']} model {info.get('model', '?')}, {avx}"
+    return row
 
 
 def git_commit() -> str | None:

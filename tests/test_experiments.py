@@ -226,3 +226,12 @@ def test_no_map_rows_blank_every_map(tmp_path, tiny_data):
     for name, run in [("real", experiments.REAL), ("mixed", experiments.MIXED)]:  # main's runs, their folders
         assert "md" not in run.key() and by[name]["run"]["map_dropout"] == 0.0
     assert "## map (tiny budget" in (out / "README.md").read_text()
+
+
+def test_hardware_names_the_cpu_generation():
+    """Two CPUs with one model name ("AMD EPYC") train the same seed to different numbers: rows say which."""
+    hw = experiments.hardware()
+    assert hw["cores"] >= 1 and hw["cpu"]
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists() and "cpu family" in cpuinfo.read_text():
+        assert hw["cpu_id"].startswith("family ") and hw["cpu_id"].endswith("avx512")
