@@ -638,8 +638,12 @@ def report(out: Path, readme: Path | None = None) -> str:
         if seeds:
             summaries.append(f"## {family} ({budget} budget), over seeds\n\n{seeds}\n")
     for path, data in files:
-        hw = next((r["hardware"] for r in data["rows"] if "hardware" in r), {})
-        cpus = dict.fromkeys(r["hardware"].get("cpu") for r in data["rows"] if "hardware" in r)
+        hws = [r["hardware"] for r in data["rows"] if "hardware" in r]
+        hw = next(iter(hws), {})
+        cpus = dict.fromkeys(h.get("cpu") for h in hws)
+        ids = {h.get("cpu_id") for h in hws}
+        if len(cpus) == 1 and len(ids) == 1 and hw.get("cpu_id"):  # every row names the same generation
+            hw = hw | {"cpu": f"{hw['cpu']} ({hw['cpu_id']})"}
         if len(cpus) > 1:  # rows of one file trained on several machines (sessions): name them all
             hw = hw | {"cpu": " / ".join(map(str, cpus)) + " (rows ran on different machines)"}
         load = next((r["load_avg"] for r in data["rows"] if "load_avg" in r), None)

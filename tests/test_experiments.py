@@ -148,6 +148,20 @@ def test_report_loads_the_committed_results_and_cites_every_table(tmp_path):
     assert "| paper: No attention | 0.42 |" in text  # Table 4's rows beside the ablations
 
 
+def test_report_names_the_cpu_generation_only_where_every_row_has_it(tmp_path):
+    metrics = {f"{m}_{i}s": float(i) for m in ("ade", "fde") for i in range(1, 5)} | {"n": 2907}
+    row = {"name": "real", "metrics": metrics, "protocol": "mantra", "steps": 10, "train_seconds": 60.0,
+           "budget": {"name": "cpu", "width": 128, "batch_size": 32},
+           "hardware": {"cpu": "AMD EPYC", "cores": 2, "cpu_id": "family 26 model 2, avx512"}}
+    mixed = row | {"name": "mixed"}
+    (tmp_path / "main-cpu.json").write_text(json.dumps({"family": "main", "budget": "cpu", "rows": [row, mixed]}))
+    assert "Hardware: AMD EPYC (family 26 model 2, avx512), 2 cores" in experiments.report(tmp_path)
+    older = mixed | {"hardware": {"cpu": "AMD EPYC", "cores": 2}}  # a row written before rows named it
+    (tmp_path / "main-cpu.json").write_text(json.dumps({"family": "main", "budget": "cpu", "rows": [row, older]}))
+    text = experiments.report(tmp_path)
+    assert "Hardware: AMD EPYC, 2 cores" in text and "different machines" not in text
+
+
 def test_report_tables_come_from_the_json(tmp_path):
     metrics = {f"{m}_{i}s": float(i) for m in ("ade", "fde") for i in range(1, 5)} | {"n": 2907}
     row = {"name": "mixed", "metrics": metrics, "protocol": "mantra", "steps": 10, "train_seconds": 60.0,
