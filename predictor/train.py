@@ -359,10 +359,11 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
     for epoch in range(start_epoch, cfg.epochs):
         flips = torch.Generator().manual_seed((cfg.seed * 100_003 + epoch) * 1024 + rank)  # resumes alike
         blanks = torch.Generator().manual_seed(int(np.random.SeedSequence([cfg.seed, epoch, rank, 1]).generate_state(1)[0]))
-        for _ in range(skip if cfg.mirror else 0):  # the flips of the batches done before the resume
-            torch.rand(cfg.batch_size, generator=flips)
-        for _ in range(skip if cfg.map_dropout > 0 else 0):  # and their blanked maps
-            torch.rand(cfg.batch_size, generator=blanks)
+        for _ in range(skip):  # the flips and blanked maps of the batches done before the resume
+            if cfg.mirror:
+                torch.rand(cfg.batch_size, generator=flips)
+            if cfg.map_dropout > 0:
+                torch.rand(cfg.batch_size, generator=blanks)
         sampler.set_epoch(epoch)
         sampler.skip = skip
         model.train()
