@@ -40,7 +40,7 @@ from predictor.data import (
 )
 from predictor.errors import PredictorError
 from predictor.evaluate import evaluate_model
-from predictor.losses import LEFTOVER, WEIGHTS, Loss, loss_fn
+from predictor.losses import COSTS, LEFTOVER, WEIGHTS, Loss, loss_fn
 from predictor.model import ModelConfig, Predictor, fit_anchors
 from synthtraj.files import atomic_write
 from synthtraj.options import MAX_THREADS, MAX_WORKERS, SEED32_MAX, Finite, InputPath, OutputDir, seed_type
@@ -94,6 +94,7 @@ class TrainConfig:
     leftover: str = "none"  # multimodality: predictions left unmatched: "nearest" (paper) or "none" (ours)
     weighting: str = "sample"  # loss terms averaged per sample first (ours, since recipe 5), or over all
     #   (prediction, future) pairs of the batch ("pair", the paper's: a sample with F futures weighs F times)
+    cost: str = "squared"  # a pair's cost: mean squared distance over the steps (the paper's), or "distance" (ours)
     checkpoint_every: int | None = None  # also write last.pt every N optimiser steps (mid-epoch, resumable)
     dump_rank_weights: bool = False  # write rank{r}.pt at the end (the distributed test compares them)
 
@@ -138,6 +139,8 @@ class TrainConfig:
                                  f"{self.anchor_source!r}")
         if self.weighting not in WEIGHTS:
             raise PredictorError(f"--weighting must be one of {', '.join(WEIGHTS)}, got {self.weighting!r}")
+        if self.cost not in COSTS:
+            raise PredictorError(f"--cost must be one of {', '.join(COSTS)}, got {self.cost!r}")
         if not (isinstance(self.map_dropout, (int, float)) and 0 <= self.map_dropout <= 1):
             raise PredictorError(f"--map-dropout must be in [0, 1], got {self.map_dropout}")
         if self.checkpoint_every is not None and self.checkpoint_every < 1:
@@ -337,7 +340,7 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
         model.anchors.copy_(torch.from_numpy(anchors))
     net = DistributedDataParallel(model) if world > 1 else model
     bf16 = use_bf16(cfg.precision, device)
-    criterion = loss_fn(cfg.loss, cfg.leftover, cfg.weighting)
+    criterion = loss_fn(cfg.loss, cfg.leftover, cfg.weighting, cfg.cost)
     if main_rank:
         out.mkdir(parents=True, exist_ok=True)
         n_params = sum(p.numel() for p in model.parameters())
@@ -472,6 +475,8 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 @click.option("--eval-limit", type=click.IntRange(min=1), help="First N samples of each val and eval directory.")
 @click.option("--width", default=256, show_default=True, type=click.IntRange(4, MAX_WIDTH),
               help="Hidden size of every GRU and code; 256 = the paper, 64 = a quick CPU model.")
+@click.option("--dropout", default=0.2, show_default=True, type=Finite(0, 0.95),
+              help="Dropout between the decoder's GRU layers (0.2: the paper's).")
 @click.option("--no-attention", is_flag=True, help="Ablation: the controller state is the code itself.")
 @click.option("--no-velocity-prior", is_flag=True, help="Decode plain offsets, not residuals over the last "
               "observed step.")
@@ -501,6 +506,10 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
               "futures; the default since recipe 5, adopted on validation drives), or over all trained "
               "(prediction, future) pairs of the batch (pair: the paper's; a synthetic sample with three "
               "futures then weighs three KITTI windows).")
+@click.option("--cost", type=click.Choice(COSTS), default="squared", show_default=True,
+              help="A (prediction, future) pair's cost in every loss: the mean over the 40 steps of the squared "
+              "distance (m², the paper's), or of the distance itself (m, the unit of ADE/FDE: far-off windows "
+              "weigh in proportion, not squared).")
 @click.option("--map-dropout", default=0.0, show_default=True, type=Finite(0, 1),
               help="Blank the map crops (all background) of this share of the training samples, drawn per "
               "sample from the seed: a regulariser against learning the training maps by heart (1: a "
@@ -511,9 +520,9 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
               "anchors of the training futures.")
 @click.option("--dump-rank-weights", is_flag=True, hidden=True)
 def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, real_share_end, init, order, synthetic,
-         synthetic_per_epoch, batch_size, lr, schedule, seed, max_steps, limit, eval_limit, width, no_attention, no_velocity_prior, velocity_points,
+         synthetic_per_epoch, batch_size, lr, schedule, seed, max_steps, limit, eval_limit, width, dropout, no_attention, no_velocity_prior, velocity_points,
          workers, device,
-         precision, threads, resume, single_future, mirror, mirror_anchors, anchor_source, leftover, weighting, map_dropout, checkpoint_every,
+         precision, threads, resume, single_future, mirror, mirror_anchors, anchor_source, leftover, weighting, cost, map_dropout, checkpoint_every,
          no_anchors, dump_rank_weights) -> None:
     """Train the paper's multi-future predictor on shard directories."""
     cfg = TrainConfig(shards=[str(s) for s in shards], val_shards=[str(s) for s in val_shards],
@@ -524,10 +533,10 @@ def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, re
                       synthetic_per_epoch=synthetic_per_epoch, batch_size=batch_size, lr=lr, schedule=schedule, seed=seed,
                       max_steps=max_steps, limit=limit, eval_limit=eval_limit, workers=workers, device=device,
                       precision=precision, threads=threads, resume=resume, single_future=single_future,
-                      mirror=mirror, mirror_anchors=mirror_anchors, anchor_source=anchor_source, leftover=leftover, weighting=weighting, map_dropout=map_dropout,
-                      checkpoint_every=checkpoint_every,
+                      mirror=mirror, mirror_anchors=mirror_anchors, anchor_source=anchor_source, leftover=leftover, weighting=weighting, cost=cost,
+                      map_dropout=map_dropout, checkpoint_every=checkpoint_every,
                       dump_rank_weights=dump_rank_weights)
-    model_cfg = ModelConfig(width=width, attention=not no_attention, velocity_prior=not no_velocity_prior,
+    model_cfg = ModelConfig(width=width, dropout=dropout, attention=not no_attention, velocity_prior=not no_velocity_prior,
                             velocity_points=velocity_points, anchors=not no_anchors)
     train(cfg, model_cfg, log=lambda s: print(s, flush=True))
 
