@@ -75,7 +75,7 @@ class TrainConfig:
     batch_size: int = 64  # per process
     lr: float = 1e-3  # Adam (ours)
     schedule: str = "cosine"  # "cosine": lr decays to 0 over the run (max_steps or epochs), "constant" (ours)
-    grad_clip: float = 1.0  # max gradient norm (ours)
+    grad_clip: float = 1.0  # max gradient norm (ours; 0: no clipping)
     seed: int = 0
     max_steps: int | None = None  # stop after this many optimiser steps in total (short runs)
     limit: int | None = None  # first N samples of each training directory
@@ -139,6 +139,8 @@ class TrainConfig:
                                  f"{self.anchor_source!r}")
         if self.weighting not in WEIGHTS:
             raise PredictorError(f"--weighting must be one of {', '.join(WEIGHTS)}, got {self.weighting!r}")
+        if not (isinstance(self.grad_clip, (int, float)) and math.isfinite(self.grad_clip) and self.grad_clip >= 0):
+            raise PredictorError(f"--grad-clip must be a finite number >= 0, got {self.grad_clip}")
         if self.cost not in COSTS:
             raise PredictorError(f"--cost must be one of {', '.join(COSTS)}, got {self.cost!r}")
         if not (isinstance(self.map_dropout, (int, float)) and 0 <= self.map_dropout <= 1):
@@ -396,7 +398,8 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
                                     if cfg.schedule == "cosine" else 1.0)
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             opt.step()
             step += 1
             seen += len(past)
@@ -506,6 +509,10 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
               "futures; the default since recipe 5, adopted on validation drives), or over all trained "
               "(prediction, future) pairs of the batch (pair: the paper's; a synthetic sample with three "
               "futures then weighs three KITTI windows).")
+@click.option("--grad-clip", default=1.0, show_default=True, type=Finite(0, 1e6),
+              help="Clip the gradient's norm to this before every step (0: no clipping). At 1.0 it binds on "
+              "every step of a cpu-budget run (norms 8-90), so each batch moves the weights by the same amount "
+              "whatever its loss.")
 @click.option("--cost", type=click.Choice(COSTS), default="squared", show_default=True,
               help="A (prediction, future) pair's cost in every loss: the mean over the 40 steps of the squared "
               "distance (m², the paper's), or of the distance itself (m, the unit of ADE/FDE: far-off windows "
@@ -522,7 +529,7 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, real_share_end, init, order, synthetic,
          synthetic_per_epoch, batch_size, lr, schedule, seed, max_steps, limit, eval_limit, width, dropout, no_attention, no_velocity_prior, velocity_points,
          workers, device,
-         precision, threads, resume, single_future, mirror, mirror_anchors, anchor_source, leftover, weighting, cost, map_dropout, checkpoint_every,
+         precision, threads, resume, single_future, mirror, mirror_anchors, anchor_source, leftover, weighting, grad_clip, cost, map_dropout, checkpoint_every,
          no_anchors, dump_rank_weights) -> None:
     """Train the paper's multi-future predictor on shard directories."""
     cfg = TrainConfig(shards=[str(s) for s in shards], val_shards=[str(s) for s in val_shards],
@@ -533,7 +540,7 @@ def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, re
                       synthetic_per_epoch=synthetic_per_epoch, batch_size=batch_size, lr=lr, schedule=schedule, seed=seed,
                       max_steps=max_steps, limit=limit, eval_limit=eval_limit, workers=workers, device=device,
                       precision=precision, threads=threads, resume=resume, single_future=single_future,
-                      mirror=mirror, mirror_anchors=mirror_anchors, anchor_source=anchor_source, leftover=leftover, weighting=weighting, cost=cost,
+                      mirror=mirror, mirror_anchors=mirror_anchors, anchor_source=anchor_source, leftover=leftover, weighting=weighting, grad_clip=grad_clip, cost=cost,
                       map_dropout=map_dropout, checkpoint_every=checkpoint_every,
                       dump_rank_weights=dump_rank_weights)
     model_cfg = ModelConfig(width=width, dropout=dropout, attention=not no_attention, velocity_prior=not no_velocity_prior,

@@ -272,19 +272,22 @@ def test_map_dropout_blanks_the_share_of_maps_it_names(shards, tmp_path, monkeyp
         assert not (tmp_path / "bad" / "last.pt").exists()
 
 
-def test_cost_and_dropout_flags_reach_the_run(shards, tmp_path):
+def test_cost_dropout_and_clip_flags_reach_the_run(shards, tmp_path):
     """--cost distance trains on the distance (a loss in metres: the same run's squared loss is larger on these
-    far-off toy samples) and --dropout sets the decoder's; both are recorded; bad values exit 2."""
+    far-off toy samples), --dropout sets the decoder's, --grad-clip 0 trains unclipped; all are recorded; bad
+    values exit 2."""
     losses = {}
-    for cost in ("squared", "distance"):
+    for cost, clip in (("squared", "1"), ("distance", "0")):
         r = run(train.main, ["--shards", shards["syn"], *FAST, "--epochs", "1", "--cost", cost, "--dropout", "0",
-                             "-o", tmp_path / cost])
+                             "--grad-clip", clip, "-o", tmp_path / cost])
         assert r.exit_code == 0, r.output
         losses[cost] = json.loads((tmp_path / cost / "metrics.jsonl").read_text().splitlines()[0])["train_loss"]
         ckpt = torch.load(tmp_path / cost / "last.pt", weights_only=True)
         assert ckpt["train_config"]["cost"] == cost and ckpt["config"]["dropout"] == 0.0
+        assert ckpt["train_config"]["grad_clip"] == float(clip)
     assert 0 < losses["distance"] < losses["squared"]
-    for flag, bad in [("--cost", "huber"), ("--dropout", "1.5"), ("--dropout", "nan")]:
+    for flag, bad in [("--cost", "huber"), ("--dropout", "1.5"), ("--dropout", "nan"), ("--grad-clip", "-1"),
+                      ("--grad-clip", "inf")]:
         r = run(train.main, train_args(shards, tmp_path / "bad", flag, bad))
         assert r.exit_code == 2 and flag in r.output, r.output
         assert not (tmp_path / "bad" / "last.pt").exists()
