@@ -190,6 +190,9 @@ class BalancedBatchSampler(Sampler[list[int]]):
     mixes ≈16k synthetic with ≈8.6k real). Seeded by (seed, epoch) via `set_epoch`; with `world` > 1, rank r
     takes batches r, r + world, … so every rank gets the same number of batches.
 
+    `weigh_synthetic(p)` draws the synthetic samples by probabilities p (with replacement) instead of in
+    reshuffled passes (`speed_balance_weights`: more of the fast samples real data has few of).
+
     `ramp_to(end, steps)` makes the share a curriculum: it rises (or falls) linearly from `real_share` at the
     first optimiser step to `end` at step `steps` - 1 (1.0: the last batches all real), rounded to whole
     samples; the epoch keeps the length the starting share gives it.
@@ -208,6 +211,7 @@ class BalancedBatchSampler(Sampler[list[int]]):
         n_real = min(max(int(batch_size * real_share), 1), batch_size - 1)
         self.n_real, self.n_syn = n_real, batch_size - n_real
         self.batch_size, self.share, self.ramp = batch_size, real_share, None  # ramp: (end share, steps)
+        self.syn_p = None  # (len(syn_idx),) draw probabilities of the synthetic samples; None: uniform passes
         self.seed, self.rank, self.world, self.epoch = seed, rank, world, 0
         self.total = max(math.ceil(len(self.real_idx) / self.n_real), math.ceil(len(self.syn_idx) / self.n_syn))
 
@@ -216,6 +220,13 @@ class BalancedBatchSampler(Sampler[list[int]]):
         if not 0 < end <= 1:
             raise ShardError(f"--real-share-end must be in (0, 1], got {end}")
         self.ramp = (float(end), int(steps))
+
+    def weigh_synthetic(self, weights: np.ndarray) -> None:
+        """Draw the synthetic samples (in `syn_idx` order) with probabilities proportional to weights."""
+        w = np.asarray(weights, np.float64)
+        if w.shape != self.syn_idx.shape or not np.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
+            raise ShardError(f"synthetic sample weights: {len(self.syn_idx)} finite weights >= 0 needed")
+        self.syn_p = w / w.sum()
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -242,9 +253,24 @@ class BalancedBatchSampler(Sampler[list[int]]):
         n_real = self.real_counts()  # (total,)
         real = np.split(stream(self.real_idx, int(n_real.sum())), np.cumsum(n_real)[:-1])
         n_syn = self.batch_size - n_real
-        syn = np.split(stream(self.syn_idx, int(n_syn.sum())), np.cumsum(n_syn)[:-1])
+        drawn = (stream(self.syn_idx, int(n_syn.sum())) if self.syn_p is None
+                 else rng.choice(self.syn_idx, int(n_syn.sum()), p=self.syn_p))
+        syn = np.split(drawn, np.cumsum(n_syn)[:-1])
         for b in range(self.rank, len(self) * self.world, self.world):
             yield rng.permutation(np.concatenate([real[b], syn[b]])).tolist()
+
+
+SPEED_BINS = (1.0, 5.0, 10.0, 15.0)  # m/s, edges of the past-speed bins of `speed_balance_weights`
+
+
+def speed_balance_weights(past: np.ndarray, power: float) -> np.ndarray:
+    """Per-sample draw weights (N,) that flatten the past-speed distribution: share(bin)^-power, the bin of the
+    mean speed over the past's last second (`SPEED_BINS`). power 0: all 1; 1: every occupied bin drawn equally
+    often. past (N, 20, 2) metres, 10 Hz."""
+    speed = np.linalg.norm(past[:, -1] - past[:, -10], axis=-1) / 0.9  # (N,) m/s
+    bins = np.digitize(speed, SPEED_BINS)
+    share = np.bincount(bins, minlength=len(SPEED_BINS) + 1) / len(bins)
+    return share[bins] ** -float(power)
 
 
 def mirror(past: torch.Tensor, crops: torch.Tensor, futures: torch.Tensor, flip: torch.Tensor):

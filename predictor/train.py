@@ -36,6 +36,7 @@ from predictor.data import (
     ShardDataset,
     collate,
     mirror,
+    speed_balance_weights,
     trajectories,
 )
 from predictor.errors import PredictorError
@@ -67,6 +68,7 @@ class TrainConfig:
     mix: str = "none"  # "balanced": a fixed share of real samples in every batch, the rest synthetic
     real_share: float = 0.5  # --mix balanced: the real share of every batch (0.5: the paper's half and half)
     real_share_end: float | None = None  # --mix balanced: the share at the last step, linear from real_share (ours)
+    syn_speed_balance: float = 0.0  # --mix balanced: draw synthetic samples by share(speed bin)^-this (ours; 0: uniform)
     init: str | None = None  # a checkpoint whose weights (anchors included) start a fresh run: fine-tuning
     order: str = "random"  # --mix none: "random" or "chunks" (chunk-aware shuffle: sequential read speed, but
     #   batches of neighbouring KITTI windows; see README "Training notes")
@@ -141,6 +143,11 @@ class TrainConfig:
             raise PredictorError(f"--weighting must be one of {', '.join(WEIGHTS)}, got {self.weighting!r}")
         if not (isinstance(self.grad_clip, (int, float)) and math.isfinite(self.grad_clip) and self.grad_clip >= 0):
             raise PredictorError(f"--grad-clip must be a finite number >= 0, got {self.grad_clip}")
+        if not (isinstance(self.syn_speed_balance, (int, float)) and 0 <= self.syn_speed_balance <= 1):
+            raise PredictorError(f"--syn-speed-balance must be in [0, 1], got {self.syn_speed_balance}")
+        if self.syn_speed_balance > 0 and (self.mix != "balanced" or self.synthetic != "none"):
+            raise PredictorError("--syn-speed-balance needs --mix balanced over shard directories (it weighs "
+                                 "the synthetic half of each batch)")
         if self.cost not in COSTS:
             raise PredictorError(f"--cost must be one of {', '.join(COSTS)}, got {self.cost!r}")
         if not (isinstance(self.map_dropout, (int, float)) and 0 <= self.map_dropout <= 1):
@@ -252,6 +259,9 @@ def build_loader(cfg: TrainConfig, model_cfg: ModelConfig, train_ds: ShardDatase
         batches = BalancedBatchSampler(train_ds.real, cfg.batch_size, cfg.seed, rank, world, cfg.real_share)
         if cfg.real_share_end is not None:
             batches.ramp_to(cfg.real_share_end, run_steps(cfg, len(batches)))
+        if cfg.syn_speed_balance > 0:
+            past, _ = trajectories(train_ds, batches.syn_idx)
+            batches.weigh_synthetic(speed_balance_weights(past, cfg.syn_speed_balance))
     else:
         if len(train_ds) < cfg.batch_size * world:
             raise PredictorError(f"--shards: {len(train_ds)} samples, fewer than one batch of "
@@ -509,6 +519,10 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
               "futures; the default since recipe 5, adopted on validation drives), or over all trained "
               "(prediction, future) pairs of the batch (pair: the paper's; a synthetic sample with three "
               "futures then weighs three KITTI windows).")
+@click.option("--syn-speed-balance", default=0.0, show_default=True, type=Finite(0, 1),
+              help="--mix balanced: draw the synthetic half of each batch with weight share^-B, share the part of "
+              "the synthetic set in the sample's past-speed bin (<1, 1-5, 5-10, 10-15, >=15 m/s): 0 as generated, "
+              "1 every speed bin equally often (more of the fast motion real windows have few of).")
 @click.option("--grad-clip", default=1.0, show_default=True, type=Finite(0, 1e6),
               help="Clip the gradient's norm to this before every step (0: no clipping). At 1.0 it binds on "
               "every step of a cpu-budget run (norms 8-90), so each batch moves the weights by the same amount "
@@ -529,7 +543,7 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, real_share_end, init, order, synthetic,
          synthetic_per_epoch, batch_size, lr, schedule, seed, max_steps, limit, eval_limit, width, dropout, no_attention, no_velocity_prior, velocity_points,
          workers, device,
-         precision, threads, resume, single_future, mirror, mirror_anchors, anchor_source, leftover, weighting, grad_clip, cost, map_dropout, checkpoint_every,
+         precision, threads, resume, single_future, mirror, mirror_anchors, anchor_source, leftover, weighting, syn_speed_balance, grad_clip, cost, map_dropout, checkpoint_every,
          no_anchors, dump_rank_weights) -> None:
     """Train the paper's multi-future predictor on shard directories."""
     cfg = TrainConfig(shards=[str(s) for s in shards], val_shards=[str(s) for s in val_shards],
@@ -540,7 +554,7 @@ def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, re
                       synthetic_per_epoch=synthetic_per_epoch, batch_size=batch_size, lr=lr, schedule=schedule, seed=seed,
                       max_steps=max_steps, limit=limit, eval_limit=eval_limit, workers=workers, device=device,
                       precision=precision, threads=threads, resume=resume, single_future=single_future,
-                      mirror=mirror, mirror_anchors=mirror_anchors, anchor_source=anchor_source, leftover=leftover, weighting=weighting, grad_clip=grad_clip, cost=cost,
+                      mirror=mirror, mirror_anchors=mirror_anchors, anchor_source=anchor_source, leftover=leftover, weighting=weighting, syn_speed_balance=syn_speed_balance, grad_clip=grad_clip, cost=cost,
                       map_dropout=map_dropout, checkpoint_every=checkpoint_every,
                       dump_rank_weights=dump_rank_weights)
     model_cfg = ModelConfig(width=width, dropout=dropout, attention=not no_attention, velocity_prior=not no_velocity_prior,

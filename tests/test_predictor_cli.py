@@ -272,10 +272,10 @@ def test_map_dropout_blanks_the_share_of_maps_it_names(shards, tmp_path, monkeyp
         assert not (tmp_path / "bad" / "last.pt").exists()
 
 
-def test_cost_dropout_and_clip_flags_reach_the_run(shards, tmp_path):
+def test_cost_dropout_clip_and_balance_flags_reach_the_run(shards, tmp_path):
     """--cost distance trains on the distance (a loss in metres: the same run's squared loss is larger on these
-    far-off toy samples), --dropout sets the decoder's, --grad-clip 0 trains unclipped; all are recorded; bad
-    values exit 2."""
+    far-off toy samples), --dropout sets the decoder's, --grad-clip 0 trains unclipped, --syn-speed-balance
+    weighs a balanced mix's synthetic draws; all are recorded; bad values exit 2."""
     losses = {}
     for cost, clip in (("squared", "1"), ("distance", "0")):
         r = run(train.main, ["--shards", shards["syn"], *FAST, "--epochs", "1", "--cost", cost, "--dropout", "0",
@@ -286,9 +286,13 @@ def test_cost_dropout_and_clip_flags_reach_the_run(shards, tmp_path):
         assert ckpt["train_config"]["cost"] == cost and ckpt["config"]["dropout"] == 0.0
         assert ckpt["train_config"]["grad_clip"] == float(clip)
     assert 0 < losses["distance"] < losses["squared"]
+    mixed = ["--shards", shards["syn"], "--shards", shards["real"], "--mix", "balanced", *FAST, "--epochs", "1"]
+    r = run(train.main, [*mixed, "--syn-speed-balance", "1", "-o", tmp_path / "balanced"])
+    assert r.exit_code == 0, r.output
+    assert torch.load(tmp_path / "balanced" / "last.pt", weights_only=True)["train_config"]["syn_speed_balance"] == 1
     for flag, bad in [("--cost", "huber"), ("--dropout", "1.5"), ("--dropout", "nan"), ("--grad-clip", "-1"),
-                      ("--grad-clip", "inf")]:
-        r = run(train.main, train_args(shards, tmp_path / "bad", flag, bad))
+                      ("--grad-clip", "inf"), ("--syn-speed-balance", "1.5"), ("--syn-speed-balance", "0.5")]:
+        r = run(train.main, train_args(shards, tmp_path / "bad", flag, bad))  # 0.5 without --mix balanced
         assert r.exit_code == 2 and flag in r.output, r.output
         assert not (tmp_path / "bad" / "last.pt").exists()
 

@@ -10,7 +10,15 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from predictor.data import BalancedBatchSampler, ShardDataset, collate, crop_boxes, cut_crops, mirror
+from predictor.data import (
+    BalancedBatchSampler,
+    ShardDataset,
+    collate,
+    crop_boxes,
+    cut_crops,
+    mirror,
+    speed_balance_weights,
+)
 from predictor.model import ModelConfig
 from synthtraj.errors import ShardError
 from synthtraj.sample import Sample
@@ -121,6 +129,38 @@ def test_balanced_sampler_keeps_the_ratio_in_every_batch():
     assert batches == list(BalancedBatchSampler(real, batch_size=8, seed=3))  # seeded
     s.set_epoch(1)
     assert list(s) != batches
+
+
+def test_speed_balance_weights_flatten_the_past_speeds():
+    """share(bin)^-power: power 0 leaves every sample at 1; power 1 draws each occupied speed bin equally."""
+    speeds = np.array([0.0] * 60 + [7.0] * 30 + [20.0] * 10)  # m/s: three of the five bins, 60 / 30 / 10 %
+    past = (speeds[:, None, None] * np.linspace(-1.9, 0, 20)[None, :, None] * np.array([0, 1])).astype(np.float32)
+    np.testing.assert_array_equal(speed_balance_weights(past, 0), np.ones(100))
+    w = speed_balance_weights(past, 1)
+    drawn = [w[speeds == v].sum() / w.sum() for v in (0, 7, 20)]
+    np.testing.assert_allclose(drawn, [1 / 3] * 3)
+    half = speed_balance_weights(past, 0.5)
+    assert half[0] < half[60] < half[99] and half[99] / half[0] == pytest.approx(6 ** 0.5)
+
+
+def test_balanced_sampler_weighs_the_synthetic_draws():
+    """weigh_synthetic(w): the synthetic half of every batch is drawn by w (a zero weight never), the real half
+    and the batch sizes as before; seeded like the unweighted sampler."""
+    real = np.array([True] * 40 + [False] * 60)
+    s = BalancedBatchSampler(real, batch_size=8, seed=2)
+    w = np.ones(60)
+    w[:30] = 0  # synthetic samples 40..69 never drawn, 70..99 uniformly
+    s.weigh_synthetic(w)
+    batches = [b for epoch in range(4) for b in (s.set_epoch(epoch), list(s))[1]]
+    assert all(len(b) == 8 and real[b].sum() == 4 for b in batches)
+    syn = [i for b in batches for i in b if not real[i]]
+    assert min(syn) >= 70 and len(set(syn)) > 25
+    s2 = BalancedBatchSampler(real, batch_size=8, seed=2)
+    s2.weigh_synthetic(w)
+    assert list(s2) == batches[:len(s2)]
+    for bad in (np.ones(59), np.zeros(60), np.full(60, np.nan)):
+        with pytest.raises(ShardError, match="weights"):
+            s.weigh_synthetic(bad)
 
 
 def test_balanced_sampler_ramp_moves_the_real_share_step_by_step():
