@@ -26,6 +26,9 @@ future, `convert --protocol mantra`) give none: their trajectories are not measu
   kept where the three chords are each at least `moving` * 1 s long. 1 = a turn goes on, 0 = no memory.
 - `stop_and_go` (share): trajectories with two moving steps that have a step slower than `still` (0.5 m/s)
   between their first and last moving step.
+- `fast_speed_change` m/s: on trajectories whose past's last second (p[9] -> p[19]) averages at least `fast`
+  (15 m/s), the speed of the future's last second (p[49] -> p[59]) minus that one: whether fast vehicles keep
+  their speed over the 4 s (a chain regresses towards its mean speed; real fast drives stay fast).
 - `slow_past` (share): samples whose past is slower than `slow_past` (1 m/s) on average (path length / 1.9 s).
   Zeroed pasts count (they are still: MANTRA zeroes pasts whose x and y variances are below 0.1 m²).
 
@@ -75,6 +78,7 @@ class CompareConfig:
     moving: float = 2.0  # m/s: steps at least this fast have a heading (yaw rate, net turn, persistence)
     still: float = 0.5  # m/s: slower steps are stopped (stop-and-go)
     slow_past: float = 1.0  # m/s: mean past speed below which a past is slow
+    fast: float = 15.0  # m/s: pasts whose last second is at least this fast give fast_speed_change
     closing_px: int = 13  # px, kernel of the closing that makes the road area (6.5 m)
     bands: tuple[float, ...] = (0.0, 30.0, 60.0, 90.0)  # m from the present, hole-share bands
     other_road_m: float = 6.0  # m, an extra future ending farther than this from the own path leaves on another
@@ -104,6 +108,7 @@ STATISTICS = [
     Statistic("turn_persistence", "motion", "corr", "share", "turn persistence"),
     Statistic("stop_and_go", "motion", "share", "share", "stop-and-go"),
     Statistic("slow_past", "motion", "share", "share", "past < 1 m/s"),
+    Statistic("fast_speed_change", "motion", "m/s", "distribution", "speed change over 4 s, pasts >= 15 m/s"),
     Statistic("road_share", "maps", "share", "distribution", "road share"),
     Statistic("sidewalk_share", "maps", "share", "distribution", "sidewalk share"),
     Statistic("road_width", "maps", "m", "distribution", "road width at present"),
@@ -164,8 +169,10 @@ def motion(tracks: np.ndarray, cfg: CompareConfig) -> dict[str, np.ndarray]:
     pair_ok = long[:, :-2] & long[:, 1:-1] & long[:, 2:]  # (T, 3)
     pairs = np.stack([dh[:, :-1], dh[:, 1:]], axis=-1)  # (T, 3, 2)
     pairs = np.where(pair_ok[..., None], pairs, np.nan)
+    chord = np.linalg.norm(c, axis=-1) / 1.0  # (T, 5) m/s; chord 0 is the past's last second, 4 the future's
+    keeps = np.where(chord[:, 0] >= cfg.fast, chord[:, 4] - chord[:, 0], np.nan)  # (T,)
     return {"speed": speed, "acceleration": accel, "yaw_rate": yaw, "net_turn": np.where(ok, turn, np.nan),
-            "stop_and_go": np.where(ok, stop_go, np.nan), "turn_persistence": pairs}
+            "stop_and_go": np.where(ok, stop_go, np.nan), "turn_persistence": pairs, "fast_speed_change": keeps}
 
 
 def _band_index(cfg: CompareConfig) -> np.ndarray:

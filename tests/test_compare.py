@@ -81,13 +81,29 @@ def test_set_against_itself_is_zero():
     m = cmp.measure_samples(s, CFG)
     rep = cmp.report(m, m, CFG)
     for e in rep["statistics"]:
-        if e["name"] in ("endpoint_spread", "other_road"):  # one future each: n/a
+        if e["name"] in ("endpoint_spread", "other_road", "fast_speed_change"):  # one future each, 4-12 m/s: n/a
             assert (e.get("w1"), e.get("difference")) == (None, None) and e["real"] is None
         elif e["kind"] == "distribution":
             assert e["w1"] == 0.0, e["name"]
         else:
             assert e["difference"] == 0.0, e["name"]
     assert rep["reference"]["split"] == "drive"
+
+
+def test_fast_speed_change_measures_whether_fast_vehicles_keep_their_speed():
+    """Pasts whose last second is >= 15 m/s: future's last-second speed minus the past's; slower pasts give none.
+    A set that brakes by 0.5 m/s² is 2 m/s below one that keeps its speed (4 s between the two seconds)."""
+    t = np.arange(60) / 10.0  # s
+    def straight(v0: float, a: float) -> np.ndarray:  # (60, 2) along +y, speed v0 + a t
+        return np.stack([np.zeros(60), v0 * t + 0.5 * a * t ** 2], -1)
+    keep = np.stack([straight(v, 0.0) for v in np.linspace(16, 24, 20)] + [straight(8, 0.0)] * 5)
+    brake = np.stack([straight(v, -0.5) for v in np.linspace(17, 25, 20)] + [straight(8, 0.0)] * 5)
+    a = cmp.measure_samples(make_samples(keep), CFG)
+    b = cmp.measure_samples(make_samples(brake), CFG)
+    assert len(a.values["fast_speed_change"]) == 20  # the 8 m/s pasts give none
+    np.testing.assert_allclose(a.values["fast_speed_change"], 0.0, atol=1e-4)
+    np.testing.assert_allclose(b.values["fast_speed_change"], -2.0, atol=1e-3)  # -0.5 m/s² over 4 s
+    assert stat(cmp.report(a, b, CFG), "fast_speed_change")["w1"] == pytest.approx(2.0, abs=1e-3)
 
 
 def test_scaled_speed_shifts_by_the_mean():
