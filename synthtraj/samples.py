@@ -4,6 +4,7 @@ The recipe (paper, DESIGN.md "Maps and samples"), one function per stage, called
 `iter_samples`:
 1. `vehicle_road`: the vehicle's motion, spliced from pieces of the run's chain bank (bank.splice), its first
    piece where the chain's next 10 s average a real window's speed (--match-speeds, bank.first_starts),
+   each next piece one that keeps it near that speed with --keep-speed (opt-in; no further draw),
    holds the 60-point segment (20 past + 40 future); its road is that motion prolonged straight at both ends
    so it leaves the map ("roads are born from agents' paths"), one or two lanes wide. Everything is then in
    the road frame: origin at the present, past[-5] on the -y axis.
@@ -26,8 +27,8 @@ The recipe (paper, DESIGN.md "Maps and samples"), one function per stage, called
 
 Sample i depends only on (config, chain, seed, i). Each stage draws from its own random stream (`_stream`:
 sample i owns a fixed stretch of the stage's PCG64 stream, a function of seed and i only), so switching a
-stage off (--no-lidar-noise, --no-unreachable, --no-shift, --no-jitter, --no-match-speeds, --no-pull-away)
-leaves every other draw of every sample as it was: the switches are paired. The bank is a function of (chain,
+stage off (--no-lidar-noise, --no-unreachable, --no-shift, --no-jitter, --no-match-speeds, --no-pull-away;
+--keep-speed on) leaves every other draw of every sample as it was: the switches are paired. The bank is a function of (chain,
 seed, bank size); every array operation of a batch acts on each sample's own rows. So the same seed gives the
 same samples for any number of workers, and an interrupted run can resume.
 """
@@ -131,6 +132,9 @@ class GeneratorConfig:
     #   real window (chain.window_speeds): sample speeds follow KITTI's, not the chain's long run (ours)
     pull_away: bool = True  # a standing vehicle's extra futures pull away (bank starts where a vehicle stands,
     #   then goes), where they would otherwise stand too and be dropped (ours; data/README.md "Speeds")
+    keep_speed: bool = False  # each join of the vehicle's motion takes, of 4 fitting bank starts, the one whose
+    #   piece keeps it nearest its first 10 s mean speed: fast vehicles stay fast as KITTI's do, where the chain
+    #   regresses to its mean speed (ours, opt-in; compare's fast_speed_change; no further random draw)
 
     def validate(self) -> None:
         """Raise SynthtrajError naming the option for out-of-range values."""
@@ -169,6 +173,8 @@ class GeneratorConfig:
         d = asdict(self)
         if not self.fork_fallback:  # off: the shards and resume metadata of runs begun before it existed
             del d["fork_fallback"]
+        if not self.keep_speed:  # off: as before it existed
+            del d["keep_speed"]
         if not self.lane_probs:
             del d["lane_probs"]
         else:
@@ -321,7 +327,7 @@ def vehicle_road(config: GeneratorConfig, bank: TrajectoryBank, d: dict, speeds:
     span = pre + SEGMENT + POST[0] + _floor_int(d["post"][:, 0], POST[1] - POST[0])
     first = None if speeds is None else first_starts(bank, speeds[_floor_int(d["first"][:, 0], len(speeds))],
                                                       d["near"][:, 0])
-    speed, heading, ids = splice(bank, d["first"][:, 0], d["joins"], SPAN_MAX, config.piece, first)
+    speed, heading, ids = splice(bank, d["first"][:, 0], d["joins"], SPAN_MAX, config.piece, first, config.keep_speed)
     z = positions(speed, heading, np.zeros((n, 2))).view(np.complex128)[..., 0]  # (n, SPAN_MAX + 1)
     p0 = pre + PAST_LEN - 1  # the present
     v = z[rows, p0 - 4] - z[rows, p0]

@@ -247,7 +247,7 @@ def test_default_futures_leave_on_another_road(chain):
     assert (cfg.fork_share, cfg.fork_fallback, cfg.lateral_accel) == (1.0, True, 2.0)
     flags = {p.name: p.default for p in generate.params}
     for name in ("branching", "max_futures", "fork_share", "fork_fallback", "lateral_accel", "lane_width",
-                 "two_lane_prob", "sidewalk_max", "bank_size", "jitter", "match_speeds", "pull_away"):
+                 "two_lane_prob", "sidewalk_max", "bank_size", "jitter", "match_speeds", "keep_speed", "pull_away"):
         assert flags[name] == getattr(cfg, name), name
     extra = _extra_futures(SMALL, chain, 200)
     assert len(extra) > 50
@@ -458,12 +458,41 @@ def test_every_switch_keeps_the_other_draws():
     from synthtraj.samples import stage_draws
 
     base = stage_draws(SMALL, 3, list(range(50)))
-    for switch in ("lidar_noise", "shift", "unreachable", "jitter", "match_speeds", "pull_away"):
-        other = stage_draws(replace(SMALL, **{switch: False}), 3, list(range(50)))
+    for switch in ("lidar_noise", "shift", "unreachable", "jitter", "match_speeds", "pull_away", "keep_speed"):
+        other = stage_draws(replace(SMALL, **{switch: not getattr(SMALL, switch)}), 3, list(range(50)))
         assert set(base) - set(other) <= {"noise", "shift", "unreachable", "jitter"}
         for stage, fields in other.items():
             for name, values in fields.items():
                 np.testing.assert_array_equal(values, base[stage][name], err_msg=f"{switch}: {stage}.{name}")
+
+
+def test_keep_speed_holds_fast_vehicles_near_their_speed(chain):
+    """--keep-speed: the joins of a spliced motion keep it near its first 10 s mean speed, where the chain
+    alone regresses to its mean (fast vehicles brake, KITTI's do not: compare's fast_speed_change). Same first
+    piece, same draws; off, the splice is the one of before, step for step."""
+    from synthtraj.bank import first_starts, make_bank, splice
+
+    bank = make_bank(chain, 0, SMALL.bank_size, SMALL.bank_steps)
+    rng = np.random.default_rng(0)
+    n = 400
+    u_first, u_next, u_near = rng.random(n), rng.random((n, 12)), rng.random(n)
+    first = first_starts(bank, np.full(n, 1.6), u_near)  # 16 m/s over the first 10 s
+    free = splice(bank, u_first, u_next, 240, 20, first)
+    kept = splice(bank, u_first, u_next, 240, 20, first, keep_speed=True)
+    np.testing.assert_array_equal(free[0][:, :20], kept[0][:, :20])  # the first piece is the start's
+    for a, b in zip(free, splice(bank, u_first, u_next, 240, 20, first, keep_speed=False)):
+        np.testing.assert_array_equal(a, b)
+    drift_free = np.abs(free[0][:, 100:].mean(1) - 1.6).mean()  # m/step, away from 16 m/s after 10 s
+    drift_kept = np.abs(kept[0][:, 100:].mean(1) - 1.6).mean()
+    assert drift_kept < 0.6 * drift_free, (drift_kept, drift_free)
+    # in generated samples: the fast pasts' futures brake less (speed of the last second minus the past's)
+    def braking(cfg) -> float:
+        own = np.stack([np.concatenate([s.past, s.futures[0]]) for s, _ in build_samples(cfg, chain, 2, range(600))])
+        v0, v1 = (np.linalg.norm(own[:, 19] - own[:, 9], axis=1), np.linalg.norm(own[:, 59] - own[:, 49], axis=1))
+        fast = v0 >= 12
+        assert fast.sum() > 20
+        return float(np.median(v1[fast] - v0[fast]))
+    assert braking(replace(SMALL, keep_speed=True)) > braking(SMALL) + 0.1  # m/s: -0.23 -> +0.02 here
 
 
 def _speeds(samples) -> np.ndarray:
