@@ -112,7 +112,7 @@ def pick(bank: TrajectoryBank, speed: np.ndarray, turn: np.ndarray, u: np.ndarra
 
     With `regime` (n,) m/step: of KEEP_CANDIDATES such starts (u, u + 1/4, ... mod 1: no further random draw),
     the one whose next `ahead` steps average closest to it, so that a spliced vehicle stays near its own
-    speed instead of drifting to the chain's mean."""
+    speed instead of drifting to the chain's mean; rows whose regime is NaN pick as without one."""
     k = np.searchsorted(bank.turn_edges, turn)
     first, end = bank.bin_start[k], bank.bin_start[k + 1]
     lo = np.clip(np.searchsorted(bank.key, k * KEY_SPAN + speed - tol), first, end - 1)
@@ -124,7 +124,8 @@ def pick(bank: TrajectoryBank, speed: np.ndarray, turn: np.ndarray, u: np.ndarra
     cand = bank.starts[lo[:, None] + np.minimum((uc * (hi - lo)[:, None]).astype(np.int64), (hi - lo - 1)[:, None])]
     b, t = cand[..., 0], cand[..., 1]  # (n, C)
     mean = (bank.arc[b, t + ahead] - bank.arc[b, t]) / ahead
-    best = np.abs(mean - regime[:, None]).argmin(axis=1)
+    free = np.isnan(regime)  # rows without a regime take the uniform start, as without one
+    best = np.where(free, 0, np.abs(mean - np.where(free, 0, regime)[:, None]).argmin(axis=1))
     return cand[np.arange(len(u)), best]
 
 
@@ -167,11 +168,13 @@ def motion(bank: TrajectoryBank, start: np.ndarray, length: int, heading: np.nda
 
 
 def splice(bank: TrajectoryBank, u_first: np.ndarray, u_next: np.ndarray, length: int, piece: int,
-           first: np.ndarray | None = None, keep_speed: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+           first: np.ndarray | None = None, keep_speed: bool = False,
+           keep_min: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Motion of `length` steps per row from pieces of `piece` steps: the first at a uniform bank start
     (u_first (n,)) or at the given starts `first` (n, 2; first_starts), each next one (u_next (n, P-1)) at a
     start that matches the speed and the 1 s turn where the last one ended (`keep_speed`: and of those, the
-    one that keeps the row nearest the mean speed of the first start's WINDOW steps, its regime; `pick`).
+    one that keeps the row nearest the mean speed of the first start's WINDOW steps, its regime; `pick`; only
+    rows whose regime is at least `keep_min` m/step).
     Returns speeds (n, length)
     m/step, headings (n, length) radians and the bank step each step was taken from (n, length) int64
     (trajectory * L + step: what tells whether two samples share motion)."""
@@ -183,8 +186,10 @@ def splice(bank: TrajectoryBank, u_first: np.ndarray, u_next: np.ndarray, length
     heading = np.empty((n, n_pieces * piece))
     ids = np.empty((n, n_pieces * piece), np.int64)
     h = bank.heading[start[:, 0], start[:, 1] - 1]
-    regime = ((bank.arc[start[:, 0], start[:, 1] + WINDOW] - bank.arc[start[:, 0], start[:, 1]]) / WINDOW
-              if keep_speed else None)  # (n,) m/step
+    regime = None
+    if keep_speed:
+        regime = (bank.arc[start[:, 0], start[:, 1] + WINDOW] - bank.arc[start[:, 0], start[:, 1]]) / WINDOW
+        regime = np.where(regime >= keep_min, regime, np.nan)  # (n,) m/step; NaN: picked as without
     for p in range(n_pieces):
         e = (p + 1) * piece
         speed[:, e - piece : e], heading[:, e - piece : e] = motion(bank, start, piece, h)

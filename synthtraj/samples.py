@@ -61,7 +61,7 @@ from synthtraj.bank import (
 )
 from synthtraj.chain import MarkovChain
 from synthtraj.errors import SynthtrajError
-from synthtraj.geometry import FUTURE_LEN, MAP_SIZE, PAST_LEN, canonical_angles, normals
+from synthtraj.geometry import FPS, FUTURE_LEN, MAP_SIZE, PAST_LEN, canonical_angles, normals
 from synthtraj.maps import (
     HALF,
     SIDEWALK_LEVELS,
@@ -135,6 +135,7 @@ class GeneratorConfig:
     keep_speed: bool = False  # each join of the vehicle's motion takes, of 4 fitting bank starts, the one whose
     #   piece keeps it nearest its first 10 s mean speed: fast vehicles stay fast as KITTI's do, where the chain
     #   regresses to its mean speed (ours, opt-in; compare's fast_speed_change; no further random draw)
+    keep_speed_min: float = 0.0  # m/s: keep_speed holds only vehicles whose first 10 s average at least this
 
     def validate(self) -> None:
         """Raise SynthtrajError naming the option for out-of-range values."""
@@ -162,6 +163,7 @@ class GeneratorConfig:
              f"--bank-size must be in 16..{MAX_BANK_SIZE}, got {self.bank_size}"),
             (self.bank_steps >= 200, f"bank_steps must be >= 200, got {self.bank_steps}"),
             (TURN_STEPS < self.piece <= WINDOW, f"piece must be in {TURN_STEPS + 1}..{WINDOW}, got {self.piece}"),
+            (0 <= self.keep_speed_min <= 100, f"--keep-speed-min must be in 0..100 m/s, got {self.keep_speed_min}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -175,6 +177,8 @@ class GeneratorConfig:
             del d["fork_fallback"]
         if not self.keep_speed:  # off: as before it existed
             del d["keep_speed"]
+        if not self.keep_speed or not self.keep_speed_min:
+            del d["keep_speed_min"]
         if not self.lane_probs:
             del d["lane_probs"]
         else:
@@ -327,7 +331,8 @@ def vehicle_road(config: GeneratorConfig, bank: TrajectoryBank, d: dict, speeds:
     span = pre + SEGMENT + POST[0] + _floor_int(d["post"][:, 0], POST[1] - POST[0])
     first = None if speeds is None else first_starts(bank, speeds[_floor_int(d["first"][:, 0], len(speeds))],
                                                       d["near"][:, 0])
-    speed, heading, ids = splice(bank, d["first"][:, 0], d["joins"], SPAN_MAX, config.piece, first, config.keep_speed)
+    speed, heading, ids = splice(bank, d["first"][:, 0], d["joins"], SPAN_MAX, config.piece, first, config.keep_speed,
+                                 config.keep_speed_min / FPS)
     z = positions(speed, heading, np.zeros((n, 2))).view(np.complex128)[..., 0]  # (n, SPAN_MAX + 1)
     p0 = pre + PAST_LEN - 1  # the present
     v = z[rows, p0 - 4] - z[rows, p0]

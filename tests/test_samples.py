@@ -482,6 +482,13 @@ def test_keep_speed_holds_fast_vehicles_near_their_speed(chain):
     np.testing.assert_array_equal(free[0][:, :20], kept[0][:, :20])  # the first piece is the start's
     for a, b in zip(free, splice(bank, u_first, u_next, 240, 20, first, keep_speed=False)):
         np.testing.assert_array_equal(a, b)
+    # keep_min: rows whose first 10 s are slower splice as without keep_speed, the others as with it
+    regime = (bank.arc[first[:, 0], first[:, 1] + 100] - bank.arc[first[:, 0], first[:, 1]]) / 100
+    some = splice(bank, u_first, u_next, 240, 20, first, keep_speed=True, keep_min=float(np.median(regime)))
+    slow = regime < np.median(regime)
+    assert 100 < slow.sum() < 300
+    np.testing.assert_array_equal(some[0][slow], free[0][slow])
+    np.testing.assert_array_equal(some[0][~slow], kept[0][~slow])
     drift_free = np.abs(free[0][:, 100:].mean(1) - 1.6).mean()  # m/step, away from 16 m/s after 10 s
     drift_kept = np.abs(kept[0][:, 100:].mean(1) - 1.6).mean()
     assert drift_kept < 0.6 * drift_free, (drift_kept, drift_free)
