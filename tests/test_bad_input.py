@@ -538,7 +538,7 @@ GEN_BAD = {"--n": ["0", "-5", "2.5", "x"], "--branching": ["0", "21", "100000", 
            "--lane-width": ["0", "-1", "inf", "nan", "1e300", "31", "-inf"],
            "--sidewalk-max": ["-1", "inf", "nan", "11", "1e300"], "--fork-share": ["-0.1", "1.5", "nan", "x"],
            "--cell-holes": ["-0.5", "inf", "nan", "9.5", "x"],
-           "--lateral-accel": ["0", "-1", "inf", "nan", "21", "x"],
+           "--lateral-accel": ["0", "-1", "inf", "nan", "21", "x"], "--keep-speed-min": ["-1", "nan", "101", "x"],
            "--bank-size": ["15", "0", "16385", "2.5", "x"],
            "--engine": ["bogus"]}
 for flag, values in GEN_BAD.items():
@@ -611,7 +611,8 @@ TRAIN_BAD = {"--epochs": ["0", "-1", "x", str(10**9)], "--batch-size": ["0", "-1
              "--workers": ["-1", "1000"], "--threads": ["0", str(10**6)], "--loss": ["huber"], "--mix": ["x"],
              "--synthetic": ["x"], "--precision": ["fp8"], "--synthetic-per-epoch": ["0", str(10**12)],
              "--schedule": ["linear"], "--leftover": ["x"], "--eval-limit": ["0"],
-             "--velocity-points": ["1", "21", "x"]}
+             "--velocity-points": ["1", "21", "x"], "--cost": ["huber"], "--dropout": ["-0.1", "1", "nan"],
+             "--grad-clip": ["-1", "inf", "x"], "--syn-speed-balance": ["-0.5", "2", "nan"]}
 for flag, values in TRAIN_BAD.items():
     for v in values:
         add(f"train {flag} {v!r}", "train", _train(flag, v), (flag,))
