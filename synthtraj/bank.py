@@ -62,6 +62,12 @@ def wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
+def mean_speed(arc: np.ndarray, b: np.ndarray, t: np.ndarray, steps: int) -> np.ndarray:
+    """Mean speed (m/step) of the `steps` steps after points (b, t) of trajectories whose travelled distance
+    is arc (B, L+1); b, t int arrays of one shape, the result of that shape."""
+    return (arc[b, t + steps] - arc[b, t]) / steps
+
+
 def make_bank(chain: MarkovChain, seed: int, size: int, steps: int) -> TrajectoryBank:
     """Draw `size` chain trajectories of `steps` steps in one vectorised call, cached per process."""
     key = (chain.sha256, seed, size, steps)
@@ -89,7 +95,7 @@ def make_bank(chain: MarkovChain, seed: int, size: int, steps: int) -> Trajector
     order = np.argsort(k, kind="stable")
     bin_start = np.searchsorted(k[order], np.arange(TURN_BINS + 1) * KEY_SPAN)
     b, t = b[order], t[order]
-    mean = (arc[b, t + WINDOW] - arc[b, t]) / WINDOW
+    mean = mean_speed(arc, b, t, WINDOW)
     by_speed = np.argsort(mean, kind="stable")
     go = np.flatnonzero((speed[b, t - 1] < GO_STILL) & (arc[b, t + GO_STEPS] - arc[b, t] > GO_DISTANCE))
     window = speed[b[go, None], t[go, None] + np.arange(GO_STEPS)]  # (G, 40) m/step
@@ -105,7 +111,7 @@ def make_bank(chain: MarkovChain, seed: int, size: int, steps: int) -> Trajector
 
 
 def pick(bank: TrajectoryBank, speed: np.ndarray, turn: np.ndarray, u: np.ndarray, tol: np.ndarray,
-         regime: np.ndarray | None = None, ahead: int = 0) -> np.ndarray:
+         regime: np.ndarray | None = None, ahead: int = WINDOW) -> np.ndarray:
     """(n, 2) bank starts (trajectory, step) whose previous step has about the given speeds (n,) m/step
     (within tol (n,)) and whose last second turned about `turn` (n,) radians (the same bin), chosen by
     uniforms u (n,) among those; the nearest speed of the bin when none is within tol.
@@ -117,16 +123,14 @@ def pick(bank: TrajectoryBank, speed: np.ndarray, turn: np.ndarray, u: np.ndarra
     first, end = bank.bin_start[k], bank.bin_start[k + 1]
     lo = np.clip(np.searchsorted(bank.key, k * KEY_SPAN + speed - tol), first, end - 1)
     hi = np.clip(np.searchsorted(bank.key, k * KEY_SPAN + speed + tol), lo + 1, end)
-    if regime is None:
-        return bank.starts[lo + np.minimum((u * (hi - lo)).astype(np.int64), hi - lo - 1)]
-    shifts = np.arange(KEEP_CANDIDATES) / KEEP_CANDIDATES
-    uc = (u[:, None] + shifts[None, :]) % 1.0  # (n, C)
+    shifts = np.arange(1 if regime is None else KEEP_CANDIDATES) / KEEP_CANDIDATES
+    uc = (u[:, None] + shifts[None, :]) % 1.0  # (n, C); C = 1 without a regime: u itself
     cand = bank.starts[lo[:, None] + np.minimum((uc * (hi - lo)[:, None]).astype(np.int64), (hi - lo - 1)[:, None])]
-    b, t = cand[..., 0], cand[..., 1]  # (n, C)
-    mean = (bank.arc[b, t + ahead] - bank.arc[b, t]) / ahead
+    if regime is None:
+        return cand[:, 0]
     free = np.isnan(regime)  # rows without a regime take the uniform start, as without one
-    best = np.where(free, 0, np.abs(mean - np.where(free, 0, regime)[:, None]).argmin(axis=1))
-    return cand[np.arange(len(u)), best]
+    off = np.abs(mean_speed(bank.arc, cand[..., 0], cand[..., 1], ahead) - np.where(free, 0, regime)[:, None])
+    return cand[np.arange(len(u)), np.where(free, 0, off.argmin(axis=1))]
 
 
 def first_starts(bank: TrajectoryBank, target: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -188,7 +192,7 @@ def splice(bank: TrajectoryBank, u_first: np.ndarray, u_next: np.ndarray, length
     h = bank.heading[start[:, 0], start[:, 1] - 1]
     regime = None
     if keep_speed:
-        regime = (bank.arc[start[:, 0], start[:, 1] + WINDOW] - bank.arc[start[:, 0], start[:, 1]]) / WINDOW
+        regime = mean_speed(bank.arc, start[:, 0], start[:, 1], WINDOW)
         regime = np.where(regime >= keep_min, regime, np.nan)  # (n,) m/step; NaN: picked as without
     for p in range(n_pieces):
         e = (p + 1) * piece
