@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from predictor.metrics import slope_weights
+from predictor.metrics import LinearRegressor, slope_weights
 
 
 @dataclass
@@ -41,6 +41,8 @@ class ModelConfig:
     velocity_prior: bool = True  # decoded offsets are residuals over the last observed step (ours)
     velocity_points: int = 2  # the prior's velocity: least-squares slope of the last N past points (2: last step)
     anchors: bool = True  # future k starts from anchor k: k-means of the training futures (ours, `fit_anchors`)
+    linear_prior: bool = False  # the offsets are residuals over a least-squares linear map of the past, fitted on
+    #   the training samples (ours, `fit_linear_prior`); it takes the velocity prior's place
     classes: int = 3  # map labels 0 background, 1 road, 2 sidewalk
     crop: int = 120  # side of each square crop, pixels (0.5 m/px: 60 m, 4 s at 54 km/h) (ours)
     crop_shift: int = 40  # lateral offset of the left/right crops from the straight one, px (ours)
@@ -148,6 +150,8 @@ class Predictor(nn.Module):
         self.decoder = Decoder(cfg)
         self.out = nn.Linear(w, 2)
         self.register_buffer("anchors", torch.zeros(cfg.k, cfg.future_len, 2))  # (K, 40, 2) m; zeros: none
+        if cfg.linear_prior:  # (2·P + 1, 2·T): [past (x, y)…, 1] -> future (x, y)…, metres; set by train
+            self.register_buffer("linear", torch.zeros(2 * cfg.past_len + 1, 2 * cfg.future_len))
         self.register_buffer("slope", torch.from_numpy(slope_weights(cfg.velocity_points)).float(),
                              persistent=False)  # (N,), the prior velocity's weights over the last N points
 
@@ -166,9 +170,11 @@ class Predictor(nn.Module):
         y = self.decoder(z)  # (B·K, 40, W)
         with torch.autocast(device_type=y.device.type, enabled=False):
             offsets = self.out(y.float()).reshape(b, cfg.k, cfg.future_len, 2)  # metres per step, float32
-            if cfg.velocity_prior:  # start from constant velocity: the net learns the change
+            if cfg.velocity_prior and not cfg.linear_prior:  # start from constant velocity: the net learns the change
                 offsets = offsets + prior_velocity(past.float(), self.slope)[:, None, None, :]
             positions = offsets.cumsum(dim=2)  # (B, K, 40, 2)
+            if cfg.linear_prior:  # start from the least-squares linear predictor instead
+                positions = positions + prior_linear(past.float(), self.linear)[:, None]
             return positions + self.anchors if cfg.anchors else positions
 
 
@@ -178,10 +184,30 @@ def prior_velocity(past: torch.Tensor, slope: torch.Tensor) -> torch.Tensor:
     return (past[:, -len(slope):] * slope[:, None]).sum(1)
 
 
-def base_path(past: np.ndarray, steps: int, velocity_prior: bool, velocity_points: int = 2) -> np.ndarray:
-    """What the model predicts before it learns anything: past (N, P, 2) -> (N, steps, 2) metres, constant
-    velocity (`velocity_prior`: the last step, or the least-squares slope of the last `velocity_points`
-    points) or standing still."""
+def prior_linear(past: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """The linear prior: past (B, P, 2) metres, weights (2·P + 1, 2·T) -> (B, T, 2) metres."""
+    x = torch.cat([past.flatten(1), torch.ones_like(past[:, 0, :1])], dim=1)  # (B, 2·P + 1)
+    return (x @ weights).reshape(len(past), -1, 2)
+
+
+def fit_linear_prior(past: np.ndarray, futures: np.ndarray, mirror: bool = True) -> np.ndarray:
+    """Least-squares weights (2·P + 1, 2·T) of the future as an affine map of the past (`LinearRegressor`):
+    past (N, P, 2), futures (N, T, 2), metres. `mirror`: fitted on the samples and their left-right mirror
+    images too, so that the prior of a mirrored sample is the mirror image of its prior."""
+    if mirror:
+        m = np.array([-1, 1], past.dtype)
+        past, futures = np.concatenate([past, past * m]), np.concatenate([futures, futures * m])
+    return LinearRegressor().fit(past, futures).weights.astype(np.float32)
+
+
+def base_path(past: np.ndarray, steps: int, velocity_prior: bool, velocity_points: int = 2,
+              linear: np.ndarray | None = None) -> np.ndarray:
+    """What the model predicts before it learns anything: past (N, P, 2) -> (N, steps, 2) metres, the linear
+    prior (`linear` weights, `fit_linear_prior`), constant velocity (`velocity_prior`: the last step, or the
+    least-squares slope of the last `velocity_points` points) or standing still."""
+    if linear is not None:
+        x = np.concatenate([past.reshape(len(past), -1), np.ones((len(past), 1), past.dtype)], axis=1)
+        return (x @ linear).reshape(len(past), steps, 2).astype(past.dtype)
     if not velocity_prior:
         return np.repeat(past[:, -1:], steps, axis=1)
     v = (past[:, -velocity_points:] * slope_weights(velocity_points)[:, None]).sum(1).astype(past.dtype)  # (N, 2)
@@ -189,17 +215,18 @@ def base_path(past: np.ndarray, steps: int, velocity_prior: bool, velocity_point
 
 
 def fit_anchors(past: np.ndarray, futures: np.ndarray, cfg: ModelConfig, seed: int = 0,
-                max_samples: int = 20000, mirror: bool = False) -> np.ndarray:
+                max_samples: int = 20000, mirror: bool = False, linear: np.ndarray | None = None) -> np.ndarray:
     """The K anchors: k-means centres of the futures' deviations from `base_path` -> (K, 40, 2) metres.
 
     past (N, 20, 2), futures (N, 40, 2), metres. Windows whose past is all zero (MANTRA's zeroed KITTI
     windows) carry no motion and are left out. `mirror`: the deviations and their left-right mirror images
-    (x -> -x) together, the distribution a model trained with mirroring sees. Sorted by final lateral then
+    (x -> -x) together, the distribution a model trained with mirroring sees. `linear`: the linear prior's
+    weights, the base path of a `linear_prior` model. Sorted by final lateral then
     forward position, so a seed gives the same anchors in every process."""
     from sklearn.cluster import KMeans
 
     moving = np.abs(past).reshape(len(past), -1).sum(1) > 0
-    dev = (futures - base_path(past, futures.shape[1], cfg.velocity_prior, cfg.velocity_points))[moving]
+    dev = (futures - base_path(past, futures.shape[1], cfg.velocity_prior, cfg.velocity_points, linear))[moving]
     if len(dev) < cfg.k:
         raise ValueError(f"fit_anchors: {len(dev)} moving windows, fewer than K = {cfg.k}")
     if len(dev) > max_samples:

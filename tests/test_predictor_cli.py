@@ -18,7 +18,7 @@ from test_predictor_data import make_shards, toy_sample
 from predictor import evaluate, train
 from predictor.checkpoint import save_checkpoint
 from predictor.data import BalancedBatchSampler, ShardDataset, trajectories
-from predictor.model import ModelConfig, fit_anchors
+from predictor.model import ModelConfig, fit_anchors, fit_linear_prior
 from synthtraj.shards import ShardWriter
 
 FAST = ["--width", "8", "--batch-size", "4", "--workers", "0", "--precision", "fp32", "--threads", "1"]
@@ -85,6 +85,28 @@ def test_anchor_source_real_fits_on_the_real_samples_only(shards, tmp_path):
     np.testing.assert_allclose(got, fit_anchors(past, fut, ModelConfig(width=8), mirror=True), rtol=1e-5)
     assert not np.allclose(got, anchors(tmp_path / "all", *mixed))  # the default also fits the synthetic ones
     assert np.array_equal(anchors(tmp_path / "syn-real", "--anchor-source", "real"), anchors(tmp_path / "syn-all"))
+
+
+def test_linear_prior_is_fitted_when_training_starts_and_kept_in_the_checkpoint(shards, tmp_path):
+    """--linear-prior: the checkpoint holds the least-squares map of the training samples (and their mirror
+    images), the anchors are fitted around it, and evaluate's predictions from that checkpoint use it."""
+    out = tmp_path / "lp"
+    r = run(train.main, ["--shards", shards["syn"], "-o", out, *FAST, "--epochs", "1", "--max-steps", "1",
+                         "--linear-prior"])
+    assert r.exit_code == 0, r.output
+    state = torch.load(out / "last.pt", weights_only=True)
+    past, fut = trajectories(ShardDataset([shards["syn"]]))
+    want = fit_linear_prior(past, fut, mirror=True)
+    np.testing.assert_allclose(state["model"]["linear"].numpy(), want, rtol=1e-4, atol=1e-4)
+    cfg = ModelConfig(width=8, linear_prior=True)
+    np.testing.assert_allclose(state["model"]["anchors"].numpy(),
+                               fit_anchors(past, fut, cfg, mirror=True, linear=want), rtol=1e-4, atol=1e-4)
+    assert state["config"]["linear_prior"] is True
+    r = run(evaluate.main, ["--checkpoint", out / "last.pt", "--shards", shards["test"], "--precision", "fp32"])
+    assert r.exit_code == 0, r.output
+    off = tmp_path / "off"
+    assert run(train.main, ["--shards", shards["syn"], "-o", off, *FAST, "--epochs", "1", "--max-steps", "1"]).exit_code == 0
+    assert "linear" not in torch.load(off / "last.pt", weights_only=True)["model"]  # the default: no such buffer
 
 
 def test_without_val_shards_there_is_no_best(shards, tmp_path):

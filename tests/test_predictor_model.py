@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from predictor.metrics import constant_velocity, slope_weights
-from predictor.model import ModelConfig, Predictor, base_path, count_flops, fit_anchors
+from predictor.metrics import LinearRegressor, constant_velocity, slope_weights
+from predictor.model import ModelConfig, Predictor, base_path, count_flops, fit_anchors, fit_linear_prior
 
 SMALL = ModelConfig(width=32, crop=32, crop_shift=16, cnn_channels=(4, 8, 8, 8))
 
@@ -201,3 +201,49 @@ def test_mirrored_anchors_are_left_right_symmetric():
     assert ends[:, 0].min() < -5 < 5 < ends[:, 0].max()
     mirrored = ends * np.array([-1, 1], np.float32)
     assert np.abs(mirrored[:, None] - ends[None]).sum(-1).min(1).max() < 0.5  # each anchor's mirror is one too
+
+
+def _turning_windows(n: int = 600, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Pasts (n, 20, 2) at 2-12 m/s with noisy last steps, futures (n, 40, 2) that keep the mean velocity and
+    drift right by a quarter of it: a law no last-step extrapolation gets, an affine map of the past does."""
+    rng = np.random.default_rng(seed)
+    v = np.stack([rng.normal(0, 0.1, n), rng.uniform(0.2, 1.2, n)], 1).astype(np.float32)  # m per step
+    tp = np.arange(-19, 1, dtype=np.float32)[None, :, None]
+    past = tp * v[:, None] + rng.normal(0, 0.05, (n, 20, 2)).astype(np.float32)
+    past -= past[:, -1:]
+    tf = np.arange(1, 41, dtype=np.float32)[None, :, None]
+    fut = tf * (v + np.stack([0.25 * v[:, 1], np.zeros(n)], 1).astype(np.float32))[:, None]
+    return past, fut.astype(np.float32)
+
+
+def test_linear_prior_is_the_least_squares_map_mirrored_and_what_an_untrained_model_predicts():
+    """--linear-prior: the base path is the least-squares affine map of the past (fitted on the samples and
+    their mirror images, so a mirrored past gets the mirrored prior), closer to these futures than the last
+    step; with zero residuals and no anchors the model predicts it for every K, and the anchors are fitted
+    around it."""
+    past, fut = _turning_windows()
+    w = fit_linear_prior(past, fut, mirror=False)
+    assert w.shape == (41, 80)
+    np.testing.assert_allclose(w, LinearRegressor().fit(past, fut).weights, rtol=1e-4, atol=1e-5)
+    wm = fit_linear_prior(past, fut, mirror=True)
+    m = np.array([-1, 1], np.float32)
+    np.testing.assert_allclose(base_path(past * m, 40, True, linear=wm), base_path(past, 40, True, linear=wm) * m,
+                               atol=1e-3)
+    lin_err = np.linalg.norm(base_path(past, 40, True, linear=w) - fut, axis=-1)[:, -1].mean()
+    cv_err = np.linalg.norm(base_path(past, 40, True) - fut, axis=-1)[:, -1].mean()
+    assert lin_err < 0.5 * cv_err
+    cfg = ModelConfig(**{**SMALL.to_dict(), "linear_prior": True, "anchors": False})
+    torch.manual_seed(0)
+    model = Predictor(cfg).eval()
+    assert torch.count_nonzero(model.linear) == 0  # set by training, not by the constructor
+    with torch.no_grad():
+        model.out.weight.zero_()
+        model.out.bias.zero_()
+        model.linear.copy_(torch.from_numpy(w))
+    out = model(torch.from_numpy(past[:4]), inputs(4, cfg)[1])
+    want = torch.from_numpy(base_path(past[:4], 40, True, linear=w))[:, None].expand(4, 5, 40, 2)
+    torch.testing.assert_close(out, want, atol=1e-4, rtol=1e-5)
+    anchors = fit_anchors(past, fut, cfg, linear=w)
+    assert np.abs(anchors).max() < 0.5  # the prior explains these futures: the anchors sit on it
+    assert np.abs(fit_anchors(past, fut, cfg)).max() > 2.0  # around constant velocity they do not
+    assert "linear" not in Predictor(SMALL).state_dict()  # checkpoints without the prior load as they did
