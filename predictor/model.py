@@ -23,7 +23,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from predictor.baselines import MLPBaseline
 from predictor.metrics import LinearRegressor, slope_weights
+
+PRIORS = ("velocity", "linear", "mlp")
 
 
 @dataclass
@@ -41,8 +44,9 @@ class ModelConfig:
     velocity_prior: bool = True  # decoded offsets are residuals over the last observed step (ours)
     velocity_points: int = 2  # the prior's velocity: least-squares slope of the last N past points (2: last step)
     anchors: bool = True  # future k starts from anchor k: k-means of the training futures (ours, `fit_anchors`)
-    linear_prior: bool = False  # the offsets are residuals over a least-squares linear map of the past, fitted on
-    #   the training samples (ours, `fit_linear_prior`); it takes the velocity prior's place
+    prior: str = "velocity"  # what the decoded offsets are residuals over (ours): "velocity" (as `velocity_prior`
+    #   says), "linear" (a least-squares affine map of the past, `fit_linear_prior`) or "mlp" (the K futures of
+    #   a past-only MLP, `fit_mlp_prior`); the last two are fitted on the training samples when training starts
     classes: int = 3  # map labels 0 background, 1 road, 2 sidewalk
     crop: int = 120  # side of each square crop, pixels (0.5 m/px: 60 m, 4 s at 54 km/h) (ours)
     crop_shift: int = 40  # lateral offset of the left/right crops from the straight one, px (ours)
@@ -150,8 +154,14 @@ class Predictor(nn.Module):
         self.decoder = Decoder(cfg)
         self.out = nn.Linear(w, 2)
         self.register_buffer("anchors", torch.zeros(cfg.k, cfg.future_len, 2))  # (K, 40, 2) m; zeros: none
-        if cfg.linear_prior:  # (2·P + 1, 2·T): [past (x, y)…, 1] -> future (x, y)…, metres; set by train
+        if cfg.prior not in PRIORS:
+            raise ValueError(f"prior must be one of {', '.join(PRIORS)}, got {cfg.prior!r}")
+        if cfg.prior == "linear":  # (2·P + 1, 2·T): [past (x, y)…, 1] -> future (x, y)…, metres; set by train
             self.register_buffer("linear", torch.zeros(2 * cfg.past_len + 1, 2 * cfg.future_len))
+        if cfg.prior == "mlp" and cfg.anchors:
+            raise ValueError("prior mlp gives K futures of its own: use it without anchors")
+        if cfg.prior == "mlp":  # fitted by train, then frozen
+            self.mlp = MLPBaseline(cfg.past_len, cfg.future_len, cfg.k).requires_grad_(False)
         self.register_buffer("slope", torch.from_numpy(slope_weights(cfg.velocity_points)).float(),
                              persistent=False)  # (N,), the prior velocity's weights over the last N points
 
@@ -170,11 +180,13 @@ class Predictor(nn.Module):
         y = self.decoder(z)  # (B·K, 40, W)
         with torch.autocast(device_type=y.device.type, enabled=False):
             offsets = self.out(y.float()).reshape(b, cfg.k, cfg.future_len, 2)  # metres per step, float32
-            if cfg.velocity_prior and not cfg.linear_prior:  # start from constant velocity: the net learns the change
+            if cfg.velocity_prior and cfg.prior == "velocity":  # start from constant velocity: the net learns the change
                 offsets = offsets + prior_velocity(past.float(), self.slope)[:, None, None, :]
             positions = offsets.cumsum(dim=2)  # (B, K, 40, 2)
-            if cfg.linear_prior:  # start from the least-squares linear predictor instead
+            if cfg.prior == "linear":  # start from the least-squares linear predictor instead
                 positions = positions + prior_linear(past.float(), self.linear)[:, None]
+            elif cfg.prior == "mlp":  # or from the K futures of the past-only MLP
+                positions = positions + self.mlp(past.float())
             return positions + self.anchors if cfg.anchors else positions
 
 
@@ -200,6 +212,18 @@ def fit_linear_prior(past: np.ndarray, futures: np.ndarray, mirror: bool = True)
     return LinearRegressor().fit(past, futures).weights.astype(np.float32)
 
 
+def fit_mlp_prior(model: Predictor, past: np.ndarray, futures: np.ndarray, seed: int = 0, mirror: bool = True) -> None:
+    """Fit `model.mlp` (a "mlp" prior model's past-only MLP, `MLPBaseline`: best-of-K on the first future, 20
+    epochs of batches of 256) on past (N, P, 2) / futures (N, T, 2), metres, and their left-right mirror images
+    (`mirror`), then freeze it: the map network learns residuals over its K futures."""
+    if mirror:
+        m = np.array([-1, 1], past.dtype)
+        past, futures = np.concatenate([past, past * m]), np.concatenate([futures, futures * m])
+    model.mlp.requires_grad_(True)
+    model.mlp.fit(past, futures, seed=seed)
+    model.mlp.requires_grad_(False)
+
+
 def base_path(past: np.ndarray, steps: int, velocity_prior: bool, velocity_points: int = 2,
               linear: np.ndarray | None = None) -> np.ndarray:
     """What the model predicts before it learns anything: past (N, P, 2) -> (N, steps, 2) metres, the linear
@@ -221,7 +245,7 @@ def fit_anchors(past: np.ndarray, futures: np.ndarray, cfg: ModelConfig, seed: i
     past (N, 20, 2), futures (N, 40, 2), metres. Windows whose past is all zero (MANTRA's zeroed KITTI
     windows) carry no motion and are left out. `mirror`: the deviations and their left-right mirror images
     (x -> -x) together, the distribution a model trained with mirroring sees. `linear`: the linear prior's
-    weights, the base path of a `linear_prior` model. Sorted by final lateral then
+    weights, the base path of a "linear" prior model. Sorted by final lateral then
     forward position, so a seed gives the same anchors in every process."""
     from sklearn.cluster import KMeans
 

@@ -42,7 +42,7 @@ from predictor.data import (
 from predictor.errors import PredictorError
 from predictor.evaluate import evaluate_model
 from predictor.losses import COSTS, LEFTOVER, WEIGHTS, Loss, loss_fn
-from predictor.model import ModelConfig, Predictor, fit_anchors, fit_linear_prior
+from predictor.model import PRIORS, ModelConfig, Predictor, fit_anchors, fit_linear_prior, fit_mlp_prior
 from synthtraj.files import atomic_write
 from synthtraj.options import MAX_THREADS, MAX_WORKERS, SEED32_MAX, Finite, InputPath, OutputDir, seed_type
 
@@ -343,12 +343,14 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
     sampler, loader = build_loader(cfg, model_cfg, train_ds, rank, world)
     if cfg.synthetic == "on-the-fly":
         train_ds = sampler
-    if ckpt is None and (model_cfg.anchors or model_cfg.linear_prior) and not cfg.init:  # before DDP, which
-        past, fut = _anchor_trajectories(cfg, model_cfg)  # broadcasts rank 0's buffers
+    if ckpt is None and (model_cfg.anchors or model_cfg.prior != "velocity") and not cfg.init:  # before DDP,
+        past, fut = _anchor_trajectories(cfg, model_cfg)  # which broadcasts rank 0's buffers and weights
         linear = None
-        if model_cfg.linear_prior:
+        if model_cfg.prior == "linear":
             linear = fit_linear_prior(past, fut, mirror=cfg.mirror)
             model.linear.copy_(torch.from_numpy(linear))
+        elif model_cfg.prior == "mlp":
+            fit_mlp_prior(model, past, fut, seed=cfg.seed, mirror=cfg.mirror)
         if model_cfg.anchors:
             try:
                 anchors = fit_anchors(past, fut, model_cfg, seed=cfg.seed, mirror=cfg.mirror_anchors, linear=linear)
@@ -542,9 +544,11 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
               "past-only network, what the map is worth).")
 @click.option("--checkpoint-every", type=click.IntRange(min=1), help="Also write last.pt every N steps "
               "(mid-epoch; --resume continues from there).")
-@click.option("--linear-prior/--no-linear-prior", default=False, show_default=True,
-              help="Decode residuals over a least-squares linear map of the past (fitted on the training samples and "
-              "their mirror images when training starts, kept in the checkpoint) instead of over the last step.")
+@click.option("--prior", type=click.Choice(PRIORS), default="velocity", show_default=True,
+              help="What the decoded offsets are residuals over: the last step (velocity; --no-velocity-prior: "
+              "standing still), a least-squares affine map of the past (linear), or the K futures of a past-only "
+              "MLP (mlp, no anchors); linear and mlp are fitted on the training samples and their mirror images "
+              "when training starts and kept in the checkpoint.")
 @click.option("--no-anchors", is_flag=True, help="Start the K futures from one baseline, not from K k-means "
               "anchors of the training futures.")
 @click.option("--dump-rank-weights", is_flag=True, hidden=True)
@@ -552,7 +556,7 @@ def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, re
          synthetic_per_epoch, batch_size, lr, schedule, seed, max_steps, limit, eval_limit, width, dropout, no_attention, no_velocity_prior, velocity_points,
          workers, device,
          precision, threads, resume, single_future, mirror, mirror_anchors, anchor_source, leftover, weighting, syn_speed_balance, grad_clip, cost, map_dropout, checkpoint_every,
-         no_anchors, linear_prior, dump_rank_weights) -> None:
+         no_anchors, prior, dump_rank_weights) -> None:
     """Train the paper's multi-future predictor on shard directories."""
     cfg = TrainConfig(shards=[str(s) for s in shards], val_shards=[str(s) for s in val_shards],
                       eval_shards=[str(s) for s in eval_shards], out=str(out),
@@ -566,8 +570,7 @@ def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, re
                       map_dropout=map_dropout, checkpoint_every=checkpoint_every,
                       dump_rank_weights=dump_rank_weights)
     model_cfg = ModelConfig(width=width, dropout=dropout, attention=not no_attention, velocity_prior=not no_velocity_prior,
-                            velocity_points=velocity_points, anchors=not no_anchors,
-                            linear_prior=linear_prior)
+                            velocity_points=velocity_points, anchors=not no_anchors and prior != "mlp", prior=prior)
     train(cfg, model_cfg, log=lambda s: print(s, flush=True))
 
 

@@ -88,25 +88,34 @@ def test_anchor_source_real_fits_on_the_real_samples_only(shards, tmp_path):
 
 
 def test_linear_prior_is_fitted_when_training_starts_and_kept_in_the_checkpoint(shards, tmp_path):
-    """--linear-prior: the checkpoint holds the least-squares map of the training samples (and their mirror
+    """--prior linear: the checkpoint holds the least-squares map of the training samples (and their mirror
     images), the anchors are fitted around it, and evaluate's predictions from that checkpoint use it."""
     out = tmp_path / "lp"
     r = run(train.main, ["--shards", shards["syn"], "-o", out, *FAST, "--epochs", "1", "--max-steps", "1",
-                         "--linear-prior"])
+                         "--prior", "linear"])
     assert r.exit_code == 0, r.output
     state = torch.load(out / "last.pt", weights_only=True)
     past, fut = trajectories(ShardDataset([shards["syn"]]))
     want = fit_linear_prior(past, fut, mirror=True)
     np.testing.assert_allclose(state["model"]["linear"].numpy(), want, rtol=1e-4, atol=1e-4)
-    cfg = ModelConfig(width=8, linear_prior=True)
+    cfg = ModelConfig(width=8, prior="linear")
     np.testing.assert_allclose(state["model"]["anchors"].numpy(),
                                fit_anchors(past, fut, cfg, mirror=True, linear=want), rtol=1e-4, atol=1e-4)
-    assert state["config"]["linear_prior"] is True
+    assert state["config"]["prior"] == "linear"
     r = run(evaluate.main, ["--checkpoint", out / "last.pt", "--shards", shards["test"], "--precision", "fp32"])
     assert r.exit_code == 0, r.output
     off = tmp_path / "off"
     assert run(train.main, ["--shards", shards["syn"], "-o", off, *FAST, "--epochs", "1", "--max-steps", "1"]).exit_code == 0
     assert "linear" not in torch.load(off / "last.pt", weights_only=True)["model"]  # the default: no such buffer
+    mlp = tmp_path / "mlp"  # --prior mlp: the fitted MLP in the checkpoint, no anchors
+    r = run(train.main, ["--shards", shards["syn"], "-o", mlp, *FAST, "--epochs", "1", "--max-steps", "1",
+                         "--prior", "mlp"])
+    assert r.exit_code == 0, r.output
+    state = torch.load(mlp / "last.pt", weights_only=True)
+    assert state["config"]["prior"] == "mlp" and state["config"]["anchors"] is False
+    assert any(k.startswith("mlp.") for k in state["model"])
+    r = run(evaluate.main, ["--checkpoint", mlp / "last.pt", "--shards", shards["test"], "--precision", "fp32"])
+    assert r.exit_code == 0, r.output
 
 
 def test_without_val_shards_there_is_no_best(shards, tmp_path):

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from predictor.metrics import LinearRegressor, constant_velocity, slope_weights
-from predictor.model import ModelConfig, Predictor, base_path, count_flops, fit_anchors, fit_linear_prior
+from predictor.model import (ModelConfig, Predictor, base_path, count_flops, fit_anchors, fit_linear_prior,
+                             fit_mlp_prior)
 
 SMALL = ModelConfig(width=32, crop=32, crop_shift=16, cnn_channels=(4, 8, 8, 8))
 
@@ -217,7 +218,7 @@ def _turning_windows(n: int = 600, seed: int = 0) -> tuple[np.ndarray, np.ndarra
 
 
 def test_linear_prior_is_the_least_squares_map_mirrored_and_what_an_untrained_model_predicts():
-    """--linear-prior: the base path is the least-squares affine map of the past (fitted on the samples and
+    """--prior linear: the base path is the least-squares affine map of the past (fitted on the samples and
     their mirror images, so a mirrored past gets the mirrored prior), closer to these futures than the last
     step; with zero residuals and no anchors the model predicts it for every K, and the anchors are fitted
     around it."""
@@ -232,7 +233,7 @@ def test_linear_prior_is_the_least_squares_map_mirrored_and_what_an_untrained_mo
     lin_err = np.linalg.norm(base_path(past, 40, True, linear=w) - fut, axis=-1)[:, -1].mean()
     cv_err = np.linalg.norm(base_path(past, 40, True) - fut, axis=-1)[:, -1].mean()
     assert lin_err < 0.5 * cv_err
-    cfg = ModelConfig(**{**SMALL.to_dict(), "linear_prior": True, "anchors": False})
+    cfg = ModelConfig(**{**SMALL.to_dict(), "prior": "linear", "anchors": False})
     torch.manual_seed(0)
     model = Predictor(cfg).eval()
     assert torch.count_nonzero(model.linear) == 0  # set by training, not by the constructor
@@ -247,3 +248,28 @@ def test_linear_prior_is_the_least_squares_map_mirrored_and_what_an_untrained_mo
     assert np.abs(anchors).max() < 0.5  # the prior explains these futures: the anchors sit on it
     assert np.abs(fit_anchors(past, fut, cfg)).max() > 2.0  # around constant velocity they do not
     assert "linear" not in Predictor(SMALL).state_dict()  # checkpoints without the prior load as they did
+
+
+def test_mlp_prior_is_the_fitted_past_only_mlp_frozen_and_what_an_untrained_model_predicts():
+    """--prior mlp: the model's K futures start as the past-only MLP's, fitted (best-of-K) on the samples and
+    their mirror images, then frozen; it has no anchors; a bad prior name is refused."""
+    past, fut = _turning_windows(400)
+    cfg = ModelConfig(**{**SMALL.to_dict(), "prior": "mlp", "anchors": False})
+    torch.manual_seed(0)
+    model = Predictor(cfg).eval()
+    before = np.linalg.norm(model.mlp.predict(past)[:, :, -1] - fut[:, None, -1], axis=-1).min(1).mean()
+    fit_mlp_prior(model, past, fut, seed=0)
+    assert not any(p.requires_grad for p in model.mlp.parameters())
+    assert all(p.requires_grad for n, p in model.named_parameters() if not n.startswith("mlp."))
+    pred = model.mlp.predict(past)  # (N, K, 40, 2)
+    after = np.linalg.norm(pred[:, :, -1] - fut[:, None, -1], axis=-1).min(1).mean()
+    assert after < 0.5 * before
+    with torch.no_grad():
+        model.out.weight.zero_()
+        model.out.bias.zero_()
+    out = model(torch.from_numpy(past[:4]), inputs(4, cfg)[1])
+    torch.testing.assert_close(out, torch.from_numpy(pred[:4]), atol=1e-4, rtol=1e-5)
+    with pytest.raises(ValueError, match="without anchors"):
+        Predictor(ModelConfig(**{**SMALL.to_dict(), "prior": "mlp"}))
+    with pytest.raises(ValueError, match="prior must be one of"):
+        Predictor(ModelConfig(**{**SMALL.to_dict(), "prior": "kalman"}))
