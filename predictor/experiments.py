@@ -144,6 +144,8 @@ class Run:
     anchors: bool = True  # K k-means anchors of the training futures (ours; False: the paper's head)
     leftover: str = "none"  # multimodality's unmatched predictions: "none" (ours) or "nearest" (the paper)
     velocity_prior: bool = True  # decode residuals over constant velocity (ours; False: the paper)
+    prior: str = "velocity"  # what the offsets are residuals over: "velocity", "linear" or "mlp" (predictor.train
+    #   --prior; ours)
     mirror: bool = True  # mirror half the training samples (ours; False: the paper)
     schedule: str = "cosine"  # learning rate (ours; "constant": the paper, which gives none)
     weighting: str = "sample"  # loss per "sample" first (ours, recipe 5) or over all matched pairs (the paper)
@@ -164,6 +166,7 @@ class Run:
         parts += ["single"] * self.single_future + ["noattn"] * (not self.attention)
         parts += ["noanchors"] * (not self.anchors) + [f"left-{self.leftover}"] * (self.leftover != "none")
         parts += ["novel"] * (not self.velocity_prior) + ["nomirror"] * (not self.mirror)
+        parts += [f"prior-{self.prior}"] * (self.prior != "velocity")
         parts += [f"lr-{self.schedule}"] * (self.schedule != "cosine") + ["wpair"] * (self.weighting != "sample")
         if self.real:
             parts += [f"train-{self.train_protocol}"] * (self.train_protocol != "mantra")
@@ -385,8 +388,8 @@ def run_one(run: Run, family: str, budget: Budget, kitti: Path, work: Path, seed
         init = str(run_folder(run.pretraining(), budget, work, seed) / "last.pt")
     shards = ([str(kitti_shards(kitti, work, "train", run.train_protocol))] if run.real else []) + (
         [str(synthetic_shards(run, budget, kitti, work, seed))] if run.synthetic else [])
-    model_cfg = ModelConfig(width=budget.width, attention=run.attention, anchors=run.anchors,
-                            velocity_prior=run.velocity_prior)
+    model_cfg = ModelConfig(width=budget.width, attention=run.attention, anchors=run.anchors and run.prior != "mlp",
+                            velocity_prior=run.velocity_prior, prior=run.prior)
     probe = ShardDataset(shards, model_cfg)
     steps = budget.steps * run.steps_scale
     steps_per_epoch = max(1, len(probe) // budget.batch_size)

@@ -30,6 +30,7 @@ NEAREST = 32  # a speed-matched first start is one of this many starts of closes
 KEEP_CANDIDATES = 4  # keep_speed: a join takes the one of this many fitting starts whose piece keeps the speed best
 GO_STILL = 0.1  # m/step (1 m/s, the chain's still steps): a vehicle this slow throughout stands
 GO_STEPS, GO_DISTANCE = 40, 5.0  # a pull-away start travels more than GO_DISTANCE m in GO_STEPS steps (4 s)
+SMOOTH_KEEP = 3  # steps: smooth_speed keeps the speed changes shorter than this (the step-to-step jitter)
 GO_MOVING, GO_STOP = 0.2, 0.05  # m/step (2 and 0.5 m/s, compare's moving and stopped): once moving, no stop
 
 
@@ -66,6 +67,26 @@ def mean_speed(arc: np.ndarray, b: np.ndarray, t: np.ndarray, steps: int) -> np.
     """Mean speed (m/step) of the `steps` steps after points (b, t) of trajectories whose travelled distance
     is arc (B, L+1); b, t int arrays of one shape, the result of that shape."""
     return (arc[b, t + steps] - arc[b, t]) / steps
+
+
+def moving_mean(x: np.ndarray, window: int) -> np.ndarray:
+    """Centred moving mean (B, L) -> (B, L) over `window` steps, the edges padded with the end values."""
+    b, n = x.shape
+    left = window // 2
+    padded = np.concatenate([np.repeat(x[:, :1], left, 1), x, np.repeat(x[:, -1:], window - left, 1)], 1)
+    c = np.concatenate([np.zeros((b, 1)), np.cumsum(padded, axis=1)], axis=1)
+    return (c[:, window:window + n] - c[:, :n]) / window
+
+
+def smooth_speeds(speed: np.ndarray, window: int, keep: int = SMOOTH_KEEP) -> np.ndarray:
+    """Step speeds (n, L) m/step with the changes between `keep` and `window` steps long averaged out: the
+    `window`-step moving mean plus what the `keep`-step moving mean leaves (the step-to-step jitter, which the
+    chain shares with KITTI's tracked steps), never below 0. A spliced vehicle's speed changes from one chain
+    piece to the next undo themselves within a second (compare's speed_persistence 0.20 against KITTI's 0.78);
+    averaged over seconds they become trends that last. window <= keep: unchanged."""
+    if window <= keep:
+        return speed
+    return np.maximum(moving_mean(speed, window) + speed - moving_mean(speed, keep), 0.0)
 
 
 def make_bank(chain: MarkovChain, seed: int, size: int, steps: int) -> TrajectoryBank:

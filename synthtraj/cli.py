@@ -344,6 +344,10 @@ class _Progress:
 @click.option("--keep-speed-min", default=0.0, show_default=True, type=Finite(0, 100), metavar="M/S",
               help="--keep-speed holds only vehicles whose first 10 s average at least this speed (slower ones "
                    "start and stop as the chain has them).")
+@click.option("--speed-smoothing", default=0.0, show_default=True, type=Finite(0, 10), metavar="SECONDS",
+              help="Retime the chain's trajectories so that each step's speed is their mean speed over this long a "
+                   "window (0: off): speed changes that last over seconds, as KITTI's do (compare's speed "
+                   "persistence); the paths and every other draw stay.")
 @click.option("--pull-away/--no-pull-away", default=True, show_default=True,
               help="Let the extra futures of a vehicle that stands pull away (chain motion that stands, then "
                    "goes), so standing vehicles get several futures too.")
@@ -357,7 +361,8 @@ def generate(output: Path, n: int, branching: int, max_futures: int, fork_share:
              workers: str, shard_size: int, resume: bool, overwrite: bool, lane_width: float,
              two_lane_prob: float, lane_probs: tuple[float, ...], sidewalk_max: float, cell_holes: float,
              bank_size: int, no_lidar_noise: bool,
-             no_shift: bool, no_unreachable: bool, jitter: bool, match_speeds: bool, keep_speed: bool, keep_speed_min: float, pull_away: bool, engine: str,
+             no_shift: bool, no_unreachable: bool, jitter: bool, match_speeds: bool, keep_speed: bool, keep_speed_min: float, speed_smoothing: float,
+             pull_away: bool, engine: str,
              address: str | None) -> None:
     """Generate synthetic samples (map, past, 1..5 futures) into MCAP shards in OUTPUT."""
     from synthtraj import engines
@@ -375,7 +380,7 @@ def generate(output: Path, n: int, branching: int, max_futures: int, fork_share:
                              lidar_noise=not no_lidar_noise,
                              shift=not no_shift, unreachable=not no_unreachable, jitter=jitter,
                              match_speeds=match_speeds, keep_speed=keep_speed, keep_speed_min=keep_speed_min,
-                             pull_away=pull_away,
+                             speed_smoothing=speed_smoothing, pull_away=pull_away,
                              bank_size=bank_size,
                              **scaled_cell_holes(cell_holes))
     engines.check(engine, address)

@@ -24,6 +24,9 @@ future, `convert --protocol mantra`) give none: their trajectories are not measu
   one second and the next. Points p[9], p[19], ..., p[59] cut a trajectory into five 1 s chords; the heading
   change between consecutive chords gives four changes per trajectory and three (change, next change) pairs,
   kept where the three chords are each at least `moving` * 1 s long. 1 = a turn goes on, 0 = no memory.
+- `speed_persistence` (a correlation, like `turn_persistence`): Pearson correlation of the speed change of one
+  second and the next, over the same chords and pairs (chord speed = chord length / 1 s). 1 = a vehicle that
+  speeds up or slows down goes on doing so, 0 = no memory, below 0 = speed changes that undo themselves.
 - `stop_and_go` (share): trajectories with two moving steps that have a step slower than `still` (0.5 m/s)
   between their first and last moving step.
 - `fast_speed_change` m/s: on trajectories whose past's last second (p[9] -> p[19]) averages at least `fast`
@@ -106,6 +109,7 @@ STATISTICS = [
     Statistic("yaw_rate", "motion", "deg/s", "distribution", "yaw rate (moving)"),
     Statistic("net_turn", "motion", "deg", "distribution", "net turn over 6 s"),
     Statistic("turn_persistence", "motion", "corr", "share", "turn persistence"),
+    Statistic("speed_persistence", "motion", "corr", "share", "speed persistence"),
     Statistic("stop_and_go", "motion", "share", "share", "stop-and-go"),
     Statistic("slow_past", "motion", "share", "share", "past < 1 m/s"),
     Statistic("fast_speed_change", "motion", "m/s", "distribution", "speed change over 4 s, pasts >= 15 m/s"),
@@ -170,9 +174,12 @@ def motion(tracks: np.ndarray, cfg: CompareConfig) -> dict[str, np.ndarray]:
     pairs = np.stack([dh[:, :-1], dh[:, 1:]], axis=-1)  # (T, 3, 2)
     pairs = np.where(pair_ok[..., None], pairs, np.nan)
     chord = np.linalg.norm(c, axis=-1) / 1.0  # (T, 5) m/s; chord 0 is the past's last second, 4 the future's
+    dv = np.diff(chord, axis=1)  # (T, 4) m/s per second
+    speed_pairs = np.where(pair_ok[..., None], np.stack([dv[:, :-1], dv[:, 1:]], axis=-1), np.nan)  # (T, 3, 2)
     keeps = np.where(chord[:, 0] >= cfg.fast, chord[:, 4] - chord[:, 0], np.nan)  # (T,)
     return {"speed": speed, "acceleration": accel, "yaw_rate": yaw, "net_turn": np.where(ok, turn, np.nan),
-            "stop_and_go": np.where(ok, stop_go, np.nan), "turn_persistence": pairs, "fast_speed_change": keeps}
+            "stop_and_go": np.where(ok, stop_go, np.nan), "turn_persistence": pairs, "speed_persistence": speed_pairs,
+            "fast_speed_change": keeps}
 
 
 def _band_index(cfg: CompareConfig) -> np.ndarray:
@@ -356,7 +363,7 @@ def share(name: str, v: np.ndarray) -> float | None:
     """The scalar of a share statistic; None when nothing counts."""
     if len(v) == 0:
         return None
-    if name == "turn_persistence":
+    if name.endswith("_persistence"):
         if len(v) < 3 or np.std(v[:, 0]) == 0 or np.std(v[:, 1]) == 0:
             return None
         return float(np.corrcoef(v[:, 0], v[:, 1])[0, 1])

@@ -55,6 +55,7 @@ from synthtraj.bank import (
     pick,
     positions,
     pull_away,
+    smooth_speeds,
     splice,
     unit,
     wrap,
@@ -136,6 +137,9 @@ class GeneratorConfig:
     #   piece keeps it nearest its first 10 s mean speed: fast vehicles stay fast as KITTI's do, where the chain
     #   regresses to its mean speed (ours, opt-in; compare's fast_speed_change; no further random draw)
     keep_speed_min: float = 0.0  # m/s: keep_speed holds only vehicles whose first 10 s average at least this
+    speed_smoothing: float = 0.0  # s: the vehicle's spliced speed with its changes shorter than this averaged
+    #   out, its step-to-step jitter kept (bank.smooth_speeds): speed changes that last, as KITTI's do (ours,
+    #   opt-in; compare's speed_persistence; no random draw; 0: off)
 
     def validate(self) -> None:
         """Raise SynthtrajError naming the option for out-of-range values."""
@@ -164,6 +168,7 @@ class GeneratorConfig:
             (self.bank_steps >= 200, f"bank_steps must be >= 200, got {self.bank_steps}"),
             (TURN_STEPS < self.piece <= WINDOW, f"piece must be in {TURN_STEPS + 1}..{WINDOW}, got {self.piece}"),
             (0 <= self.keep_speed_min <= 100, f"--keep-speed-min must be in 0..100 m/s, got {self.keep_speed_min}"),
+            (0 <= self.speed_smoothing <= 10, f"--speed-smoothing must be in 0..10 s, got {self.speed_smoothing}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -179,6 +184,8 @@ class GeneratorConfig:
             del d["keep_speed"]
         if not self.keep_speed or not self.keep_speed_min:
             del d["keep_speed_min"]
+        if not self.speed_smoothing:  # off: as before it existed
+            del d["speed_smoothing"]
         if not self.lane_probs:
             del d["lane_probs"]
         else:
@@ -333,6 +340,7 @@ def vehicle_road(config: GeneratorConfig, bank: TrajectoryBank, d: dict, speeds:
                                                       d["near"][:, 0])
     speed, heading, ids = splice(bank, d["first"][:, 0], d["joins"], SPAN_MAX, config.piece, first, config.keep_speed,
                                  config.keep_speed_min / FPS)
+    speed = smooth_speeds(speed, round(config.speed_smoothing * FPS))  # --speed-smoothing (0: unchanged)
     z = positions(speed, heading, np.zeros((n, 2))).view(np.complex128)[..., 0]  # (n, SPAN_MAX + 1)
     p0 = pre + PAST_LEN - 1  # the present
     v = z[rows, p0 - 4] - z[rows, p0]
@@ -411,6 +419,7 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
         (both (len(r), steps)) of the tries r (flat n * NE indices): the futures need their first steps only,
         a road the whole ROAD_STEPS (a prefix is computed alike)."""
         speed, heading = motion(bank, start[r], steps, h.ravel()[r])
+        speed = smooth_speeds(speed, round(config.speed_smoothing * FPS))  # --speed-smoothing, as the own motion
         rate = np.minimum(config.lateral_accel / np.maximum(10 * speed, 0.1), np.radians(config.max_yaw_rate)) / 10
         return speed, heading, side[r, None] * np.minimum(np.cumsum(rate, axis=1), turn_to[:, None])
 

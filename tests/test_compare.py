@@ -106,6 +106,24 @@ def test_fast_speed_change_measures_whether_fast_vehicles_keep_their_speed():
     assert stat(cmp.report(a, b, CFG), "fast_speed_change")["w1"] == pytest.approx(2.0, abs=1e-3)
 
 
+def test_speed_persistence_tells_lasting_speed_changes_from_ones_that_undo_themselves():
+    """speed_persistence: the correlation of one second's speed change with the next. Vehicles that each keep
+    accelerating (or braking) at their own rate give 1; speeds that swing up and down every other second give -1;
+    chords slower than `moving` give no pair."""
+    t = np.arange(60) / 10.0  # s
+    def straight(v0: float, a: float) -> np.ndarray:  # (60, 2) along +y, speed v0 + a t
+        return np.stack([np.zeros(60), v0 * t + 0.5 * a * t ** 2], -1)
+    steady = np.stack([straight(10, a) for a in np.linspace(-1, 1, 21)])
+    m = cmp.measure_samples(make_samples(steady), CFG)
+    assert m.values["speed_persistence"].shape == (21 * 3, 2)
+    assert cmp.share("speed_persistence", m.values["speed_persistence"]) == pytest.approx(1.0, abs=1e-4)
+    swing = np.cumsum(np.tile([[0.0, 1.0]] * 10 + [[0.0, 1.4]] * 10, (3, 1))[:59], axis=0)  # 10 / 14 m/s by second
+    swing = np.stack([np.concatenate([[[0.0, 0.0]], swing]) * k for k in np.linspace(0.8, 1.2, 9)])
+    m = cmp.measure_samples(make_samples(swing), CFG)
+    assert cmp.share("speed_persistence", m.values["speed_persistence"]) == pytest.approx(-1.0, abs=1e-3)
+    assert len(cmp.measure_samples(make_samples(steady * 0.01), CFG).values["speed_persistence"]) == 0
+
+
 def test_scaled_speed_shifts_by_the_mean():
     xy = tracks(30)
     a = cmp.measure_samples(make_samples(xy), CFG)

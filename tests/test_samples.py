@@ -247,7 +247,8 @@ def test_default_futures_leave_on_another_road(chain):
     assert (cfg.fork_share, cfg.fork_fallback, cfg.lateral_accel) == (1.0, True, 2.0)
     flags = {p.name: p.default for p in generate.params}
     for name in ("branching", "max_futures", "fork_share", "fork_fallback", "lateral_accel", "lane_width",
-                 "two_lane_prob", "sidewalk_max", "bank_size", "jitter", "match_speeds", "keep_speed", "pull_away"):
+                 "two_lane_prob", "sidewalk_max", "bank_size", "jitter", "match_speeds", "keep_speed", "pull_away",
+                 "speed_smoothing"):
         assert flags[name] == getattr(cfg, name), name
     extra = _extra_futures(SMALL, chain, 200)
     assert len(extra) > 50
@@ -458,8 +459,10 @@ def test_every_switch_keeps_the_other_draws():
     from synthtraj.samples import stage_draws
 
     base = stage_draws(SMALL, 3, list(range(50)))
-    for switch in ("lidar_noise", "shift", "unreachable", "jitter", "match_speeds", "pull_away", "keep_speed"):
-        other = stage_draws(replace(SMALL, **{switch: not getattr(SMALL, switch)}), 3, list(range(50)))
+    for switch in ("lidar_noise", "shift", "unreachable", "jitter", "match_speeds", "pull_away", "keep_speed",
+                   "speed_smoothing"):
+        flipped = 3.0 if switch == "speed_smoothing" else not getattr(SMALL, switch)
+        other = stage_draws(replace(SMALL, **{switch: flipped}), 3, list(range(50)))
         assert set(base) - set(other) <= {"noise", "shift", "unreachable", "jitter"}
         for stage, fields in other.items():
             for name, values in fields.items():
@@ -500,6 +503,37 @@ def test_keep_speed_holds_fast_vehicles_near_their_speed(chain):
         assert fast.sum() > 20
         return float(np.median(v1[fast] - v0[fast]))
     assert braking(replace(SMALL, keep_speed=True)) > braking(SMALL) + 0.1  # m/s: -0.23 -> +0.02 here
+
+
+def test_speed_smoothing_makes_speed_changes_last(chain):
+    """--speed-smoothing: the changes of a speed profile between 3 steps and the window are averaged out, the
+    step-to-step jitter and a long trend stay; in generated samples the speed change of one second then goes
+    on in the next (compare's speed_persistence, KITTI 0.78) where the spliced chain motion's undo themselves;
+    the samples' maps, futures per sample and their pasts' heading frame are drawn as without it."""
+    from synthtraj.bank import smooth_speeds
+    from synthtraj.compare import measure_tracks, share
+
+    rng = np.random.default_rng(0)
+    trend = np.linspace(0.5, 1.5, 200)[None]  # m/step: a steady acceleration
+    jitter = rng.normal(0, 0.02, (50, 200)) * (-1.0) ** np.arange(200)  # step-to-step alternation
+    wobble = 0.3 * np.sin(np.arange(200) * 2 * np.pi / 12)[None]  # 1.2 s speed swings
+    out = smooth_speeds(trend + wobble + jitter, 30)
+    assert np.array_equal(smooth_speeds(trend + wobble, 0), trend + wobble)  # 0: unchanged
+    inner = slice(20, 180)
+    assert np.abs(out - trend - jitter)[:, inner].mean() < 0.25 * np.abs(wobble).mean()  # the wobble mostly gone
+    assert np.abs(np.diff(out[:, inner], axis=1)).mean() > 0.5 * np.abs(np.diff(jitter[:, inner], axis=1)).mean()
+    assert (smooth_speeds(-np.ones((1, 50)), 30) >= 0).all()
+
+    def persistence(cfg) -> float:
+        samples = [s for s, _ in build_samples(cfg, chain, 4, range(500))]
+        tracks = np.stack([np.concatenate([s.past, s.futures[0]]) for s in samples])
+        return share("speed_persistence", measure_tracks(tracks, [""] * len(tracks)).values["speed_persistence"])
+
+    smooth = replace(SMALL, speed_smoothing=3.0)
+    assert persistence(smooth) > persistence(SMALL) + 0.3  # here about 0.2 -> 0.7
+    a, b = generate_sample(SMALL, chain, 4, 7), generate_sample(smooth, chain, 4, 7)
+    assert not np.allclose(a.futures[0], b.futures[0])
+    assert replace(SMALL).to_dict() == {k: v for k, v in smooth.to_dict().items() if k != "speed_smoothing"}
 
 
 def _speeds(samples) -> np.ndarray:
