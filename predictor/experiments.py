@@ -98,11 +98,13 @@ PAPER = {
 }
 
 
-RECIPE = 5  # the training recipe's version (model head, loss rule, augmentation, schedule): in run folder names,
+RECIPE = 6  # the training recipe's version (model head, loss rule, augmentation, schedule): in run folder names,
 # so runs of an older recipe are never mistaken for finished runs of this one. 2: anchors, leftover none,
 # mirror, cosine schedule. 3: the mirror is exact (column c -> 360 - c; 2 put the map 0.5 m off the track).
 # 4: the anchors are fitted on the futures and their mirror images (predictor.train --mirror-anchors).
 # 5: the loss is averaged per sample first (--weighting sample; 4 and before: over all pairs, the paper's).
+# 6: the K futures are residuals over a past-only MLP's, fitted when training starts (--prior mlp, no anchors;
+#    5 and before: over the last step's constant velocity plus K anchors, --prior velocity).
 
 
 @dataclass(frozen=True)
@@ -144,8 +146,8 @@ class Run:
     anchors: bool = True  # K k-means anchors of the training futures (ours; False: the paper's head)
     leftover: str = "none"  # multimodality's unmatched predictions: "none" (ours) or "nearest" (the paper)
     velocity_prior: bool = True  # decode residuals over constant velocity (ours; False: the paper)
-    prior: str = "velocity"  # what the offsets are residuals over: "velocity", "linear" or "mlp" (predictor.train
-    #   --prior; ours)
+    prior: str = "mlp"  # what the offsets are residuals over: "mlp" (recipe 6), "velocity" (recipe 5 and before,
+    #   with the anchors) or "linear" (predictor.train --prior; ours)
     mirror: bool = True  # mirror half the training samples (ours; False: the paper)
     schedule: str = "cosine"  # learning rate (ours; "constant": the paper, which gives none)
     weighting: str = "sample"  # loss per "sample" first (ours, recipe 5) or over all matched pairs (the paper)
@@ -166,7 +168,7 @@ class Run:
         parts += ["single"] * self.single_future + ["noattn"] * (not self.attention)
         parts += ["noanchors"] * (not self.anchors) + [f"left-{self.leftover}"] * (self.leftover != "none")
         parts += ["novel"] * (not self.velocity_prior) + ["nomirror"] * (not self.mirror)
-        parts += [f"prior-{self.prior}"] * (self.prior != "velocity")
+        parts += [f"prior-{self.prior}"] * (self.prior != "mlp")
         parts += [f"lr-{self.schedule}"] * (self.schedule != "cosine") + ["wpair"] * (self.weighting != "sample")
         if self.real:
             parts += [f"train-{self.train_protocol}"] * (self.train_protocol != "mantra")
@@ -202,7 +204,7 @@ REAL = Run("real", real=True)
 FINE_TUNED = Run("synthetic, then real (fine-tuned)", real=True, pretrain=True)
 # The paper's own recipe: its head (no anchors, leftovers to the nearest future), no velocity prior, no mirror,
 # a constant learning rate (the paper gives no schedule).
-PAPER_RECIPE = {"anchors": False, "leftover": "nearest", "velocity_prior": False, "mirror": False,
+PAPER_RECIPE = {"anchors": False, "leftover": "nearest", "prior": "velocity", "velocity_prior": False, "mirror": False,
                 "schedule": "constant", "weighting": "pair"}
 FAIR = {"weighting": "sample", "train_protocol": "clean"}
 # Maps measured like KITTI's (synthtraj compare; data/README.md "Road widths"): the vehicle's road 1..8 lanes

@@ -10,6 +10,11 @@ points), so an untrained model starts at the constant-velocity baseline.
 With `anchors` (ours, default) future k is also offset by a fixed anchor trajectory (K, 40, 2), the k-th
 k-means centre of the training futures around that baseline (`fit_anchors`, set by `predictor.train`): the K
 heads start apart (slower, faster, left, right, ...) instead of as K copies of one guess.
+With `prior` "mlp" (ours; predictor.train's default since recipe 6) the decoded paths are residuals over the K
+futures of a past-only MLP (`predictor.baselines.MLPBaseline`) fitted on the training samples when training
+starts and then frozen, in place of the velocity prior and the anchors: an untrained model starts as the MLP
+baseline, and the map network learns what the map adds. "linear": residuals over a least-squares affine map of
+the 20 past points (plus the anchors around it).
 
 The three crops (left, straight, right, in front of the vehicle) are cut by `predictor.data.cut_crops` from the
 geometry in `ModelConfig`; the model receives them as uint8 labels and one-hots them itself.
@@ -46,7 +51,9 @@ class ModelConfig:
     anchors: bool = True  # future k starts from anchor k: k-means of the training futures (ours, `fit_anchors`)
     prior: str = "velocity"  # what the decoded offsets are residuals over (ours): "velocity" (as `velocity_prior`
     #   says), "linear" (a least-squares affine map of the past, `fit_linear_prior`) or "mlp" (the K futures of
-    #   a past-only MLP, `fit_mlp_prior`); the last two are fitted on the training samples when training starts
+    #   a past-only MLP, `fit_mlp_prior`, no anchors); the last two are fitted on the training samples when
+    #   training starts. "velocity" here so that checkpoints written before the field load as they were
+    #   trained; predictor.train's --prior defaults to "mlp" (recipe 6)
     classes: int = 3  # map labels 0 background, 1 road, 2 sidewalk
     crop: int = 120  # side of each square crop, pixels (0.5 m/px: 60 m, 4 s at 54 km/h) (ours)
     crop_shift: int = 40  # lateral offset of the left/right crops from the straight one, px (ours)

@@ -516,8 +516,8 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
               help="Fit the K anchors on the training futures and their left-right mirror images (the "
               "distribution --mirror trains on: left and right turns alike), or on the futures as stored.")
 @click.option("--anchor-source", type=click.Choice(ANCHOR_SOURCES), default="all", show_default=True,
-              help="Fit the K anchors on all training samples, or on the real ones only (the test domain's "
-              "futures; all of them where the training set has no real samples).")
+              help="Fit the prior (mlp, linear) or the K anchors on all training samples, or on the real ones only "
+              "(the test domain's futures; all of them where the training set has no real samples).")
 @click.option("--leftover", type=click.Choice(LEFTOVER), default="none", show_default=True,
               help="Multimodality loss: predictions left unmatched go to their nearest future (the paper) or "
               "are not trained (none: with one ground truth, only the best prediction learns).")
@@ -544,11 +544,12 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
               "past-only network, what the map is worth).")
 @click.option("--checkpoint-every", type=click.IntRange(min=1), help="Also write last.pt every N steps "
               "(mid-epoch; --resume continues from there).")
-@click.option("--prior", type=click.Choice(PRIORS), default="velocity", show_default=True,
-              help="What the decoded offsets are residuals over: the last step (velocity; --no-velocity-prior: "
-              "standing still), a least-squares affine map of the past (linear), or the K futures of a past-only "
-              "MLP (mlp, no anchors); linear and mlp are fitted on the training samples and their mirror images "
-              "when training starts and kept in the checkpoint.")
+@click.option("--prior", type=click.Choice(PRIORS), default="mlp", show_default=True,
+              help="What the decoded offsets are residuals over: the K futures of a past-only MLP (mlp, no anchors; "
+              "recipe 6), the last step plus K anchors (velocity, recipe 5 and before; --no-velocity-prior: "
+              "standing still) or a least-squares affine map of the past plus K anchors (linear); mlp and linear "
+              "are fitted on the training samples and their mirror images when training starts and kept in the "
+              "checkpoint.")
 @click.option("--no-anchors", is_flag=True, help="Start the K futures from one baseline, not from K k-means "
               "anchors of the training futures.")
 @click.option("--dump-rank-weights", is_flag=True, hidden=True)

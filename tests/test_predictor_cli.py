@@ -18,7 +18,7 @@ from test_predictor_data import make_shards, toy_sample
 from predictor import evaluate, train
 from predictor.checkpoint import save_checkpoint
 from predictor.data import BalancedBatchSampler, ShardDataset, trajectories
-from predictor.model import ModelConfig, fit_anchors, fit_linear_prior
+from predictor.model import ModelConfig, Predictor, fit_anchors, fit_linear_prior, fit_mlp_prior
 from synthtraj.shards import ShardWriter
 
 FAST = ["--width", "8", "--batch-size", "4", "--workers", "0", "--precision", "fp32", "--threads", "1"]
@@ -49,12 +49,17 @@ def test_train_then_evaluate(shards, tmp_path):
     ckpt = torch.load(out / "last.pt", weights_only=True)
     assert {"model", "optimizer", "config", "epoch", "best_metric"} <= set(ckpt) and ckpt["epoch"] == 1
     assert ckpt["config"]["width"] == 8
-    # the anchors were fitted on the training samples (the first 8 of syn) and travel in the checkpoint
+    # the MLP prior (recipe 6) was fitted on the training samples (the first 8 of syn) and travels in the
+    # checkpoint; no anchors
     ds = ShardDataset([shards["syn"]], limit=8)
     past = np.stack([ds.sample(i).past for i in range(8)]).astype(np.float32)
     fut = np.stack([ds.sample(i).futures[0] for i in range(8)]).astype(np.float32)
     cfg = ModelConfig.from_dict(ckpt["config"])
-    np.testing.assert_allclose(ckpt["model"]["anchors"].numpy(), fit_anchors(past, fut, cfg, mirror=True), rtol=1e-5)
+    assert cfg.prior == "mlp" and not cfg.anchors
+    want = Predictor(cfg)
+    fit_mlp_prior(want, past, fut, seed=0)
+    for name, value in want.mlp.state_dict().items():
+        torch.testing.assert_close(ckpt["model"][f"mlp.{name}"], value)
     best = torch.load(out / "best.pt", weights_only=True)  # chosen on validation, not on the test shards
     assert best["metric"] == "val_fde_4s" and best["best_metric"] == min(x["val_fde_4s"] for x in lines)
     assert best["epoch"] == min(lines, key=lambda x: x["val_fde_4s"])["epoch"]
@@ -75,7 +80,8 @@ def test_anchor_source_real_fits_on_the_real_samples_only(shards, tmp_path):
     """--anchor-source real: a mixed run's anchors are those of its real samples alone; a run without real
     samples falls back to all of them (the default's anchors)."""
     def anchors(out, *extra):
-        r = run(train.main, ["--shards", shards["syn"], *extra, "-o", out, *FAST, "--epochs", "1", "--max-steps", "1"])
+        r = run(train.main, ["--shards", shards["syn"], *extra, "-o", out, *FAST, "--epochs", "1", "--max-steps", "1",
+                             "--prior", "velocity"])  # recipe 5's head: the anchors
         assert r.exit_code == 0, r.output
         return torch.load(out / "last.pt", weights_only=True)["model"]["anchors"].numpy()
 
