@@ -137,9 +137,9 @@ class GeneratorConfig:
     #   piece keeps it nearest its first 10 s mean speed: fast vehicles stay fast as KITTI's do, where the chain
     #   regresses to its mean speed (ours, opt-in; compare's fast_speed_change; no further random draw)
     keep_speed_min: float = 0.0  # m/s: keep_speed holds only vehicles whose first 10 s average at least this
-    speed_smoothing: float = 0.0  # s: the vehicle's spliced speed with its changes shorter than this averaged
+    speed_smoothing: float = 3.0  # s: the vehicle's spliced speed with its changes shorter than this averaged
     #   out, its step-to-step jitter kept (bank.smooth_speeds): speed changes that last, as KITTI's do (ours,
-    #   opt-in; compare's speed_persistence; no random draw; 0: off)
+    #   the default since 0.10.0; compare's speed_persistence; no random draw; 0: off, 0.9.0's motion)
 
     def validate(self) -> None:
         """Raise SynthtrajError naming the option for out-of-range values."""

@@ -461,7 +461,7 @@ def test_every_switch_keeps_the_other_draws():
     base = stage_draws(SMALL, 3, list(range(50)))
     for switch in ("lidar_noise", "shift", "unreachable", "jitter", "match_speeds", "pull_away", "keep_speed",
                    "speed_smoothing"):
-        flipped = 3.0 if switch == "speed_smoothing" else not getattr(SMALL, switch)
+        flipped = (0.0 if SMALL.speed_smoothing else 3.0) if switch == "speed_smoothing" else not getattr(SMALL, switch)
         other = stage_draws(replace(SMALL, **{switch: flipped}), 3, list(range(50)))
         assert set(base) - set(other) <= {"noise", "shift", "unreachable", "jitter"}
         for stage, fields in other.items():
@@ -529,11 +529,13 @@ def test_speed_smoothing_makes_speed_changes_last(chain):
         tracks = np.stack([np.concatenate([s.past, s.futures[0]]) for s in samples])
         return share("speed_persistence", measure_tracks(tracks, [""] * len(tracks)).values["speed_persistence"])
 
-    smooth = replace(SMALL, speed_smoothing=3.0)
-    assert persistence(smooth) > persistence(SMALL) + 0.3  # here about 0.2 -> 0.7
-    a, b = generate_sample(SMALL, chain, 4, 7), generate_sample(smooth, chain, 4, 7)
+    assert SMALL.speed_smoothing == 3.0  # the default since 0.10.0
+    off = replace(SMALL, speed_smoothing=0.0)
+    assert persistence(SMALL) > persistence(off) + 0.3  # here about 0.2 -> 0.7
+    a, b = generate_sample(off, chain, 4, 7), generate_sample(SMALL, chain, 4, 7)
     assert not np.allclose(a.futures[0], b.futures[0])
-    assert replace(SMALL).to_dict() == {k: v for k, v in smooth.to_dict().items() if k != "speed_smoothing"}
+    assert "speed_smoothing" not in off.to_dict()  # off: the settings of 0.9.0's shards, as before it existed
+    assert off.to_dict() == {k: v for k, v in SMALL.to_dict().items() if k != "speed_smoothing"}
 
 
 def _speeds(samples) -> np.ndarray:
