@@ -642,7 +642,7 @@ add("train existing run without --resume", "train",
 add("train --resume garbage last.pt", "train", _train("--resume", out=lambda w, t: w.extra["run:garbage"]),
     ("last.pt", "not a readable checkpoint"))
 add("train batch larger than the data", "train", _train("--batch-size", "64"), ("--batch-size",))
-add("train too few samples for the anchors", "train", _train("--batch-size", "2", "--limit", "2"),
+add("train too few samples for the anchors", "train", _train("--batch-size", "2", "--limit", "2", "--prior", "velocity"),
     ("--shards", "--no-anchors"))
 add("train -o empty", "train", lambda w, t: ["--shards", w.shards, "-o", "", *FAST_TRAIN], ("-o/--out", "empty"))
 add("train -o file", "train", lambda w, t: ["--shards", w.shards, "-o", w.file, *FAST_TRAIN], ("-o/--out", "file"))
