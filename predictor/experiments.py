@@ -263,6 +263,8 @@ FAMILIES: dict[str, list[Run]] = {
         # validation drives and not adopted; data/README.md "Fast vehicles that keep their speed")
         replace(MIXED, name="keep speed (--keep-speed --keep-speed-min 10)",
                 generator=(("keep_speed", True), ("keep_speed_min", 10.0))),
+        # session 24: 0.10.0's speed smoothing switched off (0.9.0's motion)
+        replace(MIXED, name="no speed smoothing (--speed-smoothing 0)", generator=(("speed_smoothing", 0.0),)),
     ],
     # What the map is worth: the same network with every training map blanked (past only), on real data alone
     # and mixed; the synthetic half then adds trajectories only. "real" and "mixed" are main's runs.
