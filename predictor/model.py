@@ -209,13 +209,18 @@ def prior_linear(past: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     return (x @ weights).reshape(len(past), -1, 2)
 
 
+def with_mirror(past: np.ndarray, futures: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The samples (N, P, 2), (N, T, 2) followed by their left-right mirror images (x -> -x): (2N, ...)."""
+    m = np.array([-1, 1], past.dtype)
+    return np.concatenate([past, past * m]), np.concatenate([futures, futures * m.astype(futures.dtype)])
+
+
 def fit_linear_prior(past: np.ndarray, futures: np.ndarray, mirror: bool = True) -> np.ndarray:
     """Least-squares weights (2·P + 1, 2·T) of the future as an affine map of the past (`LinearRegressor`):
     past (N, P, 2), futures (N, T, 2), metres. `mirror`: fitted on the samples and their left-right mirror
     images too, so that the prior of a mirrored sample is the mirror image of its prior."""
     if mirror:
-        m = np.array([-1, 1], past.dtype)
-        past, futures = np.concatenate([past, past * m]), np.concatenate([futures, futures * m])
+        past, futures = with_mirror(past, futures)
     return LinearRegressor().fit(past, futures).weights.astype(np.float32)
 
 
@@ -224,8 +229,7 @@ def fit_mlp_prior(model: Predictor, past: np.ndarray, futures: np.ndarray, seed:
     epochs of batches of 256) on past (N, P, 2) / futures (N, T, 2), metres, and their left-right mirror images
     (`mirror`), then freeze it: the map network learns residuals over its K futures."""
     if mirror:
-        m = np.array([-1, 1], past.dtype)
-        past, futures = np.concatenate([past, past * m]), np.concatenate([futures, futures * m])
+        past, futures = with_mirror(past, futures)
     model.mlp.requires_grad_(True)
     model.mlp.fit(past, futures, seed=seed)
     model.mlp.requires_grad_(False)

@@ -30,8 +30,8 @@ NEAREST = 32  # a speed-matched first start is one of this many starts of closes
 KEEP_CANDIDATES = 4  # keep_speed: a join takes the one of this many fitting starts whose piece keeps the speed best
 GO_STILL = 0.1  # m/step (1 m/s, the chain's still steps): a vehicle this slow throughout stands
 GO_STEPS, GO_DISTANCE = 40, 5.0  # a pull-away start travels more than GO_DISTANCE m in GO_STEPS steps (4 s)
-SMOOTH_KEEP = 3  # steps: smooth_speed keeps the speed changes shorter than this (the step-to-step jitter)
 GO_MOVING, GO_STOP = 0.2, 0.05  # m/step (2 and 0.5 m/s, compare's moving and stopped): once moving, no stop
+SMOOTH_KEEP = 3  # steps: smooth_speeds keeps the speed changes shorter than this (the step-to-step jitter)
 
 
 @dataclass
