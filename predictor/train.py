@@ -549,7 +549,8 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
               "recipe 6), the last step plus K anchors (velocity, recipe 5 and before; --no-velocity-prior: "
               "standing still) or a least-squares affine map of the past plus K anchors (linear); mlp and linear "
               "are fitted on the training samples and their mirror images when training starts and kept in the "
-              "checkpoint.")
+              "checkpoint. --velocity-points applies to velocity only, --no-anchors and --mirror-anchors to "
+              "velocity and linear.")
 @click.option("--no-anchors", is_flag=True, help="Start the K futures from one baseline, not from K k-means "
               "anchors of the training futures.")
 @click.option("--dump-rank-weights", is_flag=True, hidden=True)
