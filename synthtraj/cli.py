@@ -345,9 +345,10 @@ class _Progress:
               help="--keep-speed holds only vehicles whose first 10 s average at least this speed (slower ones "
                    "start and stop as the chain has them).")
 @click.option("--speed-smoothing", default=3.0, show_default=True, type=Finite(0, 10), metavar="SECONDS",
-              help="Retime the chain's trajectories so that each step's speed is their mean speed over this long a "
-                   "window (0: off, 0.9.0's motion): speed changes that last over seconds, as KITTI's do (compare's "
-                   "speed persistence); the paths and every other draw stay.")
+              help="Average out the speed changes shorter than this many seconds in the vehicle's motion and its "
+                   "extra futures, keeping the step-to-step jitter (0: off, 0.9.0's motion): speed changes that last "
+                   "over seconds, as KITTI's do (compare's speed persistence); no random draw, so every other draw "
+                   "stays.")
 @click.option("--pull-away/--no-pull-away", default=True, show_default=True,
               help="Let the extra futures of a vehicle that stands pull away (chain motion that stands, then "
                    "goes), so standing vehicles get several futures too.")
