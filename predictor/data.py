@@ -130,10 +130,14 @@ def make_item(s, cfg: ModelConfig, index: int) -> dict:
             "mask": mask, "real": is_real(s.source), "index": int(index)}
 
 
-def trajectories(ds, indices=None) -> tuple[np.ndarray, np.ndarray]:
+def trajectories(ds, indices=None, every_future: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Past (N, 20, 2) and first ground-truth future (N, 40, 2) of items `indices` (default: all, in order)
-    of ds (anything with `sample(i)` and len), read sequentially (no maps are cropped)."""
+    of ds (anything with `sample(i)` and len), read sequentially (no maps are cropped). `every_future`: one
+    row per future instead, the sample's past repeated for each (single-future samples: the same rows)."""
     samples = [ds.sample(int(i)) for i in (range(len(ds)) if indices is None else indices)]
+    if every_future:
+        return (np.concatenate([np.broadcast_to(s.past, (len(s.futures), *s.past.shape)) for s in samples])
+                .astype(np.float32), np.concatenate([s.futures for s in samples]).astype(np.float32))
     return (np.stack([s.past for s in samples]).astype(np.float32),
             np.stack([s.futures[0] for s in samples]).astype(np.float32))
 

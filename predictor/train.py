@@ -53,6 +53,7 @@ MAX_SAMPLES = 10**8
 MAX_WIDTH = 4096
 MAX_LR = 10.0
 ANCHOR_SOURCES = ("all", "real")  # --anchor-source
+PRIOR_FUTURES = ("first", "every")  # --prior-futures
 
 
 @dataclass
@@ -93,6 +94,8 @@ class TrainConfig:
     map_dropout: float = 0.0  # blank the map crops (all background) of this share of training samples (ours;
     #   1: a past-only network, the diagnostic of what the map gives)
     anchor_source: str = "all"  # fit the anchors on "all" training samples, or on the "real" ones where any (ours)
+    prior_futures: str = "first"  # the mlp prior fitted on each sample's "first" future, or on "every" future
+    #   (a synthetic sample's forks as further rows of its past; real samples have one) (ours)
     leftover: str = "none"  # multimodality: predictions left unmatched: "nearest" (paper) or "none" (ours)
     weighting: str = "sample"  # loss terms averaged per sample first (ours, since recipe 5), or over all
     #   (prediction, future) pairs of the batch ("pair", the paper's: a sample with F futures weighs F times)
@@ -136,6 +139,9 @@ class TrainConfig:
         Loss(self.loss)
         if self.leftover not in LEFTOVER:
             raise PredictorError(f"--leftover must be one of {', '.join(LEFTOVER)}, got {self.leftover!r}")
+        if self.prior_futures not in PRIOR_FUTURES:
+            raise PredictorError(f"--prior-futures must be one of {', '.join(PRIOR_FUTURES)}, got "
+                                 f"{self.prior_futures!r}")
         if self.anchor_source not in ANCHOR_SOURCES:
             raise PredictorError(f"--anchor-source must be one of {', '.join(ANCHOR_SOURCES)}, got "
                                  f"{self.anchor_source!r}")
@@ -177,20 +183,23 @@ def _distributed() -> tuple[int, int, int]:
     return int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_WORLD_SIZE", str(world)))
 
 
-def _anchor_trajectories(cfg: TrainConfig, model_cfg: ModelConfig, n: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+def _anchor_trajectories(cfg: TrainConfig, model_cfg: ModelConfig, n: int = 20000,
+                         every_future: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Past (N, 20, 2) and first future (N, 40, 2) of up to n training samples, metres, to fit the anchors on:
     evenly spread over the training shards (over their real samples only with `anchor_source` "real", where
-    there are any), or the stream's first samples when training on-the-fly only."""
+    there are any), or the stream's first samples when training on-the-fly only; `every_future`: a row per
+    future of those samples (data.trajectories)."""
     if cfg.shards:
         ds = ShardDataset(cfg.shards, model_cfg, limit=cfg.limit)
         real = np.flatnonzero(ds.real)
         pool = real if cfg.anchor_source == "real" and len(real) else np.arange(len(ds))
-        return trajectories(ds, pool[np.unique(np.linspace(0, len(pool) - 1, min(n, len(pool))).astype(int))])
+        return trajectories(ds, pool[np.unique(np.linspace(0, len(pool) - 1, min(n, len(pool))).astype(int))],
+                            every_future)
     from predictor.stream import GeneratedSamples
 
     ds = GeneratedSamples(min(n, 2000), model_cfg, seed=cfg.seed)
     ds.prefetch(list(range(len(ds))))
-    return trajectories(ds)
+    return trajectories(ds, every_future=every_future)
 
 
 def train(cfg: TrainConfig, model_cfg: ModelConfig, log=print) -> dict:
@@ -344,7 +353,8 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
     if cfg.synthetic == "on-the-fly":
         train_ds = sampler
     if ckpt is None and (model_cfg.anchors or model_cfg.prior != "velocity") and not cfg.init:  # before DDP,
-        past, fut = _anchor_trajectories(cfg, model_cfg)  # which broadcasts rank 0's buffers and weights
+        past, fut = _anchor_trajectories(cfg, model_cfg,  # which broadcasts rank 0's buffers and weights
+                                         every_future=model_cfg.prior == "mlp" and cfg.prior_futures == "every")
         linear = None
         if model_cfg.prior == "linear":
             linear = fit_linear_prior(past, fut, mirror=cfg.mirror)
@@ -518,6 +528,10 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 @click.option("--anchor-source", type=click.Choice(ANCHOR_SOURCES), default="all", show_default=True,
               help="Fit the prior (mlp, linear) or the K anchors on all training samples, or on the real ones only "
               "(the test domain's futures; all of them where the training set has no real samples).")
+@click.option("--prior-futures", type=click.Choice(PRIOR_FUTURES), default="first", show_default=True,
+              help="--prior mlp: fit the prior's K futures on each sample's first future, or on every future "
+              "(a synthetic sample's forks as further rows of its past: K modes the map network starts from; "
+              "real samples have one future, so real-only runs do not change).")
 @click.option("--leftover", type=click.Choice(LEFTOVER), default="none", show_default=True,
               help="Multimodality loss: predictions left unmatched go to their nearest future (the paper) or "
               "are not trained (none: with one ground truth, only the best prediction learns).")
@@ -557,7 +571,7 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, real_share_end, init, order, synthetic,
          synthetic_per_epoch, batch_size, lr, schedule, seed, max_steps, limit, eval_limit, width, dropout, no_attention, no_velocity_prior, velocity_points,
          workers, device,
-         precision, threads, resume, single_future, mirror, mirror_anchors, anchor_source, leftover, weighting, syn_speed_balance, grad_clip, cost, map_dropout, checkpoint_every,
+         precision, threads, resume, single_future, mirror, mirror_anchors, anchor_source, prior_futures, leftover, weighting, syn_speed_balance, grad_clip, cost, map_dropout, checkpoint_every,
          no_anchors, prior, dump_rank_weights) -> None:
     """Train the paper's multi-future predictor on shard directories."""
     cfg = TrainConfig(shards=[str(s) for s in shards], val_shards=[str(s) for s in val_shards],
@@ -568,7 +582,7 @@ def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, re
                       synthetic_per_epoch=synthetic_per_epoch, batch_size=batch_size, lr=lr, schedule=schedule, seed=seed,
                       max_steps=max_steps, limit=limit, eval_limit=eval_limit, workers=workers, device=device,
                       precision=precision, threads=threads, resume=resume, single_future=single_future,
-                      mirror=mirror, mirror_anchors=mirror_anchors, anchor_source=anchor_source, leftover=leftover, weighting=weighting, syn_speed_balance=syn_speed_balance, grad_clip=grad_clip, cost=cost,
+                      mirror=mirror, mirror_anchors=mirror_anchors, anchor_source=anchor_source, prior_futures=prior_futures, leftover=leftover, weighting=weighting, syn_speed_balance=syn_speed_balance, grad_clip=grad_clip, cost=cost,
                       map_dropout=map_dropout, checkpoint_every=checkpoint_every,
                       dump_rank_weights=dump_rank_weights)
     model_cfg = ModelConfig(width=width, dropout=dropout, attention=not no_attention, velocity_prior=not no_velocity_prior,

@@ -32,6 +32,7 @@ GO_STILL = 0.1  # m/step (1 m/s, the chain's still steps): a vehicle this slow t
 GO_STEPS, GO_DISTANCE = 40, 5.0  # a pull-away start travels more than GO_DISTANCE m in GO_STEPS steps (4 s)
 GO_MOVING, GO_STOP = 0.2, 0.05  # m/step (2 and 0.5 m/s, compare's moving and stopped): once moving, no stop
 SMOOTH_KEEP = 3  # steps: smooth_speeds keeps the speed changes shorter than this (the step-to-step jitter)
+SLOW_JITTER_SPEED = 0.5  # m/step (5 m/s): smooth_speeds' slow_jitter scale rises linearly to 1 at this speed
 
 
 @dataclass
@@ -78,15 +79,20 @@ def moving_mean(x: np.ndarray, window: int) -> np.ndarray:
     return (c[:, window:window + n] - c[:, :n]) / window
 
 
-def smooth_speeds(speed: np.ndarray, window: int, keep: int = SMOOTH_KEEP) -> np.ndarray:
+def smooth_speeds(speed: np.ndarray, window: int, keep: int = SMOOTH_KEEP, slow_jitter: float = 1.0) -> np.ndarray:
     """Step speeds (n, L) m/step with the changes between `keep` and `window` steps long averaged out: the
     `window`-step moving mean plus what the `keep`-step moving mean leaves (the step-to-step jitter, which the
     chain shares with KITTI's tracked steps), never below 0. A spliced vehicle's speed changes from one chain
     piece to the next undo themselves within a second (compare's speed_persistence 0.20 against KITTI's 0.78);
-    averaged over seconds they become trends that last. window <= keep: unchanged."""
+    averaged over seconds they become trends that last. The jitter is scaled by `slow_jitter` where the mean
+    stands still, rising linearly to 1 at SLOW_JITTER_SPEED: the chain's slow steps jitter twice as much as
+    KITTI's (per-step acceleration at 1-5 m/s, p20-p80 -6.0..7.2 against -2.7..3.1 m/s^2). window <= keep:
+    unchanged."""
     if window <= keep:
         return speed
-    return np.maximum(moving_mean(speed, window) + speed - moving_mean(speed, keep), 0.0)
+    mean = moving_mean(speed, window)
+    scale = slow_jitter + (1.0 - slow_jitter) * np.minimum(mean / SLOW_JITTER_SPEED, 1.0)
+    return np.maximum(mean + scale * (speed - moving_mean(speed, keep)), 0.0)
 
 
 def make_bank(chain: MarkovChain, seed: int, size: int, steps: int) -> TrajectoryBank:

@@ -349,6 +349,10 @@ class _Progress:
                    "extra futures, keeping the step-to-step jitter (0: off, 0.9.0's motion): speed changes that last "
                    "over seconds, as KITTI's do (compare's speed persistence); no random draw, so every other draw "
                    "stays.")
+@click.option("--slow-jitter", default=0.6, show_default=True, type=Finite(0, 1), metavar="SCALE",
+              help="With --speed-smoothing: scale the step-to-step speed jitter it keeps by this where the vehicle "
+                   "stands, rising linearly to 1 at 5 m/s (1: 0.10.0's motion): the chain's slow steps jitter twice "
+                   "as much as KITTI's (compare's acceleration); no random draw.")
 @click.option("--pull-away/--no-pull-away", default=True, show_default=True,
               help="Let the extra futures of a vehicle that stands pull away (chain motion that stands, then "
                    "goes), so standing vehicles get several futures too.")
@@ -363,6 +367,7 @@ def generate(output: Path, n: int, branching: int, max_futures: int, fork_share:
              two_lane_prob: float, lane_probs: tuple[float, ...], sidewalk_max: float, cell_holes: float,
              bank_size: int, no_lidar_noise: bool,
              no_shift: bool, no_unreachable: bool, jitter: bool, match_speeds: bool, keep_speed: bool, keep_speed_min: float, speed_smoothing: float,
+             slow_jitter: float,
              pull_away: bool, engine: str,
              address: str | None) -> None:
     """Generate synthetic samples (map, past, 1..5 futures) into MCAP shards in OUTPUT."""
@@ -381,7 +386,7 @@ def generate(output: Path, n: int, branching: int, max_futures: int, fork_share:
                              lidar_noise=not no_lidar_noise,
                              shift=not no_shift, unreachable=not no_unreachable, jitter=jitter,
                              match_speeds=match_speeds, keep_speed=keep_speed, keep_speed_min=keep_speed_min,
-                             speed_smoothing=speed_smoothing, pull_away=pull_away,
+                             speed_smoothing=speed_smoothing, slow_jitter=slow_jitter, pull_away=pull_away,
                              bank_size=bank_size,
                              **scaled_cell_holes(cell_holes))
     engines.check(engine, address)

@@ -140,6 +140,9 @@ class GeneratorConfig:
     speed_smoothing: float = 3.0  # s: the vehicle's spliced speed with its changes shorter than this averaged
     #   out, its step-to-step jitter kept (bank.smooth_speeds): speed changes that last, as KITTI's do (ours,
     #   the default since 0.10.0; compare's speed_persistence; no random draw; 0: off, 0.9.0's motion)
+    slow_jitter: float = 0.6  # with speed_smoothing: the step-to-step jitter it keeps, scaled by this where the
+    #   vehicle stands, rising to 1 at 5 m/s (bank.smooth_speeds): the chain's slow steps jitter twice as much
+    #   as KITTI's (ours, the default since 0.11.0; compare's acceleration; no random draw; 1: 0.10.0's motion)
 
     def validate(self) -> None:
         """Raise SynthtrajError naming the option for out-of-range values."""
@@ -169,6 +172,7 @@ class GeneratorConfig:
             (TURN_STEPS < self.piece <= WINDOW, f"piece must be in {TURN_STEPS + 1}..{WINDOW}, got {self.piece}"),
             (0 <= self.keep_speed_min <= 100, f"--keep-speed-min must be in 0..100 m/s, got {self.keep_speed_min}"),
             (0 <= self.speed_smoothing <= 10, f"--speed-smoothing must be in 0..10 s, got {self.speed_smoothing}"),
+            (0 <= self.slow_jitter <= 1, f"--slow-jitter must be in 0..1, got {self.slow_jitter}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -191,6 +195,8 @@ class GeneratorConfig:
             del d["keep_speed_min"]
         if not self.speed_smoothing:  # off: as before it existed
             del d["speed_smoothing"]
+        if not self.speed_smoothing or self.slow_jitter == 1.0:  # idle, or 0.10.0's: as before it existed
+            del d["slow_jitter"]
         if not self.lane_probs:
             del d["lane_probs"]
         else:
@@ -345,7 +351,7 @@ def vehicle_road(config: GeneratorConfig, bank: TrajectoryBank, d: dict, speeds:
                                                       d["near"][:, 0])
     speed, heading, ids = splice(bank, d["first"][:, 0], d["joins"], SPAN_MAX, config.piece, first, config.keep_speed,
                                  config.keep_speed_min / FPS)
-    speed = smooth_speeds(speed, config.smoothing_steps)  # --speed-smoothing (0: unchanged)
+    speed = smooth_speeds(speed, config.smoothing_steps, slow_jitter=config.slow_jitter)  # --speed-smoothing (0: unchanged)
     z = positions(speed, heading, np.zeros((n, 2))).view(np.complex128)[..., 0]  # (n, SPAN_MAX + 1)
     p0 = pre + PAST_LEN - 1  # the present
     v = z[rows, p0 - 4] - z[rows, p0]
@@ -424,7 +430,7 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
         (both (len(r), steps)) of the tries r (flat n * NE indices): the futures need their first steps only,
         a road the whole ROAD_STEPS (a prefix is computed alike)."""
         speed, heading = motion(bank, start[r], steps, h.ravel()[r])
-        speed = smooth_speeds(speed, config.smoothing_steps)  # --speed-smoothing, as the own motion
+        speed = smooth_speeds(speed, config.smoothing_steps, slow_jitter=config.slow_jitter)  # as the own motion
         rate = np.minimum(config.lateral_accel / np.maximum(10 * speed, 0.1), np.radians(config.max_yaw_rate)) / 10
         return speed, heading, side[r, None] * np.minimum(np.cumsum(rate, axis=1), turn_to[:, None])
 

@@ -539,7 +539,7 @@ GEN_BAD = {"--n": ["0", "-5", "2.5", "x"], "--branching": ["0", "21", "100000", 
            "--sidewalk-max": ["-1", "inf", "nan", "11", "1e300"], "--fork-share": ["-0.1", "1.5", "nan", "x"],
            "--cell-holes": ["-0.5", "inf", "nan", "9.5", "x"],
            "--lateral-accel": ["0", "-1", "inf", "nan", "21", "x"], "--keep-speed-min": ["-1", "nan", "101", "x"],
-           "--speed-smoothing": ["-1", "nan", "11", "inf", "x"],
+           "--speed-smoothing": ["-1", "nan", "11", "inf", "x"], "--slow-jitter": ["-0.1", "nan", "1.5", "x"],
            "--bank-size": ["15", "0", "16385", "2.5", "x"],
            "--engine": ["bogus"]}
 for flag, values in GEN_BAD.items():

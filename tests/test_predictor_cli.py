@@ -93,6 +93,30 @@ def test_anchor_source_real_fits_on_the_real_samples_only(shards, tmp_path):
     assert np.array_equal(anchors(tmp_path / "syn-real", "--anchor-source", "real"), anchors(tmp_path / "syn-all"))
 
 
+def test_prior_futures_every_fits_the_mlp_on_every_future(shards, tmp_path):
+    """--prior-futures every: the MLP prior is fitted on one row per future (a sample's past repeated), so a
+    multi-future set gives another prior than the first futures do, and a single-future (real) set the same."""
+    def mlp(out, data, *extra):
+        r = run(train.main, ["--shards", data, "-o", out, *FAST, "--epochs", "1", "--max-steps", "1", *extra])
+        assert r.exit_code == 0, r.output
+        return torch.load(out / "last.pt", weights_only=True)["model"]
+
+    ds = ShardDataset([shards["syn"]])
+    past, fut = trajectories(ds, every_future=True)
+    assert len(past) == sum(len(ds.sample(i).futures) for i in range(len(ds))) > len(ds)
+    want = Predictor(ModelConfig(width=8, prior="mlp", anchors=False))
+    fit_mlp_prior(want, past, fut, seed=0)
+    got = mlp(tmp_path / "every", shards["syn"], "--prior-futures", "every")
+    first = mlp(tmp_path / "first", shards["syn"])
+    for name, value in want.mlp.state_dict().items():
+        torch.testing.assert_close(got[f"mlp.{name}"], value)
+    assert not torch.allclose(got["mlp.net.0.weight"], first["mlp.net.0.weight"])
+    real_every, real_first = mlp(tmp_path / "re", shards["real"], "--prior-futures", "every"), mlp(tmp_path / "rf", shards["real"])
+    assert all(torch.equal(real_every[k], real_first[k]) for k in real_first)  # one future each: the same run
+    r = run(train.main, ["--shards", shards["syn"], "-o", tmp_path / "bad", *FAST, "--prior-futures", "all"])
+    assert r.exit_code == 2 and "--prior-futures" in r.output
+
+
 def test_linear_prior_is_fitted_when_training_starts_and_kept_in_the_checkpoint(shards, tmp_path):
     """--prior linear: the checkpoint holds the least-squares map of the training samples (and their mirror
     images), the anchors are fitted around it, and evaluate's predictions from that checkpoint use it."""

@@ -248,7 +248,7 @@ def test_default_futures_leave_on_another_road(chain):
     flags = {p.name: p.default for p in generate.params}
     for name in ("branching", "max_futures", "fork_share", "fork_fallback", "lateral_accel", "lane_width",
                  "two_lane_prob", "sidewalk_max", "bank_size", "jitter", "match_speeds", "keep_speed", "pull_away",
-                 "speed_smoothing"):
+                 "speed_smoothing", "slow_jitter"):
         assert flags[name] == getattr(cfg, name), name
     extra = _extra_futures(SMALL, chain, 200)
     assert len(extra) > 50
@@ -459,9 +459,14 @@ def test_every_switch_keeps_the_other_draws():
     from synthtraj.samples import stage_draws
 
     base = stage_draws(SMALL, 3, list(range(50)))
+    numeric = {"speed_smoothing": (0.0, 3.0), "slow_jitter": (1.0, 0.6)}  # (off, on): the value it flips to
     for switch in ("lidar_noise", "shift", "unreachable", "jitter", "match_speeds", "pull_away", "keep_speed",
-                   "speed_smoothing"):
-        flipped = (0.0 if SMALL.speed_smoothing else 3.0) if switch == "speed_smoothing" else not getattr(SMALL, switch)
+                   "speed_smoothing", "slow_jitter"):
+        if switch in numeric:
+            off, on = numeric[switch]
+            flipped = off if getattr(SMALL, switch) != off else on
+        else:
+            flipped = not getattr(SMALL, switch)
         other = stage_draws(replace(SMALL, **{switch: flipped}), 3, list(range(50)))
         assert set(base) - set(other) <= {"noise", "shift", "unreachable", "jitter"}
         for stage, fields in other.items():
@@ -535,7 +540,43 @@ def test_speed_smoothing_makes_speed_changes_last(chain):
     a, b = generate_sample(off, chain, 4, 7), generate_sample(SMALL, chain, 4, 7)
     assert not np.allclose(a.futures[0], b.futures[0])
     assert "speed_smoothing" not in off.to_dict()  # off: the settings of 0.9.0's shards, as before it existed
-    assert off.to_dict() == {k: v for k, v in SMALL.to_dict().items() if k != "speed_smoothing"}
+    assert off.to_dict() == {k: v for k, v in SMALL.to_dict().items() if k not in ("speed_smoothing", "slow_jitter")}
+
+
+def test_slow_jitter_calms_the_speed_jitter_of_slow_vehicles(chain):
+    """--slow-jitter: the step-to-step jitter smooth_speeds keeps is scaled by it where the mean stands, by 1
+    from 5 m/s on; in generated samples the per-step acceleration of slow moving steps (1-5 m/s, where the
+    chain's is twice KITTI's) narrows, that of fast ones stays; 1 gives 0.10.0's samples and settings."""
+    from synthtraj.bank import SLOW_JITTER_SPEED, moving_mean, smooth_speeds
+
+    rng = np.random.default_rng(1)
+    jitter = rng.normal(0, 0.02, (40, 200)) * (-1.0) ** np.arange(200)
+    for level in (0.05, 0.3, 1.2):  # m/step: standing off, slow, fast
+        speed = level + jitter
+        full, calm = smooth_speeds(speed, 30), smooth_speeds(speed, 30, slow_jitter=0.6)
+        inner = slice(20, 180)
+        kept = (full - moving_mean(speed, 30))[:, inner]
+        left = (calm - moving_mean(speed, 30))[:, inner]
+        want = min(1.0, 0.6 + 0.4 * level / SLOW_JITTER_SPEED)
+        assert np.std(left) == pytest.approx(want * np.std(kept), rel=0.05), level
+    np.testing.assert_array_equal(smooth_speeds(0.3 + jitter, 0, slow_jitter=0.6), 0.3 + jitter)  # off: unchanged
+
+    def spread(cfg, lo: float, hi: float) -> float:
+        own = np.stack([np.concatenate([s.past, s.futures[0]]) for s, _ in build_samples(cfg, chain, 5, range(400))])
+        v = np.linalg.norm(np.diff(own, axis=1), axis=-1) * 10  # (N, 59) m/s
+        a, mid = np.diff(v, axis=1) * 10, (v[:, 1:] + v[:, :-1]) / 2
+        sel = (mid >= lo) & (mid < hi)
+        assert sel.sum() > 500
+        return float(np.subtract(*np.percentile(a[sel], [80, 20])))
+
+    assert SMALL.slow_jitter == 0.6  # the default since 0.11.0
+    old = replace(SMALL, slow_jitter=1.0)
+    assert spread(SMALL, 1, 5) < 0.85 * spread(old, 1, 5)
+    assert spread(SMALL, 12, 99) == pytest.approx(spread(old, 12, 99), rel=0.1)
+    assert "slow_jitter" not in old.to_dict() and "slow_jitter" not in replace(SMALL, speed_smoothing=0.0).to_dict()
+    assert old.to_dict() == {k: v for k, v in SMALL.to_dict().items() if k != "slow_jitter"}
+    with pytest.raises(SynthtrajError, match="--slow-jitter"):
+        replace(SMALL, slow_jitter=1.5).validate()
 
 
 def _speeds(samples) -> np.ndarray:
