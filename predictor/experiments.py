@@ -265,6 +265,8 @@ FAMILIES: dict[str, list[Run]] = {
                 generator=(("keep_speed", True), ("keep_speed_min", 10.0))),
         # session 24: 0.10.0's speed smoothing switched off (0.9.0's motion)
         replace(MIXED, name="no speed smoothing (--speed-smoothing 0)", generator=(("speed_smoothing", 0.0),)),
+        # session 25: 0.11.0's calmer slow steps switched off (0.10.0's samples, equal to the last one)
+        replace(MIXED, name="no slow jitter (--slow-jitter 1)", generator=(("slow_jitter", 1.0),)),
     ],
     # What the map is worth: the same network with every training map blanked (past only), on real data alone
     # and mixed; the synthetic half then adds trajectories only. "real" and "mixed" are main's runs.
