@@ -178,10 +178,10 @@ class GeneratorConfig:
             if not ok:
                 raise SynthtrajError(message)
 
-    @property
-    def smoothing_steps(self) -> int:
-        """`speed_smoothing` in steps (10 Hz): the window of bank.smooth_speeds (0: off)."""
-        return round(self.speed_smoothing * FPS)
+    def smooth(self, speed: np.ndarray) -> np.ndarray:
+        """Step speeds (n, L) m/step through bank.smooth_speeds with this run's `speed_smoothing` (in steps at
+        10 Hz; 0: unchanged) and `slow_jitter`: the one place the own motion and the extra futures get them."""
+        return smooth_speeds(speed, round(self.speed_smoothing * FPS), slow_jitter=self.slow_jitter)
 
     def to_dict(self) -> dict:
         """The run's settings as written into its shards; lane_probs only where set and fork_fallback only where
@@ -351,7 +351,7 @@ def vehicle_road(config: GeneratorConfig, bank: TrajectoryBank, d: dict, speeds:
                                                       d["near"][:, 0])
     speed, heading, ids = splice(bank, d["first"][:, 0], d["joins"], SPAN_MAX, config.piece, first, config.keep_speed,
                                  config.keep_speed_min / FPS)
-    speed = smooth_speeds(speed, config.smoothing_steps, slow_jitter=config.slow_jitter)  # --speed-smoothing (0: unchanged)
+    speed = config.smooth(speed)  # --speed-smoothing, --slow-jitter
     z = positions(speed, heading, np.zeros((n, 2))).view(np.complex128)[..., 0]  # (n, SPAN_MAX + 1)
     p0 = pre + PAST_LEN - 1  # the present
     v = z[rows, p0 - 4] - z[rows, p0]
@@ -430,7 +430,7 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
         (both (len(r), steps)) of the tries r (flat n * NE indices): the futures need their first steps only,
         a road the whole ROAD_STEPS (a prefix is computed alike)."""
         speed, heading = motion(bank, start[r], steps, h.ravel()[r])
-        speed = smooth_speeds(speed, config.smoothing_steps, slow_jitter=config.slow_jitter)  # as the own motion
+        speed = config.smooth(speed)  # as the own motion
         rate = np.minimum(config.lateral_accel / np.maximum(10 * speed, 0.1), np.radians(config.max_yaw_rate)) / 10
         return speed, heading, side[r, None] * np.minimum(np.cumsum(rate, axis=1), turn_to[:, None])
 
