@@ -76,10 +76,13 @@ def table(ref_name: str, real: np.ndarray, drives: list[str], chains: dict[str, 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("kitti", nargs="?", default=os.environ.get("SYNTHTRAJ_KITTI", "../shared/data/kitti"))
+    ap.add_argument("kitti", nargs="?", default=os.environ.get("SYNTHTRAJ_KITTI"),
+                    help="MANTRA-format KITTI folder (default: $SYNTHTRAJ_KITTI)")
     ap.add_argument("--out", default="docs/kinematics.md")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
+    if args.kitti is None:
+        ap.error("name the KITTI folder or set SYNTHTRAJ_KITTI")
 
     root = Path(args.kitti)
     tracks = kitti.load_tracks(root, "train")

@@ -56,11 +56,14 @@ def speeds(name: str, past: np.ndarray, future: np.ndarray) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("kitti", nargs="?", default=os.environ.get("SYNTHTRAJ_KITTI", "../shared/data/kitti"))
+    ap.add_argument("kitti", nargs="?", default=os.environ.get("SYNTHTRAJ_KITTI"),
+                    help="MANTRA-format KITTI folder (default: $SYNTHTRAJ_KITTI)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--generate", type=int, default=2000, help="generated samples per chain (0: none)")
     ap.add_argument("--clusters", type=int, default=CLUSTERS, help="K-means clusters C (the paper: 40)")
     args = ap.parse_args()
+    if args.kitti is None:
+        ap.error("name the KITTI folder or set SYNTHTRAJ_KITTI")
     tracks = kitti.load_tracks(Path(args.kitti), "train", kitti.VEHICLES)
     wins = [(t, s) for t in tracks for s in range(kitti.window_count(len(t.xy)))]
     real = np.stack([t.xy[s : s + WINDOW] for t, s in wins])  # (B, 60, 2)
