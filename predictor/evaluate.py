@@ -24,6 +24,7 @@ from predictor.data import ShardDataset, collate, crop_boxes, trajectories
 from predictor.errors import PredictorError
 from predictor.metrics import MetricAccumulator, evaluate_arrays, format_markdown, format_table
 from predictor.model import ModelConfig, Predictor
+from synthtraj.drawing import CROPS, PREDICTIONS, SAMPLE_LEGEND, View, sample_panel, sample_title, with_legend
 from synthtraj.files import write_atomic
 from synthtraj.options import (
     MAX_THREADS,
@@ -67,36 +68,17 @@ def evaluate_model(model: Predictor, ds: ShardDataset, **kw) -> dict[str, float]
 
 
 # ------------------------------------------------------------------------------------------------- drawing
-COLOURS = np.array([[30, 30, 30], [120, 120, 120], [200, 200, 200]], np.uint8)  # BGR per map label
-PAST, TRUTH, PRED = (255, 200, 0), (0, 200, 0), (60, 60, 255)  # BGR
+VIEW = View.around(half=45, behind=25, ahead=70, ppm=6)  # the window shown around the present, 6 px/m
+LEGEND = (*SAMPLE_LEGEND, PREDICTIONS, CROPS)
 
 
 def draw_sample(labels: np.ndarray, past: np.ndarray, futures: np.ndarray, pred: np.ndarray,
-                cfg: ModelConfig | None = None, scale: int = 3, view: tuple[float, float, float] = (45, 25, 70)
-                ) -> np.ndarray:
-    """Fig. 6-style picture (BGR uint8, forward = up): map, crop boxes, past, ground truths, K predictions.
-
-    view = (half width, metres behind, metres ahead) of the window shown around the present.
-    """
-    img = COLOURS[np.clip(labels, 0, 2)]
-    img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-    h = img.shape[0]
-
-    def px(xy: np.ndarray) -> np.ndarray:  # metres -> (col, row) in the flipped, scaled image
-        col = (180 + 2 * xy[:, 0]) * scale
-        row = h - 1 - (180 + 2 * xy[:, 1]) * scale
-        return np.round(np.stack([col, row], axis=1)).astype(np.int32)
-
-    for r0, r1, c0, c1 in crop_boxes(cfg or ModelConfig()):
-        cv2.rectangle(img, (c0 * scale, h - 1 - r1 * scale), (c1 * scale, h - 1 - r0 * scale), (0, 140, 255), 1)
-    for fut in futures:
-        cv2.polylines(img, [px(fut)], False, TRUTH, 3, cv2.LINE_AA)
-    for p in pred:
-        cv2.polylines(img, [px(p)], False, PRED, 2, cv2.LINE_AA)
-    cv2.polylines(img, [px(past)], False, PAST, 2, cv2.LINE_AA)
-    half, behind, ahead = (int(2 * scale * v) for v in view)
-    c, r = 180 * scale, h - 1 - 180 * scale  # the present in the image
-    return img[max(0, r - ahead):r + behind, max(0, c - half):c + half]
+                cfg: ModelConfig | None = None, title: str = "", view: View = VIEW) -> np.ndarray:
+    """Fig. 6-style picture, BGR uint8, in synthtraj.drawing's top view (forward up, +x left) and colours: map,
+    the model's crop boxes, ground truths (F, 40, 2), K predictions (K, 40, 2), past (20, 2) metres, the title
+    (sample id), a scale bar and the legend."""
+    panel = sample_panel(labels, past, futures, view, title, pred, crop_boxes(cfg or ModelConfig()))
+    return with_legend(panel, LEGEND)
 
 
 def write_pngs(directory: Path, ds: ShardDataset, pred: np.ndarray, count: int, cfg: ModelConfig) -> list[Path]:
@@ -105,7 +87,7 @@ def write_pngs(directory: Path, ds: ShardDataset, pred: np.ndarray, count: int, 
     out = []
     for i in np.unique(np.linspace(0, len(ds) - 1, count).round().astype(int)):
         s = ds.sample(int(i))
-        _, data = cv2.imencode(".png", draw_sample(s.map, s.past, s.futures, pred[i], cfg))
+        _, data = cv2.imencode(".png", draw_sample(s.map, s.past, s.futures, pred[i], cfg, sample_title(s)))
         path = directory / f"sample_{i:05d}.png"
         write_atomic(path, data.tobytes())
         out.append(path)

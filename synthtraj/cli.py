@@ -211,8 +211,8 @@ def _inspect_shards(path: Path, png: Path | None, n_png: int | None, check: bool
     import json
 
     from synthtraj import foxglove as fox
+    from synthtraj.drawing import render_grid
     from synthtraj.inspection import check_dir, inspect_dir
-    from synthtraj.maps import render_grid
     from synthtraj.shards import ShardReader
 
     if png is not None and (n_png or 12) > 100:

@@ -66,6 +66,7 @@ from dataclasses import asdict, dataclass, field
 import cv2
 import numpy as np
 
+from synthtraj.drawing import Axes, draw_axes, nice_ticks
 from synthtraj.errors import SynthtrajError
 from synthtraj.geometry import FPS, FUTURE_LEN, MAP_RES, MAP_SIZE, PAST_LEN, wrap_degrees
 
@@ -492,50 +493,75 @@ def table(rep: dict) -> str:
 REAL_BGR, SYN_BGR = (180, 90, 30), (20, 140, 250)  # blue, orange (cv2 colour order)
 
 
-def _panel(st: Statistic, entry: dict, real: np.ndarray, syn: np.ndarray, w: int = 320, h: int = 200
+def _tick(v: float) -> str:
+    """A tick label: at most 3 significant digits, no trailing zeros."""
+    return f"{v + 0.0:.3g}"  # + 0.0: no "-0"
+
+
+def _panel(st: Statistic, entry: dict, real: np.ndarray, syn: np.ndarray, w: int = 320, h: int = 230
            ) -> np.ndarray:
-    """One panel (h, w, 3) uint8: the two distributions' histograms (density, 50 bins over the pooled p1..p99)
-    overlaid, or two bars for a share; the title carries W1 or the difference and the reference."""
+    """One panel (h, w, 3) uint8 with axes: the two distributions' histograms (share of values per bin, 50
+    bins over the pooled p1..p99) overlaid, or two bars for a share; the title carries W1 or the difference and
+    the reference."""
     img = np.full((h, w, 3), 255, np.uint8)
-    top, bottom, left, right = 34, h - 20, 10, w - 10
-    cv2.rectangle(img, (left, top), (right, bottom), (200, 200, 200), 1)
+    box = (46, 48, w - 12, h - 36)  # left, top, right, bottom of the plot area
     if st.kind == "distribution":
         d, ref = entry["w1"], entry["reference_w1"]
         label = f"W1 {fmt(d, st.unit)} (ref {fmt(ref, st.unit)})"
-        if st.log:
-            real, syn = np.log10(np.maximum(real, 1e-9)), np.log10(np.maximum(syn, 1e-9))
-        both = np.concatenate([real, syn]) if len(real) + len(syn) else np.zeros(1)
-        lo, hi = np.percentile(both, [1, 99])
-        hi = hi if hi > lo else lo + 1.0
-        edges = np.linspace(lo, hi, 51)
-        hists = [np.histogram(np.clip(v, lo, hi), edges)[0] / max(len(v), 1) for v in (real, syn)]
-        peak = max(float(np.max(hh)) for hh in hists) or 1.0
-        xs = np.linspace(left, right, 51)
-        for hh, v, colour in zip(hists, (real, syn), (REAL_BGR, SYN_BGR)):
-            if len(v) == 0:
-                continue
-            ys = bottom - hh / peak * (bottom - top - 4)
-            pts = np.stack([np.repeat(xs, 2)[1:-1], np.repeat(ys, 2)], axis=1).astype(np.int32)  # steps
-            cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
-        for x, v in ((left, lo), (right - 60, hi)):
-            text = fmt(float(10**v if st.log else v), st.unit)
-            cv2.putText(img, text, (x, h - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (80, 80, 80), 1, cv2.LINE_AA)
+        _histograms(img, box, st, real, syn)
     else:
         d, ref = entry["difference"], entry["reference_difference"]
         label = f"diff {'n/a' if d is None else f'{d:+.3f}'} (ref {fmt(ref, st.unit)})"
-        vals = [entry["real"], entry["synthetic"]]
-        scale = max([abs(v) for v in vals if v is not None] + [1e-9])
-        for k, (v, colour) in enumerate(zip(vals, (REAL_BGR, SYN_BGR))):
-            x0 = left + 40 + k * (right - left - 40) // 2
-            if v is not None:
-                y = int(bottom - abs(v) / scale * (bottom - top - 20))
-                cv2.rectangle(img, (x0, y), (x0 + 60, bottom), colour, -1)
-            cv2.putText(img, fmt(v, st.unit), (x0, bottom - 4 if v is None else max(y - 4, top + 12)),
-                        cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, f"{st.title} ({st.unit})", (left, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1,
+        _bars(img, box, st, [entry["real"], entry["synthetic"]])
+    cv2.putText(img, f"{st.title} ({st.unit})", (10, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1,
                 cv2.LINE_AA)
-    cv2.putText(img, label, (left, 29), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (60, 60, 60), 1, cv2.LINE_AA)
+    cv2.putText(img, label, (10, 29), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (60, 60, 60), 1, cv2.LINE_AA)
     return img
+
+
+def _histograms(img: np.ndarray, box: tuple[int, int, int, int], st: Statistic, real: np.ndarray,
+                syn: np.ndarray) -> None:
+    """Step histograms of real and synthetic values on axes (x in the statistic's unit, log scale for
+    `st.log`)."""
+    if st.log:
+        real, syn = np.log10(np.maximum(real, 1e-9)), np.log10(np.maximum(syn, 1e-9))
+    both = np.concatenate([real, syn]) if len(real) + len(syn) else np.zeros(1)
+    lo, hi = np.percentile(both, [1, 99])
+    hi = hi if hi > lo else lo + 1.0
+    edges = np.linspace(lo, hi, 51)
+    hists = [np.histogram(np.clip(v, lo, hi), edges)[0] / max(len(v), 1) for v in (real, syn)]
+    peak = max(float(np.max(hh)) for hh in hists) or 1.0
+    ax = Axes(box, (lo, hi), (0.0, peak * 1.05))
+    xs = ax.x(edges)
+    for hh, v, colour in zip(hists, (real, syn), (REAL_BGR, SYN_BGR)):
+        if len(v) == 0:
+            continue
+        ys = ax.y(hh)
+        pts = np.stack([np.repeat(xs, 2)[1:-1], np.repeat(ys, 2)], axis=1).astype(np.int32)  # steps
+        cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
+    decades = np.arange(np.ceil(lo), np.floor(hi) + 1)
+    xt = decades if st.log and len(decades) >= 2 else nice_ticks(lo, hi)
+    xticks = [(v, _tick(10**v if st.log else v)) for v in xt]
+    yticks = [(v, _tick(v)) for v in nice_ticks(0.0, peak, 3)]
+    draw_axes(img, ax, xticks, yticks, f"{st.unit}, log scale" if st.log else st.unit, "share per bin")
+
+
+def _bars(img: np.ndarray, box: tuple[int, int, int, int], st: Statistic, vals: list[float | None]) -> None:
+    """Bars of the real and synthetic value (None: no bar) on axes from 0, value labels above the bars."""
+    known = [v for v in vals if v is not None]
+    lo, hi = min([0.0, *known]), max([0.0, *known])
+    hi = hi if hi > lo else lo + 1.0
+    ax = Axes(box, (0.0, 2.0), (lo, hi + 0.12 * (hi - lo)))
+    zero = round(float(ax.y(0.0)))
+    for k, (v, colour) in enumerate(zip(vals, (REAL_BGR, SYN_BGR))):
+        xc = round(float(ax.x(k + 0.5)))
+        y = zero if v is None else round(float(ax.y(v)))
+        if v is not None:
+            cv2.rectangle(img, (xc - 30, min(y, zero)), (xc + 30, max(y, zero)), colour, -1)
+        cv2.putText(img, fmt(v, st.unit), (xc - 20, min(y, zero) - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    (0, 0, 0), 1, cv2.LINE_AA)
+    yticks = [(v, _tick(v)) for v in nice_ticks(lo, hi, 3)]
+    draw_axes(img, ax, [(0.5, "real"), (1.5, "synthetic")], yticks, "", st.unit)
 
 
 def render_png(rep: dict, real: Measures, syn: Measures, cols: int = 4) -> np.ndarray:

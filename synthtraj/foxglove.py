@@ -1,12 +1,16 @@
 """A companion MCAP of a shard directory for Foxglove: `synthtraj inspect SHARDS --foxglove view.mcap`.
 
 Uses Foxglove's well-known protobuf schemas (`foxglove-schemas-protobuf`, the `foxglove` extra), one sample
-per second of log time (sample k of the view at k s), all in frame `canonical` (metres; the vehicle at the
-origin, driving along +y):
-- `/map`        foxglove.Grid: the 360 x 360 map, 0.5 m cells, coloured like the paper's Fig. 1 (red, green,
-                blue, alpha uint8 fields: black background, purple road, pink sidewalk);
-- `/image`      foxglove.RawImage: the sample drawn as `inspect --png` draws it (rgb8, vehicle driving up);
-- `/trajectories` foxglove.SceneUpdate: the past (red) and each future (green) as line strips.
+per second of log time (sample k of the view at k s). The data are in frame `canonical` (metres; the vehicle
+at the origin, driving along +y; +x is the driver's left, so the frame's z points down). `/tf` places it in
+`top_view`, the root frame, turned by 180 degrees about y: a 3D panel showing `top_view` from above sees the
+scene as the PNG pictures draw it (forward up, +x left), not its mirror image.
+- `/tf`         foxglove.FrameTransform: top_view -> canonical, once at 0 s;
+- `/map`        foxglove.Grid: the 360 x 360 map, 0.5 m cells, coloured like the pictures (red, green, blue,
+                alpha uint8 fields: black background, purple road, pink sidewalk);
+- `/image`      foxglove.RawImage: the sample drawn as `inspect --png` draws it (rgb8) with its legend;
+- `/trajectories` foxglove.SceneUpdate: the past (red) and each future (green) as line strips, 5 cm above
+                the map.
 The map, image and trajectories of sample i replace those of the sample before (SceneEntity ids are fixed).
 """
 
@@ -17,14 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
+from synthtraj.drawing import LABEL_BGR, render_sample, with_legend
 from synthtraj.errors import SynthtrajError
 from synthtraj.files import atomic_write
 from synthtraj.geometry import MAP_RES, MAP_SIZE
-from synthtraj.maps import PALETTE, render_sample
 from synthtraj.shards import ShardReader
 
-FRAME = "canonical"
-TOPICS = {"/map": "foxglove.Grid", "/image": "foxglove.RawImage", "/trajectories": "foxglove.SceneUpdate"}
+FRAME, TOP = "canonical", "top_view"
+TOPICS = {"/tf": "foxglove.FrameTransform", "/map": "foxglove.Grid", "/image": "foxglove.RawImage",
+          "/trajectories": "foxglove.SceneUpdate"}
 PAST_RGBA, FUTURE_RGBA = (1.0, 0.0, 0.0, 1.0), (0.0, 1.0, 0.0, 1.0)
 MISSING = "--foxglove needs Foxglove's schemas: pip install 'synthtraj[foxglove]'"
 
@@ -33,6 +38,7 @@ def _schemas():
     try:
         from foxglove_schemas_protobuf import (
             Color_pb2,
+            FrameTransform_pb2,
             Grid_pb2,
             LinePrimitive_pb2,
             PackedElementField_pb2,
@@ -46,8 +52,8 @@ def _schemas():
         )
     except ImportError:
         raise SynthtrajError(MISSING) from None
-    return (Color_pb2, Grid_pb2, LinePrimitive_pb2, PackedElementField_pb2, Point3_pb2, Pose_pb2, RawImage_pb2,
-            SceneEntity_pb2, SceneUpdate_pb2, Vector2_pb2, Vector3_pb2)
+    return (Color_pb2, FrameTransform_pb2, Grid_pb2, LinePrimitive_pb2, PackedElementField_pb2, Point3_pb2,
+            Pose_pb2, RawImage_pb2, SceneEntity_pb2, SceneUpdate_pb2, Vector2_pb2, Vector3_pb2)
 
 
 def pick(n_total: int, n: int) -> list[int]:
@@ -58,7 +64,8 @@ def pick(n_total: int, n: int) -> list[int]:
 def export(shards: str | os.PathLike, out: str | os.PathLike, n: int = 100) -> int:
     """Write the Foxglove view of `n` samples of `shards` (evenly spaced) to `out` atomically; returns the
     number of samples written."""
-    (Color, Grid, Line, Field, Point3, Pose, RawImage, Entity, SceneUpdate, Vector2, Vector3) = _schemas()
+    (Color, Transform, Grid, Line, Field, Point3, Pose, RawImage, Entity, SceneUpdate, Vector2,
+     Vector3) = _schemas()
     from google.protobuf.timestamp_pb2 import Timestamp
     from mcap.writer import IndexType, Writer
     from mcap_protobuf.writer import register_schema
@@ -70,7 +77,7 @@ def export(shards: str | os.PathLike, out: str | os.PathLike, n: int = 100) -> i
     picks = pick(len(reader), n)
     if not picks:
         raise SynthtrajError(f"{shards}: no samples to show")
-    rgba = np.concatenate([PALETTE[:, ::-1], np.full((len(PALETTE), 1), 255, np.uint8)], axis=1)  # BGR -> RGBA
+    rgba = np.concatenate([LABEL_BGR[:, ::-1], np.full((len(LABEL_BGR), 1), 255, np.uint8)], 1)  # BGR -> RGBA
     fields = [Field.PackedElementField(name=c, offset=k, type=Field.PackedElementField.UINT8)
               for k, c in enumerate(("red", "green", "blue", "alpha"))]
     half = MAP_SIZE * MAP_RES / 2
@@ -88,6 +95,10 @@ def export(shards: str | os.PathLike, out: str | os.PathLike, n: int = 100) -> i
             w.add_message(channels[topic], log_time=ns, data=message.SerializeToString(), publish_time=ns,
                           sequence=t)
 
+        tf = Transform.FrameTransform(timestamp=Timestamp(seconds=0), parent_frame_id=TOP,
+                                      child_frame_id=FRAME)
+        tf.rotation.y = 1.0  # 180 degrees about y: canonical (x, y, z) -> top_view (-x, y, -z)
+        write("/tf", tf, 0)
         for t, i in enumerate(picks):
             s = reader[i]
             stamp = Timestamp(seconds=t)
@@ -97,7 +108,7 @@ def export(shards: str | os.PathLike, out: str | os.PathLike, n: int = 100) -> i
                              pose=Pose.Pose(position=Vector3.Vector3(x=-half, y=-half, z=0.0)))
             grid.pose.orientation.w = 1.0
             write("/map", grid, t)
-            img = np.ascontiguousarray(render_sample(s, MAP_SIZE)[:, :, ::-1])  # BGR -> RGB
+            img = np.ascontiguousarray(with_legend(render_sample(s, MAP_SIZE))[:, :, ::-1])  # BGR -> RGB
             write("/image", RawImage.RawImage(timestamp=stamp, frame_id=FRAME, width=img.shape[1],
                                               height=img.shape[0], encoding="rgb8", step=3 * img.shape[1],
                                               data=img.tobytes()), t)
@@ -108,7 +119,7 @@ def export(shards: str | os.PathLike, out: str | os.PathLike, n: int = 100) -> i
                 line = entity.lines.add(type=Line.LinePrimitive.LINE_STRIP, thickness=0.3,
                                         color=Color.Color(r=colour[0], g=colour[1], b=colour[2], a=colour[3]))
                 line.pose.orientation.w = 1.0
-                line.points.extend(Point3.Point3(x=float(x), y=float(y), z=0.05) for x, y in xy)
+                line.points.extend(Point3.Point3(x=float(x), y=float(y), z=-0.05) for x, y in xy)
             write("/trajectories", SceneUpdate.SceneUpdate(entities=[entity]), t)
         w.finish()
     reader.close()

@@ -15,13 +15,11 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import cv2
 import numpy as np
 
 from synthtraj.errors import SynthtrajError
-from synthtraj.files import write_atomic
 from synthtraj.geometry import MAP_RES, MAP_SIZE
 
 BACKGROUND, ROAD, SIDEWALK = 0, 1, 2
@@ -263,46 +261,3 @@ def lidar_noise(canvas: np.ndarray, rng: np.random.Generator, holes: Holes | Non
     holes = holes or Holes()
     pixels = pixel_keep(rng.integers(0, 256, (MAP_SIZE, MAP_SIZE), dtype=np.uint8), holes)
     apply_holes(canvas, pixels, cell_masks(rng, holes, 1)[0])
-
-
-# ------------------------------------------------------------------------------------------------- pictures
-PALETTE = np.array([[0, 0, 0], [128, 0, 128], [203, 192, 255]], dtype=np.uint8)  # BGR: black, purple, pink
-PAST_BGR, FUTURE_BGR = (0, 0, 255), (0, 255, 0)
-
-
-def colorize(label_map: np.ndarray) -> np.ndarray:
-    """(H, W) labels -> (H, W, 3) BGR: background black, road purple, sidewalk pink."""
-    return PALETTE[np.minimum(label_map, len(PALETTE) - 1)]
-
-
-def render_sample(sample, size: int = 240) -> np.ndarray:
-    """One sample as a BGR picture: map, red past, green futures, rotated 180 degrees so that the vehicle
-    drives up the picture (a rotation, not a flip: the top view keeps its handedness). (size, size, 3)."""
-    img = colorize(sample.map).copy()
-
-    def pts(xy: np.ndarray) -> np.ndarray:
-        return to_pixels(np.asarray(xy, dtype=np.float64))
-
-    cv2.polylines(img, [pts(f) for f in sample.futures], False, FUTURE_BGR, 2, cv2.LINE_AA, SHIFT)
-    cv2.polylines(img, [pts(sample.past)], False, PAST_BGR, 2, cv2.LINE_AA, SHIFT)
-    img = np.ascontiguousarray(img[::-1, ::-1])  # row 180 + 2y grows forward: rotate so forward is up
-    return cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
-
-
-def render_grid(samples, path: str | Path, cols: int = 4, size: int = 240) -> Path:
-    """Write a grid PNG of samples (like the paper's Fig. 1). Returns the path."""
-    samples = list(samples)
-    if not samples:
-        raise SynthtrajError(f"{path}: no samples to draw")
-    rows = -(-len(samples) // cols)
-    grid = np.full((rows * (size + 4) + 4, cols * (size + 4) + 4, 3), 255, dtype=np.uint8)
-    for k, s in enumerate(samples):
-        r, c = divmod(k, cols)
-        y, x = 4 + r * (size + 4), 4 + c * (size + 4)
-        grid[y : y + size, x : x + size] = render_sample(s, size)
-    path = Path(path)
-    ok, buf = cv2.imencode(".png", grid)
-    if not ok:
-        raise SynthtrajError(f"{path}: cannot encode the PNG")
-    write_atomic(path, buf.tobytes())
-    return path

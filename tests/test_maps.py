@@ -1,12 +1,10 @@
-"""Procedural maps: resampling, road and sidewalk strokes, LiDAR-like holes, pictures."""
+"""Procedural maps: resampling, road and sidewalk strokes, LiDAR-like holes (pictures: test_drawing.py)."""
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from synthtraj.maps import (
-    PALETTE,
     ROAD,
     SIDEWALK,
     Holes,
@@ -16,10 +14,8 @@ from synthtraj.maps import (
     lidar_noise,
     pixel_keep,
     plan_roads,
-    render_grid,
     resample,
 )
-from synthtraj.sample import Sample
 
 
 def straight(x: float = 0.0, length: float = 200.0) -> np.ndarray:
@@ -94,26 +90,6 @@ def test_cell_masks_drop_whole_cells():
     assert (only8.reshape(40, 47, 8, 47, 8) == only8[:, ::8, None, ::8, None]).all()
     assert 0.5 * 0.5 < (only8 == 0).mean() < 0.5 * 1.25
     assert (cell_masks(np.random.default_rng(3), Holes(cell2=0, cell4=0, cell8=0), 2, 376) == 255).all()
-
-
-def test_render_grid_colours(tmp_path):
-    m = np.zeros((360, 360), np.uint8)
-    m[:, 170:190] = 2
-    m[:, 174:186] = 1
-    past = np.stack([np.zeros(20), np.linspace(-19, 0, 20)], 1).astype(np.float32)
-    fut = np.stack([np.zeros(40), np.linspace(1, 40, 40)], 1).astype(np.float32)[None]
-    s = Sample(0, "synthetic", m, past, fut, {})
-    path = render_grid([s, s, s], tmp_path / "g.png", cols=2, size=180)
-    img = cv2.imread(str(path))
-    assert img.shape == (2 * 184 + 4, 2 * 184 + 4, 3)
-    colours = {tuple(c) for c in img.reshape(-1, 3)}
-    assert tuple(PALETTE[1]) in colours and tuple(PALETTE[2]) in colours
-    tile = img[4 : 4 + 180, 4 : 4 + 180].astype(int)
-    red = (tile[..., 2] > 200) & (tile[..., 1] < 80)
-    green = (tile[..., 1] > 200) & (tile[..., 2] < 80)
-    assert red.any() and green.any()
-    # the vehicle drives up the picture: the future (green) lies above the past (red)
-    assert np.flatnonzero(green.any(1)).mean() < np.flatnonzero(red.any(1)).mean()
 
 
 def test_group_rows_partitions_rows_by_owner_and_thickness():
