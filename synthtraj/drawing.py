@@ -274,14 +274,13 @@ class Axes:
 
 
 def nice_ticks(lo: float, hi: float, n: int = 4) -> np.ndarray:
-    """About n round tick values (1, 2 or 5 x 10^k apart) within [lo, hi]."""
+    """Round tick values (1, 2 or 5 x 10^k apart, the spacing whose count is nearest n) within [lo, hi]."""
     if not hi > lo:
         return np.array([lo])
-    raw = (hi - lo) / max(n, 1)
-    mag = 10.0 ** np.floor(np.log10(raw))
-    step = mag * min((m for m in (1, 2, 5, 10) if m * mag >= raw), default=10)
+    mag = 10.0 ** np.floor(np.log10((hi - lo) / max(n, 1)))
+    step = min((m * mag for m in (1, 2, 5, 10)), key=lambda st: abs((hi - lo) / st - n))  # count nearest n
     ticks = np.arange(np.ceil(lo / step - 1e-9), np.floor(hi / step + 1e-9) + 1) * step
-    return np.round(ticks, 12)
+    return np.round(ticks, 12) + 0.0  # + 0.0: no -0
 
 
 def draw_axes(img: np.ndarray, ax: Axes, xticks, yticks, xlabel: str = "", ylabel: str = "") -> None:

@@ -220,7 +220,7 @@ def test_foxglove_view_and_doctor(tmp_path):
         r = make_reader(f, decoder_factories=[DecoderFactory()], validate_crcs=True)
         summary = r.get_summary()
         names = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-        assert names == {"/map": "foxglove.Grid", "/image": "foxglove.RawImage",
+        assert names == {"/tf": "foxglove.FrameTransform", "/map": "foxglove.Grid", "/image": "foxglove.RawImage",
                          "/trajectories": "foxglove.SceneUpdate"}
         got = list(r.iter_decoded_messages())
     picks = [0, 4, 7, 11]  # evenly spaced over 12
