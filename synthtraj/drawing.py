@@ -14,6 +14,7 @@ id, a scale bar in metres and the axes of the frame; a legend strip says what ea
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,7 +37,9 @@ SHIFT = 2  # cv2 fractional bits of drawn points (1/4 pixel)
 CENTRE = MAP_SIZE // 2  # map pixel of the present
 NICE_M = (1, 2, 5, 10, 20, 50, 100)  # scale bar lengths, metres
 
-# legend entries: (label, BGR, "patch" | "line")
+# legend entries: (label, BGR, "patch" | "line" | "box")
+Entry = tuple[str, tuple[int, int, int], str]
+Box = tuple[int, int, int, int]
 ROAD = ("road", tuple(int(c) for c in LABEL_BGR[1]), "patch")
 SIDEWALK = ("sidewalk", tuple(int(c) for c in LABEL_BGR[2]), "patch")
 PAST = ("past 2 s", PAST_BGR, "line")
@@ -97,14 +100,15 @@ def colour_map(labels: np.ndarray, view: View) -> np.ndarray:
     return cv2.resize(np.ascontiguousarray(img), (w, h), interpolation=inter)
 
 
-def draw_paths(img: np.ndarray, view: View, paths, colour: tuple[int, int, int], thickness: int) -> None:
+def draw_paths(img: np.ndarray, view: View, paths: Iterable[np.ndarray], colour: tuple[int, int, int],
+               thickness: int) -> None:
     """Polylines of canonical points, each (k, 2) metres, onto img in place (anti-aliased)."""
     pts = [view.fixed(p) for p in paths if len(p)]
     if pts:
         cv2.polylines(img, pts, False, colour, thickness, cv2.LINE_AA, SHIFT)
 
 
-def draw_boxes(img: np.ndarray, view: View, boxes) -> None:
+def draw_boxes(img: np.ndarray, view: View, boxes: Iterable[Box]) -> None:
     """Rectangles given in stored map pixels (row0, row1, col0, col1), exclusive ends, onto img in place."""
     for r0, r1, c0, c1 in boxes:
         corners = (np.array([[c0, r0], [c1, r1]], np.float64) - 0.5 - CENTRE) * MAP_RES  # pixel edges, metres
@@ -157,8 +161,8 @@ def axes_glyph(img: np.ndarray, scale: float) -> None:
     cv2.putText(img, "x", (ox - n, oy - 5), FONT, scale, TEXT_BGR, 1, cv2.LINE_AA)  # above the tip
 
 
-def sample_panel(labels: np.ndarray, past: np.ndarray, futures, view: View, title: str = "",
-                 predictions=None, boxes=()) -> np.ndarray:
+def sample_panel(labels: np.ndarray, past: np.ndarray, futures: np.ndarray, view: View, title: str = "",
+                 predictions: np.ndarray | None = None, boxes: Iterable[Box] = ()) -> np.ndarray:
     """One sample in the view, (h, w, 3) uint8 BGR: map, crop boxes, ground-truth futures, predictions, past,
     the title (sample id) top left, a scale bar and the axes. past (20, 2), futures and predictions (F, 40, 2)
     metres; boxes in stored map pixels (row0, row1, col0, col1)."""
@@ -176,7 +180,8 @@ def sample_panel(labels: np.ndarray, past: np.ndarray, futures, view: View, titl
     return img
 
 
-def legend(width: int, entries=SAMPLE_LEGEND, note: str = "top view, forward up, metres") -> np.ndarray:
+def legend(width: int, entries: Sequence[Entry] = SAMPLE_LEGEND, note: str = "top view, forward up, metres"
+           ) -> np.ndarray:
     """A dark strip (h, width, 3) naming each colour (line, patch or box swatch + label), in rows."""
     scale = font_scale(width)
     th = cv2.getTextSize("Ag", FONT, scale, 1)[0][1]
@@ -205,7 +210,7 @@ def legend(width: int, entries=SAMPLE_LEGEND, note: str = "top view, forward up,
     return img
 
 
-def with_legend(panel: np.ndarray, entries=SAMPLE_LEGEND) -> np.ndarray:
+def with_legend(panel: np.ndarray, entries: Sequence[Entry] = SAMPLE_LEGEND) -> np.ndarray:
     """The panel above its legend strip."""
     return np.concatenate([panel, legend(panel.shape[1], entries)])
 
@@ -221,7 +226,8 @@ def render_sample(sample, size: int = 240) -> np.ndarray:
     return sample_panel(sample.map, sample.past, sample.futures, View.whole(size), sample_title(sample))
 
 
-def grid(panels: list[np.ndarray], cols: int, entries=SAMPLE_LEGEND, gap: int = 4) -> np.ndarray:
+def grid(panels: list[np.ndarray], cols: int, entries: Sequence[Entry] = SAMPLE_LEGEND, gap: int = 4
+         ) -> np.ndarray:
     """Equal panels in a white-gapped grid of `cols` columns above one legend strip, BGR uint8."""
     h, w = panels[0].shape[:2]
     rows = -(-len(panels) // cols)
@@ -242,7 +248,7 @@ def write_png(path: str | Path, img: np.ndarray) -> Path:
     return path
 
 
-def render_grid(samples, path: str | Path, cols: int = 4, size: int = 240) -> Path:
+def render_grid(samples: Iterable, path: str | Path, cols: int = 4, size: int = 240) -> Path:
     """Write a grid PNG of samples (like the paper's Fig. 1) with its legend. Returns the path."""
     samples = list(samples)
     if not samples:
@@ -252,6 +258,7 @@ def render_grid(samples, path: str | Path, cols: int = 4, size: int = 240) -> Pa
 
 # ------------------------------------------------------------------------------------------------ plot axes
 AXIS_BGR = (90, 90, 90)
+Tick = tuple[float, str]  # a value in data units and its label
 
 
 @dataclass(frozen=True)
@@ -283,7 +290,8 @@ def nice_ticks(lo: float, hi: float, n: int = 4) -> np.ndarray:
     return np.round(ticks, 12) + 0.0  # + 0.0: no -0
 
 
-def draw_axes(img: np.ndarray, ax: Axes, xticks, yticks, xlabel: str = "", ylabel: str = "") -> None:
+def draw_axes(img: np.ndarray, ax: Axes, xticks: Iterable[Tick], yticks: Iterable[Tick], xlabel: str = "",
+              ylabel: str = "") -> None:
     """Axis lines along the box's left and bottom, ticks [(value, text)] on each, the x label centred below
     the tick labels and the y label above the y axis, in place."""
     left, top, right, bottom = ax.box

@@ -173,3 +173,22 @@ def test_compare_panels_have_axes():
     share = _panel(BY_NAME["stop_and_go"], {"real": 0.2, "synthetic": -0.1, "difference": -0.3,
                                             "reference_difference": 0.1}, np.zeros(0), np.zeros(0))
     assert (share == np.asarray(drawing.AXIS_BGR, np.uint8)).all(-1).sum(0).max() > 100
+
+
+def test_kitti_vehicles_keep_to_minus_x(kitti_root):
+    """The fact the orientation rests on: on KITTI's train drives (right-hand traffic) a moving vehicle's
+    road reaches farther on its +x side, so +x is the driver's left and a top view shows +x on the left."""
+    from synthtraj.kitti import iter_windows
+
+    plus, minus = [], []
+    for w in iter_windows(kitti_root, "train", "clean"):
+        row = w.map[180]  # across the road at the present
+        if np.linalg.norm(w.past[-1] - w.past[0]) < 1.9 * 5 or row[180] != 1:
+            continue  # slower than 5 m/s or off the road
+        off = np.flatnonzero(row != 1) - 180
+        if (off > 0).any() and (off < 0).any():
+            plus.append(off[off > 0].min() * 0.5)
+            minus.append(-off[off < 0].max() * 0.5)
+    plus, minus = np.array(plus), np.array(minus)
+    assert len(plus) > 1000
+    assert (plus > minus).mean() > 0.65 and np.median(plus) > np.median(minus) + 2  # metres
