@@ -15,7 +15,7 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from google.protobuf.message import DecodeError
 
 from synthtraj.errors import ShardError
-from synthtraj.geometry import FUTURE_LEN, MAP_RES, PAST_LEN
+from synthtraj.geometry import FUTURE_LEN, MAP_RES, MAP_SIZE, PAST_LEN
 from synthtraj.sample import Sample
 
 SCHEMA_VERSION = 2  # what writers write; bump when the message layout changes
@@ -24,6 +24,11 @@ SCHEMA_NAME = "synthtraj.Sample"
 # map_bits 2: four labels a byte, the first pixel in the highest two bits (the order of np.packbits). Maps hold
 # labels 0..2, so a quarter of the bytes, which zstd then stores in about 0.7 of the space (data/README.md).
 _PACK = np.uint32(1 | 1 << 10 | 1 << 20 | 1 << 30)  # byte k of a word lands in bits 24 + 2(3 - k), no carries
+LABELS = 3  # map labels a shard may hold: 0 background, 1 road, 2 sidewalk
+XY_LIMIT = 1e4  # metres: the largest |x| or |y| of a trajectory point in the canonical frame (the map spans 90 m
+# either way; 10 km from the present is no vehicle 6 s away)
+MAX_FUTURES = 5
+_ODD = np.uint64(0x5555555555555555)  # the low bit of every 2-bit label of a packed map
 
 def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     """The protobuf schema, built in code (no protoc step)."""
@@ -281,9 +286,9 @@ def _decode_upb(data: bytes) -> tuple:
     return msg.index, msg.source, msg.height, msg.width, msg.map, past, futures, dict(msg.tags), msg.map_bits
 
 
-def decode(data: bytes | memoryview, where: str = "message") -> Sample:
-    """Parse one message (bytes or a view of them) into a Sample; ShardError naming `where` if it is
-    malformed."""
+def _fields(data: bytes | memoryview, where: str) -> tuple:
+    """(index, source, h, w, map bytes, past, futures, tags, map_bits) of one message; ShardError naming
+    `where` if it is malformed."""
     try:
         fields = _decode_fast(data)
     except (ValueError, IndexError, UnicodeDecodeError):
@@ -293,15 +298,80 @@ def decode(data: bytes | memoryview, where: str = "message") -> Sample:
             fields = _decode_upb(bytes(data))
         except DecodeError as e:
             raise ShardError(f"{where}: corrupt sample message ({e})") from None
-    index, source, h, w, m, past, futures, tags, bits = fields
-    labels = unpack_map(m, bits, h, w, where)
+    return fields
+
+
+def _check_sizes(past: np.ndarray | None, futures: list, where: str) -> None:
+    """ShardError naming `where` unless past holds PAST_LEN points and there are 1..5 futures of FUTURE_LEN."""
     n_fut = len(futures)
-    if past is None or past.size != 2 * PAST_LEN or not 1 <= n_fut <= 5:
+    if past is None or past.size != 2 * PAST_LEN or not 1 <= n_fut <= MAX_FUTURES:
         size = 0 if past is None else past.size
         raise ShardError(f"{where}: bad trajectory sizes (past {size // 2} points, {n_fut} futures)")
     for k, fut in enumerate(futures):
         if fut.size != 2 * FUTURE_LEN:
             raise ShardError(f"{where}: future {k} holds {fut.size // 2} points, expected {FUTURE_LEN}")
+
+
+def _check_xy(points: np.ndarray, where: str) -> None:
+    """ShardError naming `where` unless every coordinate of `points` (any shape, metres) is finite and at most
+    XY_LIMIT from the present."""
+    top = np.abs(points).max() if points.size else 0.0
+    if top <= XY_LIMIT:  # False for NaN as well
+        return
+    a = np.asarray(points, np.float64)
+    what = ("NaN" if np.isnan(a).any() else "infinite" if np.isinf(a).any()
+            else f"{float(top):.4g} m from the present, beyond {XY_LIMIT:g} m")
+    raise ShardError(f"{where}: a trajectory coordinate is {what} (not a plausible vehicle track)")
+
+
+def _map_error(where: str, h: int, w: int) -> ShardError:
+    if (h, w) != (MAP_SIZE, MAP_SIZE):
+        return ShardError(f"{where}: map of {h} x {w} pixels, the schema's is {MAP_SIZE} x {MAP_SIZE}")
+    return ShardError(f"{where}: map holds labels beyond 0..{LABELS - 1} (0 background, 1 road, 2 sidewalk)")
+
+
+def check_sample(sample: Sample, where: str) -> None:
+    """ShardError naming `where` unless `sample` is one a shard may hold: a (360, 360) integer map of labels
+    0..2, past (20, 2), futures (F, 40, 2) with F in 1..5, every coordinate finite and within XY_LIMIT m."""
+    m = np.asarray(sample.map)
+    if m.ndim != 2 or m.shape != (MAP_SIZE, MAP_SIZE) or m.dtype.kind not in "ui":
+        raise _map_error(where, *(m.shape if m.ndim == 2 else (m.size, 1)))
+    if m.max() >= LABELS or (m.dtype.kind == "i" and m.min() < 0):
+        raise _map_error(where, MAP_SIZE, MAP_SIZE)
+    past, futures = np.asarray(sample.past), np.asarray(sample.futures)
+    if past.shape != (PAST_LEN, 2) or futures.ndim != 3 or futures.shape[1:] != (FUTURE_LEN, 2):
+        raise ShardError(f"{where}: past {past.shape} and futures {futures.shape}, expected ({PAST_LEN}, 2) "
+                         f"and (F, {FUTURE_LEN}, 2)")
+    _check_sizes(past, list(futures), where)
+    _check_xy(past, where)
+    _check_xy(futures, where)
+
+
+def check_message(data: bytes | memoryview, where: str) -> int:
+    """`check_sample` of one message without building the Sample (a packed map is checked as it is stored,
+    not unpacked); returns the sample's index. ShardError naming `where`."""
+    index, _, h, w, m, past, futures, _, bits = _fields(data, where)
+    _check_sizes(past, futures, where)
+    if (h, w) != (MAP_SIZE, MAP_SIZE):
+        raise _map_error(where, h, w)
+    if bits == 2 and 4 * len(m) == h * w and len(m) % 8 == 0:  # 360 x 360: 4050 words of 32 labels
+        words = np.frombuffer(m, "<u8")
+        bad = (words & (words >> 1) & _ODD).any()  # label 3: both bits of a pair set
+    else:
+        bad = unpack_map(m, bits, h, w, where).max() >= LABELS
+    if bad:
+        raise _map_error(where, h, w)
+    _check_xy(np.concatenate([past, *futures]), where)
+    return int(index)
+
+
+def decode(data: bytes | memoryview, where: str = "message") -> Sample:
+    """Parse one message (bytes or a view of them) into a Sample; ShardError naming `where` if it is
+    malformed (its values are checked by `check_sample` / `check_message`, not here)."""
+    index, source, h, w, m, past, futures, tags, bits = _fields(data, where)
+    labels = unpack_map(m, bits, h, w, where)
+    _check_sizes(past, futures, where)
+    n_fut = len(futures)
     return Sample(
         index=int(index),
         source=source,

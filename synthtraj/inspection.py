@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from synthtraj.codec import check_sample
 from synthtraj.errors import ShardError
 from synthtraj.outdir import STATE_FILES, is_ours
 from synthtraj.shards import _READ_ERRORS, ShardReader, _OpenShard, load_manifest
@@ -16,7 +17,9 @@ from synthtraj.shards import _READ_ERRORS, ShardReader, _OpenShard, load_manifes
 
 def check_dir(path: str | os.PathLike) -> list[str]:
     """Validate a shard directory against its manifest: every shard's size, sha256, schema, metadata, message
-    count and that every sample decodes with the right index. Returns the problems found (empty = valid)."""
+    count, that every sample decodes with the right index, and its values (`codec.check_sample`: finite, in
+    range, a 360 x 360 map of labels 0..2). Returns the problems found (empty = valid); a bad sample counts
+    once per shard (the first)."""
     path = Path(path)
     try:
         manifest = load_manifest(path)
@@ -41,7 +44,7 @@ def check_dir(path: str | os.PathLike) -> list[str]:
             elif json.loads(meta.get("metadata", "null")) != manifest["metadata"]:
                 problems.append(f"{f}: generator metadata differs from the manifest's")
             for index in range(e["first_index"], e["first_index"] + e["count"]):
-                s.get(index)
+                check_sample(s.get(index), f"{f}: sample {index}")
         except ShardError as err:
             problems.append(str(err))
         except _READ_ERRORS as err:

@@ -33,7 +33,16 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Schema
 
 from synthtraj import __version__
-from synthtraj.codec import READ_VERSIONS, SCHEMA_DATA, SCHEMA_NAME, SCHEMA_VERSION, decode, encode_parts
+from synthtraj.codec import (
+    READ_VERSIONS,
+    SCHEMA_DATA,
+    SCHEMA_NAME,
+    SCHEMA_VERSION,
+    check_message,
+    check_sample,
+    decode,
+    encode_parts,
+)
 from synthtraj.errors import ShardError
 from synthtraj.files import atomic_write, write_atomic
 from synthtraj.mcap_writer import McapWriter
@@ -79,7 +88,9 @@ class _Hashing:
 
 def write_shard(directory: str | os.PathLike, shard: int, samples: Iterable[Sample], metadata: dict) -> dict:
     """Write one shard atomically (files.atomic_write). Returns its manifest entry
-    {file, first_index, count, bytes, sha256}. `metadata` (JSON-able) goes into the file's metadata record."""
+    {file, first_index, count, bytes, sha256}. `metadata` (JSON-able) goes into the file's metadata record.
+    A sample that `codec.check_sample` refuses (non-finite or far-off coordinates, a map not 360 x 360 of labels
+    0..2) is a ShardError naming it, and nothing is written."""
     directory = Path(directory)
     final = directory / shard_name(shard)
     first, count = None, 0
@@ -95,6 +106,7 @@ def write_shard(directory: str | os.PathLike, shard: int, samples: Iterable[Samp
             elif s.index != first + count:
                 raise ShardError(f"{final}: sample indices must be consecutive ({s.index} after "
                                  f"{first + count - 1})")
+            check_sample(s, f"{final}: sample {s.index}")
             w.add(int(s.index), *encode_parts(s))
             count += 1
         w.add_metadata("synthtraj", {
@@ -220,6 +232,9 @@ def load_manifest(directory: str | os.PathLike) -> dict:
             name = e.get("file") if isinstance(e, dict) else e
             raise ShardError(f"{path}: inconsistent shard entry {name!r} (needs file, integer first_index "
                              f"{first}, count, bytes and a sha256)")
+        if e["count"] > e["bytes"]:  # a sample takes more than a byte: bounds what a reader allocates
+            raise ShardError(f"{path}: shard entry {e['file']!r} claims {e['count']} samples in {e['bytes']} "
+                             "bytes (corrupt manifest)")
         first += e["count"]
     if first != m["count"]:
         raise ShardError(f"{path}: count {m['count']} differs from the shards' sum {first}")
@@ -276,8 +291,8 @@ class _OpenShard:
         self.cache = collections.OrderedDict() if cache is None else cache
         self._zstd = zstandard.ZstdDecompressor()  # one context per open shard, reused for every chunk
 
-    def chunk_messages(self, k: int) -> list[memoryview]:
-        """Raw message payloads of chunk k (indices chunks[k].start .. end), cached.
+    def chunk_messages(self, k: int, keep: bool = True) -> list[memoryview]:
+        """Raw message payloads of chunk k (indices chunks[k].start .. end), cached (unless not `keep`).
 
         Reads the chunk record the summary's chunk index points at, decompresses it with this shard's zstd
         context and walks its records (MCAP layout: opcode u8, length u64, body), keeping views of the
@@ -337,10 +352,26 @@ class _OpenShard:
             raise
         except _READ_ERRORS as e:
             raise ShardError(f"{self.path}: corrupt shard ({type(e).__name__}: {e})") from None
+        if not keep:
+            return out
         self.cache[(self.path, k)] = out
         if len(self.cache) > CACHE_CHUNKS:
             self.cache.popitem(last=False)
         return out
+
+    def check_values(self) -> int:
+        """`codec.check_message` of every message, chunk by chunk (decoded chunks are not cached); returns
+        the messages checked. ShardError naming the file and the sample."""
+        seen = 0
+        for k, c in enumerate(self.chunks):
+            for j, data in enumerate(self.chunk_messages(k, keep=False)):
+                index = c.message_start_time + j
+                if check_message(data, f"{self.path}: sample {index}") != index:
+                    raise ShardError(f"{self.path}: sample {index} carries another index")
+            seen += c.message_end_time + 1 - c.message_start_time
+        if seen != self.count or (self.chunks and self.chunks[0].message_start_time != self.first):
+            raise ShardError(f"{self.path}: its chunks hold {seen} samples, the manifest says {self.count}")
+        return seen
 
     def get(self, index: int) -> Sample:
         """Sample with dataset index `index` (first <= index < first + count)."""
@@ -443,6 +474,22 @@ class ShardReader:
             s.close()
         self._open.clear()
         self._cache.clear()
+
+
+def verify_dirs(dirs: Sequence[str | os.PathLike], option: str = "--shards") -> int:
+    """Check shard directories before a run reads them: manifest, every shard's size, sha256, summary and
+    message count, and every sample's values (`codec.check_message`: finite, in range, a 360 x 360 map of
+    labels 0..2). Returns the samples checked; ShardError naming the option, the file and the sample."""
+    n = 0
+    for d in dirs:
+        try:
+            reader = ShardReader(d)
+            for k in range(len(reader._shards)):
+                n += reader._shard(k).check_values()
+            reader.close()
+        except ShardError as e:
+            raise ShardError(f"{option}: {e}") from None
+    return n
 
 
 def shard_metadata(path: str | os.PathLike) -> dict | None:
