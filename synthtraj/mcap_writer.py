@@ -12,7 +12,10 @@ Each chunk's zstd frame carries a content checksum (xxhash64 of the chunk's reco
 decoder, and so every MCAP reader, checks when it decompresses the chunk: a changed byte in a chunk fails to
 decompress instead of decoding silently wrong. The MCAP chunk CRC (CRC32 of the same records) is left at 0
 ("not computed" in the spec): zlib's CRC32 costs as much as the compression itself (bench/generate.py
-measures both), and the zstd checksum already covers those bytes.
+measures both), and the zstd checksum already covers those bytes. The data section CRC (the DataEnd record's
+CRC32 of every byte before it, magic included: the compressed chunks, a few percent of those records) is
+written, so a plain MCAP reader that validates CRCs (`mcap.reader.NonSeekingReader(f, validate_crcs=True)`)
+also catches a changed byte between the chunks (message indexes, metadata).
 """
 
 from __future__ import annotations
@@ -72,7 +75,8 @@ class McapWriter:
         self._count = 0
         self._start_time = self._end_time = 0
         self._meta_count = 0
-        stream.write(MAGIC)
+        self._crc = 0  # CRC32 of the data section written so far
+        self._out(MAGIC)
         self._write(Header(profile="", library=library))
         head = RecordBuilder()  # schema and channel open the first chunk, as mcap's writer does
         schema.write(head)
@@ -84,12 +88,17 @@ class McapWriter:
         self._size = len(first)
         self._index: list[tuple[int, int]] = []  # (log time, offset in the chunk) of each message
 
+    def _out(self, data: bytes) -> None:
+        """Write bytes of the data section (their CRC32 goes into the DataEnd record)."""
+        self._crc = zlib.crc32(data, self._crc)
+        self.stream.write(data)
+
     def _write(self, record) -> int:
-        """Write one record from the mcap package; returns its length in bytes."""
+        """Write one record of the data section from the mcap package; returns its length in bytes."""
         b = RecordBuilder()
         record.write(b)
         data = b.end()
-        self.stream.write(data)
+        self._out(data)
         return len(data)
 
     def add(self, log_time: int, payload: Sequence, size: int) -> None:
@@ -122,8 +131,8 @@ class McapWriter:
                                    uncompressed_size=len(data)))
         index_offset = self.stream.tell()
         entries = struct.pack(f"<{2 * len(self._index)}Q", *(v for e in self._index for v in e))
-        self.stream.write(_MESSAGE_INDEX.pack(Opcode.MESSAGE_INDEX, 6 + len(entries), self.channel.id,
-                                              len(entries)) + entries)
+        self._out(_MESSAGE_INDEX.pack(Opcode.MESSAGE_INDEX, 6 + len(entries), self.channel.id, len(entries))
+                  + entries)
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=self._chunk_start, message_end_time=self._chunk_end, chunk_start_offset=offset,
             chunk_length=length, message_index_offsets={self.channel.id: index_offset},
@@ -142,7 +151,9 @@ class McapWriter:
     def finish(self) -> None:
         """Close the last chunk and write the data end, the summary and the footer (the stream stays open)."""
         self._flush_chunk()
-        self._write(DataEnd(data_section_crc=0))
+        end = RecordBuilder()
+        DataEnd(data_section_crc=self._crc).write(end)
+        self.stream.write(end.end())
         start = self.stream.tell()
         stats = Statistics(message_count=self._count, schema_count=1, channel_count=1, attachment_count=0,
                            metadata_count=self._meta_count, chunk_count=len(self._chunk_indexes),
@@ -164,5 +175,6 @@ class McapWriter:
         data = summary.end()
         crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, start, offset_start), zlib.crc32(data))
         self.stream.write(data)
-        self._write(Footer(summary_start=start, summary_offset_start=offset_start, summary_crc=crc))
-        self.stream.write(MAGIC)
+        footer = RecordBuilder()
+        Footer(summary_start=start, summary_offset_start=offset_start, summary_crc=crc).write(footer)
+        self.stream.write(footer.end() + MAGIC)
