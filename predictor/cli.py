@@ -3,7 +3,6 @@ errors) into one line `error: …` and exit code 2 (like synthtraj's CLI), devic
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 
@@ -11,6 +10,7 @@ import click
 import torch
 
 from predictor.errors import PredictorError
+from predictor.guards import available_cpus, cap_to_cpus
 from synthtraj.cli import OneLineErrors
 
 __all__ = ["Command", "PredictorError", "Progress", "pick_device", "set_threads", "use_bf16"]
@@ -59,8 +59,9 @@ def use_bf16(precision: str, device: torch.device) -> bool:
 
 
 def set_threads(threads: int | None, local_world: int = 1) -> None:
-    """Torch intra-op threads: given, or the CPU cores shared among the processes of this machine."""
-    n = threads or max(1, (os.cpu_count() or 1) // max(1, local_world))
+    """Torch intra-op threads: given (at most the CPUs available, with a note when capped), or the CPUs
+    available shared among the processes of this machine."""
+    n = cap_to_cpus(threads, "--threads") if threads else max(1, available_cpus() // max(1, local_world))
     torch.set_num_threads(n)
 
 

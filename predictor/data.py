@@ -107,6 +107,11 @@ class ShardDataset(Dataset):
         size_end = np.repeat(self.offsets[1:], [len(o) for o in out])
         return starts[starts < size_end]  # chunks past a directory's `limit` go
 
+    def name(self, i: int) -> str:
+        """Item i as `DIR sample N`, N the sample's index in its directory (for messages)."""
+        d = int(np.searchsorted(self.offsets, i, side="right")) - 1
+        return f"{self.dirs[d]} sample {self.readers[d].locate(int(i - self.offsets[d]))[1]}"
+
     def sample(self, i: int):
         """The synthtraj Sample behind item i (with its full map, for drawing)."""
         d = int(np.searchsorted(self.offsets, i, side="right")) - 1

@@ -22,6 +22,7 @@ from predictor.checkpoint import load_checkpoint
 from predictor.cli import Command, Progress, pick_device, set_threads, use_bf16
 from predictor.data import ShardDataset, collate, crop_boxes, trajectories
 from predictor.errors import PredictorError
+from predictor.guards import cap_to_cpus, check_shard_sets, refuse_inside
 from predictor.metrics import MetricAccumulator, evaluate_arrays, format_markdown, format_table
 from predictor.model import ModelConfig, Predictor
 from synthtraj.drawing import CROPS, PREDICTIONS, SAMPLE_LEGEND, View, sample_panel, sample_title, with_legend
@@ -142,9 +143,15 @@ def main(checkpoint, baseline, shards, train_shards, seed, batch_size, limit, js
         raise PredictorError(f"--baseline {baseline} needs --train-shards (the split it is fitted on)")
     if train_shards and baseline in (None, "cv"):
         raise PredictorError(f"--train-shards is only for --baseline {', '.join(b for b in BASELINES if b != 'cv')}")
+    inputs = {"--shards": shards, "--train-shards": train_shards, "--checkpoint": [checkpoint] if checkpoint else []}
+    for option, out in (("--json", json_path), ("--markdown", markdown), ("--png", png)):
+        if out is not None:
+            refuse_inside(out, option, inputs)
     set_threads(threads)
+    workers = cap_to_cpus(workers, "--workers")
     dev = pick_device(device)
     model, ckpt = (load_checkpoint(checkpoint, dev) if checkpoint else (None, None))
+    check_shard_sets({"--shards": shards, "--train-shards": train_shards})
     cfg = model.cfg if model else ModelConfig()
     ds = ShardDataset(list(shards), cfg, limit=limit)
     protocols = ds.protocols()

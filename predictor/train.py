@@ -14,6 +14,7 @@ continues from it, mid-epoch ones included, with the same batches, flips and dro
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -41,10 +42,12 @@ from predictor.data import (
 )
 from predictor.errors import PredictorError
 from predictor.evaluate import evaluate_model
+from predictor.guards import cap_to_cpus, check_shard_sets, refuse_inside
 from predictor.losses import COSTS, LEFTOVER, WEIGHTS, Loss, loss_fn
 from predictor.model import PRIORS, ModelConfig, Predictor, fit_anchors, fit_linear_prior, fit_mlp_prior
 from synthtraj.files import atomic_write
 from synthtraj.options import MAX_THREADS, MAX_WORKERS, SEED32_MAX, Finite, InputPath, OutputDir, seed_type
+from synthtraj.outdir import OutputLock
 
 MAX_EPOCHS = 100_000  # documented maxima of the training options
 MAX_STEPS = 10**9
@@ -205,6 +208,8 @@ def _anchor_trajectories(cfg: TrainConfig, model_cfg: ModelConfig, n: int = 2000
 def train(cfg: TrainConfig, model_cfg: ModelConfig, log=print) -> dict:
     """Run training; returns the last epoch's record. Rank 0 writes the output folder."""
     cfg.validate()
+    _check_paths(cfg)
+    cfg.workers = cap_to_cpus(cfg.workers, "--workers")
     rank, world, local_world = _distributed()
     set_threads(cfg.threads, local_world)
     device = pick_device(cfg.device)
@@ -215,7 +220,8 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, log=print) -> dict:
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     created = not Path(cfg.out).exists()
     try:
-        return _train(cfg, model_cfg, rank, world, device, log)
+        with OutputLock(cfg.out, "-o/--out") if rank == 0 else contextlib.nullcontext():
+            return _train(cfg, model_cfg, rank, world, device, log)
     except Exception:
         out = Path(cfg.out)
         if rank == 0 and created and out.is_dir() and not any(out.iterdir()):
@@ -224,6 +230,25 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, log=print) -> dict:
     finally:
         if world > 1:
             dist.destroy_process_group()
+
+
+def _check_paths(cfg: TrainConfig) -> None:
+    """PredictorError when the output folder is (inside) a shard set it reads, or --init is a file it writes."""
+    refuse_inside(cfg.out, "-o/--out", {"--shards": cfg.shards, "--val-shards": cfg.val_shards,
+                                        "--eval-shards": cfg.eval_shards})
+    if cfg.init and Path(cfg.init).resolve() in {(Path(cfg.out) / n).resolve() for n in ("last.pt", "best.pt")}:
+        raise PredictorError(f"--init {cfg.init}: a file this run writes (-o {cfg.out}); copy it elsewhere first")
+
+
+def _diverged(step: int, what: str, pred: torch.Tensor, index: torch.Tensor, ds) -> PredictorError:
+    """The error that stops a run whose loss or gradient is not finite: the step and the batch's samples
+    (those with non-finite predictions where there are any; at most 5 named)."""
+    bad = ~torch.isfinite(pred.detach().float()).flatten(1).all(1).cpu()
+    picked = index[bad] if bad.any() else index
+    names = [ds.name(int(i)) if hasattr(ds, "name") else f"item {int(i)}" for i in picked[:5]]
+    more = f" and {len(picked) - 5} more" if len(picked) > 5 else ""
+    return PredictorError(f"step {step}: the {what} is not finite (NaN or inf); batch samples {', '.join(names)}"
+                          f"{more}; stopped, the last checkpoint is kept")
 
 
 class SkipBatches(Sampler[list[int]]):
@@ -324,6 +349,7 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
     main_rank = rank == 0
     last, best = out / "last.pt", out / "best.pt"
     ckpt = _open_run(cfg, model_cfg, last)
+    check_shard_sets({"--shards": cfg.shards, "--val-shards": cfg.val_shards, "--eval-shards": cfg.eval_shards})
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     model = Predictor(model_cfg).to(device)
@@ -420,17 +446,20 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                 pred = net(past, crops)
             loss = criterion(pred.float(), futures, mask)
+            if not math.isfinite(loss_value := loss.item()):
+                raise _diverged(step + 1, "loss", pred, batch["index"], train_ds)
             for g in opt.param_groups:  # from the step count alone, so a resumed run continues alike
                 g["lr"] = cfg.lr * (0.5 + 0.5 * math.cos(math.pi * min(step / total_steps, 1.0))
                                     if cfg.schedule == "cosine" else 1.0)
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            if cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            if cfg.grad_clip > 0 and not torch.isfinite(
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)):
+                raise _diverged(step + 1, "gradient", pred, batch["index"], train_ds)
             opt.step()
             step += 1
             seen += len(past)
-            loss_sum += loss.item()
+            loss_sum += loss_value
             n_batches += 1
             rate = seen * world / (time.perf_counter() - t0)
             bar.update(j + 1, f"loss {loss_sum / n_batches:.3f} {rate:.0f} samples/s")
