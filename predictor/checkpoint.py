@@ -56,9 +56,10 @@ def verified(path: Path, data: bytes) -> bool:
     if len(data) >= 22 and data[-22:-18] == _EOCD and data[-2:] == b"\0\0":
         return False
     body, tail = data[:-_TRAILER], data[-_TRAILER:]
-    ok = (len(data) > _TRAILER + 22 and tail.startswith(_TAG) and body[-2:] == struct.pack("<H", _TRAILER)
-          and body[-22:-18] == _EOCD and hashlib.sha256(body).hexdigest().encode() == tail[len(_TAG):])
-    if not ok:
+    if len(data) <= _TRAILER + 22 or not tail.startswith(_TAG):
+        raise PredictorError(f"{path}: not a readable checkpoint (no torch archive ends it)")
+    if body[-2:] != struct.pack("<H", _TRAILER) or body[-22:-18] != _EOCD or \
+            hashlib.sha256(body).hexdigest().encode() != tail[len(_TAG):]:
         raise PredictorError(f"{path}: checksum mismatch, the checkpoint is damaged (changed or truncated)")
     return True
 

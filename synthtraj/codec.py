@@ -24,11 +24,10 @@ SCHEMA_NAME = "synthtraj.Sample"
 # map_bits 2: four labels a byte, the first pixel in the highest two bits (the order of np.packbits). Maps hold
 # labels 0..2, so a quarter of the bytes, which zstd then stores in about 0.7 of the space (data/README.md).
 _PACK = np.uint32(1 | 1 << 10 | 1 << 20 | 1 << 30)  # byte k of a word lands in bits 24 + 2(3 - k), no carries
-LABELS = 3  # map labels a shard may hold: 0 background, 1 road, 2 sidewalk
+LABELS = 4  # map labels a shard may hold: 0 background, 1 road, 2 sidewalk, 3 crossing (av2 --crossings label)
 XY_LIMIT = 1e4  # metres: the largest |x| or |y| of a trajectory point in the canonical frame (the map spans 90 m
 # either way; 10 km from the present is no vehicle 6 s away)
 MAX_FUTURES = 5
-_ODD = np.uint64(0x5555555555555555)  # the low bit of every 2-bit label of a packed map
 
 def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     """The protobuf schema, built in code (no protoc step)."""
@@ -327,12 +326,12 @@ def _check_xy(points: np.ndarray, where: str) -> None:
 def _map_error(where: str, h: int, w: int) -> ShardError:
     if (h, w) != (MAP_SIZE, MAP_SIZE):
         return ShardError(f"{where}: map of {h} x {w} pixels, the schema's is {MAP_SIZE} x {MAP_SIZE}")
-    return ShardError(f"{where}: map holds labels beyond 0..{LABELS - 1} (0 background, 1 road, 2 sidewalk)")
+    return ShardError(f"{where}: map holds labels beyond 0..{LABELS - 1} (background, road, sidewalk, crossing)")
 
 
 def check_sample(sample: Sample, where: str) -> None:
     """ShardError naming `where` unless `sample` is one a shard may hold: a (360, 360) integer map of labels
-    0..2, past (20, 2), futures (F, 40, 2) with F in 1..5, every coordinate finite and within XY_LIMIT m."""
+    0..3, past (20, 2), futures (F, 40, 2) with F in 1..5, every coordinate finite and within XY_LIMIT m."""
     m = np.asarray(sample.map)
     if m.ndim != 2 or m.shape != (MAP_SIZE, MAP_SIZE) or m.dtype.kind not in "ui":
         raise _map_error(where, *(m.shape if m.ndim == 2 else (m.size, 1)))
@@ -348,18 +347,13 @@ def check_sample(sample: Sample, where: str) -> None:
 
 
 def check_message(data: bytes | memoryview, where: str) -> int:
-    """`check_sample` of one message without building the Sample (a packed map is checked as it is stored,
-    not unpacked); returns the sample's index. ShardError naming `where`."""
+    """`check_sample` of one message without building the Sample (a packed map, 2 bits a pixel, holds labels
+    0..3 only: it is not unpacked); returns the sample's index. ShardError naming `where`."""
     index, _, h, w, m, past, futures, _, bits = _fields(data, where)
     _check_sizes(past, futures, where)
     if (h, w) != (MAP_SIZE, MAP_SIZE):
         raise _map_error(where, h, w)
-    if bits == 2 and 4 * len(m) == h * w and len(m) % 8 == 0:  # 360 x 360: 4050 words of 32 labels
-        words = np.frombuffer(m, "<u8")
-        bad = (words & (words >> 1) & _ODD).any()  # label 3: both bits of a pair set
-    else:
-        bad = unpack_map(m, bits, h, w, where).max() >= LABELS
-    if bad:
+    if not (bits == 2 and 4 * len(m) == h * w) and unpack_map(m, bits, h, w, where).max() >= LABELS:
         raise _map_error(where, h, w)
     _check_xy(np.concatenate([past, *futures]), where)
     return int(index)

@@ -18,7 +18,7 @@ from synthtraj.shards import _READ_ERRORS, ShardReader, _OpenShard, load_manifes
 def check_dir(path: str | os.PathLike) -> list[str]:
     """Validate a shard directory against its manifest: every shard's size, sha256, schema, metadata, message
     count, that every sample decodes with the right index, and its values (`codec.check_sample`: finite, in
-    range, a 360 x 360 map of labels 0..2). Returns the problems found (empty = valid); a bad sample counts
+    range, a 360 x 360 map of labels 0..3). Returns the problems found (empty = valid); a bad sample counts
     once per shard (the first)."""
     path = Path(path)
     try:

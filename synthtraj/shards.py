@@ -90,7 +90,7 @@ def write_shard(directory: str | os.PathLike, shard: int, samples: Iterable[Samp
     """Write one shard atomically (files.atomic_write). Returns its manifest entry
     {file, first_index, count, bytes, sha256}. `metadata` (JSON-able) goes into the file's metadata record.
     A sample that `codec.check_sample` refuses (non-finite or far-off coordinates, a map not 360 x 360 of labels
-    0..2) is a ShardError naming it, and nothing is written."""
+    0..3) is a ShardError naming it, and nothing is written."""
     directory = Path(directory)
     final = directory / shard_name(shard)
     first, count = None, 0
@@ -245,19 +245,24 @@ def _is_count(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
+def check_size(path: Path, entry: dict) -> None:
+    """ShardError unless shard file `path` exists (a link only inside its directory) with the manifest's size."""
+    size = path.stat().st_size if path.is_file() else -1
+    if size < 0:
+        raise ShardError(f"{path}: shard file missing")
+    if path.is_symlink() and not path.resolve().is_relative_to(path.parent.resolve()):
+        raise ShardError(f"{path}: a link to {path.resolve()}, outside the shard directory (refused)")
+    if size != entry["bytes"]:
+        raise ShardError(f"{path}: {size} bytes, the manifest says {entry['bytes']} (truncated or changed)")
+
+
 class _OpenShard:
     """One open shard file: mcap reader and chunk start times. Decoded chunks go into `cache`, an LRU of
     (path, chunk) -> payloads shared by a reader's open shards (CACHE_CHUNKS entries)."""
 
     def __init__(self, path: Path, entry: dict, verify: bool, cache: collections.OrderedDict | None = None) -> None:
         self.path = path
-        size = path.stat().st_size if path.is_file() else -1
-        if size < 0:
-            raise ShardError(f"{path}: shard file missing")
-        if path.is_symlink() and not path.resolve().is_relative_to(path.parent.resolve()):
-            raise ShardError(f"{path}: a link to {path.resolve()}, outside the shard directory (refused)")
-        if size != entry["bytes"]:
-            raise ShardError(f"{path}: {size} bytes, the manifest says {entry['bytes']} (truncated or changed)")
+        check_size(path, entry)
         if verify and sha256_file(path) != entry["sha256"]:
             raise ShardError(f"{path}: sha256 differs from the manifest (corrupt or changed file)")
         self.file = open(path, "rb")  # noqa: SIM115 (kept open for random access; closed by close())
@@ -412,6 +417,7 @@ class ShardReader:
         for d, m in zip(self.dirs, self.manifests):
             for e in m["shards"]:
                 if e["count"]:
+                    check_size(d / e["file"], e)  # a stat each: the counts, bounded by the sizes, are real
                     self._shards.append((d / e["file"], e, offset))
                     offset += e["count"]
         self._offsets = [s[2] for s in self._shards]
@@ -479,7 +485,7 @@ class ShardReader:
 def verify_dirs(dirs: Sequence[str | os.PathLike], option: str = "--shards") -> int:
     """Check shard directories before a run reads them: manifest, every shard's size, sha256, summary and
     message count, and every sample's values (`codec.check_message`: finite, in range, a 360 x 360 map of
-    labels 0..2). Returns the samples checked; ShardError naming the option, the file and the sample."""
+    labels 0..3). Returns the samples checked; ShardError naming the option, the file and the sample."""
     n = 0
     for d in dirs:
         try:

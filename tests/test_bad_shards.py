@@ -56,7 +56,7 @@ BAD = {  # what goes wrong -> (edit of a good sample, words of the error)
     "inf future": (lambda s: s.futures.__setitem__((0, 7, 1), np.inf), "infinite"),
     "far future": (lambda s: s.futures.__setitem__((0, 39, 1), 1e27), "beyond 10000 m"),
     "small map": (lambda s: setattr(s, "map", np.zeros((100, 100), np.uint8)), "100 x 100"),
-    "label 3": (lambda s: s.map.__setitem__((5, 5), 3), "labels beyond 0..2"),
+    "label 7": (lambda s: s.map.__setitem__((5, 5), 7), "labels beyond 0..3"),
 }
 
 
@@ -249,8 +249,13 @@ def test_a_checkpoint_without_checksum_loads_with_a_note(tmp_path, capsys, ckpt)
     model, state = load_checkpoint(old)
     assert state["step"] == 2 and "without a checksum" in capsys.readouterr().err
     old.write_bytes(old.read_bytes()[:-1] + b"\1")  # its comment length changed: not an old file either
-    with pytest.raises(PredictorError, match="checksum mismatch"):
+    with pytest.raises(PredictorError, match="not a readable checkpoint"):
         load_checkpoint(old)
+    signed = tmp_path / "signed.pt"
+    data = ckpt.read_bytes()
+    signed.write_bytes(data[:-1] + (b"0" if data[-1:] != b"0" else b"1"))  # one hex digit of the digest
+    with pytest.raises(PredictorError, match="checksum mismatch"):
+        load_checkpoint(signed)
 
 
 # ------------------------------------------------------------------------------------------------- resources
