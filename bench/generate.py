@@ -24,7 +24,13 @@ Prints, measured in one run on this machine:
      (zlib.crc32 of the same chunks), next to the pipeline's CPU per sample;
   5. the hand decoder (synthtraj.codec._decode_fast) against the protobuf runtime (_decode_upb): CPU
      microseconds per sample to parse the same messages, next to the whole read + decode per sample;
-  6. peak RSS of the generating processes for growing n (flat = memory does not grow with n).
+  6. peak RSS of the generating processes for growing n (flat = memory does not grow with n);
+  7. the cost of the value checks (issue #38), CPU per sample, each arm alternated round by round: writing a
+     shard with `codec.check_sample` on and off (and the data section CRC32 the writer adds), against the
+     pipeline's CPU per sample; reading: the up-front `shards.verify_dirs` pass of predictor.train/evaluate
+     (bytes and values of every sample) against one epoch of `predictor.data.ShardDataset` items in the
+     training's default (random) order, and the per-sample cost of those checks against the decode they
+     spare. `--checks-only` runs this part alone, on a fresh set of --n samples.
 Run it pinned (taskset) and read the CPU figures; the wall-clock ones move with the machine's load.
 """
 
@@ -270,6 +276,87 @@ def _chunk_records(path: Path) -> list[bytes]:
     return out
 
 
+def write_check_cost(n: int, out: Path, seed: int = 1, rounds: int = 5) -> tuple[float, float, float]:
+    """CPU microseconds per sample to write one shard of n samples (generated beforehand, untimed) with the
+    writer's value check and without it, medians of alternated rounds, and of the data section CRC32 alone
+    (zlib.crc32 of the shard's bytes)."""
+    import zlib
+
+    from synthtraj import shards
+    from synthtraj.engines import run_metadata
+    from synthtraj.samples import generate_samples
+    from synthtraj.shards import shard_name, write_shard
+
+    chain = default_chain()
+    samples = list(generate_samples(CONFIG, chain, seed, 0, n))
+    meta = run_metadata(CONFIG, chain, seed, n, n)
+    out.mkdir(parents=True, exist_ok=True)
+    checked, unchecked, crc = [], [], []
+    check = shards.check_sample
+    for _ in range(rounds):
+        for spent, fn in ((checked, check), (unchecked, lambda s, where: None)):
+            shards.check_sample = fn
+            (out / shard_name(0)).unlink(missing_ok=True)
+            t = time.process_time()
+            write_shard(out, 0, samples, meta)
+            spent.append((time.process_time() - t) / n * 1e6)
+        shards.check_sample = check
+        data = (out / shard_name(0)).read_bytes()
+        t = time.process_time()
+        zlib.crc32(data)
+        crc.append((time.process_time() - t) / n * 1e6)
+    return float(np.median(checked)), float(np.median(unchecked)), float(np.median(crc))
+
+
+def read_check_cost(path: Path, rounds: int = 3) -> tuple[float, float, float, float]:
+    """CPU microseconds per sample of (the up-front verify_dirs pass, one epoch of ShardDataset items in a
+    random order, the same epoch in order, decode of every message), each the best of `rounds`, alternated."""
+    from predictor.data import ShardDataset
+    from synthtraj import codec
+    from synthtraj.shards import verify_dirs
+
+    n = len(ShardReader(path))
+    order = np.random.default_rng(0).permutation(n).tolist()
+    reader = ShardReader(path)
+    msgs = [codec.encode(reader[i]) for i in range(min(n, 2000))]
+    best = [float("inf")] * 4
+
+    def verify():
+        verify_dirs([path])
+
+    def epoch(idx):
+        ds = ShardDataset([path])
+        for i in idx:
+            ds[i]
+
+    def decode():
+        for m in msgs:
+            codec.decode(m)
+
+    for _ in range(rounds):
+        for k, fn in enumerate((verify, lambda: epoch(order), lambda: epoch(range(n)), decode)):
+            t = time.process_time()
+            fn()
+            best[k] = min(best[k], (time.process_time() - t) / (len(msgs) if k == 3 else n) * 1e6)
+    return tuple(best)
+
+
+def print_check_costs(n: int, out: Path, pipeline: float | None) -> None:
+    """Section 7: the value checks' cost on the write and the read path (see the module docstring)."""
+    on, off, crc = write_check_cost(min(n, 2000), out / "write")
+    base = pipeline if pipeline is not None else off
+    print(f"checks, write  {on - off:8.1f} us CPU/sample value check (write_shard {on:.0f} on, {off:.0f} off), "
+          f"{crc:.1f} us data section CRC32; {100 * (on - off + crc) / base:.1f} % of "
+          f"{'the pipeline' if pipeline is not None else 'write_shard'}'s {base:.0f} us (target <= 5 %)")
+    if not (out / "shards").is_dir():
+        generate_dataset(out / "shards", n, CONFIG, default_chain(), seed=0, workers=1, overwrite=True)
+    verify, rnd, seq, dec = read_check_cost(out / "shards")
+    print(f"checks, read   {verify:8.1f} us CPU/sample verify_dirs once before the first step; an epoch of "
+          f"items {rnd:.0f} us random order ({100 * verify / rnd:.1f} % of one epoch, "
+          f"{10 * verify / rnd:.1f} % of the default 10; target <= 5 %), {seq:.0f} us in order; decode alone "
+          f"{dec:.0f} us")
+
+
 def peak_rss_mb(n: int, workers: int) -> float:
     """Largest RSS (MB) of the parent and any pool process of a fresh `synthtraj generate --n n`."""
     out = Path(tempfile.mkdtemp(prefix="synthtraj-rss-"))
@@ -295,10 +382,17 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=os.cpu_count())
     ap.add_argument("--cpu-n", type=int, default=2000, help="samples for the one-process CPU comparison")
     ap.add_argument("--rss", default="2000,8000,32000", help="n values for the memory check ('' skips)")
+    ap.add_argument("--checks-only", action="store_true", help="only section 7, the value checks' cost")
     args = ap.parse_args()
     print(f"cores: {os.cpu_count()}, affinity: {sorted(os.sched_getaffinity(0))}, workers: {args.workers}, "
           f"n: {args.n}, branching 5, max futures 5, load average before: {os.getloadavg()[0]:.2f}")
     out = Path(tempfile.mkdtemp(prefix="synthtraj-bench-"))
+    if args.checks_only:
+        try:
+            print_check_costs(args.n, out, None)
+        finally:
+            shutil.rmtree(out, ignore_errors=True)
+        return
     try:
         full, fl_cpu, ratios, at_ours, mixed, once = cpu_per_sample(args.cpu_n, out / "cpu")
         print(f"one process    {full:8.0f} us CPU/sample pipeline, {fl_cpu:.0f} us CPU/sample raster floor "
@@ -328,6 +422,7 @@ def main() -> None:
         fast, upb = parse_cost(out / "shards")
         print(f"parse          {fast:8.1f} us CPU/sample hand decoder, {upb:.1f} us the protobuf runtime "
               f"({upb - fast:.1f} us, {(upb - fast) * cpu_rate / 1e4:.0f} % of read + decode spared)")
+        print_check_costs(args.n, out, full)
         if args.rss:
             for n in (int(v) for v in args.rss.split(",")):
                 print(f"peak RSS       {peak_rss_mb(n, args.workers):8.0f} MB   generate --n {n}")
