@@ -100,13 +100,12 @@ def test_writer_refuses_a_bad_sample_naming_it(tmp_path, case):
     rng = np.random.default_rng(0)
     d = tmp_path / "ds"
     d.mkdir()
-    with pytest.raises(ShardError, match=f"sample 5: .*{words}") as e:  # noqa: PT012
-        with ShardWriter(d, shard_size=4) as w:
-            for i in range(8):
-                s = toy_sample(i, rng, "synthetic", None)
-                if i == 5:
-                    edit(s)
-                w.write(s)
+    with pytest.raises(ShardError, match=f"sample 5: .*{words}") as e, ShardWriter(d, shard_size=4) as w:
+        for i in range(8):
+            s = toy_sample(i, rng, "synthetic", None)
+            if i == 5:
+                edit(s)
+            w.write(s)
     assert "shard-000001.mcap" in str(e.value) and "\n" not in str(e.value)
     assert sorted(p.name for p in d.iterdir()) == ["shard-000000.mcap"]  # no half shard, no manifest
 
@@ -246,7 +245,7 @@ def test_non_finite_weights_are_refused_by_evaluate_resume_and_init(tmp_path, mo
 def test_a_checkpoint_without_checksum_loads_with_a_note(tmp_path, capsys, ckpt):
     old = tmp_path / "old.pt"
     torch.save(torch.load(ckpt, weights_only=True), old)  # what predictor 0.11.0 wrote
-    model, state = load_checkpoint(old)
+    _, state = load_checkpoint(old)
     assert state["step"] == 2 and "without a checksum" in capsys.readouterr().err
     old.write_bytes(old.read_bytes()[:-1] + b"\1")  # its comment length changed: not an old file either
     with pytest.raises(PredictorError, match="not a readable checkpoint"):
