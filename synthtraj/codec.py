@@ -338,12 +338,11 @@ def check_sample(sample: Sample, where: str) -> None:
     if m.max() >= LABELS or (m.dtype.kind == "i" and m.min() < 0):
         raise _map_error(where, MAP_SIZE, MAP_SIZE)
     past, futures = np.asarray(sample.past), np.asarray(sample.futures)
-    if past.shape != (PAST_LEN, 2) or futures.ndim != 3 or futures.shape[1:] != (FUTURE_LEN, 2):
+    if past.shape != (PAST_LEN, 2) or futures.ndim != 3 or futures.shape[1:] != (FUTURE_LEN, 2) \
+            or not 1 <= len(futures) <= MAX_FUTURES:
         raise ShardError(f"{where}: past {past.shape} and futures {futures.shape}, expected ({PAST_LEN}, 2) "
-                         f"and (F, {FUTURE_LEN}, 2)")
-    _check_sizes(past, list(futures), where)
-    _check_xy(past, where)
-    _check_xy(futures, where)
+                         f"and (1..{MAX_FUTURES}, {FUTURE_LEN}, 2)")
+    _check_xy(np.concatenate([past.ravel(), futures.ravel()]), where)
 
 
 def check_message(data: bytes | memoryview, where: str) -> int:
