@@ -14,7 +14,6 @@ AV2 has no sidewalk layer, so label 2 never appears.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,6 +23,7 @@ import numpy as np
 from synthtraj.errors import DataError
 from synthtraj.geometry import FUTURE_LEN, MAP_RES, MAP_SIZE, PAST_LEN, to_canonical
 from synthtraj.kitti import Track
+from synthtraj.safety import loads_json
 from synthtraj.tracks import TableConfig, read_columns, table_tracks
 
 VEHICLES = ("vehicle", "bus")  # --classes vehicles
@@ -106,7 +106,7 @@ def load_scenario(parquet: Path, map_path: Path) -> Scenario:
         )
     sid = parquet.stem.removeprefix("scenario_")
     table = {k: raw[k] for k in ("track_id", "timestep", "position_x", "position_y", "object_type")}
-    tracks = table_tracks(parquet, table, TableConfig(hz=HZ, max_gap=1.5 / HZ), default_scene=sid)
+    tracks = table_tracks(parquet, table, TableConfig(hz=HZ, max_gap=1.5 / HZ, av2=True), default_scene=sid)
     focal = str(raw["focal_track_id"][0])
     rows = np.flatnonzero(raw["track_id"].astype(str) == focal)
     ts = np.asarray(raw["timestep"][rows], np.int64)
@@ -126,8 +126,8 @@ def load_scenario(parquet: Path, map_path: Path) -> Scenario:
 def load_map(path: Path) -> AV2Map:
     """Drivable areas and pedestrian crossings of a log_map_archive JSON; DataError naming the file."""
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        data = loads_json(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:  # also JSONDecodeError, UnicodeDecodeError
         raise DataError(f"{path}: unreadable map ({e})") from None
 
     def items(key: str) -> list:

@@ -15,10 +15,13 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import io
 import itertools
 import json
 import os
+import struct
 import zipfile
+import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -31,6 +34,7 @@ from synthtraj.errors import ChainError
 from synthtraj.files import atomic_write
 from synthtraj.geometry import FUTURE_LEN, PAST_LEN, from_offsets, normals, wrap_degrees
 from synthtraj.options import CLUSTERS, MAX_CLUSTERS
+from synthtraj.safety import loads_json
 
 FORMAT_VERSION = 4  # the .npz layout written by MarkovChain.save (2: initial-state weights, 3: jitter,
 #   4: window speeds)
@@ -464,8 +468,15 @@ class MarkovChain:
         meta = dict(self.meta, sha256=self.sha256)
         # a chain read from an older file keeps its version (and its digest)
         version = FORMAT_VERSION if self.window_speeds is not None else 3 if self.jitter is not None else 2
+        buf = io.BytesIO()
+        np.savez_compressed(buf, version=np.int64(version), meta=np.array(json.dumps(meta)), **self._arrays())
+        try:  # never write a chain that load (inspect, generate) refuses
+            type(self)._read(io.BytesIO(buf.getvalue()), path)
+        except ChainError as e:
+            raise ChainError(f"{path}: not written: the fitted chain fails the checks of every reader "
+                             f"({_reason(e, path)}); are the tracks metres at 10 Hz?") from None
         with atomic_write(path) as f:
-            np.savez_compressed(f, version=np.int64(version), meta=np.array(json.dumps(meta)), **self._arrays())
+            f.write(buf.getvalue())
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> MarkovChain:
@@ -475,8 +486,13 @@ class MarkovChain:
         path = Path(path)
         if not path.is_file():
             raise ChainError(f"{path}: no such chain file")
+        return cls._read(path, path)
+
+    @classmethod
+    def _read(cls, file: Path | io.BytesIO, path: Path) -> MarkovChain:
+        """The chain in `file` (a path or the bytes of one), every value checked; ChainError naming `path`."""
         try:
-            with np.load(path, allow_pickle=False) as z:
+            with np.load(file, allow_pickle=False) as z:
                 if "version" not in z.files:
                     raise ChainError(f"{path}: not a synthtraj chain file (no version)")
                 version = int(z["version"])
@@ -484,7 +500,7 @@ class MarkovChain:
                     raise ChainError(f"{path}: chain file version {version}; this synthtraj reads versions "
                                      f"{', '.join(map(str, READ_VERSIONS))}")
                 data = {name: z[name] for name in z.files}
-            meta = json.loads(str(data["meta"]))
+            meta = loads_json(str(data["meta"]))
             config = _checked_config(meta)
             c = config.clusters
             centroids, members, member_start, unigram = _checked_arrays(data, c)
@@ -504,9 +520,11 @@ class MarkovChain:
         except ChainError as e:
             msg = str(e)
             raise ChainError(msg if msg.startswith(f"{path}:") else f"{path}: corrupt chain file ({msg})") from None
-        except (OSError, ValueError, KeyError, IndexError, TypeError, EOFError, MemoryError,
-                zipfile.BadZipFile) as e:
-            raise ChainError(f"{path}: truncated or corrupt chain file ({type(e).__name__}: {e})") from None
+        except (OSError, ValueError, KeyError, IndexError, TypeError, EOFError, MemoryError, OverflowError,
+                NotImplementedError, RecursionError, struct.error, zlib.error, zipfile.BadZipFile) as e:
+            reason = " ".join(str(e).split())  # one line
+            raise ChainError(
+                f"{path}: truncated or corrupt chain file ({type(e).__name__}: {reason})") from None
         if meta["sha256"] != chain.sha256:
             raise ChainError(f"{path}: corrupt chain file (content does not match its recorded sha256)")
         return chain
@@ -536,6 +554,12 @@ class MarkovChain:
             "package_version": self.meta.get("package_version"),
             "sha256": self.sha256,
         }
+
+
+def _reason(e: ChainError, path: Path) -> str:
+    """What a ChainError of `load` says about a file, without the file's name and the "corrupt" wrapper."""
+    msg = str(e).removeprefix(f"{path}: ")
+    return msg[len("corrupt chain file ("):-1] if msg.startswith("corrupt chain file (") else msg
 
 
 def _checked_config(meta) -> ChainConfig:

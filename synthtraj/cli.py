@@ -33,6 +33,7 @@ from synthtraj.options import (
     OutputFile,
     seed_type,
 )
+from synthtraj.safety import SafeStderr, cap_workers, check_outputs
 
 
 class CliError(click.ClickException):
@@ -41,7 +42,11 @@ class CliError(click.ClickException):
     exit_code = 2
 
     def show(self, file=None) -> None:
-        click.echo(f"error: {self.format_message()}", file=file or sys.stderr)
+        """The error line on stderr; on stdout when stderr cannot be written (a full disk, a closed pipe)."""
+        try:
+            click.echo(f"error: {self.format_message()}", file=file or sys.stderr)
+        except (OSError, ValueError):
+            click.echo(f"error: {self.format_message()}")
 
 
 class OneLineErrors:
@@ -117,6 +122,11 @@ def _dataset_options(f):
                      type=click.FloatRange(min=0, min_open=True),
                      help="Stationary filter: span in seconds a still stretch must last."),
         click.option("--focal-only", is_flag=True, help="av2: only each scenario's focal track."),
+        click.option("--time-unit", default="s", show_default=True, type=click.Choice(["s", "ms", "us", "ns"]),
+                     help="tracks: unit of a numeric t column (a Parquet timestamp/duration column carries "
+                          "its own)."),
+        click.option("--xy-unit", default="m", show_default=True, type=click.Choice(["m", "cm", "mm"]),
+                     help="tracks: unit of the x and y columns."),
     ]
     for opt in reversed(opts):
         f = opt(f)
@@ -146,7 +156,7 @@ def _dataset_options(f):
 @_dataset_options
 def fit_chain(path: Path, output: Path, clusters: int, order: int, split: str | None, seed: int,
               max_jump: float, classes: str | None, fmt: str, hz: float | None, min_speed: float | None, still_time: float,
-              focal_only: bool) -> None:
+              focal_only: bool, time_unit: str, xy_unit: str) -> None:
     """Fit the Markov chain of polar offsets on the real tracks in PATH.
 
     PATH is a MANTRA-format KITTI folder (kitti_dataset.json), a track table or a folder of them, or AV2
@@ -156,10 +166,12 @@ def fit_chain(path: Path, output: Path, clusters: int, order: int, split: str | 
     from synthtraj.chain import ChainConfig, MarkovChain
     from synthtraj.datasets import Filters, fit_tracks
 
+    check_outputs([path], files={"-o/--output": output})
     t0 = time.perf_counter()
     config = ChainConfig(clusters=clusters, order=order, seed=seed, max_jump=max_jump)
     tracks, sources, provenance = fit_tracks(path, fmt, split, Filters(classes, min_speed, still_time,
-                                                                       focal_only), hz)
+                                                                       focal_only), hz,
+                                             time_unit=time_unit, xy_unit=xy_unit)
     chain = MarkovChain.fit(tracks, config, sources, provenance)
     chain.save(output)
     _print_summary(chain.summary())
@@ -187,6 +199,7 @@ def inspect(path: Path, png: Path | None, n_png: int | None, foxglove: Path | No
     """Summarise PATH: a chain file (.npz) or a shard directory."""
     if n_png is not None and png is None and foxglove is None:
         raise click.UsageError("--n: says how many samples --png or --foxglove draws; give one of them")
+    check_outputs([path], files={"--png": png, "--foxglove": foxglove})
     if path.is_dir():
         _inspect_shards(path, png, n_png, check, foxglove)
         return
@@ -241,15 +254,19 @@ def _inspect_shards(path: Path, png: Path | None, n_png: int | None, check: bool
         click.echo(f"wrote {foxglove} ({count} samples, one per second)")
 
 
-def _workers(value: str) -> int | None:
+def _workers(value: str) -> int:
+    """--workers: 'auto' (the CPUs available) or 1..MAX_WORKERS, capped at the CPUs available (with a note)."""
     if value == "auto":
-        return None
+        return cap_workers(MAX_WORKERS)[0]
     try:
         n = int(value)
     except ValueError:
         raise click.UsageError(f"--workers must be 'auto' or an integer in 1..{MAX_WORKERS}, got {value!r}") from None
     if not 1 <= n <= MAX_WORKERS:
         raise click.UsageError(f"--workers must be 'auto' or an integer in 1..{MAX_WORKERS}, got {value}")
+    n, note = cap_workers(n)
+    if note:
+        click.echo(f"note: {note}", file=SafeStderr(sys.stderr))
     return n
 
 
@@ -258,7 +275,8 @@ class _Progress:
     refused before it writes anything prints only its error line."""
 
     def __init__(self, total: int, label: str) -> None:
-        self.bar = click.progressbar(length=total, label=label, file=sys.stderr, show_pos=True)
+        self.err = SafeStderr(sys.stderr)  # a stderr that fails (2>/dev/full) must not end the run
+        self.bar = click.progressbar(length=total, label=label, file=self.err, show_pos=True)
         self.started = False  # drawn from the first finished shard on: a run refused at once prints one line
         self.t0 = time.perf_counter()
 
@@ -274,6 +292,8 @@ class _Progress:
         n, dt = manifest["count"], time.perf_counter() - self.t0
         click.echo(f"{n} samples, {len(manifest['shards'])} shards, {manifest['bytes'] / max(n, 1):.0f} "
                    f"bytes/sample, {n / max(dt, 1e-9):.0f} samples/s")
+        if self.err.broken:
+            click.echo("note: stderr could not be written; no progress was shown")
 
 
 @cli.command("generate")
@@ -377,6 +397,7 @@ def generate(output: Path, n: int, branching: int, max_futures: int, fork_share:
 
     if resume and overwrite:
         raise click.UsageError("--resume and --overwrite exclude each other")
+    check_outputs([chain_path], folders={"-o/--output": output})
     n_workers = _workers(workers)
     chain = MarkovChain.load(chain_path) if chain_path is not None else default_chain()
     config = GeneratorConfig(lane_width=lane_width, two_lane_prob=two_lane_prob, lane_probs=lane_probs,
@@ -421,18 +442,19 @@ def generate(output: Path, n: int, branching: int, max_futures: int, fork_share:
 @_dataset_options
 def convert(path: Path, output: Path, split: str | None, val_drives: str, protocol: str | None, shard_size: int,
             overwrite: bool, classes: str | None, name: str | None, no_map: bool, crossings: str, fmt: str, hz: float | None,
-            min_speed: float | None, still_time: float, focal_only: bool) -> None:
+            min_speed: float | None, still_time: float, focal_only: bool, time_unit: str, xy_unit: str) -> None:
     """Write the real windows of PATH (KITTI, a track table or AV2 scenarios) into shards, one future each."""
     from synthtraj.datasets import Filters, plan_convert
 
+    check_outputs([path], folders={"-o/--output": output})
     try:
         held = tuple(int(d) for d in val_drives.split(",") if d.strip())
     except ValueError:
         raise click.UsageError(f"--val-drives {val_drives}: give drive numbers, e.g. 14,91") from None
     plan = plan_convert(path, fmt, split, protocol, name, Filters(classes, min_speed, still_time, focal_only),
-                        hz, no_map, crossings, val_drives=held)
+                        hz, no_map, crossings, val_drives=held, time_unit=time_unit, xy_unit=xy_unit)
     for note in plan.notes:
-        click.echo(f"note: {note}", err=True)
+        click.echo(f"note: {note}", file=SafeStderr(sys.stderr))
     progress = _Progress(plan.count, plan.label)
     manifest = plan.write(output, shard_size=shard_size, overwrite=overwrite, on_shard=progress)
     progress.finish(manifest)
@@ -461,6 +483,7 @@ def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | Non
     from synthtraj import compare as cmp
     from synthtraj.shards import write_json_atomic
 
+    check_outputs([real, synthetic], files={"--png": png, "--json": json_path})
     n_workers = _workers(workers)
     t0 = time.perf_counter()
     report, real_m, syn_m = cmp.compare(real, synthetic, cmp.CompareConfig(futures=futures), workers=n_workers)

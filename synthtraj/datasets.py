@@ -138,12 +138,27 @@ def _not_kitti(fmt: str, split: str | None, filters: Filters) -> None:
         raise SynthtrajError("--focal-only applies to --format av2")
 
 
-def read(path: str | Path, fmt: str, hz: float | None = None) -> Dataset:
-    """Every track of a tracks table (or folder) or of AV2 scenarios, unfiltered; DataError on bad input."""
+def _units_apply(fmt: str, time_unit: str, xy_unit: str) -> None:
+    if (time_unit, xy_unit) != ("s", "m"):
+        what = "AV2 is 10 Hz ticks and metres" if fmt == "av2" else "KITTI is metres at 10 Hz"
+        raise SynthtrajError(f"--time-unit and --xy-unit apply to --format tracks; {what}")
+
+
+def _units(time_unit: str, xy_unit: str) -> dict[str, str]:
+    """Provenance of the units a table was read in (nothing for the defaults, as before)."""
+    return {"units": f"t {time_unit}, x/y {xy_unit}"} if (time_unit, xy_unit) != ("s", "m") else {}
+
+
+def read(path: str | Path, fmt: str, hz: float | None = None, time_unit: str = "s", xy_unit: str = "m"
+         ) -> Dataset:
+    """Every track of a tracks table (or folder) or of AV2 scenarios, unfiltered; DataError on bad input.
+    time_unit and xy_unit: of a table's t and x, y columns (tracks.TIME_UNITS, tracks.XY_UNITS)."""
     root = Path(path)
     if fmt == "tracks":
-        found, files, has_class = tracks.load_tracks(root, TableConfig(hz=hz))
+        found, files, has_class = tracks.load_tracks(root, TableConfig(hz=hz, time_unit=time_unit,
+                                                                       xy_unit=xy_unit))
         return Dataset("tracks", root, found, files, has_class)
+    _units_apply(fmt, time_unit, xy_unit)
     if hz is not None:
         raise SynthtrajError("--hz applies to --format tracks (a timestep column); AV2 is 10 Hz")
     pairs = av2.scenario_files(root)
@@ -164,6 +179,8 @@ def fit_tracks(
     split: str | None = None,
     filters: Filters = Filters(),
     hz: float | None = None,
+    time_unit: str = "s",
+    xy_unit: str = "m",
 ) -> tuple[list[np.ndarray], dict[str, str], dict[str, str]]:
     """(tracks (T, 2) metres at 10 Hz, sources {file: sha256}, provenance) to fit a chain on."""
     filters.validate()
@@ -172,6 +189,7 @@ def fit_tracks(
     if fmt == "kitti":
         if filters.focal_only or hz is not None:
             raise SynthtrajError("--focal-only and --hz do not apply to --format kitti")
+        _units_apply(fmt, time_unit, xy_unit)
         split = split or "train"
         found = kitti.load_tracks(path, split, kitti.resolve_classes(classes))
         if not found:
@@ -182,7 +200,7 @@ def fit_tracks(
             provenance.update(min_speed=f"{filters.min_speed:g}", still_time=f"{filters.still_time:g}")
         return [t.xy for t in found], kitti.source_hashes(path), provenance
     _not_kitti(fmt, split, filters)
-    ds = read(path, fmt, hz)
+    ds = read(path, fmt, hz, time_unit, xy_unit)
     if not ds.has_class and filters.classes is None:
         classes = "all"  # a table without a class column: every track
     elif not ds.has_class:
@@ -205,6 +223,7 @@ def fit_tracks(
     }
     if fmt == "tracks":
         provenance["hz"] = "t in seconds" if hz is None else f"{hz:g}"
+        provenance.update(_units(time_unit, xy_unit))
     if filters.focal_only:
         provenance["focal_only"] = "true"
     return [t.xy for t in found], sha256_files(ds.files, ds.root), provenance
@@ -296,12 +315,15 @@ def plan_convert(
     no_map: bool = False,
     crossings: str = "road",
     val_drives: tuple[int, ...] = (),
+    time_unit: str = "s",
+    xy_unit: str = "m",
 ) -> ConvertPlan:
     """Read and check everything `convert` needs (tracks, maps) before anything is written; `val_drives`
     (kitti) are train drives held out: split train leaves them out, split val is them alone."""
     filters.validate()
     fmt = detect(path) if fmt == "auto" else fmt
     if fmt == "kitti":
+        _units_apply(fmt, time_unit, xy_unit)
         if filters != Filters() or hz is not None or no_map or name not in (None, "kitti"):
             raise SynthtrajError(
                 "--classes, --min-speed, --focal-only, --hz, --no-map and --name apply to "
@@ -323,7 +345,7 @@ def plan_convert(
         raise SynthtrajError(f"--protocol must be one of {', '.join(kitti.PROTOCOLS)}, got {protocol!r}")
     if crossings not in av2.CROSSINGS:
         raise SynthtrajError(f"--crossings must be road or label, got {crossings!r}")
-    ds = read(path, fmt, hz)
+    ds = read(path, fmt, hz, time_unit, xy_unit)
     classes = filters.classes or "all"
     if not ds.has_class and classes != "all":
         raise DataError(f"{ds.files[0]}: --classes {classes} needs a class column (or object_type)")
@@ -416,6 +438,7 @@ def plan_convert(
             "still_time": filters.still_time,
             "focal_only": filters.focal_only,
         },
+        **_units(time_unit, xy_unit),
         "sources_sha256": sha256_files(files, ds.root),
         "synthtraj_version": __version__,
     }

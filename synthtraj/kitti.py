@@ -24,7 +24,8 @@ import cv2
 import numpy as np
 
 from synthtraj.errors import KittiError
-from synthtraj.geometry import FUTURE_LEN, PAST_LEN, canonical_transform, crop_map, to_canonical
+from synthtraj.geometry import FPS, FUTURE_LEN, PAST_LEN, canonical_transform, crop_map, to_canonical
+from synthtraj.safety import loads_json
 
 TRAIN_DRIVES = (5, 9, 11, 13, 14, 17, 27, 28, 48, 51, 56, 57, 59, 60, 84, 91)
 TEST_DRIVES = (1, 2, 15, 18, 29, 32, 52, 70)
@@ -33,6 +34,8 @@ PROTOCOLS = ("mantra", "clean")
 VEHICLES = ("Car", "Van", "Truck")
 JSON_NAME = "kitti_dataset.json"
 STATIONARY_VAR = 0.1  # m^2: MANTRA zeroes a past whose x and y variances are both below this
+MAX_COORD = 1e5  # m: a point beyond 100 km of its drive's origin is no drive's (the real file's: 765 m)
+MAX_SPEED = 100.0  # m/s between two points (the real file's fastest step: 54 m/s)
 
 
 @dataclass(frozen=True)
@@ -97,8 +100,10 @@ def _drives(split: str, val_drives: tuple[int, ...] = ()) -> tuple[int, ...]:
 def _read_json(path: Path) -> dict:
     try:
         with open(path, "rb") as f:
-            data = json.load(f)
+            data = loads_json(f.read())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise KittiError(f"{path}: malformed JSON ({e})") from None
+    except ValueError as e:  # nested too deeply
         raise KittiError(f"{path}: malformed JSON ({e})") from None
     except OSError as e:
         raise KittiError(f"{path}: cannot read ({e.strerror})") from None
@@ -126,6 +131,15 @@ def _parse_track(path: Path, vkey: str, tkey: str, rec) -> tuple[str, np.ndarray
         raise KittiError(f"{where}: empty trajectory")
     if not np.isfinite(xy).all():
         raise KittiError(f"{where}: trajectory holds NaN or inf")
+    if (np.abs(xy) > MAX_COORD).any():
+        i, j = np.argwhere(np.abs(xy) > MAX_COORD)[0]
+        raise KittiError(f"{where}: trajectory point {i}: {'xy'[j]} = {xy[i, j]:.4g} m is beyond "
+                         f"{MAX_COORD / 1000:g} km of the drive's origin (coordinates in metres?)")
+    speed = np.linalg.norm(np.diff(xy, axis=0), axis=1) * FPS
+    if (speed > MAX_SPEED).any():
+        i = int(np.argmax(speed > MAX_SPEED))
+        raise KittiError(f"{where}: trajectory point {i + 1}: {speed[i]:.4g} m/s from the point before, not "
+                         f"vehicle motion (at most {MAX_SPEED:g} m/s; KITTI is metres at 10 Hz)")
     return str(rec.get("cls", "")), np.ascontiguousarray(xy)
 
 

@@ -1,11 +1,16 @@
 """Adapter for a generic track table (CSV or Parquet, one row per observation) and its optional label maps.
 
 Columns (aliases in brackets, for common exports): `scene` [scenario_id] (optional: the file's stem),
-`track_id`, `t` seconds or `timestep` [frame] counted at `--hz`, `x` [position_x] and `y` [position_y] in
-metres, and an optional `class` [object_type]. Rows of one (scene, track_id) must have strictly increasing
-times in file order; tracks keep the order of their first row. A step longer than `max_gap` seconds (default
-1.5 x the track's median step) splits a track into pieces `ID`, `ID#1`, ...; pieces off the 10 Hz grid are
-resampled to 10 Hz by linear interpolation (pieces already on it are kept as read).
+`track_id`, `t` seconds (`--time-unit` ms/us/ns; a Parquet timestamp or duration column in its own unit) or
+`timestep` [frame] counted at `--hz`, `x` [position_x] and `y` [position_y] in metres (`--xy-unit` cm/mm),
+and an optional `class` [object_type]. Rows of one (scene, track_id) must have strictly increasing times in
+file order; tracks keep the order of their first row. A step longer than `max_gap` seconds (default 1.5 x the
+track's median step, at most MAX_STEP) splits a track into pieces `ID`, `ID#1`, ...; pieces off the 10 Hz grid
+are resampled to 10 Hz by linear interpolation (pieces already on it are kept as read).
+
+Values that are no vehicle motion are refused naming the file, column, row and likely cause: NaN or inf, a
+median time step outside MIN_STEP..MAX_STEP (a unit), |x| or |y| beyond MAX_COORD, a step faster than
+MAX_SPEED, more than MAX_POINTS resampled points (counted before they are allocated).
 
 Maps (optional, for `convert`): `maps/<scene>.png` beside the table, an 8-bit single-channel label image, and
 `maps/<scene>.json`: {"origin": [x, y] metres, "resolution": metres per pixel, "shape": [rows, cols],
@@ -17,7 +22,6 @@ sidewalk and every other value background (the KITTI maps' convention).
 from __future__ import annotations
 
 import csv
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,6 +31,7 @@ import numpy as np
 from synthtraj.errors import DataError
 from synthtraj.geometry import FPS, MAP_RES, MAP_SIZE, rotation
 from synthtraj.kitti import Track
+from synthtraj.safety import loads_json
 
 ALIASES = {  # canonical column -> accepted names, first match wins
     "scene": ("scene", "scenario_id"),
@@ -41,6 +46,13 @@ LABELS = {"background": 0, "road": 1, "sidewalk": 2}
 DEFAULT_LABELS = {1: "road", 2: "sidewalk"}
 SUFFIXES = (".csv", ".parquet")
 GRID_TOL = 1e-3  # a time within 0.1 ms of a 10 Hz tick is on the grid
+TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}  # --time-unit: seconds per unit
+XY_UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}  # --xy-unit: metres per unit
+MAX_COORD = 1e5  # m: |x| or |y| beyond 100 km of the frame's origin is no city's
+MAX_SPEED = 100.0  # m/s between two rows of a track (360 km/h); KITTI's fastest step is 54 m/s
+MIN_STEP, MAX_STEP = 1e-3, 5.0  # s: a table's median time step (1000 Hz .. 0.2 Hz); the longest interpolated
+MAX_POINTS = 10**8  # 10 Hz points resampled from one table (1.6 GB of float64 x, y), counted first
+CSV_FIELD_MAX = 1 << 17  # characters: the csv module's field limit (128 KiB)
 
 
 def read_columns(path: Path) -> dict[str, np.ndarray]:
@@ -59,7 +71,14 @@ def read_columns(path: Path) -> dict[str, np.ndarray]:
         return {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
     try:
         with open(path, newline="", encoding="utf-8") as f:
-            rows = list(csv.reader(f))
+            reader = csv.reader(f)
+            try:
+                rows = list(reader)
+            except csv.Error as e:
+                raise DataError(
+                    f"{path}: line {reader.line_num}: unreadable CSV ({e}; a field may hold at most "
+                    f"{CSV_FIELD_MAX} characters): not a track table?"
+                ) from None
     except (OSError, UnicodeDecodeError) as e:
         raise DataError(f"{path}: cannot read ({getattr(e, 'strerror', None) or e})") from None
     if not rows:
@@ -119,11 +138,101 @@ def _floats(path: Path, raw_name: str, col: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class TableConfig:
-    """How a table's times are read: hz for a timestep column; max_gap seconds (None: 1.5 x the track's
-    median step)."""
+    """How a table's values are read: hz for a timestep column; max_gap seconds (None: 1.5 x the track's
+    median step, at most MAX_STEP); time_unit of a numeric t column and xy_unit of x, y (TIME_UNITS,
+    XY_UNITS); av2: the values are an AV2 scenario's (10 Hz ticks, metres), so no unit option applies."""
 
     hz: float | None = None
     max_gap: float | None = None
+    time_unit: str = "s"
+    xy_unit: str = "m"
+    av2: bool = False
+
+    def validate(self) -> None:
+        if self.time_unit not in TIME_UNITS:
+            raise DataError(f"--time-unit must be one of {', '.join(TIME_UNITS)}, got {self.time_unit!r}")
+        if self.xy_unit not in XY_UNITS:
+            raise DataError(f"--xy-unit must be one of {', '.join(XY_UNITS)}, got {self.xy_unit!r}")
+
+
+def _seconds(path: Path, raw: dict, cols: dict, config: TableConfig) -> tuple[np.ndarray, str]:
+    """(R,) times in seconds from the t or timestep column and the column's name. A Parquet timestamp or
+    duration column carries its own unit; a numeric t is in `config.time_unit`. Times in a unit finer than
+    seconds are counted from a whole second before the first, so epoch times keep their precision."""
+    if "timestep" in cols:
+        name = _name(raw, "timestep")
+        if config.hz is None:
+            raise DataError(f"{path}: column {name} counts ticks; give --hz (ticks per second)")
+        if config.time_unit != "s":
+            raise DataError(f"{path}: --time-unit applies to a t column; column {name} counts ticks at --hz")
+        return _floats(path, name, cols["timestep"]) / config.hz, name
+    if config.hz is not None:
+        raise DataError(f"{path}: mixed units: --hz {config.hz:g} given but column t is in seconds")
+    col = cols["t"]
+    if col.dtype.kind in "mM":  # Parquet timestamp / duration: numpy datetime64 / timedelta64
+        if config.time_unit != "s":
+            raise DataError(f"{path}: column t is a timestamp/duration with its own unit; drop --time-unit")
+        if np.isnat(col).any():
+            raise DataError(f"{path}: row {np.flatnonzero(np.isnat(col))[0] + 1}, column t: a null time")
+        unit, count = np.datetime_data(col.dtype)
+        seconds = count * float(np.timedelta64(1, unit) / np.timedelta64(1, "s"))  # seconds per unit
+        ticks = col.view(np.int64)
+    else:
+        ticks, seconds = _floats(path, "t", col), TIME_UNITS[config.time_unit]
+    if seconds >= 1:  # seconds or coarser: no precision to keep
+        return ticks * seconds if seconds != 1 else ticks, "t"
+    per_second = round(1 / seconds)
+    base = (ticks.min() // per_second) * per_second
+    return (ticks - base).astype(np.float64) / per_second, "t"
+
+
+def _unit_hint(path: Path, name: str, median: float, config: TableConfig) -> str:
+    """The error for a table whose median time step `median` s is outside MIN_STEP..MAX_STEP, with the unit
+    that would make it 0.1 s-like."""
+    where = f"{path}: column {name}: the median time step of a track is {median:.3g} s"
+    if config.av2:
+        return f"{where}, not an AV2 scenario's 0.1 s (timestep counts 10 Hz ticks)"
+    if name != "t":
+        return f"{where}, not vehicle tracking ({MIN_STEP:g}..{MAX_STEP:g} s): is --hz {config.hz:g} right?"
+    raw = median / TIME_UNITS[config.time_unit]
+    unit = min(TIME_UNITS, key=lambda u: abs(np.log10(raw * TIME_UNITS[u] / 0.1)))
+    return (f"{where}, not vehicle tracking ({MIN_STEP:g}..{MAX_STEP:g} s): times in {unit}? "
+            f"give --time-unit {unit} (a Parquet timestamp/duration column carries its own unit)")
+
+
+def _check_xy(path: Path, raw: dict, xy: np.ndarray, config: TableConfig) -> None:
+    """Refuse coordinates beyond MAX_COORD metres, naming the row and column and the likely cause."""
+    far = np.abs(xy) > MAX_COORD
+    if far.any():
+        row, j = np.argwhere(far)[0]
+        cause = ("not an AV2 city frame" if config.av2 else
+                 "coordinates in cm or mm (give --xy-unit), or a global frame such as UTM (subtract a local "
+                 "origin first)?")
+        raise DataError(
+            f"{path}: row {row + 1}, column {_name(raw, 'xy'[j])}: {xy[row, j]:.4g} m is beyond "
+            f"{MAX_COORD / 1000:g} km of the origin: {cause}"
+        )
+
+
+def _check_speed(path: Path, raw: dict, rows: np.ndarray, t: np.ndarray, xy: np.ndarray, max_gap: float,
+                 config: TableConfig) -> None:
+    """Refuse a step of one track (rows (N,) of the file in time order, t (N,) s, xy (N, 2) m) faster than
+    MAX_SPEED m/s; steps over a gap (longer than max_gap s, where the track is split) do not count."""
+    dt = np.diff(t)
+    speed = np.linalg.norm(np.diff(xy, axis=0), axis=1) / dt
+    fast = np.flatnonzero((speed > MAX_SPEED) & (dt <= max_gap))
+    if not len(fast):
+        return
+    i = fast[0]
+    if np.median(speed[dt <= max_gap]) > MAX_SPEED:
+        cause = ("not an AV2 scenario (metres at 10 Hz)" if config.av2 else
+                 "coordinates in cm or mm (give --xy-unit) or times in ms or finer (give --time-unit)?")
+    else:
+        cause = "a tracker glitch, or two objects under one track id?"
+    raise DataError(
+        f"{path}: row {rows[i + 1] + 1}, columns {_name(raw, 'x')}, {_name(raw, 'y')}: {speed[i]:.4g} m/s "
+        f"from the row before, not vehicle motion (at most {MAX_SPEED:g} m/s): {cause}"
+    )
 
 
 def table_tracks(
@@ -132,22 +241,19 @@ def table_tracks(
     config: TableConfig = TableConfig(),
     default_scene: str | None = None,
 ) -> list[Track]:
-    """Tracks of one table, 10 Hz, in order of their first row; DataError naming the file, column and row."""
+    """Tracks of one table, 10 Hz, in order of their first row; DataError naming the file, column and row,
+    also for values that are not plausible vehicle motion (units, speeds, far coordinates, a resampling
+    that would not fit in memory)."""
+    config.validate()
     cols = resolve(path, raw)
-    if "timestep" in cols:
-        if config.hz is None:
-            raise DataError(
-                f"{path}: column {_name(raw, 'timestep')} counts ticks; give --hz (ticks per second)"
-            )
-        t = _floats(path, _name(raw, "timestep"), cols["timestep"]) / config.hz
-    else:
-        if config.hz is not None:
-            raise DataError(f"{path}: mixed units: --hz {config.hz:g} given but column t is in seconds")
-        t = _floats(path, "t", cols["t"])
+    t, time_name = _seconds(path, raw, cols, config)
+    scale = XY_UNITS[config.xy_unit]
     xy = np.stack([_floats(path, _name(raw, "x"), cols["x"]), _floats(path, _name(raw, "y"), cols["y"])], 1)
+    xy = xy * scale if scale != 1 else xy
     n = len(t)
     if n == 0:
         raise DataError(f"{path}: no rows")
+    _check_xy(path, raw, xy, config)
     scene = cols["scene"].astype(str) if "scene" in cols else np.full(n, default_scene or path.stem)
     track = cols["track_id"].astype(str)
     cls = cols["class"].astype(str) if "class" in cols else np.full(n, "")
@@ -167,21 +273,40 @@ def table_tracks(
             f"{path}: row {row + 1}: {what} (track, t): track {track[row]!r} of scene "
             f"{scene[row]!r} at t = {t[row]:g} s follows t = {t[order[bad[0]]]:g} s"
         )
+    if same.any() and not MIN_STEP <= np.median(dt[same]) <= MAX_STEP:
+        raise DataError(_unit_hint(path, time_name, float(np.median(dt[same])), config))
     starts = np.flatnonzero(np.concatenate([[True], ~same]))
     ends = np.append(starts[1:], n)
-    out = []
+    pieces = []  # (scene, name, cls, t (P,), xy (P, 2)) of every piece between gaps
     for a, b in zip(starts, ends):
         rows = order[a:b]
         tt, pts = t[rows], xy[rows]
         steps = np.diff(tt)
-        max_gap = config.max_gap or (1.5 * float(np.median(steps)) if len(steps) else 1.5 / FPS)
+        default_gap = min(1.5 * float(np.median(steps)), MAX_STEP) if len(steps) else 1.5 / FPS
+        max_gap = config.max_gap or default_gap
+        _check_speed(path, raw, rows, tt, pts, max_gap, config)
         cut = np.flatnonzero(steps > max_gap) + 1
         for k, (ta, pa) in enumerate(zip(np.split(tt, cut), np.split(pts, cut))):
-            res = resample(ta, pa)
-            if len(res):
-                name = str(track[rows[0]]) if k == 0 else f"{track[rows[0]]}#{k}"
-                out.append(Track(str(scene[rows[0]]), name, str(cls[rows[0]]), res))
+            name = str(track[rows[0]]) if k == 0 else f"{track[rows[0]]}#{k}"
+            pieces.append((str(scene[rows[0]]), name, str(cls[rows[0]]), ta, pa))
+    points = sum(grid_size(p[3]) for p in pieces)
+    if points > MAX_POINTS:
+        raise DataError(
+            f"{path}: column {time_name}: resampling to {FPS:g} Hz would make {points:.3g} points "
+            f"({points * 16 / 2**30:.3g} GiB) from {n} rows: are the times in seconds?"
+        )
+    out = []
+    for sc, name, c, ta, pa in pieces:
+        res = resample(ta, pa)
+        if len(res):
+            out.append(Track(sc, name, c, res))
     return out
+
+
+def grid_size(t: np.ndarray) -> int:
+    """Points `resample` gives for times t (T,) seconds, counted before anything is allocated."""
+    k = t * FPS
+    return max(int(np.floor(k[-1] + GRID_TOL) - np.ceil(k[0] - GRID_TOL)) + 1, 0)
 
 
 def resample(t: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -265,8 +390,8 @@ def load_map(maps_dir: Path, scene: str) -> WorldMap:
         if not p.is_file():
             raise DataError(f"{p}: map of scene {scene!r} missing (or pass --no-map)")
     try:
-        meta = json.loads(side.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        meta = loads_json(side.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:  # also JSONDecodeError, UnicodeDecodeError
         raise DataError(f"{side}: unreadable sidecar ({e})") from None
     try:
         origin = tuple(float(v) for v in meta["origin"])
