@@ -521,7 +521,8 @@ class MarkovChain:
             msg = str(e)
             raise ChainError(msg if msg.startswith(f"{path}:") else f"{path}: corrupt chain file ({msg})") from None
         except (OSError, ValueError, KeyError, IndexError, TypeError, EOFError, MemoryError, OverflowError,
-                NotImplementedError, RecursionError, struct.error, zlib.error, zipfile.BadZipFile) as e:
+                RuntimeError, struct.error, zlib.error, zipfile.BadZipFile) as e:  # RuntimeError: zipfile's
+            # "encrypted" flag and unknown compression methods (NotImplementedError), too deep JSON
             reason = " ".join(str(e).split())  # one line
             raise ChainError(
                 f"{path}: truncated or corrupt chain file ({type(e).__name__}: {reason})") from None

@@ -276,6 +276,27 @@ def test_chain_bit_flip_sweep(small_chain, tmp_path):
     assert outcome["refused"] >= 300, outcome  # the zip CRC and the content digest catch nearly all
 
 
+def test_chain_zip_header_damage(small_chain, tmp_path):
+    """Every member's zip headers: the "encrypted" flag (RuntimeError in zipfile), an unknown compression method
+    (NotImplementedError) and a flipped deflate byte (zlib.error) are each one ChainError line."""
+    import zipfile
+
+    data = small_chain.read_bytes()
+    ref = MarkovChain.load(small_chain)
+    with zipfile.ZipFile(small_chain) as z:
+        local = [i.header_offset for i in z.infolist()]
+    central = [i for i in range(len(data)) if data.startswith(b"PK\x01\x02", i)]
+    f = tmp_path / "zip.npz"
+    edits = [(o + 6, 0x01) for o in local] + [(o + 8, 0x60) for o in local]  # flag bit 0; method 8 -> 104
+    edits += [(o + 8, 0x01) for o in central] + [(o + 10, 0x60) for o in central]
+    edits += [(o + 40, 0x04) for o in local]  # inside the name or the deflate stream
+    for pos, mask in edits:
+        b = bytearray(data)
+        b[pos] ^= mask
+        f.write_bytes(bytes(b))
+        assert _loads_same_or_one_line(f, ref) in ("refused", "identical")
+
+
 def test_chain_truncation_and_damage_one_line_through_the_cli(small_chain, tmp_path):
     data = small_chain.read_bytes()
     f = tmp_path / "cut.npz"
