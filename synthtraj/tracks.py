@@ -50,7 +50,7 @@ TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}  # --time-unit: seco
 XY_UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}  # --xy-unit: metres per unit
 MAX_COORD = 1e5  # m: |x| or |y| beyond 100 km of the frame's origin is no city's
 MAX_SPEED = 100.0  # m/s between two rows of a track (360 km/h); KITTI's fastest step is 54 m/s
-MIN_STEP, MAX_STEP = 1e-3, 5.0  # s: a table's median time step (1000 Hz .. 0.2 Hz); the longest interpolated
+MIN_STEP, MAX_STEP = 1e-3, 2.0  # s: a table's median time step (1000 Hz .. 0.5 Hz); the longest interpolated
 MAX_POINTS = 10**8  # 10 Hz points resampled from one table (1.6 GB of float64 x, y), counted first
 CSV_FIELD_MAX = 1 << 17  # characters: the csv module's field limit (128 KiB)
 
@@ -165,6 +165,8 @@ def _seconds(path: Path, raw: dict, cols: dict, config: TableConfig) -> tuple[np
             raise DataError(f"{path}: column {name} counts ticks; give --hz (ticks per second)")
         if config.time_unit != "s":
             raise DataError(f"{path}: --time-unit applies to a t column; column {name} counts ticks at --hz")
+        if cols["timestep"].dtype.kind in "mM":
+            raise DataError(f"{path}: column {name} holds timestamps, not ticks; name it t")
         return _floats(path, name, cols["timestep"]) / config.hz, name
     if config.hz is not None:
         raise DataError(f"{path}: mixed units: --hz {config.hz:g} given but column t is in seconds")
@@ -196,6 +198,8 @@ def _unit_hint(path: Path, name: str, median: float, config: TableConfig) -> str
         return f"{where}, not vehicle tracking ({MIN_STEP:g}..{MAX_STEP:g} s): is --hz {config.hz:g} right?"
     raw = median / TIME_UNITS[config.time_unit]
     unit = min(TIME_UNITS, key=lambda u: abs(np.log10(raw * TIME_UNITS[u] / 0.1)))
+    if unit == config.time_unit:
+        return f"{where}, not vehicle tracking ({MIN_STEP:g}..{MAX_STEP:g} s between a track's rows)"
     return (f"{where}, not vehicle tracking ({MIN_STEP:g}..{MAX_STEP:g} s): times in {unit}? "
             f"give --time-unit {unit} (a Parquet timestamp/duration column carries its own unit)")
 
