@@ -47,7 +47,7 @@ DEFAULT_LABELS = {1: "road", 2: "sidewalk"}
 SUFFIXES = (".csv", ".parquet")
 GRID_TOL = 1e-3  # a time within 0.1 ms of a 10 Hz tick is on the grid
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}  # --time-unit: seconds per unit
-XY_UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}  # --xy-unit: metres per unit
+XY_UNITS = {"m": 1.0, "cm": 100.0, "mm": 1000.0}  # --xy-unit: units per metre (divided by: exact)
 MAX_COORD = 1e5  # m: |x| or |y| beyond 100 km of the frame's origin is no city's
 MAX_SPEED = 100.0  # m/s between two rows of a track (360 km/h); KITTI's fastest step is 54 m/s
 MIN_STEP, MAX_STEP = 1e-3, 2.0  # s: a table's median time step (1000 Hz .. 0.5 Hz); the longest interpolated
@@ -251,9 +251,9 @@ def table_tracks(
     config.validate()
     cols = resolve(path, raw)
     t, time_name = _seconds(path, raw, cols, config)
-    scale = XY_UNITS[config.xy_unit]
+    per_metre = XY_UNITS[config.xy_unit]
     xy = np.stack([_floats(path, _name(raw, "x"), cols["x"]), _floats(path, _name(raw, "y"), cols["y"])], 1)
-    xy = xy * scale if scale != 1 else xy
+    xy = xy / per_metre if per_metre != 1 else xy
     n = len(t)
     if n == 0:
         raise DataError(f"{path}: no rows")
