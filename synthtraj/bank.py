@@ -31,8 +31,6 @@ KEEP_CANDIDATES = 4  # keep_speed: a join takes the one of this many fitting sta
 GO_STILL = 0.1  # m/step (1 m/s, the chain's still steps): a vehicle this slow throughout stands
 GO_STEPS, GO_DISTANCE = 40, 5.0  # a pull-away start travels more than GO_DISTANCE m in GO_STEPS steps (4 s)
 GO_MOVING, GO_STOP = 0.2, 0.05  # m/step (2 and 0.5 m/s, compare's moving and stopped): once moving, no stop
-SMOOTH_KEEP = 3  # steps: smooth_speeds keeps the speed changes shorter than this (the step-to-step jitter)
-SLOW_JITTER_SPEED = 0.5  # m/step (5 m/s): smooth_speeds' slow_jitter scale rises linearly to 1 at this speed
 
 
 @dataclass
@@ -54,6 +52,7 @@ class TrajectoryBank:
     go: np.ndarray  # (G,) int64 rows of starts where a standing vehicle pulls away (GO_STEPS), by go_speed
     go_speed: np.ndarray  # (G,) float64 ascending: speed (m/step) of the step before each of them
     arc: np.ndarray  # (B, L+1) float64 metres travelled to point t (mean speeds of any stretch)
+    smooth: int  # steps of the moving mean that smooths motion cut from the bank (the chain's noise window)
 
 
 _BANKS: dict[tuple, TrajectoryBank] = {}
@@ -79,20 +78,15 @@ def moving_mean(x: np.ndarray, window: int) -> np.ndarray:
     return (c[:, window:window + n] - c[:, :n]) / window
 
 
-def smooth_speeds(speed: np.ndarray, window: int, keep: int = SMOOTH_KEEP, slow_jitter: float = 1.0) -> np.ndarray:
-    """Step speeds (n, L) m/step with the changes between `keep` and `window` steps long averaged out: the
-    `window`-step moving mean plus what the `keep`-step moving mean leaves (the step-to-step jitter, which the
-    chain shares with KITTI's tracked steps), never below 0. A spliced vehicle's speed changes from one chain
-    piece to the next undo themselves within a second (compare's speed_persistence 0.20 against KITTI's 0.78);
-    averaged over seconds they become trends that last. The jitter is scaled by `slow_jitter` where the mean
-    stands still, rising linearly to 1 at SLOW_JITTER_SPEED: the chain's slow steps jitter twice as much as
-    KITTI's (per-step acceleration at 1-5 m/s, p20-p80 -6.0..7.2 against -2.7..3.1 m/s^2). window <= keep:
-    unchanged."""
-    if window <= keep:
-        return speed
-    mean = moving_mean(speed, window)
-    scale = slow_jitter + (1.0 - slow_jitter) * np.minimum(mean / SLOW_JITTER_SPEED, 1.0)
-    return np.maximum(mean + scale * (speed - moving_mean(speed, keep)), 0.0)
+def smooth_motion(speed: np.ndarray, heading: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Step speeds (n, L) m/step and headings (n, L) radians of spliced chain motion, each a centred
+    `window`-step moving mean (headings unwrapped first): the smooth motion the tracker noise goes onto, as
+    smooth as the real paths it was measured around (chain.tracker_noise). A spliced vehicle's speed changes
+    from one chain piece to the next undo themselves within a second (compare's speed_persistence 0.20
+    against KITTI's 0.78); averaged over seconds they become trends that last. window <= 1: unchanged."""
+    if window <= 1:
+        return speed, heading
+    return moving_mean(speed, window), moving_mean(np.unwrap(heading, axis=1), window)
 
 
 def make_bank(chain: MarkovChain, seed: int, size: int, steps: int) -> TrajectoryBank:
@@ -131,7 +125,7 @@ def make_bank(chain: MarkovChain, seed: int, size: int, steps: int) -> Trajector
     go = go[np.argsort(speed[b[go], t[go] - 1], kind="stable")]
     bank = TrajectoryBank(xy, heading, speed, np.clip(back, 0, steps), np.clip(ahead, 0, steps),
                           np.stack([b, t], axis=1), k[order], edges, bin_start, mean[by_speed], by_speed, go,
-                          speed[b[go], t[go] - 1], arc)
+                          speed[b[go], t[go] - 1], arc, chain.noise.window)
     _BANKS.clear()  # one run at a time per process
     _BANKS[key] = bank
     return bank

@@ -32,14 +32,18 @@ from sklearn.cluster import KMeans
 from synthtraj import __version__
 from synthtraj.errors import ChainError
 from synthtraj.files import atomic_write
-from synthtraj.geometry import FUTURE_LEN, PAST_LEN, from_offsets, normals, wrap_degrees
+from synthtraj.geometry import FUTURE_LEN, PAST_LEN, from_offsets, wrap_degrees
 from synthtraj.options import CLUSTERS, MAX_CLUSTERS
 from synthtraj.safety import loads_json
 
-FORMAT_VERSION = 4  # the .npz layout written by MarkovChain.save (2: initial-state weights, 3: jitter,
-#   4: window speeds)
-READ_VERSIONS = (2, 3, 4)  # 2: no jitter bank, 3: no window speeds
-JITTER_SMOOTH = 3  # points of the moving average a track's lateral jitter is measured against
+FORMAT_VERSION = 5  # the .npz layout written by MarkovChain.save (2: initial-state weights, 3: jitter,
+#   4: window speeds, 5: the tracker-noise model replaces the jitter bank)
+READ_VERSIONS = (5,)  # older files hold no tracker-noise model: refit them
+NOISE_SMOOTH = 31  # points (3.1 s) of the moving average a track's tracker noise is measured around
+NOISE_STANDING, NOISE_FAST = 0.05, 0.5  # m/step (0.5 and 5 m/s): edges of the three noise regimes (fixed)
+NOISE_MAX_POINTS = 60_000  # most track points the noise model keeps (~1 MB in the file; KITTI train: 29k)
+NOISE_NEAREST = 32  # a sample's noise window is one of this many real windows of closest speed in its regime
+HELD = 1e-3  # m/step: a smoothed step shorter than this has no direction of its own (held_headings)
 WINDOW = PAST_LEN + FUTURE_LEN  # points of a sample; chain walks start where real windows of this length start
 DEFAULT_CHAIN_PATH = Path(__file__).parent / "data" / "default_chain.npz"
 
@@ -162,29 +166,9 @@ def split_at(seq: np.ndarray, cut: np.ndarray) -> list[np.ndarray]:
     return [p[1:] if k else p for k, p in enumerate(np.split(seq, np.flatnonzero(cut)))]
 
 
-def lateral_jitter(tracks: list[np.ndarray], still: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
-    """The tracker's sideways jitter of real tracks, to put back onto synthetic ones (samples.add_jitter):
-    each point's offset from the track's 3-point moving average, across the averaged track's direction (m),
-    0 where that averaged step is shorter than `still` m (no direction). Returns the values of every track
-    of at least WINDOW points, concatenated (P,) float32, and the start (W,) int32 in them of each window of
-    WINDOW consecutive points of one track (a synthetic sample draws one)."""
-    values, starts, pos = [], [], 0
-    for xy in tracks:
-        xy = np.asarray(xy, dtype=np.float64)
-        if len(xy) < WINDOW:
-            continue
-        mean = _moving_average(xy, JITTER_SMOOTH, "reflect")
-        values.append(((xy - mean) * normals(mean, still)).sum(axis=1))  # across the averaged direction
-        starts.append(pos + np.arange(len(xy) - WINDOW + 1))
-        pos += len(xy)
-    if not values:
-        return np.zeros(0, np.float32), np.zeros(0, np.int32)
-    return np.concatenate(values).astype(np.float32), np.concatenate(starts).astype(np.int32)
-
-
 def window_speeds(tracks: list[np.ndarray], config: ChainConfig) -> np.ndarray:
-    """The mean step length (m/step) of every window of WINDOW consecutive points of the tracks (the windows
-    of lateral_jitter, in its order), with steps measured as the chain's offsets are (track_offsets: still
+    """The mean step length (m/step) of every window of WINDOW consecutive points of the tracks (in their
+    order), with steps measured as the chain's offsets are (track_offsets: still
     steps at their smoothed length): (W,) float32. A run picks its samples' motion so that their speeds follow
     this distribution (bank.first_starts), not the chain's long-run one, which drifts away from it."""
     out = []
@@ -197,6 +181,94 @@ def window_speeds(tracks: list[np.ndarray], config: ChainConfig) -> np.ndarray:
         k = WINDOW - 2  # offsets inside a window of WINDOW points
         out.append((c[k:] - c[:-k]) / k)  # (T - WINDOW + 1,)
     return np.concatenate(out).astype(np.float32) if out else np.zeros(0, np.float32)
+
+
+def held_headings(xy: np.ndarray, still: float = HELD) -> np.ndarray:
+    """Directions of travel (..., T) radians of paths (..., T, 2) metres by central differences; where the
+    local step is shorter than `still` m the last direction is held (before the first such step, the first
+    one; a path that never moves: 0, the +x axis)."""
+    d = np.empty_like(xy)
+    d[..., 1:-1, :] = (xy[..., 2:, :] - xy[..., :-2, :]) / 2.0
+    d[..., 0, :], d[..., -1, :] = xy[..., 1, :] - xy[..., 0, :], xy[..., -1, :] - xy[..., -2, :]
+    moving = np.hypot(d[..., 0], d[..., 1]) >= still  # (..., T)
+    t = xy.shape[-2]
+    idx = np.maximum.accumulate(np.where(moving, np.arange(t), -1), axis=-1)
+    idx = np.where(idx >= 0, idx, moving.argmax(axis=-1)[..., None])
+    angle = np.take_along_axis(np.arctan2(d[..., 1], d[..., 0]), idx, axis=-1)
+    return np.where(moving.any(axis=-1)[..., None], angle, 0.0)
+
+
+@dataclass
+class TrackerNoise:
+    """What real tracks do around their smoothed path, fitted by `tracker_noise`: the tracks' points and
+    their NOISE_SMOOTH-point moving average, and every window of WINDOW points in them with the mean speed
+    of its smoothed path. A window's residual sequence (`residuals`) is what a synthetic vehicle of about
+    its speed gets on its own smooth motion (samples.tracker_noise)."""
+
+    points: np.ndarray  # (P, 2) float32 metres: track points, each track's first point at the origin
+    smooth: np.ndarray  # (P, 2) float32 metres: their moving average (NOISE_SMOOTH points, odd reflection)
+    starts: np.ndarray  # (W,) int32: window w is points[starts[w] : starts[w] + WINDOW]
+    speed: np.ndarray  # (W,) float32 m/step: mean step length of each window's smoothed path
+    window: int = NOISE_SMOOTH  # points of that moving average; synthetic motion is smoothed alike
+    order: np.ndarray = field(init=False)  # (W,) windows by speed
+    edges: np.ndarray = field(init=False)  # (4,) rows of `order` where each regime starts, and W
+
+    def __post_init__(self) -> None:
+        self.order = np.argsort(self.speed, kind="stable")
+        self.edges = np.searchsorted(self.speed[self.order], [0.0, NOISE_STANDING, NOISE_FAST, np.inf])
+
+    def pick(self, speed: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """(n,) windows for smooth motions of mean speeds `speed` (n,) m/step: of the windows of the same
+        regime (standing < NOISE_STANDING <= slow < NOISE_FAST <= fast), one of the NOISE_NEAREST of closest
+        speed, chosen by uniforms u (n,); any regime's where that regime has no window."""
+        k = np.searchsorted([NOISE_STANDING, NOISE_FAST], speed, side="right")  # 0, 1, 2
+        lo, hi = self.edges[k], self.edges[k + 1]
+        empty = lo == hi
+        lo, hi = np.where(empty, 0, lo), np.where(empty, len(self.order), hi)
+        m = np.minimum(hi - lo, NOISE_NEAREST)
+        first = np.clip(np.searchsorted(self.speed[self.order], speed) - m // 2, lo, hi - m)
+        return self.order[first + np.minimum((u * m).astype(np.int64), m - 1)]
+
+    def residuals(self, w: np.ndarray) -> np.ndarray:
+        """(n, WINDOW, 2) [along, across] metres of windows w (n,): each point's offset from the smoothed path
+        in the frame of that path's direction (held_headings); for a standing window (its smoothed speed below
+        NOISE_STANDING) the offset from the window's mean point, in the frame of the direction at its present
+        (point PAST_LEN - 1): a standing vehicle's smooth path is a point, its tracker's still steps and jumps
+        the whole of its motion."""
+        rows = self.starts[w][:, None] + np.arange(WINDOW)
+        x, s = self.points[rows].astype(np.float64), self.smooth[rows].astype(np.float64)
+        phi = held_headings(s)  # (n, WINDOW)
+        standing = (self.speed[w] < NOISE_STANDING)[:, None]
+        r = np.where(standing[..., None], x - x.mean(axis=1, keepdims=True), x - s)
+        phi = np.where(standing, phi[:, PAST_LEN - 1 : PAST_LEN], phi)
+        c, sn = np.cos(phi), np.sin(phi)
+        return np.stack([c * r[..., 0] + sn * r[..., 1], c * r[..., 1] - sn * r[..., 0]], axis=-1)
+
+
+def tracker_noise(tracks: list[np.ndarray], seed: int = 0, window: int = NOISE_SMOOTH,
+                  max_points: int = NOISE_MAX_POINTS) -> TrackerNoise:
+    """The tracker-noise model of real tracks (each (T, 2) metres at 10 Hz): the tracks of at least WINDOW
+    points, all of them where they hold at most `max_points` points, else as many as fit of them in an order
+    shuffled by `seed`; their `window`-point moving averages, and the window starts and smoothed speeds."""
+    long = [np.asarray(t, dtype=np.float64) for t in tracks if len(t) >= WINDOW]
+    if sum(len(t) for t in long) > max_points:
+        long = [long[i] for i in np.random.default_rng(seed).permutation(len(long))]
+    pts, sm, starts, speed, pos = [], [], [], [], 0
+    for xy in long:
+        if pos + len(xy) > max_points:
+            continue
+        s = _moving_average(xy, window, "reflect")
+        c = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(s, axis=0).T))])
+        speed.append((c[WINDOW - 1 :] - c[: len(c) - WINDOW + 1]) / (WINDOW - 1))  # (T - WINDOW + 1,)
+        pts.append(xy - xy[0])
+        sm.append(s - xy[0])
+        starts.append(pos + np.arange(len(xy) - WINDOW + 1))
+        pos += len(xy)
+    if not pts:
+        z = np.zeros((0, 2), np.float32)
+        return TrackerNoise(z, z.copy(), np.zeros(0, np.int32), np.zeros(0, np.float32), window)
+    return TrackerNoise(np.concatenate(pts).astype(np.float32), np.concatenate(sm).astype(np.float32),
+                        np.concatenate(starts).astype(np.int32), np.concatenate(speed).astype(np.float32), window)
 
 
 def _features(off: np.ndarray, config: ChainConfig) -> np.ndarray:
@@ -227,8 +299,8 @@ class MarkovChain:
         unigram: np.ndarray,
         initial: np.ndarray,
         meta: dict,
-        jitter: tuple[np.ndarray, np.ndarray] | None = None,
-        speeds: np.ndarray | None = None,
+        noise: TrackerNoise,
+        speeds: np.ndarray,
     ) -> None:
         self.config = config
         self.centroids = centroids  # (C, 2) float64 [rho m, theta deg]
@@ -238,12 +310,8 @@ class MarkovChain:
         self.unigram = unigram  # (C,) int64 cluster frequencies, the last back-off
         self.initial = initial  # (S,) int64 weight of each order-N state as a walk's start (real window starts)
         self.meta = meta  # provenance: sources, counts, package version
-        # (P,) float32 lateral jitter of the real tracks (m) and (W,) int32 window starts in it; None in chain
-        # files before version 3 (lateral_jitter)
-        self.jitter = jitter
-        # (W,) float32 mean step length (m/step) of each of those real windows (window_speeds); None in chain
-        # files before version 4
-        self.window_speeds = speeds
+        self.noise = noise  # what real tracks do around their smoothed path (tracker_noise)
+        self.window_speeds = speeds  # (W,) float32 mean step length (m/step) of each real window (window_speeds)
         self.sha256 = self._digest()
 
     # ---------------------------------------------------------------- fit
@@ -351,10 +419,10 @@ class MarkovChain:
             "inertia": float(km.inertia_),
             "dead_end_states": dead_ends,
         }
-        jitter = lateral_jitter(tracks, config.still)
-        meta["jitter_windows"] = len(jitter[1])
+        noise = tracker_noise(tracks, config.seed)
+        meta["noise_windows"] = len(noise.starts)
         return cls(config, centroids, members, member_start, tables, unigram, initial.astype(np.int64), meta,
-                   jitter, window_speeds(tracks, config))
+                   noise, window_speeds(tracks, config))
 
     # ---------------------------------------------------------------- sample
     def sample(
@@ -443,10 +511,12 @@ class MarkovChain:
             rows, cols = np.nonzero(table.counts)
             arrays[f"states{k}"] = table.states.astype(np.int16)
             arrays[f"trans{k}"] = np.stack([rows, cols, table.counts[rows, cols]], axis=1).astype(np.int32)
-        if self.jitter is not None:  # absent from version 2 files, whose digest stays what it was
-            arrays["jitter"], arrays["jitter_starts"] = self.jitter[0].astype(np.float32), self.jitter[1].astype(np.int32)
-        if self.window_speeds is not None:  # absent from version 2 and 3 files
-            arrays["window_speeds"] = self.window_speeds.astype(np.float32)
+        arrays["window_speeds"] = self.window_speeds.astype(np.float32)
+        arrays["noise_points"] = self.noise.points.astype(np.float32)
+        arrays["noise_smooth"] = self.noise.smooth.astype(np.float32)
+        arrays["noise_starts"] = self.noise.starts.astype(np.int32)
+        arrays["noise_speed"] = self.noise.speed.astype(np.float32)
+        arrays["noise_window"] = np.int64(self.noise.window)
         return arrays
 
     def _digest(self) -> str:
@@ -466,10 +536,8 @@ class MarkovChain:
         if not path.parent.is_dir():
             raise ChainError(f"{path}: folder {path.parent} does not exist")
         meta = dict(self.meta, sha256=self.sha256)
-        # a chain read from an older file keeps its version (and its digest)
-        version = FORMAT_VERSION if self.window_speeds is not None else 3 if self.jitter is not None else 2
         buf = io.BytesIO()
-        np.savez_compressed(buf, version=np.int64(version), meta=np.array(json.dumps(meta)), **self._arrays())
+        np.savez_compressed(buf, version=np.int64(FORMAT_VERSION), meta=np.array(json.dumps(meta)), **self._arrays())
         try:  # never write a chain that load (inspect, generate) refuses
             type(self)._read(io.BytesIO(buf.getvalue()), path)
         except ChainError as e:
@@ -496,6 +564,9 @@ class MarkovChain:
                 if "version" not in z.files:
                     raise ChainError(f"{path}: not a synthtraj chain file (no version)")
                 version = int(z["version"])
+                if version in (2, 3, 4):
+                    raise ChainError(f"{path}: chain file version {version} holds no tracker-noise model; refit "
+                                     "it with synthtraj fit-chain")
                 if version not in READ_VERSIONS:
                     raise ChainError(f"{path}: chain file version {version}; this synthtraj reads versions "
                                      f"{', '.join(map(str, READ_VERSIONS))}")
@@ -513,10 +584,8 @@ class MarkovChain:
             initial = data["initial"].astype(np.int64)
             if initial.shape != (len(tables[-1].codes),) or (initial < 0).any():
                 raise ChainError(f"{path}: corrupt chain file (initial weights do not match the states)")
-            jitter = _checked_jitter(data) if version >= 3 else None
-            speeds = _checked_speeds(data, len(jitter[1])) if version >= 4 else None
             chain = cls(config, centroids, members, member_start, tables, unigram, initial,
-                        {k: v for k, v in meta.items() if k != "sha256"}, jitter, speeds)
+                        {k: v for k, v in meta.items() if k != "sha256"}, _checked_noise(data), _checked_speeds(data))
         except ChainError as e:
             msg = str(e)
             raise ChainError(msg if msg.startswith(f"{path}:") else f"{path}: corrupt chain file ({msg})") from None
@@ -547,8 +616,7 @@ class MarkovChain:
             "states": len(top.codes),
             "nonzero_transitions": nonzero,
             "dead_end_states": self.meta.get("dead_end_states"),  # seen only at a track's end: back off
-            "jitter_windows": len(self.jitter[1]) if self.jitter is not None else None,  # None: version 2 file
-            "window_speeds": self.window_speeds is not None,  # False: a file before version 4
+            "noise_windows": len(self.noise.starts),  # real windows of tracker noise
             "seed": self.config.seed,
             **self.meta.get("provenance", {}),
             "sources": self.meta.get("sources", {}),
@@ -610,23 +678,33 @@ def _checked_arrays(data: dict, c: int) -> tuple[np.ndarray, np.ndarray, np.ndar
             unigram.astype(np.int64))
 
 
-def _checked_jitter(data: dict) -> tuple[np.ndarray, np.ndarray]:
-    """jitter (P,) finite floats under 1 m and jitter_starts (W,) window starts in 0..P - WINDOW (ChainError)."""
-    values, starts = data["jitter"], data["jitter_starts"]
-    if values.ndim != 1 or values.dtype.kind != "f" or not np.isfinite(values).all() or (np.abs(values) >= 1).any():
-        raise ChainError("jitter is not a vector of finite values under 1 m")
+def _checked_noise(data: dict) -> TrackerNoise:
+    """The tracker-noise arrays: points and smooth (P, 2) finite floats, starts (W,) window starts in
+    0..P - WINDOW, speed (W,) finite in 0..10 m/step, window an odd count of points (ChainError)."""
+    pts, sm, starts, speed = (data[f"noise_{k}"] for k in ("points", "smooth", "starts", "speed"))
+    window = data["noise_window"]
+    for name, arr in (("noise_points", pts), ("noise_smooth", sm)):
+        if arr.ndim != 2 or arr.shape[1] != 2 or arr.dtype.kind != "f" or not np.isfinite(arr).all():
+            raise ChainError(f"{name} is not a (P, 2) array of finite values")
+    if sm.shape != pts.shape:
+        raise ChainError("noise_smooth and noise_points differ in shape")
     if (starts.ndim != 1 or starts.dtype.kind not in "iu"
-            or (len(starts) and (starts.min() < 0 or starts.max() > len(values) - WINDOW))):
-        raise ChainError(f"jitter_starts are not window starts in 0..{len(values) - WINDOW}")
-    return values.astype(np.float32), starts.astype(np.int32)
+            or (len(starts) and (starts.min() < 0 or starts.max() > len(pts) - WINDOW))):
+        raise ChainError(f"noise_starts are not window starts in 0..{len(pts) - WINDOW}")
+    if (speed.shape != starts.shape or speed.dtype.kind != "f" or not np.isfinite(speed).all()
+            or (speed < 0).any() or (speed > 10).any()):
+        raise ChainError(f"noise_speed is not a vector of {len(starts)} speeds in 0..10 m/step")
+    if window.shape != () or window.dtype.kind not in "iu" or not (1 <= int(window) <= 1001 and window % 2):
+        raise ChainError("noise_window is not an odd number of points")
+    return TrackerNoise(pts.astype(np.float32), sm.astype(np.float32), starts.astype(np.int32),
+                        speed.astype(np.float32), int(window))
 
 
-def _checked_speeds(data: dict, windows: int) -> np.ndarray:
-    """window_speeds (W,) finite floats in 0..10 m/step (100 m/s), one per jitter window (ChainError)."""
+def _checked_speeds(data: dict) -> np.ndarray:
+    """window_speeds (W,) finite floats in 0..10 m/step (100 m/s) (ChainError)."""
     v = data["window_speeds"]
-    if (v.shape != (windows,) or v.dtype.kind != "f" or not np.isfinite(v).all() or (v < 0).any()
-            or (v > 10).any()):
-        raise ChainError(f"window_speeds is not a vector of {windows} speeds in 0..10 m/step")
+    if v.ndim != 1 or v.dtype.kind != "f" or not np.isfinite(v).all() or (v < 0).any() or (v > 10).any():
+        raise ChainError("window_speeds is not a vector of speeds in 0..10 m/step")
     return v.astype(np.float32)
 
 

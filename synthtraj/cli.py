@@ -350,10 +350,6 @@ class _Progress:
 @click.option("--no-lidar-noise", is_flag=True, help="Ablation: no LiDAR-like noise.")
 @click.option("--no-shift", is_flag=True, help="Ablation: no lateral shift of the trajectory on its road.")
 @click.option("--no-unreachable", is_flag=True, help="Ablation: no unreachable roads.")
-@click.option("--jitter/--no-jitter", default=True, show_default=True,
-              help="Put the sideways tracker jitter of real tracks (the chain's jitter bank, from the tracks it was "
-                   "fitted on) onto the trajectories and take the frame from the jittered past, as for real samples "
-                   "(yaw rates like KITTI's; data/README.md).")
 @click.option("--match-speeds/--no-match-speeds", default=True, show_default=True,
               help="Start each vehicle's motion where the chain's next 10 s average the speed of a real window "
                    "(the chain's window speeds): sample speeds like the real data's, not the chain's long run.")
@@ -364,15 +360,6 @@ class _Progress:
 @click.option("--keep-speed-min", default=0.0, show_default=True, type=Finite(0, 100), metavar="M/S",
               help="--keep-speed holds only vehicles whose first 10 s average at least this speed (slower ones "
                    "start and stop as the chain has them).")
-@click.option("--speed-smoothing", default=3.0, show_default=True, type=Finite(0, 10), metavar="SECONDS",
-              help="Average out the speed changes shorter than this many seconds in the vehicle's motion and its "
-                   "extra futures, keeping the step-to-step jitter (0: off, 0.9.0's motion): speed changes that last "
-                   "over seconds, as KITTI's do (compare's speed persistence); no random draw, so every other draw "
-                   "stays.")
-@click.option("--slow-jitter", default=0.6, show_default=True, type=Finite(0, 1), metavar="SCALE",
-              help="With --speed-smoothing: scale the step-to-step speed jitter it keeps by this where the vehicle "
-                   "stands, rising linearly to 1 at 5 m/s (1: 0.10.0's motion): the chain's slow steps jitter twice "
-                   "as much as KITTI's (compare's acceleration); no random draw.")
 @click.option("--pull-away/--no-pull-away", default=True, show_default=True,
               help="Let the extra futures of a vehicle that stands pull away (chain motion that stands, then "
                    "goes), so standing vehicles get several futures too.")
@@ -386,8 +373,7 @@ def generate(output: Path, n: int, branching: int, max_futures: int, fork_share:
              workers: str, shard_size: int, resume: bool, overwrite: bool, lane_width: float,
              two_lane_prob: float, lane_probs: tuple[float, ...], sidewalk_max: float, cell_holes: float,
              bank_size: int, no_lidar_noise: bool,
-             no_shift: bool, no_unreachable: bool, jitter: bool, match_speeds: bool, keep_speed: bool, keep_speed_min: float, speed_smoothing: float,
-             slow_jitter: float,
+             no_shift: bool, no_unreachable: bool, match_speeds: bool, keep_speed: bool, keep_speed_min: float,
              pull_away: bool, engine: str,
              address: str | None) -> None:
     """Generate synthetic samples (map, past, 1..5 futures) into MCAP shards in OUTPUT."""
@@ -405,9 +391,9 @@ def generate(output: Path, n: int, branching: int, max_futures: int, fork_share:
                              branching=branching, max_futures=max_futures, fork_share=fork_share,
                              fork_fallback=fork_fallback, lateral_accel=lateral_accel,
                              lidar_noise=not no_lidar_noise,
-                             shift=not no_shift, unreachable=not no_unreachable, jitter=jitter,
+                             shift=not no_shift, unreachable=not no_unreachable,
                              match_speeds=match_speeds, keep_speed=keep_speed, keep_speed_min=keep_speed_min,
-                             speed_smoothing=speed_smoothing, slow_jitter=slow_jitter, pull_away=pull_away,
+                             pull_away=pull_away,
                              bank_size=bank_size,
                              **scaled_cell_holes(cell_holes))
     engines.check(engine, address)

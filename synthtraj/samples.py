@@ -22,12 +22,14 @@ The recipe (paper, DESIGN.md "Maps and samples"), one function per stage, called
 6. `rasterise`: roads and sidewalks planned as strokes and drawn (maps).
 7. `noise_windows`: holes like those of KITTI's LiDAR maps (maps.apply_holes), applied to each map as it is
    drawn.
-8. `add_jitter` (on by default, --no-jitter): a real window's sideways tracker jitter on the trajectories,
-   the frame re-taken from the jittered past (the map stays, as with real tracks).
+8. `tracker_noise`: the residual sequence of a real window of the vehicle's speed regime (the chain's
+   tracker-noise model, chain.tracker_noise) laid onto the smooth motion of the past and every future (the
+   chain's splice smoothed as the real tracks were: bank.smooth_motion), the frame re-taken from the noisy
+   past (the map stays, as with real tracks).
 
 Sample i depends only on (config, chain, seed, i). Each stage draws from its own random stream (`_stream`:
 sample i owns a fixed stretch of the stage's PCG64 stream, a function of seed and i only), so switching a
-stage off (--no-lidar-noise, --no-unreachable, --no-shift, --no-jitter, --no-match-speeds, --no-pull-away;
+stage off (--no-lidar-noise, --no-unreachable, --no-shift, --no-match-speeds, --no-pull-away;
 --keep-speed on) leaves every other draw of every sample as it was: the switches are paired. The bank is a function of (chain,
 seed, bank size); every array operation of a batch acts on each sample's own rows. So the same seed gives the
 same samples for any number of workers, and an interrupted run can resume.
@@ -55,14 +57,14 @@ from synthtraj.bank import (
     pick,
     positions,
     pull_away,
-    smooth_speeds,
+    smooth_motion,
     splice,
     unit,
     wrap,
 )
-from synthtraj.chain import MarkovChain
+from synthtraj.chain import NOISE_STANDING, MarkovChain, TrackerNoise, held_headings
 from synthtraj.errors import SynthtrajError
-from synthtraj.geometry import FPS, FUTURE_LEN, MAP_SIZE, PAST_LEN, canonical_angles, normals
+from synthtraj.geometry import FPS, FUTURE_LEN, MAP_SIZE, PAST_LEN, canonical_angles
 from synthtraj.maps import (
     HALF,
     SIDEWALK_LEVELS,
@@ -126,9 +128,6 @@ class GeneratorConfig:
     bank_size: int = 1024  # chain trajectories drawn once per run and process (ours; see synthtraj.bank)
     bank_steps: int = 400  # steps per bank trajectory (ours)
     piece: int = 20  # steps of each bank piece a vehicle's motion is spliced from (ours)
-    jitter: bool = True  # the sideways tracker jitter of a real 6 s window (the chain's jitter bank) on the
-    #   trajectories, and the frame taken from the jittered past as for real tracks: yaw rates like KITTI's
-    #   (ours; data/README.md "Tracker jitter")
     match_speeds: bool = True  # the vehicle's motion starts where the bank's next 10 s average the speed of a
     #   real window (chain.window_speeds): sample speeds follow KITTI's, not the chain's long run (ours)
     pull_away: bool = True  # a standing vehicle's extra futures pull away (bank starts where a vehicle stands,
@@ -137,12 +136,6 @@ class GeneratorConfig:
     #   piece keeps it nearest its first 10 s mean speed: fast vehicles stay fast as KITTI's do, where the chain
     #   regresses to its mean speed (ours, opt-in; compare's fast_speed_change; no further random draw)
     keep_speed_min: float = 0.0  # m/s: keep_speed holds only vehicles whose first 10 s average at least this
-    speed_smoothing: float = 3.0  # s: the vehicle's spliced speed with its changes shorter than this averaged
-    #   out, its step-to-step jitter kept (bank.smooth_speeds): speed changes that last, as KITTI's do (ours,
-    #   the default since 0.10.0; compare's speed_persistence; no random draw; 0: off, 0.9.0's motion)
-    slow_jitter: float = 0.6  # with speed_smoothing: the step-to-step jitter it keeps, scaled by this where the
-    #   vehicle stands, rising to 1 at 5 m/s (bank.smooth_speeds): the chain's slow steps jitter twice as much
-    #   as KITTI's (ours, the default since 0.11.0; compare's acceleration; no random draw; 1: 0.10.0's motion)
 
     def validate(self) -> None:
         """Raise SynthtrajError naming the option for out-of-range values."""
@@ -171,17 +164,10 @@ class GeneratorConfig:
             (self.bank_steps >= 200, f"bank_steps must be >= 200, got {self.bank_steps}"),
             (TURN_STEPS < self.piece <= WINDOW, f"piece must be in {TURN_STEPS + 1}..{WINDOW}, got {self.piece}"),
             (0 <= self.keep_speed_min <= 100, f"--keep-speed-min must be in 0..100 m/s, got {self.keep_speed_min}"),
-            (0 <= self.speed_smoothing <= 10, f"--speed-smoothing must be in 0..10 s, got {self.speed_smoothing}"),
-            (0 <= self.slow_jitter <= 1, f"--slow-jitter must be in 0..1, got {self.slow_jitter}"),
         ]
         for ok, message in checks:
             if not ok:
                 raise SynthtrajError(message)
-
-    def smooth(self, speed: np.ndarray) -> np.ndarray:
-        """Step speeds (n, L) m/step through bank.smooth_speeds with this run's `speed_smoothing` (in steps at
-        10 Hz; 0: unchanged) and `slow_jitter`: the one place the own motion and the extra futures get them."""
-        return smooth_speeds(speed, round(self.speed_smoothing * FPS), slow_jitter=self.slow_jitter)
 
     def to_dict(self) -> dict:
         """The run's settings as written into its shards; lane_probs only where set and fork_fallback only where
@@ -193,10 +179,6 @@ class GeneratorConfig:
             del d["keep_speed"]
         if not self.keep_speed or not self.keep_speed_min:
             del d["keep_speed_min"]
-        if not self.speed_smoothing:  # off: as before it existed
-            del d["speed_smoothing"]
-        if not self.speed_smoothing or self.slow_jitter == 1.0:  # idle, or 0.10.0's: as before it existed
-            del d["slow_jitter"]
         if not self.lane_probs:
             del d["lane_probs"]
         else:
@@ -228,13 +210,12 @@ FORK_AHEAD = (2, 15)  # future steps before a fork ahead: it is 0.2-1.5 s ahead 
 LEVEL_COLUMNS = 96  # sidewalk stretches drawn per road (a longer road reuses them cyclically)
 COARSE_CELL, COARSE_SIZE = 2.0, 100  # metres per cell and cells per side of the unreachable-road check
 MASK_STEP = 16  # chain steps per mask stroke: ~5 m at the bank's median 0.33 m/step, 32 m at 2 m/step
-STILL = 0.1  # m/step: shorter (central-difference) steps get no jitter, as chain.lateral_jitter measures it
 QUANTUM = 1024  # synthetic positions are rounded to 1/1024 m (< 0.5 mm): float32 low bytes become zeros
 
 
 # ------------------------------------------------------------------------------------------------- draws
 SAMPLE_KEY = (0x5A3B, 0x1E5D)  # appended to the seed with a stage number: one random stream per stage
-STAGES = {"road": 1, "futures": 2, "forks": 3, "unreachable": 4, "shift": 5, "noise": 6, "jitter": 7}
+STAGES = {"road": 1, "futures": 2, "forks": 3, "unreachable": 4, "shift": 5, "noise": 6, "tracker_noise": 8}
 
 
 def _draws(seed: int, stage: int, indices: list[int], size: int) -> np.ndarray:
@@ -351,7 +332,7 @@ def vehicle_road(config: GeneratorConfig, bank: TrajectoryBank, d: dict, speeds:
                                                       d["near"][:, 0])
     speed, heading, ids = splice(bank, d["first"][:, 0], d["joins"], SPAN_MAX, config.piece, first, config.keep_speed,
                                  config.keep_speed_min / FPS)
-    speed = config.smooth(speed)  # --speed-smoothing, --slow-jitter
+    speed, heading = smooth_motion(speed, heading, bank.smooth)
     z = positions(speed, heading, np.zeros((n, 2))).view(np.complex128)[..., 0]  # (n, SPAN_MAX + 1)
     p0 = pre + PAST_LEN - 1  # the present
     v = z[rows, p0 - 4] - z[rows, p0]
@@ -430,7 +411,7 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
         (both (len(r), steps)) of the tries r (flat n * NE indices): the futures need their first steps only,
         a road the whole ROAD_STEPS (a prefix is computed alike)."""
         speed, heading = motion(bank, start[r], steps, h.ravel()[r])
-        speed = config.smooth(speed)  # as the own motion
+        speed, heading = smooth_motion(speed, heading, bank.smooth)  # as the own motion
         rate = np.minimum(config.lateral_accel / np.maximum(10 * speed, 0.1), np.radians(config.max_yaw_rate)) / 10
         return speed, heading, side[r, None] * np.minimum(np.cumsum(rate, axis=1), turn_to[:, None])
 
@@ -564,28 +545,36 @@ def shift_offset(config: GeneratorConfig, vehicle: Vehicle, d: dict) -> np.ndarr
     return dd[:, None] * np.stack([-np.sin(h), np.cos(h)], axis=1)  # the driver's right: -x canonical
 
 
-def add_jitter(chain: MarkovChain, past: np.ndarray, futures: np.ndarray, kept: np.ndarray,
-               d: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Stage 8, trajectories only: a real window's sideways tracker jitter (the chain's bank,
-    chain.lateral_jitter) along the normals of the past + each kept future, (n, 20, 2) and (n, F, 40, 2)
-    metres (`kept` (n, F); the own future, column 0, always is); then past and futures re-expressed in the
-    frame of the jittered past (origin past[-1], past[-5] on -y), as `convert` takes a real track's frame from
-    its noisy points. The map is not moved: like KITTI's, the frame now carries the tracker's noise. Futures
-    not kept are returned as they came. Measured on 16k samples against KITTI train: data/README.md."""
-    values, starts = chain.jitter
-    w = values[starts[_floor_int(d["window"][:, 0], len(starts))][:, None] + np.arange(SEGMENT)]  # (n, 60)
+def tracker_noise(noise: TrackerNoise, past: np.ndarray, futures: np.ndarray, kept: np.ndarray,
+                  d: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Stage 8, trajectories only: the residual sequence of one real window (noise.pick: of the regime and
+    about the speed of the own smooth 6 s path; mirrored across with probability 1/2) laid onto the smooth
+    past + each kept future, (n, 20, 2) and (n, F, 40, 2) metres (`kept` (n, F); the own future, column 0,
+    always is), along and across each path's direction. A standing window replaces the own path by its mean
+    point (the other futures keep their way from it). Then past and futures are re-expressed in the frame of
+    the noisy past (origin past[-1], past[-5] on -y), as `convert` takes a real track's frame from its noisy
+    points; the map is not moved. Futures not kept are returned as they came."""
     r, f = np.nonzero(kept)  # row-major: each sample's own future first
     tracks = np.concatenate([past[r], futures[r, f]], axis=1)  # (m, 60, 2): past + one kept future
-    tracks = tracks + w[r, :, None] * normals(tracks, STILL)  # the past from the own future's track
     own = tracks[f == 0]  # (n, 60, 2)
+    w = noise.pick(np.hypot(*np.diff(own, axis=1).transpose(2, 0, 1)).mean(axis=1), d["window"][:, 0])
+    res = noise.residuals(w)  # (n, 60, 2) [along, across]
+    res[..., 1] *= np.where(d["mirror"][:, 0] < 0.5, -1.0, 1.0)[:, None]
+    standing = (noise.speed[w] < NOISE_STANDING)[r, None]  # (m, 1)
+    phi = np.where(standing, held_headings(own)[r, PAST_LEN - 1 : PAST_LEN], held_headings(tracks))  # (m, 60)
+    base = np.where(standing[..., None], tracks - own[r] + own.mean(axis=1)[r, None], tracks)
+    a, b = res[r, :, 0], res[r, :, 1]
+    c, s = np.cos(phi), np.sin(phi)
+    tracks = base + np.stack([c * a - s * b, s * a + c * b], axis=-1)
+    own = tracks[f == 0]
     origin = own[:, PAST_LEN - 1]
     angle = canonical_angles(own[:, PAST_LEN - 5] - origin)  # (n,)
     c, s = np.cos(angle)[r, None], np.sin(angle)[r, None]
     x, y = (tracks - origin[r, None]).transpose(2, 0, 1)  # (m, 60) each
     out = np.stack([c * x - s * y, s * x + c * y], axis=-1)  # counter-clockwise by angle
-    jittered = futures.copy()
-    jittered[r, f] = out[:, PAST_LEN:]
-    return out[f == 0, :PAST_LEN], jittered
+    noisy = futures.copy()
+    noisy[r, f] = out[:, PAST_LEN:]
+    return out[f == 0, :PAST_LEN], noisy
 
 
 def rasterise(config: GeneratorConfig, vehicle: Vehicle, roads: Roads, offset: np.ndarray) -> list[MapPlan]:
@@ -660,8 +649,7 @@ def stage_draws(config: GeneratorConfig, seed: int, indices: list[int]) -> dict[
         spec["shift"] = ({"normal": 2}, 0)
     if config.lidar_noise:
         spec["noise"] = ({"at": 2, "mask": 3}, 0)
-    if config.jitter:
-        spec["jitter"] = ({"window": 1}, 0)
+    spec["tracker_noise"] = ({"window": 1, "mirror": 1}, 0)
     return {stage: _stream(seed, stage, indices, fields, n_bytes) for stage, (fields, n_bytes) in spec.items()}
 
 
@@ -672,15 +660,14 @@ def scaled_cell_holes(scale: float) -> dict[str, float]:
 
 
 def check_chain(config: GeneratorConfig, chain: MarkovChain) -> None:
-    """SynthtrajError unless `chain` holds what `config` draws from (the jitter bank of --jitter, the real
-    window speeds of --match-speeds)."""
-    if config.jitter and (chain.jitter is None or len(chain.jitter[1]) == 0):
-        raise SynthtrajError("--jitter: the chain has no jitter bank (a chain file before version 3, or fitted on "
-                             f"no track of {SEGMENT} points); refit it with synthtraj fit-chain, or pass --no-jitter")
-    if config.match_speeds and (chain.window_speeds is None or len(chain.window_speeds) == 0):
-        raise SynthtrajError("--match-speeds: the chain has no real window speeds (a chain file before version 4, "
-                             f"or fitted on no track of {SEGMENT} points); refit it with synthtraj fit-chain, or "
-                             "pass --no-match-speeds")
+    """SynthtrajError unless `chain` holds what `config` draws from (the tracker-noise windows, the real
+    window speeds of --match-speeds): a chain fitted on no track of SEGMENT points holds neither."""
+    if len(chain.noise.starts) == 0:
+        raise SynthtrajError(f"the chain has no tracker-noise windows (fitted on no track of {SEGMENT} points); "
+                             "refit it on longer tracks")
+    if config.match_speeds and len(chain.window_speeds) == 0:
+        raise SynthtrajError(f"--match-speeds: the chain has no real window speeds (fitted on no track of {SEGMENT} "
+                             "points); pass --no-match-speeds")
 
 
 def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
@@ -709,9 +696,7 @@ def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
     offset = shift_offset(config, vehicle, d["shift"]) if config.shift else np.zeros((n, 2))
     plans = rasterise(config, vehicle, roads, offset)
     noise = noise_windows(config, seed, d["noise"]) if config.lidar_noise else None
-    past = vehicle.past
-    if config.jitter:
-        past, futures = add_jitter(chain, past, futures, kept, d["jitter"])
+    past, futures = tracker_noise(chain.noise, vehicle.past, futures, kept, d["tracker_noise"])
     q_past, q_fut = _quantize(past), _quantize(futures)
     tags = zip(branching.tolist(), n_unreach.tolist(), np.rint(vehicle.width / config.lane_width).astype(int).tolist())
     for r, (index, (b, m, k)) in enumerate(zip(indices, tags)):
