@@ -38,10 +38,9 @@ VARIANTS = {
     "0.8.0's futures (continuations, --fork-share 0)": (CONTINUATIONS, None),
     "no speed matching (--no-match-speeds)": ({"match_speeds": False}, None),
     "no pull-away (--no-pull-away)": ({"pull_away": False}, None),
-    "no tracker jitter (--no-jitter)": ({"jitter": False}, None),
     "0.6.0's holes (--cell-holes 0.833)": (HOLES_060, None),
-    "0.6.0's generator (all four off, continuations)": ({"match_speeds": False, "pull_away": False, "jitter": False,
-                                                          **HOLES_060, **CONTINUATIONS}, None),
+    "0.6.0's generator (speed matching, pull-away off, continuations)": (
+        {"match_speeds": False, "pull_away": False, **HOLES_060, **CONTINUATIONS}, None),
     "lanes kitti, holes x1.08": ({"lane_probs": KITTI_LANES, **HOLES_X108}, None),
     "chain mirrored": ({}, (True, 9)),
     "chain mirrored, smooth 3": ({}, (True, 3)),

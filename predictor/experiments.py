@@ -252,21 +252,15 @@ FAMILIES: dict[str, list[Run]] = {
                 generator=tuple(scaled_cell_holes(1 / 1.2).items())),
     ],
     # What each of 0.7.0's motion stages does, switched off alone (each switch changes only its own feature):
-    # speeds matched to the real windows', pull-away futures of standing vehicles, tracker jitter; and one
-    # switched on
+    # speeds matched to the real windows', pull-away futures of standing vehicles; and one switched on
     "motion": [
         replace(MIXED, name="default"),
         replace(MIXED, name="no speed matching (--no-match-speeds)", generator=(("match_speeds", False),)),
         replace(MIXED, name="no pull-away (--no-pull-away)", generator=(("pull_away", False),)),
-        replace(MIXED, name="no tracker jitter (--no-jitter)", generator=(("jitter", False),)),
         # session 23, opt-in: joins that hold vehicles faster than 10 m/s near their own speed (weighed on
         # validation drives and not adopted; data/README.md "Fast vehicles that keep their speed")
         replace(MIXED, name="keep speed (--keep-speed --keep-speed-min 10)",
                 generator=(("keep_speed", True), ("keep_speed_min", 10.0))),
-        # session 24: 0.10.0's speed smoothing switched off (0.9.0's motion)
-        replace(MIXED, name="no speed smoothing (--speed-smoothing 0)", generator=(("speed_smoothing", 0.0),)),
-        # session 25: 0.11.0's calmer slow steps switched off (0.10.0's samples, equal to the last one)
-        replace(MIXED, name="no slow jitter (--slow-jitter 1)", generator=(("slow_jitter", 1.0),)),
     ],
     # What the map is worth: the same network with every training map blanked (past only), on real data alone
     # and mixed; the synthetic half then adds trajectories only. "real" and "mixed" are main's runs.

@@ -220,12 +220,14 @@ class TrackerNoise:
     def pick(self, speed: np.ndarray, u: np.ndarray) -> np.ndarray:
         """(n,) windows for smooth motions of mean speeds `speed` (n,) m/step: of the windows of the same
         regime (standing < NOISE_STANDING <= slow < NOISE_FAST <= fast), one of the NOISE_NEAREST of closest
-        speed, chosen by uniforms u (n,); any regime's where that regime has no window."""
+        speed, chosen by uniforms u (n,); any regime's where that regime has no window. A standing motion takes
+        any standing window: its smooth path is a point, whatever the chain's creep (the nearest ones would be
+        the real windows that jump least)."""
         k = np.searchsorted([NOISE_STANDING, NOISE_FAST], speed, side="right")  # 0, 1, 2
         lo, hi = self.edges[k], self.edges[k + 1]
         empty = lo == hi
         lo, hi = np.where(empty, 0, lo), np.where(empty, len(self.order), hi)
-        m = np.minimum(hi - lo, NOISE_NEAREST)
+        m = np.where(k == 0, hi - lo, np.minimum(hi - lo, NOISE_NEAREST))
         first = np.clip(np.searchsorted(self.speed[self.order], speed) - m // 2, lo, hi - m)
         return self.order[first + np.minimum((u * m).astype(np.int64), m - 1)]
 

@@ -210,7 +210,8 @@ FORK_AHEAD = (2, 15)  # future steps before a fork ahead: it is 0.2-1.5 s ahead 
 LEVEL_COLUMNS = 96  # sidewalk stretches drawn per road (a longer road reuses them cyclically)
 COARSE_CELL, COARSE_SIZE = 2.0, 100  # metres per cell and cells per side of the unreachable-road check
 MASK_STEP = 16  # chain steps per mask stroke: ~5 m at the bank's median 0.33 m/step, 32 m at 2 m/step
-QUANTUM = 1024  # synthetic positions are rounded to 1/1024 m (< 0.5 mm): float32 low bytes become zeros
+QUANTUM = 1 << 16  # synthetic positions are rounded to 1/65536 m: float32 low bytes become zeros, and
+#   steps stay finer than KITTI's standing tracks' (0.15 mm at their p10; 1/1024 m made 1 mm steps exact zeros)
 
 
 # ------------------------------------------------------------------------------------------------- draws
@@ -551,7 +552,8 @@ def tracker_noise(noise: TrackerNoise, past: np.ndarray, futures: np.ndarray, ke
     about the speed of the own smooth 6 s path; mirrored across with probability 1/2) laid onto the smooth
     past + each kept future, (n, 20, 2) and (n, F, 40, 2) metres (`kept` (n, F); the own future, column 0,
     always is), along and across each path's direction. A standing window replaces the own path by its mean
-    point (the other futures keep their way from it). Then past and futures are re-expressed in the frame of
+    point (the other futures keep their way from it), turned so that its past[-5] lies behind past[-1] along
+    the road. Then past and futures are re-expressed in the frame of
     the noisy past (origin past[-1], past[-5] on -y), as `convert` takes a real track's frame from its noisy
     points; the map is not moved. Futures not kept are returned as they came."""
     r, f = np.nonzero(kept)  # row-major: each sample's own future first
@@ -561,7 +563,10 @@ def tracker_noise(noise: TrackerNoise, past: np.ndarray, futures: np.ndarray, ke
     res = noise.residuals(w)  # (n, 60, 2) [along, across]
     res[..., 1] *= np.where(d["mirror"][:, 0] < 0.5, -1.0, 1.0)[:, None]
     standing = (noise.speed[w] < NOISE_STANDING)[r, None]  # (m, 1)
-    phi = np.where(standing, held_headings(own)[r, PAST_LEN - 1 : PAST_LEN], held_headings(tracks))  # (m, 60)
+    # a standing window turned so that its past[-5] - past[-1] lies along the road's -y: the frame re-taken
+    # below stays the road's, so the map and the ways the other futures pull away along it stay aligned
+    turn = canonical_angles(res[:, PAST_LEN - 5] - res[:, PAST_LEN - 1])[r, None]  # (m, 1)
+    phi = np.where(standing, turn, held_headings(tracks))  # (m, 60)
     base = np.where(standing[..., None], tracks - own[r] + own.mean(axis=1)[r, None], tracks)
     a, b = res[r, :, 0], res[r, :, 1]
     c, s = np.cos(phi), np.sin(phi)

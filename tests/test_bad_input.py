@@ -37,7 +37,7 @@ from test_kitti import write_kitti_folder
 from test_predictor_data import make_shards
 
 from predictor import evaluate, experiments, train
-from synthtraj.chain import DEFAULT_CHAIN_PATH, MarkovChain, default_chain
+from synthtraj.chain import DEFAULT_CHAIN_PATH, ChainConfig, MarkovChain, default_chain
 from synthtraj.cli import cli
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -173,10 +173,12 @@ def _chain_variants(base: Path) -> dict[str, Path]:
         "no_states": {"states2": None},
         "version_7": {"version": np.int64(7)},
         "no_version": {"version": None},
-        "jitter_nan": {"jitter": good["jitter"] + np.nan},
-        "jitter_huge": {"jitter": good["jitter"] + 5.0},
-        "jitter_starts_beyond": {"jitter_starts": good["jitter_starts"] + len(good["jitter"])},
-        "no_jitter": {"jitter": None},  # a version 3 file without its jitter bank
+        "noise_nan": {"noise_points": good["noise_points"] + np.nan},
+        "noise_smooth_short": {"noise_smooth": good["noise_smooth"][:-1]},
+        "noise_starts_beyond": {"noise_starts": good["noise_starts"] + len(good["noise_points"])},
+        "noise_window_even": {"noise_window": np.int64(30)},
+        "no_noise": {"noise_points": None},
+        "version_4": {"version": np.int64(4)},  # a file before the tracker-noise model: refit
     }
     out = {}
     for name, change in edits.items():
@@ -190,11 +192,10 @@ def _chain_variants(base: Path) -> dict[str, Path]:
     garbage = folder / "garbage.npz"
     garbage.write_bytes(b"PK\x03\x04 not a zip")
     out["chain:garbage"] = garbage
-    c = default_chain()  # a valid version 2 chain (no jitter bank, no window speeds): generate needs --no-jitter
-    #   --no-match-speeds
-    MarkovChain(c.config, c.centroids, c.members, c.member_start, c.tables, c.unigram, c.initial,
-                c.meta).save(folder / "v2.npz")
-    out["chain:v2"] = folder / "v2.npz"
+    rng = np.random.default_rng(0)  # a valid chain fitted on tracks too short for a window: no noise windows
+    MarkovChain.fit([np.cumsum(rng.normal(0.5, 0.1, (40, 2)), axis=0) for _ in range(20)],
+                    ChainConfig(clusters=4, n_init=1)).save(folder / "short.npz")
+    out["chain:short"] = folder / "short.npz"
     return out
 
 
@@ -516,7 +517,8 @@ CHAIN_EDITS = ["no_sha", "wrong_sha", "meta_not_json", "meta_list", "no_config",
                "member_start_non_monotone", "member_start_beyond", "member_start_short", "member_start_float",
                "members_nan", "members_int", "members_1d", "centroids_inf", "centroids_shape", "unigram_negative",
                "states_out_of_range", "states_unsorted", "states_too_many", "trans_row_out_of_range",
-               "trans_negative_count", "trans_shape", "no_states", "version_7", "no_version", "truncated", "garbage", "jitter_nan", "jitter_huge", "jitter_starts_beyond", "no_jitter"]
+               "trans_negative_count", "trans_shape", "no_states", "version_7", "no_version", "truncated", "garbage", "noise_nan", "noise_smooth_short", "noise_starts_beyond",
+               "noise_window_even", "no_noise", "version_4"]
 for name in CHAIN_EDITS:
     add(f"inspect chain {name}", "synthtraj", lambda w, t, n=name: ["inspect", w.extra[f"chain:{n}"]],
         lambda w, t, n=name: (w.extra[f"chain:{n}"],))
@@ -524,10 +526,8 @@ for name in CHAIN_EDITS:
         lambda w, t, n=name: ["generate", "-o", t / "out", *GEN, "--chain", w.extra[f"chain:{n}"]],
         lambda w, t, n=name: (w.extra[f"chain:{n}"],))
 
-add("generate --jitter with a version 2 chain", "synthtraj", lambda w, t: ["generate", "-o", t / "out", *GEN,
-    "--jitter", "--chain", w.extra["chain:v2"]], ("--jitter", "no jitter bank"))
-add("generate --no-jitter with a version 2 chain", "synthtraj", lambda w, t: ["generate", "-o", t / "out", *GEN,
-    "--no-jitter", "--chain", w.extra["chain:v2"]], ("--match-speeds", "no real window speeds"))
+add("generate with a chain of no noise windows", "synthtraj", lambda w, t: ["generate", "-o", t / "out", *GEN,
+    "--chain", w.extra["chain:short"]], ("no tracker-noise windows",))
 
 # generate: options
 GEN_BAD = {"--n": ["0", "-5", "2.5", "x"], "--branching": ["0", "21", "100000", "-1"], "--max-futures": ["0", "6"],
@@ -539,7 +539,6 @@ GEN_BAD = {"--n": ["0", "-5", "2.5", "x"], "--branching": ["0", "21", "100000", 
            "--sidewalk-max": ["-1", "inf", "nan", "11", "1e300"], "--fork-share": ["-0.1", "1.5", "nan", "x"],
            "--cell-holes": ["-0.5", "inf", "nan", "9.5", "x"],
            "--lateral-accel": ["0", "-1", "inf", "nan", "21", "x"], "--keep-speed-min": ["-1", "nan", "101", "x"],
-           "--speed-smoothing": ["-1", "nan", "11", "inf", "x"], "--slow-jitter": ["-0.1", "nan", "1.5", "x"],
            "--bank-size": ["15", "0", "16385", "2.5", "x"],
            "--engine": ["bogus"]}
 for flag, values in GEN_BAD.items():

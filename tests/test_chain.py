@@ -345,7 +345,7 @@ def test_load_errors_name_the_file(chain, tmp_path):
         arrays = {k: z[k] for k in z.files}
     v1 = tmp_path / "v1.npz"
     np.savez(v1, **{**arrays, "version": np.int64(1)})
-    with pytest.raises(ChainError, match="v1.npz: chain file version 1; this synthtraj reads versions 2, 3"):
+    with pytest.raises(ChainError, match="v1.npz: chain file version 1; this synthtraj reads versions 5"):
         MarkovChain.load(v1)
     tampered = tmp_path / "tampered.npz"
     np.savez(tampered, **{**arrays, "centroids": arrays["centroids"] + 1})
@@ -370,61 +370,45 @@ def test_default_chain_is_embedded_and_cached():
     assert 0.0 < np.median(speed) < 30.0 and speed.max() < 80.0
 
 
-def test_lateral_jitter_is_the_sideways_offset_from_the_averaged_track(tmp_path):
-    """A straight track at 1 m/step with a sideways zig-zag of +-a gives a jitter of +-4a/3 (the zig-zag
-    less its 3-point average, -+a/3), 0 on a clean straight track and where the vehicle stands; windows
-    start in their own track; the bank round-trips through a version 3 file and edited values are refused."""
-    from synthtraj.chain import WINDOW, lateral_jitter
+def test_window_speeds_are_the_mean_steps_of_real_windows():
+    """window_speeds: one value per window of WINDOW points (those of the tracker-noise model), the mean of
+    the chain's step lengths over it: a track at 1 m/step gives 1, a standing one 0; the fitted chain carries
+    them and edited values are refused."""
+    from synthtraj.chain import WINDOW, tracker_noise, window_speeds
 
-    t = np.arange(80.0)
-    a = 0.01
-    zig = np.stack([a * (-1.0) ** t, t], axis=1)  # along +y, x = +-1 cm
-    standing = np.zeros((70, 2))
-    short = np.stack([np.zeros(30), np.arange(30.0)], axis=1)  # too short for a window
-    values, starts = lateral_jitter([zig, standing, short, np.stack([np.zeros(65), np.arange(65.0)], 1)])
-    assert len(values) == 80 + 70 + 65 and len(starts) == (80 - WINDOW + 1) + (70 - WINDOW + 1) + (65 - WINDOW + 1)
-    inner = values[1:79]
-    np.testing.assert_allclose(np.abs(inner), 4 * a / 3, rtol=1e-3)
-    assert (np.sign(inner) == -np.sign(zig[1:79, 0])).all()  # left of travel along +y is -x
-    assert (values[80:150] == 0).all() and np.abs(values[150:]).max() < 1e-9
-    ends = np.array([80, 150, 215])[np.searchsorted([80, 150, 215], starts, side="right")]  # each start's track
-    assert (starts + WINDOW <= ends).all() and starts.max() == len(values) - WINDOW  # no window spans two
-    fitted = MarkovChain.fit([zig, *_random_tracks(20)], ChainConfig(clusters=5, n_init=1))
-    assert fitted.jitter is not None and fitted.summary()["jitter_windows"] == len(fitted.jitter[1])
+    t = np.arange(70.0)
+    tracks = [np.stack([np.zeros(70), t], axis=1), np.zeros((65, 2)), np.stack([np.zeros(30), t[:30]], axis=1)]
+    v = window_speeds(tracks, ChainConfig())
+    assert len(v) == len(tracker_noise(tracks).starts) == (70 - WINDOW + 1) + (65 - WINDOW + 1)
+    np.testing.assert_allclose(v[: 70 - WINDOW + 1], 1.0, rtol=1e-6)
+    assert (v[70 - WINDOW + 1 :] == 0).all()
+    chain = default_chain()
+    assert len(chain.window_speeds) == len(chain.noise.starts)
+    assert 0.2 < np.median(chain.window_speeds) < 0.5  # KITTI train: 3.3 m/s at the median
+
+
+def test_window_speeds_edited_are_refused(tmp_path):
+    chain = MarkovChain.fit(_random_tracks(20), ChainConfig(clusters=5, n_init=1))
     path = tmp_path / "c.npz"
-    fitted.save(path)
-    back = MarkovChain.load(path)
-    np.testing.assert_array_equal(back.jitter[0], fitted.jitter[0])
+    chain.save(path)
     with np.load(path) as z:
         arrays = {k: z[k] for k in z.files}
-    assert int(arrays["version"]) == 4
-    for name, bad in (("jitter_starts", arrays["jitter_starts"] + 10**6), ("jitter", arrays["jitter"] + np.inf),
-                      ("window_speeds", arrays["window_speeds"] - 1), ("window_speeds", arrays["window_speeds"][:-1])):
+    assert int(arrays["version"]) == 5
+    for name, bad in (("window_speeds", arrays["window_speeds"] - 1), ("window_speeds", arrays["window_speeds"][:, None])):
         edited = tmp_path / f"{name}.npz"
         np.savez(edited, **{**arrays, name: bad})
         with pytest.raises(ChainError, match=f"{name}.npz: corrupt chain file"):
             MarkovChain.load(edited)
 
 
-def test_window_speeds_are_the_mean_steps_of_real_windows():
-    """window_speeds: one value per window of WINDOW points (those of lateral_jitter), the mean of the chain's
-    step lengths over it: a track at 1 m/step gives 1, a standing one 0; the fitted chain carries them and they
-    round-trip through its file."""
-    from synthtraj.chain import WINDOW, lateral_jitter, window_speeds
+def test_default_chain_carries_the_tracker_noise_of_kitti_train():
+    """The embedded chain's noise model: every KITTI train window, about half of them standing; moving windows
+    a few centimetres off their smoothed path, sideways less than along."""
+    from synthtraj.chain import NOISE_STANDING
 
-    t = np.arange(70.0)
-    tracks = [np.stack([np.zeros(70), t], axis=1), np.zeros((65, 2)), np.stack([np.zeros(30), t[:30]], axis=1)]
-    v = window_speeds(tracks, ChainConfig())
-    assert len(v) == len(lateral_jitter(tracks)[1]) == (70 - WINDOW + 1) + (65 - WINDOW + 1)
-    np.testing.assert_allclose(v[: 70 - WINDOW + 1], 1.0, rtol=1e-6)
-    assert (v[70 - WINDOW + 1 :] == 0).all()
-    chain = default_chain()
-    assert len(chain.window_speeds) == len(chain.jitter[1]) and chain.summary()["window_speeds"]
-    assert 0.2 < np.median(chain.window_speeds) < 0.5  # KITTI train: 3.3 m/s at the median
-
-
-def test_default_chain_carries_the_jitter_of_kitti_train():
-    chain = default_chain()
-    values, starts = chain.jitter
-    assert len(starts) > 8000 and 0.003 < np.sqrt(np.mean(values**2)) < 0.02  # millimetres, m
-    assert chain.meta["jitter_windows"] == len(starts)
+    noise = default_chain().noise
+    assert len(noise.starts) > 8000 and default_chain().meta["noise_windows"] == len(noise.starts)
+    assert 0.3 < (noise.speed < NOISE_STANDING).mean() < 0.6
+    res = noise.residuals(np.flatnonzero(noise.speed >= NOISE_STANDING)[::10])
+    along, across = np.sqrt(np.median(res.reshape(-1, 2) ** 2, axis=0))
+    assert 0.003 < across < along < 0.3

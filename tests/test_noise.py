@@ -77,7 +77,7 @@ def test_pick_stays_in_the_regime_and_near_the_speed(toy):
         w = noise.pick(np.full(300, v), u)
         k = np.searchsorted([NOISE_STANDING, NOISE_FAST], [v], side="right")[0]
         assert (np.searchsorted([NOISE_STANDING, NOISE_FAST], noise.speed[w], side="right") == k).all(), v
-        assert len(np.unique(w)) > 16  # one of NOISE_NEAREST windows, not always the same
+        assert len(np.unique(w)) > (100 if v < NOISE_STANDING else 16)  # standing: any standing window
     np.testing.assert_array_equal(noise.pick(np.full(300, 0.3), u), noise.pick(np.full(300, 0.3), u))
 
 
@@ -110,8 +110,7 @@ def test_replay_lays_the_fitted_noise_on_smooth_motion(toy):
         h = np.unwrap(held_headings(out), axis=1)
         hr = np.unwrap(held_headings(real), axis=1)
         np.testing.assert_allclose(np.diff(h, axis=1).std(), np.diff(hr, axis=1).std(), rtol=0.15)
-    # smooth motions as slow as the parked vehicles' smoothed paths stand as they do
-    out = _lay(noise, np.random.default_rng(2).choice(noise.speed[noise.speed < NOISE_STANDING], 400))
+    out = _lay(noise, 0.005)  # a creeping smooth motion stands as the parked vehicles do, jumps and all
     step = np.hypot(*np.diff(out, axis=1).transpose(2, 0, 1))
     assert abs((step < 1e-6).mean() - STILL_SHARE) < 0.02
 

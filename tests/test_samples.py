@@ -233,7 +233,9 @@ def test_extra_futures_leave_on_another_road(chain):
     assert np.mean([len(s.futures) > 1 for s in moving]) > 0.5
     extra = _extra_futures(cfg, chain)
     assert len(extra) > 30
-    assert all(_off_own_path(f, own) > SMALL.lane_width for f, own, _ in extra)
+    # a standing vehicle's own future is its tracker's noise about a point: prolonged, it points anywhere
+    going = [(f, own) for f, own, _ in extra if np.linalg.norm(own[-1] - own[0]) > 1.0]
+    assert len(going) > 30 and all(_off_own_path(f, own) > SMALL.lane_width for f, own in going)
     on, total = np.sum([_on_road(f, m) for f, _, m in extra], axis=0)
     assert on / total > 0.97
 
@@ -247,8 +249,7 @@ def test_default_futures_leave_on_another_road(chain):
     assert (cfg.fork_share, cfg.fork_fallback, cfg.lateral_accel) == (1.0, True, 2.0)
     flags = {p.name: p.default for p in generate.params}
     for name in ("branching", "max_futures", "fork_share", "fork_fallback", "lateral_accel", "lane_width",
-                 "two_lane_prob", "sidewalk_max", "bank_size", "jitter", "match_speeds", "keep_speed", "pull_away",
-                 "speed_smoothing", "slow_jitter"):
+                 "two_lane_prob", "sidewalk_max", "bank_size", "match_speeds", "keep_speed", "pull_away"):
         assert flags[name] == getattr(cfg, name), name
     extra = _extra_futures(SMALL, chain, 200)
     assert len(extra) > 50
@@ -304,9 +305,9 @@ def test_fork_fallback_keeps_the_continuations_count(chain):
     assert off.mean() > 0.5
     by_slot = {(i, tuple(np.round(f[-1], 3))) for i, s in enumerate(a) for f in s.futures[1:]}
     # near the own path, by this test's straight prolongation of it (the generator measures against the
-    # vehicle's road, which may bend: a 20 % margin)
-    stayed = [(i, f) for i, s in enumerate(b) for f in s.futures[1:]
-              if _off_own_path(f, s.futures[0]) <= 0.8 * SMALL.lane_width]
+    # vehicle's road, which may bend: a 20 % margin); of moving vehicles (a standing one's path points anywhere)
+    stayed = [(i, f) for i, s in enumerate(b) for f in s.futures[1:] if np.linalg.norm(s.futures[0, -1] - s.past[0]) > 1
+              and _off_own_path(f, s.futures[0]) <= 0.8 * SMALL.lane_width]
     assert stayed and all((i, tuple(np.round(f[-1], 3))) in by_slot for i, f in stayed)  # continuations, as without forks
     on, total = np.sum([_on_road(f, m) for f, _, m in extra], axis=0)
     assert on / total > 0.97
@@ -347,110 +348,19 @@ def test_paired_switches(chain):
         assert s.tags == centred.tags
 
 
-def test_jitter_moves_only_the_trajectories_and_keeps_the_frame(chain):
-    """--jitter: the same map, tags and futures count; trajectories within centimetres of the clean ones (the
-    frame turns by the jitter's angle, so the far points move most, as with real tracks); the present stays
-    at the origin and past[-5] on -y; the jitter spreads yaw rates, like KITTI's tracker (data/README.md)."""
-    from synthtraj.geometry import FUTURE_LEN
-
-    noisy_cfg, clean_cfg = SMALL, replace(SMALL, jitter=False)  # the jitter is on by default (0.7.0)
-    clean, noisy = build_samples(clean_cfg, chain, 4, range(120)), build_samples(noisy_cfg, chain, 4, range(120))
-    moved = []
-    for (a, _), (b, _) in zip(clean, noisy):
-        np.testing.assert_array_equal(a.map, b.map)
-        assert a.tags == b.tags and a.futures.shape == b.futures.shape
-        np.testing.assert_array_equal(b.past[-1], [0, 0])
-        assert abs(b.past[-5, 0]) <= 1 / 1024 and b.past[-5, 1] <= 0
-        moved.append(np.abs(b.past - a.past).max())
-        assert np.abs(b.futures - a.futures).max() < 0.1 * (1 + np.abs(a.futures).max())  # a small rotation
-    # still pasts (about half) get none: a standing vehicle has no sideways direction; nor do windows drawn
-    # from a still real track (the bank's jitter is KITTI's, about half of whose windows stand)
-    moved = np.array(moved)
-    assert (moved > 0).mean() > 0.2 and np.median(moved[moved > 0]) < 0.05 and moved.max() < 0.5  # mm to cm
-    yaw = []
-    for batch in (clean, noisy):
-        own = np.stack([np.concatenate([s.past, s.futures[0]]) for s, _ in batch])  # (40, 60, 2)
-        h = np.unwrap(np.arctan2(*np.diff(own, axis=1).transpose(2, 0, 1)[::-1]), axis=1)
-        fast = np.linalg.norm(np.diff(own, axis=1), axis=-1)[:, 1:] >= 0.2  # 2 m/s and faster
-        yaw.append(np.abs(np.diff(h, axis=1))[fast].std())
-    assert yaw[1] > 1.5 * yaw[0]
-    assert len(noisy[0][0].futures[0]) == FUTURE_LEN
-    # paired: the stage draws from its own stream, so every other stage's draws are those of the clean run
-    assert clean_cfg.to_dict() == {**noisy_cfg.to_dict(), "jitter": False}
-
-
-def test_jitter_needs_a_chain_with_its_bank(chain, tmp_path):
-    from synthtraj.chain import MarkovChain
+def test_a_chain_without_noise_windows_is_refused(chain):
+    """A chain fitted on no track of 60 points has neither tracker-noise windows nor window speeds: generate
+    says so, naming --match-speeds for the second."""
+    from synthtraj.chain import ChainConfig, MarkovChain
     from synthtraj.samples import check_chain
 
-    old = MarkovChain(chain.config, chain.centroids, chain.members, chain.member_start, chain.tables, chain.unigram,
-                      chain.initial, chain.meta)  # as read from a version 2 file
-    old.save(tmp_path / "v2.npz")
-    assert MarkovChain.load(tmp_path / "v2.npz").jitter is None
-    check_chain(replace(SMALL, jitter=False, match_speeds=False), old)  # without either any chain does
-    with pytest.raises(SynthtrajError, match="--jitter: the chain has no jitter bank"):
-        check_chain(replace(SMALL, match_speeds=False), old)
-    v3 = MarkovChain(chain.config, chain.centroids, chain.members, chain.member_start, chain.tables, chain.unigram,
-                     chain.initial, chain.meta, chain.jitter)  # as read from a version 3 file: no window speeds
-    v3.save(tmp_path / "v3.npz")
-    assert MarkovChain.load(tmp_path / "v3.npz").window_speeds is None
-    check_chain(replace(SMALL, match_speeds=False), v3)
-    with pytest.raises(SynthtrajError, match="--match-speeds: the chain has no real window speeds"):
-        check_chain(SMALL, v3)
-
-
-def _sharing(ids: np.ndarray, least: int = 30) -> float:
-    """Share of rows of ids (n, m) (bank steps of each sample's motion) that have `least` or more steps in
-    common with one other row."""
-    n, m = ids.shape
-    flat, owner = ids.ravel(), np.repeat(np.arange(n), m)
-    order = np.lexsort((owner, flat))
-    flat, owner = flat[order], owner[order]
-    starts = np.flatnonzero(np.r_[True, flat[1:] != flat[:-1]])
-    sizes = np.diff(np.r_[starts, len(flat)])
-    pairs = [np.zeros((0, 2), np.int64)]
-    for k in range(2, sizes.max() + 1):  # every pair of samples using one bank step
-        users = owner[starts[sizes == k][:, None] + np.arange(k)]
-        a, b = np.triu_indices(k, 1)
-        pairs.append(np.stack([users[:, a].ravel(), users[:, b].ravel()], axis=1))
-    p = np.concatenate(pairs)
-    p = p[p[:, 0] != p[:, 1]]
-    key, count = np.unique(np.concatenate([p[:, 0] * n + p[:, 1], p[:, 1] * n + p[:, 0]]), return_counts=True)
-    best = np.zeros(n, np.int64)
-    np.maximum.at(best, key // n, count)
-    return float((best >= least).mean())
-
-
-def test_cut_of_some_steps_equals_those_of_the_whole_window(chain):
-    """bank.cut with `steps` (what the unreachable-road check probes) gives exactly the whole window's points."""
-    from synthtraj.bank import cut, make_bank
-
-    bank = make_bank(chain, 0, SMALL.bank_size, SMALL.bank_steps)
-    rng = np.random.default_rng(1)
-    b, s = rng.integers(0, SMALL.bank_size, 50), rng.integers(1, SMALL.bank_steps - 120, 50)
-    at, heading = rng.uniform(-90, 90, (50, 2)), rng.uniform(-np.pi, np.pi, 50)
-    whole, cs, ce = cut(bank, b, s, 100, at, heading)
-    some, cs2, ce2 = cut(bank, b, s, 100, at, heading, np.r_[0:101:4, 100])
-    np.testing.assert_array_equal(some, whole[:, np.r_[0:101:4, 100]])
-    np.testing.assert_array_equal(cs, cs2)
-    np.testing.assert_array_equal(ce, ce2)
-    np.testing.assert_allclose(whole[:, 0], at)
-
-
-def test_every_sample_has_its_own_motion(chain):
-    """Samples of a run rarely share 30 of their 59 segment steps (they are spliced from bank pieces), where
-    windows cut whole from the bank would repeat them: here 1000 samples from a 256-trajectory bank."""
-    from synthtraj.bank import make_bank
-    from synthtraj.samples import SEGMENT, stage_draws, vehicle_road
-
-    bank = make_bank(chain, 0, SMALL.bank_size, SMALL.bank_steps)
-    draws = stage_draws(SMALL, 0, list(range(1000)))["road"]
-    for speeds in (chain.window_speeds, None):  # speed-matched first pieces (the default) and uniform ones
-        ids = vehicle_road(SMALL, bank, draws, speeds).motion_ids  # (n, 59)
-        assert ids.shape == (1000, SEGMENT - 1) and _sharing(ids) <= 0.05
-    rng = np.random.default_rng(0)  # whole windows: 1000 starts over the same bank
-    b, a = rng.integers(0, SMALL.bank_size, 1000), rng.integers(1, SMALL.bank_steps - 200, 1000)
-    assert _sharing((b * SMALL.bank_steps + a)[:, None] + np.arange(SEGMENT - 1)) > 0.5
+    rng = np.random.default_rng(0)
+    short = MarkovChain.fit([np.cumsum(rng.normal(0.5, 0.1, (40, 2)), axis=0) for _ in range(20)],
+                            ChainConfig(clusters=4, n_init=1))
+    assert len(short.noise.starts) == 0 and len(short.window_speeds) == 0
+    with pytest.raises(SynthtrajError, match="no tracker-noise windows"):
+        check_chain(SMALL, short)
+    check_chain(SMALL, chain)
 
 
 def test_every_switch_keeps_the_other_draws():
@@ -459,16 +369,9 @@ def test_every_switch_keeps_the_other_draws():
     from synthtraj.samples import stage_draws
 
     base = stage_draws(SMALL, 3, list(range(50)))
-    numeric = {"speed_smoothing": (0.0, 3.0), "slow_jitter": (1.0, 0.6)}  # (off, on): the value it flips to
-    for switch in ("lidar_noise", "shift", "unreachable", "jitter", "match_speeds", "pull_away", "keep_speed",
-                   "speed_smoothing", "slow_jitter"):
-        if switch in numeric:
-            off, on = numeric[switch]
-            flipped = off if getattr(SMALL, switch) != off else on
-        else:
-            flipped = not getattr(SMALL, switch)
-        other = stage_draws(replace(SMALL, **{switch: flipped}), 3, list(range(50)))
-        assert set(base) - set(other) <= {"noise", "shift", "unreachable", "jitter"}
+    for switch in ("lidar_noise", "shift", "unreachable", "match_speeds", "pull_away", "keep_speed"):
+        other = stage_draws(replace(SMALL, **{switch: not getattr(SMALL, switch)}), 3, list(range(50)))
+        assert set(base) - set(other) <= {"noise", "shift", "unreachable"}
         for stage, fields in other.items():
             for name, values in fields.items():
                 np.testing.assert_array_equal(values, base[stage][name], err_msg=f"{switch}: {stage}.{name}")
@@ -510,73 +413,26 @@ def test_keep_speed_holds_fast_vehicles_near_their_speed(chain):
     assert braking(replace(SMALL, keep_speed=True)) > braking(SMALL) + 0.1  # m/s: -0.23 -> +0.02 here
 
 
-def test_speed_smoothing_makes_speed_changes_last(chain):
-    """--speed-smoothing: the changes of a speed profile between 3 steps and the window are averaged out, the
-    step-to-step jitter and a long trend stay; in generated samples the speed change of one second then goes
-    on in the next (compare's speed_persistence, KITTI 0.78) where the spliced chain motion's undo themselves;
-    the samples' maps, futures per sample and their pasts' heading frame are drawn as without it."""
-    from synthtraj.bank import smooth_speeds
+def test_smooth_motion_makes_speed_changes_last(chain):
+    """bank.smooth_motion: the chain's spliced speeds and headings averaged over the noise window (a steady
+    trend stays, 1.2 s swings go, headings across the +-pi wrap are averaged unwrapped); in generated samples
+    the speed change of one second then goes on in the next (compare's speed_persistence, KITTI 0.78) where
+    the spliced chain motion's undo themselves."""
+    from synthtraj.bank import smooth_motion
     from synthtraj.compare import measure_tracks, share
 
-    rng = np.random.default_rng(0)
     trend = np.linspace(0.5, 1.5, 200)[None]  # m/step: a steady acceleration
-    jitter = rng.normal(0, 0.02, (50, 200)) * (-1.0) ** np.arange(200)  # step-to-step alternation
     wobble = 0.3 * np.sin(np.arange(200) * 2 * np.pi / 12)[None]  # 1.2 s speed swings
-    out = smooth_speeds(trend + wobble + jitter, 30)
-    assert np.array_equal(smooth_speeds(trend + wobble, 0), trend + wobble)  # 0: unchanged
+    heading = np.full((1, 200), np.pi - 0.01) + 0.02 * (np.arange(200) % 2)  # +-0.01 about pi, wrapped
+    speed, h = smooth_motion(trend + wobble, (heading + np.pi) % (2 * np.pi) - np.pi, 31)
     inner = slice(20, 180)
-    assert np.abs(out - trend - jitter)[:, inner].mean() < 0.25 * np.abs(wobble).mean()  # the wobble mostly gone
-    assert np.abs(np.diff(out[:, inner], axis=1)).mean() > 0.5 * np.abs(np.diff(jitter[:, inner], axis=1)).mean()
-    assert (smooth_speeds(-np.ones((1, 50)), 30) >= 0).all()
-
-    def persistence(cfg) -> float:
-        samples = [s for s, _ in build_samples(cfg, chain, 4, range(500))]
-        tracks = np.stack([np.concatenate([s.past, s.futures[0]]) for s in samples])
-        return share("speed_persistence", measure_tracks(tracks, [""] * len(tracks)).values["speed_persistence"])
-
-    assert SMALL.speed_smoothing == 3.0  # the default since 0.10.0
-    off = replace(SMALL, speed_smoothing=0.0)
-    assert persistence(SMALL) > persistence(off) + 0.3  # here about 0.2 -> 0.7
-    a, b = generate_sample(off, chain, 4, 7), generate_sample(SMALL, chain, 4, 7)
-    assert not np.allclose(a.futures[0], b.futures[0])
-    assert "speed_smoothing" not in off.to_dict()  # off: the settings of 0.9.0's shards, as before it existed
-    assert off.to_dict() == {k: v for k, v in SMALL.to_dict().items() if k not in ("speed_smoothing", "slow_jitter")}
-
-
-def test_slow_jitter_calms_the_speed_jitter_of_slow_vehicles(chain):
-    """--slow-jitter: the step-to-step jitter smooth_speeds keeps is scaled by it where the mean stands, by 1
-    from 5 m/s on; in generated samples the per-step acceleration of slow moving steps (1-5 m/s, where the
-    chain's is twice KITTI's) narrows, that of fast ones stays; 1 gives 0.10.0's samples and settings."""
-    from synthtraj.bank import SLOW_JITTER_SPEED, moving_mean, smooth_speeds
-
-    rng = np.random.default_rng(1)
-    jitter = rng.normal(0, 0.02, (40, 200)) * (-1.0) ** np.arange(200)
-    for level in (0.05, 0.3, 1.2):  # m/step: standing off, slow, fast
-        speed = level + jitter
-        full, calm = smooth_speeds(speed, 30), smooth_speeds(speed, 30, slow_jitter=0.6)
-        inner = slice(20, 180)
-        kept = (full - moving_mean(speed, 30))[:, inner]
-        left = (calm - moving_mean(speed, 30))[:, inner]
-        want = min(1.0, 0.6 + 0.4 * level / SLOW_JITTER_SPEED)
-        assert np.std(left) == pytest.approx(want * np.std(kept), rel=0.05), level
-    np.testing.assert_array_equal(smooth_speeds(0.3 + jitter, 0, slow_jitter=0.6), 0.3 + jitter)  # off: unchanged
-
-    def spread(cfg, lo: float, hi: float) -> float:
-        own = np.stack([np.concatenate([s.past, s.futures[0]]) for s, _ in build_samples(cfg, chain, 5, range(400))])
-        v = np.linalg.norm(np.diff(own, axis=1), axis=-1) * 10  # (N, 59) m/s
-        a, mid = np.diff(v, axis=1) * 10, (v[:, 1:] + v[:, :-1]) / 2
-        sel = (mid >= lo) & (mid < hi)
-        assert sel.sum() > 500
-        return float(np.subtract(*np.percentile(a[sel], [80, 20])))
-
-    assert SMALL.slow_jitter == 0.6  # the default since 0.11.0
-    old = replace(SMALL, slow_jitter=1.0)
-    assert spread(SMALL, 1, 5) < 0.85 * spread(old, 1, 5)
-    assert spread(SMALL, 12, 99) == pytest.approx(spread(old, 12, 99), rel=0.1)
-    assert "slow_jitter" not in old.to_dict() and "slow_jitter" not in replace(SMALL, speed_smoothing=0.0).to_dict()
-    assert old.to_dict() == {k: v for k, v in SMALL.to_dict().items() if k != "slow_jitter"}
-    with pytest.raises(SynthtrajError, match="--slow-jitter"):
-        replace(SMALL, slow_jitter=1.5).validate()
+    assert np.abs(speed - trend)[:, inner].max() < 0.15 * np.abs(wobble).max()  # 1/8 left of the swings
+    np.testing.assert_allclose(np.cos(h[:, inner]), -1, atol=1e-3)
+    same = smooth_motion(trend, heading, 1)
+    assert same[0] is trend and same[1] is heading  # window 1: unchanged
+    samples = [s for s, _ in build_samples(SMALL, chain, 4, range(500))]
+    tracks = np.stack([np.concatenate([s.past, s.futures[0]]) for s in samples])
+    assert share("speed_persistence", measure_tracks(tracks, [""] * len(tracks)).values["speed_persistence"]) > 0.5
 
 
 def _speeds(samples) -> np.ndarray:
