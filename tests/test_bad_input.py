@@ -37,7 +37,7 @@ from test_kitti import write_kitti_folder
 from test_predictor_data import make_shards
 
 from predictor import evaluate, experiments, train
-from synthtraj.chain import DEFAULT_CHAIN_PATH, ChainConfig, MarkovChain, default_chain
+from synthtraj.chain import DEFAULT_CHAIN_PATH, ChainConfig, MarkovChain
 from synthtraj.cli import cli
 
 ROOT = Path(__file__).resolve().parents[1]
