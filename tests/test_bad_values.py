@@ -235,7 +235,7 @@ def test_fit_chain_never_writes_a_chain_its_readers_refuse(tmp_path, monkeypatch
 
     xy = [wiggly(80, k) for k in range(4)]
     chain = MarkovChain.fit(xy, ChainConfig(clusters=4))
-    monkeypatch.setattr(chain_mod, "_checked_speeds", lambda data, w: (_ for _ in ()).throw(
+    monkeypatch.setattr(chain_mod, "_checked_speeds", lambda *args: (_ for _ in ()).throw(
         ChainError("window_speeds is not a vector of speeds in 0..10 m/step")))
     with pytest.raises(ChainError, match=r"c\.npz: not written: .*window_speeds.*metres at 10 Hz"):
         chain.save(tmp_path / "c.npz")
