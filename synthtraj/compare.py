@@ -55,10 +55,36 @@ future, `convert --protocol mantra`) give none: their trajectories are not measu
   own future counts as the same road).
 Real KITTI samples have one future: the spread and other-road statistics are n/a there (null in JSON) and
 `futures` is 1 everywhere.
+
+*maps along the path* (each sample's 6 s path: its past and its own, first, future; the pixel nearest a point):
+- `past_on_road`, `future_on_road` (share): past / future points on a road pixel, pooled over the samples that
+  move (mean speed over the 6 s at least `still`).
+- `road_disc` (share): road pixels / pixels of the disc of `disc_m` (20 m) around the present, mean over maps.
+- label shares by ring (report key `label_rings`): background, road and sidewalk pixels / pixels of each ring
+  `label_rings` (0-5, 5-10, 10-20, 20-30, 30-45, 45-60, 60-90 m, 90+ m: the map's corners), pooled over maps.
+
+*two-sample tests* (report key `two_sample`; synthtraj/c2st.py): a classifier is trained to tell real samples
+from synthetic ones; its 5-fold balanced accuracy on equal counts (at most `c2st_samples` per side, drawn by
+`seed`) is 0.5 where it cannot tell them apart. Two families (gradient boosting, logistic regression on
+standardised features) judge each test; the higher is the headline. The same test between the two halves of
+REAL is its reference. Each test is also run per speed bin (mean speed over the 6 s: `speed_bins`; with its
+reference) and on each feature group alone. A real drive's samples stay in one cross-validation fold: its
+overlapping windows and its map are near copies of each other, which a classifier would otherwise recognise.
+- `trajectory`: per sample the 6 s path's 59 step speeds, 58 accelerations and 58 heading changes of consecutive
+  steps both at least `moving` fast (0 elsewhere); groups: the past's steps, the future's, speed (speeds and
+  accelerations), heading.
+- `map`: the background, road and sidewalk shares of each cell of `cell_rings` (0, 5, 10, 20, 30, 60, 90 m) x
+  `cell_sectors` (8 of 45 deg, the first centred on the direction of travel); groups: each ring, each label.
+
+*memorisation guard* (report key `memorisation`): the median distance from each synthetic 6 s path to its
+nearest path in the first real half (root mean square of the 60 point distances, canonical frame), beside the
+same for the paths of the second, held-out, real half; `memorised` is true when synthetic is the closer.
 """
 
 from __future__ import annotations
 
+import functools
+import itertools
 import multiprocessing
 import os
 from dataclasses import asdict, dataclass, field
@@ -88,8 +114,18 @@ class CompareConfig:
     other_road_m: float = 6.0  # m, an extra future ending farther than this from the own path leaves on another
     prolong_m: float = 100.0  # m, the own future is prolonged straight this far
     futures: str = "each"  # motion over the past + "each" future, or + the "own" (first) future only
-    seed: int = 0  # random halves when REAL carries no drive tag
+    seed: int = 0  # random halves when REAL carries no drive tag; the two-sample tests' draws and folds
     batch: int = 500  # samples measured at once (memory: about 0.2 MB per sample)
+    # two-sample tests (synthtraj/c2st.py), map statistics along the path, memorisation guard
+    c2st_samples: int = 2000  # rows per side at most in a two-sample test (equal counts, drawn by `seed`)
+    c2st_folds: int = 5  # cross-validation folds of a two-sample test
+    c2st_least: int = 50  # rows per side below which a two-sample test is n/a
+    speed_bins: tuple[float, ...] = (0.5, 5.0)  # m/s, mean speed over the 6 s: < 0.5, 0.5-5, >= 5
+    cell_rings: tuple[float, ...] = (0.0, 5.0, 10.0, 20.0, 30.0, 60.0, 90.0)  # m, rings of the map test
+    cell_sectors: int = 8  # sectors of the map test, the first centred on the direction of travel (+y)
+    label_rings: tuple[float, ...] = (0.0, 5.0, 10.0, 20.0, 30.0, 45.0, 60.0, 90.0)  # m, label shares by ring
+    disc_m: float = 20.0  # m, radius of the disc around the present whose road share is reported
+    guard_samples: int = 4000  # paths per set that the memorisation guard queries
 
 
 @dataclass(frozen=True)
@@ -121,6 +157,9 @@ STATISTICS = [
     Statistic("hole_share_30_60", "maps", "share", "share", "holes 30-60 m"),
     Statistic("hole_share_60_90", "maps", "share", "share", "holes 60-90 m"),
     Statistic("hole_size", "maps", "m^2", "distribution", "hole size", log=True),
+    Statistic("past_on_road", "maps", "share", "share", "past points on road (moving)"),
+    Statistic("future_on_road", "maps", "share", "share", "future points on road (moving)"),
+    Statistic("road_disc", "maps", "share", "share", "road share of the disc around the present"),
     Statistic("futures", "futures", "count", "distribution", "futures per sample"),
     Statistic("endpoint_spread", "futures", "m", "distribution", "end-point spread"),
     Statistic("other_road", "futures", "share", "share", "extra futures on another road"),
@@ -223,6 +262,93 @@ def map_measures(maps: np.ndarray, cfg: CompareConfig) -> tuple[dict[str, np.nda
     return out, np.concatenate(sizes) * MAP_RES**2, np.concatenate(rows)
 
 
+LABELS = ("background", "road", "sidewalk")  # map label values 0, 1, 2
+
+
+def track_features(tracks: np.ndarray, cfg: CompareConfig) -> np.ndarray:
+    """Features of the trajectory two-sample test. tracks (T, 60, 2) metres at 10 Hz -> (T, 175) float32: the
+    59 step speeds m/s, the 58 accelerations m/s² and the 58 heading changes deg/s of consecutive steps both at
+    least `moving` fast (0 elsewhere), in this order (`track_groups` names the columns)."""
+    d = np.diff(tracks, axis=1)  # (T, 59, 2)
+    speed = np.linalg.norm(d, axis=-1) * FPS
+    h = np.rad2deg(np.arctan2(d[..., 1], d[..., 0]))
+    moving = speed >= cfg.moving
+    turn = np.where(moving[:, 1:] & moving[:, :-1], wrap_degrees(np.diff(h, axis=1)) * FPS, 0.0)
+    return np.concatenate([speed, np.diff(speed, axis=1) * FPS, turn], axis=1).astype(np.float32)
+
+
+def track_groups() -> dict[str, np.ndarray]:
+    """Columns of `track_features` by feature group: the past's steps (columns whose points all lie at or before
+    the present), the future's (the others), speed (speeds and accelerations) and heading (heading changes)."""
+    steps = PAST_LEN + FUTURE_LEN - 1  # 59
+    last = np.concatenate([np.arange(steps) + 1, np.arange(steps - 1) + 2, np.arange(steps - 1) + 2])  # last point
+    col = np.arange(len(last))
+    past = last <= PAST_LEN - 1
+    return {"past": col[past], "future": col[~past], "speed": col[: 2 * steps - 1], "heading": col[2 * steps - 1 :]}
+
+
+@functools.lru_cache(maxsize=8)
+def _pixel_polar() -> tuple[np.ndarray, np.ndarray]:
+    """(360, 360) distance m of each pixel from the present and its angle deg in [0, 360), counter-clockwise
+    from the direction of travel (+y)."""
+    ax = (np.arange(MAP_SIZE) - CENTRE) * MAP_RES
+    x, y = ax[None, :], ax[:, None]  # column -> x, row -> y
+    angle = np.mod(np.rad2deg(np.arctan2(np.broadcast_to(y, (MAP_SIZE, MAP_SIZE)), x)) - 90.0, 360.0)
+    return np.hypot(x, y), angle
+
+
+@functools.lru_cache(maxsize=8)
+def _cell_index(rings: tuple[float, ...], sectors: int) -> tuple[np.ndarray, int]:
+    """((360, 360) int64 cell of each pixel = ring * sectors + sector, `n` outside the last ring; n cells)."""
+    dist, angle = _pixel_polar()
+    ring = np.searchsorted(np.asarray(rings), dist, side="right") - 1
+    sector = (np.mod(angle + 180.0 / sectors, 360.0) // (360.0 / sectors)).astype(np.int64) % sectors
+    n = (len(rings) - 1) * sectors
+    return np.where(dist < rings[-1], ring * sectors + sector, n), n
+
+
+@functools.lru_cache(maxsize=8)
+def _regions(rings: tuple[float, ...], sectors: int, edges: tuple[float, ...], disc_m: float
+             ) -> tuple[np.ndarray, tuple[int, int, int]]:
+    """(360, 360) int64 joint region of each pixel, (n cells + 1, label rings, 2) flattened: its cell of the map
+    test (`_cell_index`, n outside), its label ring (k for edges[k] <= distance < edges[k + 1], the last ring
+    open) and whether it lies inside the disc of disc_m; and that shape."""
+    dist = _pixel_polar()[0]
+    cell, n = _cell_index(rings, sectors)
+    ring = np.searchsorted(np.asarray(edges[1:]), dist, side="right")
+    shape = (n + 1, len(edges), 2)
+    return (cell * shape[1] + ring) * 2 + (dist < disc_m), shape
+
+
+def map_cells(maps: np.ndarray, cfg: CompareConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """maps (B, 360, 360) uint8 labels 0..2 -> (label shares of the map test's cells (B, cells * 3) float32,
+    column cell * 3 + label; pixel counts per label ring and label (B, rings * 3); road share of the disc of
+    `disc_m` around the present (B,)). One bincount of (region, label) per 32 maps."""
+    region, shape = _regions(tuple(cfg.cell_rings), cfg.cell_sectors, tuple(cfg.label_rings), cfg.disc_m)
+    k, size = len(LABELS), int(np.prod(shape)) * len(LABELS)
+    flat = region.reshape(-1) * k
+    counts = np.empty((len(maps), *shape, k), np.int64)
+    for lo in range(0, len(maps), 32):
+        m = maps[lo : lo + 32].reshape(-1, MAP_SIZE * MAP_SIZE)
+        idx = flat[None] + m + size * np.arange(len(m))[:, None]
+        counts[lo : lo + len(m)] = np.bincount(idx.reshape(-1), minlength=size * len(m)).reshape(len(m), *shape, k)
+    cells = counts[:, :-1].sum((2, 3))  # (B, n, 3)
+    shares = (cells / np.maximum(cells.sum(-1, keepdims=True), 1)).reshape(len(maps), -1).astype(np.float32)
+    disc = counts[:, :, :, 1].sum((1, 2))  # (B, 3)
+    return shares, counts.sum((1, 3)).reshape(len(maps), -1), disc[:, 1] / np.maximum(disc.sum(1), 1)
+
+
+def on_road(maps: np.ndarray, paths: np.ndarray) -> np.ndarray:
+    """maps (B, 360, 360) uint8, paths (B, 60, 2) canonical metres -> (B, 4) counts: past points on a road
+    pixel, past points on the map, then the same for the future's points (the pixel nearest each point)."""
+    px = np.rint(CENTRE + paths / MAP_RES).astype(np.int64)  # (B, 60, 2) column, row
+    inside = ((px >= 0) & (px < MAP_SIZE)).all(-1)
+    px = np.clip(px, 0, MAP_SIZE - 1)
+    road = (maps[np.arange(len(maps))[:, None], px[..., 1], px[..., 0]] == 1) & inside  # (B, 60)
+    return np.stack([road[:, :PAST_LEN].sum(1), inside[:, :PAST_LEN].sum(1),
+                     road[:, PAST_LEN:].sum(1), inside[:, PAST_LEN:].sum(1)], axis=1).astype(np.float64)
+
+
 def future_measures(futures: list[np.ndarray], cfg: CompareConfig) -> dict[str, np.ndarray]:
     """futures: per sample (F, 40, 2) metres -> futures per sample (B,), end-point spread (B,) (NaN with one
     future), and other-road flags of the extra futures (E,) with their sample rows (E,) under "other_road_row"."""
@@ -265,6 +391,26 @@ def _put_motion(m: Measures, tracks: np.ndarray, rows: np.ndarray, past: np.ndar
     _put(m, "slow_past", (pace < cfg.slow_past).astype(np.float64), past_rows)
 
 
+def _put_two_sample(m: Measures, maps: np.ndarray, past: np.ndarray, futures: list[np.ndarray], live: np.ndarray,
+                    rows: np.ndarray, cfg: CompareConfig) -> None:
+    """The two-sample tests' features, the on-road and ring statistics and the memorisation guard's paths of a
+    batch: maps (B, 360, 360), pasts (B, 20, 2), futures per sample; live (L,) the samples with motion."""
+    own = np.zeros((0, PAST_LEN + FUTURE_LEN, 2))
+    if len(live):
+        own = np.stack([np.concatenate([past[b], futures[b][0]]) for b in live]).astype(np.float64)  # (L, 60, 2)
+    pace = np.linalg.norm(np.diff(own, axis=1), axis=-1).sum(1) / ((PAST_LEN + FUTURE_LEN - 1) / FPS)  # (L,) m/s
+    _put(m, "mean_speed", pace, rows[live])
+    _put(m, "c2st_track", track_features(own, cfg), rows[live])
+    _put(m, "path", own.reshape(len(own), -1).astype(np.float32), rows[live])
+    counts = np.where((pace >= cfg.still)[:, None], on_road(maps[live], own), np.nan)  # moving samples only
+    _put(m, "past_on_road", counts[:, :2], rows[live])
+    _put(m, "future_on_road", counts[:, 2:], rows[live])
+    cells, ring_counts, disc = map_cells(maps, cfg)
+    _put(m, "c2st_map", cells, rows)
+    _put(m, "label_rings", ring_counts, rows)
+    _put(m, "road_disc", disc, rows)
+
+
 def measure_tracks(tracks: np.ndarray, groups: list[str], cfg: CompareConfig | None = None) -> Measures:
     """The motion statistics alone of 6 s trajectories (T, 60, 2) metres at 10 Hz (any frame), one per sample,
     with their drives (T,) ("" when unknown); for chain output and raw tracks (bench/kinematics.py)."""
@@ -290,7 +436,9 @@ def measure_samples(samples: list, cfg: CompareConfig, first: int = 0) -> Measur
                                                  samples[b].futures[:f].astype(np.float64)], axis=1)
                                  for b, f in zip(live, nf)])  # (T, 60, 2): the past, then each future
     _put_motion(out, tracks, np.repeat(rows[live], nf), past, rows, cfg)
-    per_map, hole_sizes, hole_rows = map_measures(np.stack([s.map for s in samples]), cfg)
+    maps = np.stack([s.map for s in samples])
+    _put_two_sample(out, maps, past, [s.futures for s in samples], live, rows, cfg)
+    per_map, hole_sizes, hole_rows = map_measures(maps, cfg)
     for name, v in per_map.items():
         _put(out, name, v, rows)
     _put(out, "hole_size", hole_sizes, first + hole_rows)
@@ -368,7 +516,7 @@ def share(name: str, v: np.ndarray) -> float | None:
         if len(v) < 3 or np.std(v[:, 0]) == 0 or np.std(v[:, 1]) == 0:
             return None
         return float(np.corrcoef(v[:, 0], v[:, 1])[0, 1])
-    if name.startswith("hole_share"):
+    if name.startswith("hole_share") or name.endswith("_on_road"):
         return float(v[:, 0].sum() / v[:, 1].sum()) if v[:, 1].sum() else None
     return float(v.mean())
 
@@ -410,6 +558,92 @@ def _distance(st: Statistic, a: np.ndarray, b: np.ndarray) -> float | None:
     return None if x is None or y is None else y - x
 
 
+def _per_sample(m: Measures, name: str) -> np.ndarray:
+    """(n,) a measure with at most one value per sample, by sample; NaN where a sample has none."""
+    out = np.full(m.n, np.nan)
+    out[m.owner[name]] = m.values[name]
+    return out
+
+
+def speed_bin_names(cfg: CompareConfig) -> list[str]:
+    """Names of the speed bins: "< 0.5 m/s", "0.5-5 m/s", ">= 5 m/s" for the default edges."""
+    e = [f"{v:g}" for v in cfg.speed_bins]
+    return [f"< {e[0]} m/s", *[f"{a}-{b} m/s" for a, b in itertools.pairwise(e)], f">= {e[-1]} m/s"]
+
+
+def map_groups(cfg: CompareConfig) -> dict[str, np.ndarray]:
+    """Columns of the map test's features (`map_cells`) by group: each ring alone, each label alone."""
+    rings, k = cfg.cell_rings, len(LABELS)
+    col = np.arange((len(rings) - 1) * cfg.cell_sectors * k)
+    ring = col // (cfg.cell_sectors * k)
+    out = {f"ring {a:g}-{b:g} m": col[ring == r] for r, (a, b) in enumerate(itertools.pairwise(rings))}
+    return out | {name: col[col % k == v] for v, name in enumerate(LABELS)}
+
+
+def two_sample_tests(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig) -> dict:
+    """The trajectory and the map C2ST (synthtraj/c2st.py) of real against synthetic, each with the reference
+    between the real halves (`first` (n,) bool), speed bins and feature groups; a real drive's samples stay in
+    one cross-validation fold."""
+    from synthtraj import c2st
+
+    out = {}
+    drives = np.unique(real.groups, return_inverse=True)[1] if real.n else np.zeros(0, np.int64)
+    if len(set(real.groups)) < 2 or "" in real.groups:  # untagged: every sample its own group
+        drives = np.arange(real.n)
+    for kind, name, groups in (("trajectory", "c2st_track", track_groups()), ("map", "c2st_map", map_groups(cfg))):
+        bins = []
+        for m in (real, syn):  # each row's speed bin, -1 where the sample has no 6 s motion
+            v = _per_sample(m, "mean_speed")[m.owner[name]]
+            bins.append(np.where(np.isnan(v), -1, np.searchsorted(np.asarray(cfg.speed_bins), v, side="right")))
+        own = real.owner[name]
+        out[kind] = c2st.breakdown(real.values[name], syn.values[name], (first[own], ~first[own]), bins[0], bins[1],
+                                   speed_bin_names(cfg), groups, cfg.c2st_samples, cfg.c2st_folds, cfg.seed,
+                                   cfg.c2st_least, drives[own])
+    return out
+
+
+def label_rings(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig) -> dict:
+    """Shares of each label by ring around the present, pooled over the maps of each set and of the real halves:
+    {"edges" m (the last ring open), "labels", "real", "synthetic", "real_halves"} with shares [ring][label]."""
+    def shares(m: Measures, keep: np.ndarray | None = None) -> list | None:
+        v = m.values["label_rings"] if keep is None else m.values["label_rings"][keep[m.owner["label_rings"]]]
+        if len(v) == 0:
+            return None
+        c = v.reshape(len(v), len(cfg.label_rings), len(LABELS)).sum(0).astype(np.float64)
+        return (c / np.maximum(c.sum(1, keepdims=True), 1)).round(6).tolist()
+
+    return {"edges": list(cfg.label_rings), "labels": list(LABELS), "real": shares(real), "synthetic": shares(syn),
+            "real_halves": [shares(real, first), shares(real, ~first)]}
+
+
+def memorisation(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig) -> dict:
+    """Memorisation guard: the median distance of synthetic 6 s paths (canonical frame, the own future) to their
+    nearest path of the first real half, beside the same for the second (held-out) real half; over every path,
+    the moving ones (mean speed at least `still`) and per speed bin. Distance: the root mean square of the 60
+    point distances, m. "memorised" is true when synthetic's moving paths are the closer (standing vehicles'
+    paths are alike whatever made them)."""
+    from sklearn.neighbors import NearestNeighbors
+
+    paths, own = real.values["path"], real.owner["path"]
+    index = paths[first[own]]
+    nn = NearestNeighbors(n_neighbors=1).fit(index) if len(index) else None
+
+    def nearest(m: Measures, keep: np.ndarray) -> dict:
+        rows = np.sort(np.random.default_rng(cfg.seed).permutation(np.flatnonzero(keep))[: cfg.guard_samples])
+        d = np.zeros(0) if nn is None or len(rows) == 0 else nn.kneighbors(m.values["path"][rows])[0][:, 0]
+        d = d / np.sqrt(PAST_LEN + FUTURE_LEN)
+        speed = _per_sample(m, "mean_speed")[m.owner["path"][rows]][: len(d)]
+        b = np.searchsorted(np.asarray(cfg.speed_bins), speed, side="right")
+        med = lambda x: float(np.median(x)) if len(x) else None
+        return {"n": len(d), "median": med(d), "median_moving": med(d[speed >= cfg.still]),
+                "bins": [med(d[b == k]) for k in range(len(cfg.speed_bins) + 1)]}
+
+    s, h = nearest(syn, np.ones(len(syn.values["path"]), bool)), nearest(real, ~first[own])
+    a, b = s["median_moving"], h["median_moving"]
+    return {"index": len(index), "bins": speed_bin_names(cfg), "synthetic": s, "held_out": h,
+            "memorised": None if a is None or b is None else bool(a < b)}
+
+
 def report(real: Measures, syn: Measures, cfg: CompareConfig, real_path: str = "", syn_path: str = "") -> dict:
     """The full report (JSON-ready): inputs, the reference split and one entry per statistic."""
     first, how, drives = halves(real, cfg.seed)
@@ -436,7 +670,13 @@ def report(real: Measures, syn: Measures, cfg: CompareConfig, real_path: str = "
         "reference": {"split": how, "samples": [ha.n, hb.n], "drives": drives},
         "config": asdict(cfg),
         "statistics": stats,
-    }
+    } | (_path_reports(real, syn, first, cfg) if "c2st_track" in real.values and "c2st_track" in syn.values else {})
+
+
+def _path_reports(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig) -> dict:
+    """The two-sample tests, the label shares by ring and the memorisation guard (samples from shards only)."""
+    return {"two_sample": two_sample_tests(real, syn, first, cfg), "label_rings": label_rings(real, syn, first, cfg),
+            "memorisation": memorisation(real, syn, first, cfg)}
 
 
 def compare(real_dir: str | os.PathLike, synthetic_dir: str | os.PathLike, cfg: CompareConfig | None = None,
@@ -487,7 +727,52 @@ def table(rep: dict) -> str:
             d, ref = e["difference"], e["reference_difference"]
             cells = [fmt(e["real"], u), fmt(e["synthetic"], u), "n/a" if d is None else f"{d:+.3f}", fmt(ref, u)]
         lines.append(f"| {e['title']} | {u} | " + " | ".join([*cells, times_reference(d, ref)]) + " |")
+    if "two_sample" in rep:
+        lines += ["", two_sample_table(rep["two_sample"]), "", rings_table(rep["label_rings"]), "",
+                  guard_line(rep["memorisation"])]
     return "\n".join(lines)
+
+
+def two_sample_table(tests: dict) -> str:
+    """Markdown table of the two-sample tests: per test, bin and feature group the accuracy of each classifier
+    family, the higher, and the higher of the same test between the real halves (not run for groups)."""
+    lines = [("| two-sample test (5-fold balanced accuracy, 0.5 = cannot tell) | per side | boosting | logistic "
+             "| higher | real halves |"), "|---|---|---|---|---|---|"]
+    for kind, t in tests.items():
+        rows = [(kind, t)] + [(f"{kind}, {b['bin']}", b) for b in t["bins"]]
+        rows += [(f"{kind}, {g['group']} alone", g) for g in t["groups"]]
+        for name, r in rows:
+            x = r["test"]
+            cells = [str(x["n"]), fmt(x["boosting"], "share"), fmt(x["logistic"], "share"),
+                     fmt(x["accuracy"], "share"), fmt(r["reference"]["accuracy"] if "reference" in r else None, "share")]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def rings_table(rings: dict) -> str:
+    """Markdown table of the label shares by ring: real, synthetic and the two real halves per label."""
+    e = rings["edges"]
+    names = [f"{a:g}-{b:g} m" for a, b in itertools.pairwise(e)] + [f"{e[-1]:g}+ m"]
+    lines = ["| label share by ring | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for k, label in enumerate(rings["labels"]):
+        for who in ("real", "synthetic"):
+            v = rings[who]
+            cells = ["n/a"] * len(names) if v is None else [f"{r[k]:.3f}" for r in v]
+            lines.append(f"| {label}: {who} | " + " | ".join(cells) + " |")
+        a, b = rings["real_halves"]
+        cells = ["n/a"] * len(names) if a is None or b is None else [f"{x[k]:.3f} / {y[k]:.3f}" for x, y in zip(a, b)]
+        lines.append(f"| {label}: real halves | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def guard_line(guard: dict) -> str:
+    """One line: the memorisation guard's two medians and its verdict."""
+    s, h = guard["synthetic"], guard["held_out"]
+    verdict = {None: "n/a", True: "MEMORISED: synthetic paths are closer to real ones than held-out real ones",
+               False: "ok, synthetic is not closer than held-out real"}[guard["memorised"]]
+    return (f"memorisation guard, median distance to the nearest of {guard['index']} paths of the first real half "
+            f"(RMS over 60 points, m), moving paths: synthetic {fmt(s['median_moving'], 'm')}, held-out real "
+            f"{fmt(h['median_moving'], 'm')} (all paths: {fmt(s['median'], 'm')}, {fmt(h['median'], 'm')}): {verdict}")
 
 
 REAL_BGR, SYN_BGR = (180, 90, 30), (20, 140, 250)  # blue, orange (cv2 colour order)
@@ -575,4 +860,70 @@ def render_png(rep: dict, real: Measures, syn: Measures, cols: int = 4) -> np.nd
                 cv2.LINE_AA)
     cv2.putText(head, f"synthetic {rep['synthetic']['path']}", (grid.shape[1] // 2, 19), cv2.FONT_HERSHEY_SIMPLEX,
                 0.5, SYN_BGR, 1, cv2.LINE_AA)
-    return np.concatenate([head, grid])
+    return np.concatenate([head, grid, two_sample_png(rep, grid.shape[1])])
+
+
+def _accuracy_bars(title: str, rows: list[tuple[str, float | None, float | None]], w: int, h: int) -> np.ndarray:
+    """(h, w, 3) panel: per row a bar of the test's accuracy (orange) on a 0.5..1 axis and a blue tick at the
+    real halves' accuracy."""
+    img = np.full((h, w, 3), 255, np.uint8)
+    font, left, right, top = cv2.FONT_HERSHEY_SIMPLEX, 170, w - 50, 40
+    step = (h - top - 24) / max(len(rows), 1)
+    x = lambda v: int(left + (min(max(v, 0.5), 1.0) - 0.5) / 0.5 * (right - left))
+    for v in (0.5, 0.75, 1.0):
+        cv2.line(img, (x(v), top - 4), (x(v), h - 22), (210, 210, 210), 1)
+        cv2.putText(img, f"{v:.2f}", (x(v) - 14, h - 8), font, 0.38, (80, 80, 80), 1, cv2.LINE_AA)
+    for k, (name, acc, ref) in enumerate(rows):
+        y0, y1 = int(top + k * step + 2), int(top + (k + 1) * step - 2)
+        cv2.putText(img, name[:26], (6, y1 - 2), font, 0.36, (0, 0, 0), 1, cv2.LINE_AA)
+        if acc is not None:
+            cv2.rectangle(img, (left, y0), (x(acc), y1), SYN_BGR, -1)
+            cv2.putText(img, f"{acc:.2f}", (right + 4, y1 - 2), font, 0.36, (0, 0, 0), 1, cv2.LINE_AA)
+        if ref is not None:
+            cv2.line(img, (x(ref), y0 - 1), (x(ref), y1 + 1), REAL_BGR, 3)
+    cv2.putText(img, title, (6, 16), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "higher of two classifiers; blue: real halves", (6, 32), font, 0.38, (60, 60, 60), 1,
+                cv2.LINE_AA)
+    return img
+
+
+def _road_rings(rings: dict, w: int, h: int) -> np.ndarray:
+    """(h, w, 3) panel: road (solid) and background (thin) share by ring, real blue, synthetic orange."""
+    img = np.full((h, w, 3), 255, np.uint8)
+    font, left, right, top, bottom = cv2.FONT_HERSHEY_SIMPLEX, 40, w - 14, 40, h - 36
+    e = rings["edges"]
+    names = [f"{a:g}" for a in e]
+    xs = np.linspace(left, right, len(names)).astype(int)
+    cv2.rectangle(img, (left, top), (right, bottom), (200, 200, 200), 1)
+    for v in (0.0, 0.5, 1.0):
+        y = int(bottom - v * (bottom - top))
+        cv2.putText(img, f"{v:.1f}", (6, y + 4), font, 0.36, (80, 80, 80), 1, cv2.LINE_AA)
+    for xx, n in zip(xs, names):
+        cv2.putText(img, n, (xx - 8, bottom + 14), font, 0.36, (80, 80, 80), 1, cv2.LINE_AA)
+    for who, colour in (("real", REAL_BGR), ("synthetic", SYN_BGR)):
+        if rings[who] is None:
+            continue
+        v = np.asarray(rings[who])  # (rings, labels)
+        for label, thick in ((1, 2), (0, 1)):
+            pts = np.stack([xs, bottom - v[:, label] * (bottom - top)], 1).astype(np.int32)
+            cv2.polylines(img, [pts], False, colour, thick, cv2.LINE_AA)
+    cv2.putText(img, "road (thick) and background share by ring", (6, 16), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "ring's inner edge, m from the present", (left, h - 6), font, 0.36, (60, 60, 60), 1,
+                cv2.LINE_AA)
+    return img
+
+
+def two_sample_png(rep: dict, width: int) -> np.ndarray:
+    """(H, width, 3) uint8 BGR strip of the two-sample tests (bars by test, bin and feature group) and the road
+    share by ring; empty (0, width, 3) for a report without them."""
+    if "two_sample" not in rep:
+        return np.zeros((0, width, 3), np.uint8)
+    w, h = width // 3, 420
+    panels = []
+    for kind, t in rep["two_sample"].items():
+        rows = [(kind, t["test"]["accuracy"], t["reference"]["accuracy"])]
+        rows += [(b["bin"], b["test"]["accuracy"], b["reference"]["accuracy"]) for b in t["bins"]]
+        rows += [(f"{g['group']} alone", g["test"]["accuracy"], None) for g in t["groups"]]
+        panels.append(_accuracy_bars(f"{kind} two-sample test", rows, w, h))
+    panels.append(_road_rings(rep["label_rings"], width - 2 * w, h))
+    return np.concatenate(panels, axis=1)
