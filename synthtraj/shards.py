@@ -367,11 +367,11 @@ class _OpenShard:
     def check_values(self) -> int:
         """`codec.check_message` of every message, chunk by chunk (decoded chunks are not cached); returns
         the messages checked. ShardError naming the file and the sample."""
-        seen = 0
+        seen, where = 0, f"{self.path}: sample "
         for k, c in enumerate(self.chunks):
             for j, data in enumerate(self.chunk_messages(k, keep=False)):
                 index = c.message_start_time + j
-                if check_message(data, f"{self.path}: sample {index}") != index:
+                if check_message(data, where + str(index)) != index:
                     raise ShardError(f"{self.path}: sample {index} carries another index")
             seen += c.message_end_time + 1 - c.message_start_time
         if seen != self.count or (self.chunks and self.chunks[0].message_start_time != self.first):
