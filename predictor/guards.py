@@ -1,33 +1,26 @@
 """Checks the predictor CLIs run once, before any work: every shard set they are given (manifest, integrity,
-values), outputs that would land on their inputs, and process counts beyond the CPUs this process may use."""
+values), outputs that would land on their inputs, and process counts beyond the CPUs this process may use
+(the last two are synthtraj.safety's, the rules every synthtraj command follows)."""
 
 from __future__ import annotations
 
 import os
 import sys
 from collections.abc import Iterable
-from pathlib import Path
 
-from predictor.errors import PredictorError
+from synthtraj.safety import available_cpus, cap_workers, check_outputs
 from synthtraj.shards import verify_dirs
 
-
-def available_cpus() -> int:
-    """CPUs this process may run on (its affinity mask; os.cpu_count where there is none)."""
-    try:
-        return len(os.sched_getaffinity(0)) or 1
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
+__all__ = ["available_cpus", "cap_to_cpus", "check_shard_sets", "refuse_inside"]
 
 
 def cap_to_cpus(value: int, option: str) -> int:
     """`value` (threads or worker processes) at most the CPUs available, with a one-line note on stderr when
     it is lowered."""
-    cpus = available_cpus()
-    if value > cpus:
-        print(f"note: {option} {value} capped at {cpus}, the CPUs available to this process", file=sys.stderr)
-        return cpus
-    return value
+    n, note = cap_workers(value, option)
+    if note:
+        print(f"note: {note}", file=sys.stderr)
+    return n
 
 
 def check_shard_sets(sets: dict[str, Iterable[str]]) -> int:
@@ -38,11 +31,6 @@ def check_shard_sets(sets: dict[str, Iterable[str]]) -> int:
 
 
 def refuse_inside(out: str | os.PathLike, option: str, inputs: dict[str, Iterable[str]]) -> None:
-    """PredictorError when output `out` (a folder or file; symlinks resolved) is one of the input paths or lies
-    inside one (`inputs`: option -> paths)."""
-    target = Path(out).resolve()
-    for name, paths in inputs.items():
-        for p in paths:
-            src = Path(p).resolve()
-            if target == src or target.is_relative_to(src):
-                raise PredictorError(f"{option} {out}: lies inside the input {name} {p}; write it elsewhere")
+    """SynthtrajError when output `out` (a file, or a folder the run adds files to; symlinks resolved) is one
+    of the input paths or lies inside one (`inputs`: option -> paths)."""
+    check_outputs([p for paths in inputs.values() for p in paths], files={option: out})

@@ -194,9 +194,9 @@ def test_outputs_never_land_on_their_inputs(tmp_path, good, ckpt):
     d = make_shards(tmp_path / "ds", 9, "kitti", n_futures=1)
     before = snapshot(d)
     one_error(*run(train.main, ["--shards", good["syn"], "--val-shards", d, "-o", d / "run", *FAST]),
-              "-o/--out", "--val-shards")
-    one_error(*run(evaluate.main, ["--checkpoint", ckpt, "--shards", d, "--png", d]), "--png", "inside")
-    one_error(*run(evaluate.main, ["--checkpoint", ckpt, "--shards", d, "--json", ckpt]), "--json", "--checkpoint")
+              "-o/--out", "inside the input folder")
+    one_error(*run(evaluate.main, ["--checkpoint", ckpt, "--shards", d, "--png", d]), "--png", "is the input")
+    one_error(*run(evaluate.main, ["--checkpoint", ckpt, "--shards", d, "--json", ckpt]), "--json", "is the input")
     assert snapshot(d) == before and load_checkpoint(ckpt)
 
 
@@ -264,7 +264,7 @@ def test_threads_and_workers_capped_at_the_cpus(capsys):
     try:
         set_threads(1024)
         assert torch.get_num_threads() == cpus
-        assert f"--threads 1024 capped at {cpus}" in capsys.readouterr().err
+        assert f"--threads 1024: capped at the {cpus} CPUs" in capsys.readouterr().err
     finally:
         torch.set_num_threads(before)
     assert cap_to_cpus(cpus + 7, "--workers") == cpus and "--workers" in capsys.readouterr().err
