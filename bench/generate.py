@@ -276,10 +276,11 @@ def _chunk_records(path: Path) -> list[bytes]:
     return out
 
 
-def write_check_cost(n: int, out: Path, seed: int = 1, rounds: int = 5) -> tuple[float, float, float]:
-    """CPU microseconds per sample to write one shard of n samples (generated beforehand, untimed) with the
-    writer's value check and without it, medians of alternated rounds, and of the data section CRC32 alone
-    (zlib.crc32 of the shard's bytes)."""
+def write_check_cost(n: int, out: Path, seed: int = 1, rounds: int = 5) -> dict[str, float]:
+    """CPU microseconds per sample: to write one shard of n samples (generated beforehand) with the writer's
+    value check ("on") and without it ("off"), medians of alternated rounds; the check alone over the same
+    samples ("check"), the data section CRC32 alone (zlib.crc32 of the shard's bytes, "crc") and generating
+    the samples ("generate", once)."""
     import zlib
 
     from synthtraj import shards
@@ -288,12 +289,19 @@ def write_check_cost(n: int, out: Path, seed: int = 1, rounds: int = 5) -> tuple
     from synthtraj.shards import shard_name, write_shard
 
     chain = default_chain()
+    make_bank(chain, seed, CONFIG.bank_size, CONFIG.bank_steps)
+    t = time.process_time()
     samples = list(generate_samples(CONFIG, chain, seed, 0, n))
+    generate = (time.process_time() - t) / n * 1e6
     meta = run_metadata(CONFIG, chain, seed, n, n)
     out.mkdir(parents=True, exist_ok=True)
-    checked, unchecked, crc = [], [], []
+    checked, unchecked, crc, alone = [], [], [], []
     check = shards.check_sample
     for _ in range(rounds):
+        t = time.process_time()
+        for s in samples:
+            check(s, "bench")
+        alone.append((time.process_time() - t) / n * 1e6)
         for spent, fn in ((checked, check), (unchecked, lambda s, where: None)):
             shards.check_sample = fn
             (out / shard_name(0)).unlink(missing_ok=True)
@@ -305,7 +313,8 @@ def write_check_cost(n: int, out: Path, seed: int = 1, rounds: int = 5) -> tuple
         t = time.process_time()
         zlib.crc32(data)
         crc.append((time.process_time() - t) / n * 1e6)
-    return float(np.median(checked)), float(np.median(unchecked)), float(np.median(crc))
+    return {"on": float(np.median(checked)), "off": float(np.median(unchecked)), "check": float(np.median(alone)),
+            "crc": float(np.median(crc)), "generate": generate}
 
 
 def read_check_cost(path: Path, rounds: int = 3) -> tuple[float, float, float, float]:
@@ -343,11 +352,12 @@ def read_check_cost(path: Path, rounds: int = 3) -> tuple[float, float, float, f
 
 def print_check_costs(n: int, out: Path, pipeline: float | None) -> None:
     """Section 7: the value checks' cost on the write and the read path (see the module docstring)."""
-    on, off, crc = write_check_cost(min(n, 2000), out / "write")
-    base = pipeline if pipeline is not None else off
-    print(f"checks, write  {on - off:8.1f} us CPU/sample value check (write_shard {on:.0f} on, {off:.0f} off), "
-          f"{crc:.1f} us data section CRC32; {100 * (on - off + crc) / base:.1f} % of "
-          f"{'the pipeline' if pipeline is not None else 'write_shard'}'s {base:.0f} us (target <= 5 %)")
+    w = write_check_cost(min(n, 2000), out / "write")
+    base = pipeline if pipeline is not None else w["generate"] + w["off"]
+    cost = w["check"] + w["crc"]
+    print(f"checks, write  {w['check']:8.1f} us CPU/sample value check alone ({w['on'] - w['off']:.0f} us between "
+          f"write_shard on {w['on']:.0f} and off {w['off']:.0f}), {w['crc']:.1f} us data section CRC32: "
+          f"{100 * cost / base:.1f} % of the pipeline's {base:.0f} us CPU/sample (target <= 5 %)")
     if not (out / "shards").is_dir():
         generate_dataset(out / "shards", n, CONFIG, default_chain(), seed=0, workers=1, overwrite=True)
     verify, rnd, seq, dec = read_check_cost(out / "shards")
