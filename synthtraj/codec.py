@@ -301,7 +301,7 @@ def _fields(data: bytes | memoryview, where: str) -> tuple:
 
 
 def _check_sizes(past: np.ndarray | None, futures: list, where: str) -> None:
-    """ShardError naming `where` unless past holds PAST_LEN points and there are 1..5 futures of FUTURE_LEN."""
+    """ShardError naming `where` unless past holds PAST_LEN points and 1..5 futures FUTURE_LEN each."""
     n_fut = len(futures)
     if past is None or past.size != 2 * PAST_LEN or not 1 <= n_fut <= MAX_FUTURES:
         size = 0 if past is None else past.size
@@ -326,7 +326,8 @@ def _check_xy(points: np.ndarray, where: str) -> None:
 def _map_error(where: str, h: int, w: int) -> ShardError:
     if (h, w) != (MAP_SIZE, MAP_SIZE):
         return ShardError(f"{where}: map of {h} x {w} pixels, the schema's is {MAP_SIZE} x {MAP_SIZE}")
-    return ShardError(f"{where}: map holds labels beyond 0..{LABELS - 1} (background, road, sidewalk, crossing)")
+    return ShardError(f"{where}: map holds labels beyond 0..{LABELS - 1} (background, road, sidewalk, "
+                      "crossing)")
 
 
 def check_sample(sample: Sample, where: str) -> None:

@@ -89,8 +89,8 @@ class _Hashing:
 def write_shard(directory: str | os.PathLike, shard: int, samples: Iterable[Sample], metadata: dict) -> dict:
     """Write one shard atomically (files.atomic_write). Returns its manifest entry
     {file, first_index, count, bytes, sha256}. `metadata` (JSON-able) goes into the file's metadata record.
-    A sample that `codec.check_sample` refuses (non-finite or far-off coordinates, a map not 360 x 360 of labels
-    0..3) is a ShardError naming it, and nothing is written."""
+    A sample that `codec.check_sample` refuses (non-finite or far-off coordinates, a map not 360 x 360 of
+    labels 0..3) is a ShardError naming it, and nothing is written."""
     directory = Path(directory)
     final = directory / shard_name(shard)
     first, count = None, 0
@@ -246,7 +246,7 @@ def _is_count(v) -> bool:
 
 
 def check_size(path: Path, entry: dict) -> None:
-    """ShardError unless shard file `path` exists (a link only inside its directory) with the manifest's size."""
+    """ShardError unless shard file `path` exists (a link only inside its folder) with the manifest's size."""
     size = path.stat().st_size if path.is_file() else -1
     if size < 0:
         raise ShardError(f"{path}: shard file missing")
