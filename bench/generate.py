@@ -17,8 +17,8 @@ Prints, measured in one run on this machine:
      runs), wall-clock samples/s and the floor's wall-clock rate over the same processes: measured under
      whatever else loads the machine; bytes/sample of the shards;
   3. reading + decoding the shards on one core (ShardReader): samples per CPU second sequentially, and
-     wall-clock sequential, chunk-shuffled (the training order, predictor.data.ChunkShuffleSampler; target
-     >= 0.8 x sequential) and plain random-access rates;
+     wall-clock sequential, chunk-shuffled (chunks in random order, each read through; target >= 0.8 x
+     sequential) and plain random-access rates;
   4. the integrity cost: CPU microseconds per sample of the zstd content checksum each chunk carries
      (compressing the same chunks with and without it) and of the MCAP chunk CRC32 that is not written
      (zlib.crc32 of the same chunks), next to the pipeline's CPU per sample;
@@ -190,17 +190,16 @@ def end_to_end(n: int, workers: int, out: Path, seed: int = 0) -> tuple[float, d
 
 
 def read_speed(path: Path) -> tuple[float, float, float]:
-    """Sequential, chunk-shuffled and random-access samples/s of ShardReader on one core (each on a fresh
-    reader; first open checks sha256)."""
-    from predictor.data import ChunkShuffleSampler
-
+    """Sequential, chunk-shuffled (the chunks in random order, each read through) and random-access samples/s
+    of ShardReader on one core (each on a fresh reader; first open checks sha256)."""
     r = ShardReader(path)
     t = time.perf_counter()
     for s in r:
         _ = s.map, s.futures
     seq = len(r) / (time.perf_counter() - t)
     r = ShardReader(path)
-    order = list(ChunkShuffleSampler(r.chunk_starts(), len(r), seed=0))
+    starts = np.append(r.chunk_starts(), len(r))
+    order = [i for c in np.random.default_rng(0).permutation(len(starts) - 1) for i in range(starts[c], starts[c + 1])]
     r = ShardReader(path)
     t = time.perf_counter()
     for i in order:

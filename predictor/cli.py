@@ -6,18 +6,13 @@ from __future__ import annotations
 import sys
 import time
 
-import click
 import torch
 
 from predictor.errors import PredictorError
 from predictor.guards import available_cpus, cap_to_cpus
-from synthtraj.cli import OneLineErrors
+from synthtraj.clierrors import Command
 
 __all__ = ["Command", "PredictorError", "Progress", "pick_device", "set_threads", "use_bf16"]
-
-
-class Command(OneLineErrors, click.Command):
-    """A click command whose usage errors and library errors end as `error: …`, exit 2, no traceback."""
 
 
 def pick_device(name: str) -> torch.device:
@@ -84,4 +79,19 @@ class Progress:
             sys.stderr.write("\r" + line + ("\n" if done >= self.total else ""))
         else:
             sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+        self.open = self.tty and done < self.total
+
+    def close(self) -> None:
+        """End a bar left mid-line (a run stopped early), so the next output starts on a line of its own."""
+        if getattr(self, "open", False):
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+            self.open = False
+
+
+def note(text: str, enabled: bool = True) -> None:
+    """A status line on stderr at once (loading, fitting): a long step is never silent."""
+    if enabled:
+        sys.stderr.write(text + "\n")
         sys.stderr.flush()

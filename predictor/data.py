@@ -100,13 +100,6 @@ class ShardDataset(Dataset):
             out.append(str(proto) if proto else src)
         return out
 
-    def chunk_starts(self) -> np.ndarray:
-        """Item positions where each compressed chunk of the shards begins (ascending, first 0)."""
-        out = [self.offsets[d] + np.asarray(r.chunk_starts(), np.int64) for d, r in enumerate(self.readers)]
-        starts = np.concatenate(out)
-        size_end = np.repeat(self.offsets[1:], [len(o) for o in out])
-        return starts[starts < size_end]  # chunks past a directory's `limit` go
-
     def name(self, i: int) -> str:
         """Item i as `DIR sample N`, N the sample's index in its directory (for messages)."""
         d = int(np.searchsorted(self.offsets, i, side="right")) - 1
@@ -135,14 +128,10 @@ def make_item(s, cfg: ModelConfig, index: int) -> dict:
             "mask": mask, "real": is_real(s.source), "index": int(index)}
 
 
-def trajectories(ds, indices=None, every_future: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def trajectories(ds, indices=None) -> tuple[np.ndarray, np.ndarray]:
     """Past (N, 20, 2) and first ground-truth future (N, 40, 2) of items `indices` (default: all, in order)
-    of ds (anything with `sample(i)` and len), read sequentially (no maps are cropped). `every_future`: one
-    row per future instead, the sample's past repeated for each (single-future samples: the same rows)."""
+    of ds (anything with `sample(i)` and len), read sequentially (no maps are cropped)."""
     samples = [ds.sample(int(i)) for i in (range(len(ds)) if indices is None else indices)]
-    if every_future:
-        return (np.concatenate([np.broadcast_to(s.past, (len(s.futures), *s.past.shape)) for s in samples])
-                .astype(np.float32), np.concatenate([s.futures for s in samples]).astype(np.float32))
     return (np.stack([s.past for s in samples]).astype(np.float32),
             np.stack([s.futures[0] for s in samples]).astype(np.float32))
 
@@ -152,45 +141,6 @@ def collate(items: list[dict]) -> dict[str, torch.Tensor]:
     return {k: torch.from_numpy(np.stack([it[k] for it in items])) for k in items[0]}
 
 
-class ChunkShuffleSampler(Sampler[int]):
-    """Shuffled order that reads like a sequential one: the chunks are shuffled, then the samples inside a
-    window of `buffer_chunks` chunks' worth of samples (the reader keeps that many decoded chunks).
-
-    `starts`: item positions where chunks begin (ShardDataset.chunk_starts), `n` items in all. The chunk order
-    is seeded by (seed, epoch), so every rank agrees on it; with `world` > 1, rank r takes the r-th of `world`
-    equal contiguous stretches of it (wrapping around to fill the last, like DistributedSampler), and the
-    in-window shuffle is seeded by (seed, epoch, rank). Call `set_epoch` before each epoch.
-    """
-
-    def __init__(self, starts: np.ndarray, n: int, buffer_chunks: int = 4, seed: int = 0, rank: int = 0,
-                 world: int = 1):
-        starts = np.asarray(starts, np.int64)
-        if n < 1 or len(starts) == 0 or starts[0] != 0 or np.any(np.diff(starts) <= 0) or starts[-1] >= n:
-            raise ShardError("chunk shuffle needs ascending chunk starts from 0 inside the dataset")
-        if buffer_chunks < 1:
-            raise ShardError(f"buffer_chunks must be >= 1, got {buffer_chunks}")
-        self.starts, self.lengths = starts, np.diff(np.append(starts, n))
-        self.n, self.seed, self.rank, self.world, self.epoch = n, seed, rank, world, 0
-        self.window = buffer_chunks * max(1, round(n / len(starts)))  # samples shuffled together
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
-
-    def __len__(self) -> int:
-        return math.ceil(self.n / self.world)
-
-    def __iter__(self) -> Iterator[int]:
-        order = np.random.default_rng([self.seed, self.epoch]).permutation(len(self.starts))
-        lengths = self.lengths[order]
-        first = np.repeat(self.starts[order] - (np.cumsum(lengths) - lengths), lengths)
-        items = first + np.arange(self.n)  # the chunks' items, chunk after chunk in shuffled order
-        per = len(self)
-        mine = np.resize(items, per * self.world)[self.rank * per : (self.rank + 1) * per]
-        rng = np.random.default_rng([self.seed, self.epoch, self.rank])
-        for w in range(0, per, self.window):
-            yield from rng.permutation(mine[w : w + self.window]).tolist()
-
-
 class BalancedBatchSampler(Sampler[list[int]]):
     """Batches with a fixed share of real samples, the rest synthetic (real gets
     `floor(batch_size * real_share)`, at least one of each; 0.5: half and half, `batch_size // 2` real).
@@ -198,13 +148,6 @@ class BalancedBatchSampler(Sampler[list[int]]):
     An epoch covers the larger group once; the smaller one is reshuffled and repeated as needed (the paper
     mixes ≈16k synthetic with ≈8.6k real). Seeded by (seed, epoch) via `set_epoch`; with `world` > 1, rank r
     takes batches r, r + world, … so every rank gets the same number of batches.
-
-    `weigh_synthetic(p)` draws the synthetic samples by probabilities p (with replacement) instead of in
-    reshuffled passes (`speed_balance_weights`: more of the fast samples real data has few of).
-
-    `ramp_to(end, steps)` makes the share a curriculum: it rises (or falls) linearly from `real_share` at the
-    first optimiser step to `end` at step `steps` - 1 (1.0: the last batches all real), rounded to whole
-    samples; the epoch keeps the length the starting share gives it.
     """
 
     def __init__(self, real: np.ndarray, batch_size: int, seed: int = 0, rank: int = 0, world: int = 1,
@@ -219,38 +162,15 @@ class BalancedBatchSampler(Sampler[list[int]]):
             raise ShardError(f"--real-share must be in (0, 1), got {real_share}")
         n_real = min(max(int(batch_size * real_share), 1), batch_size - 1)
         self.n_real, self.n_syn = n_real, batch_size - n_real
-        self.batch_size, self.share, self.ramp = batch_size, real_share, None  # ramp: (end share, steps)
-        self.syn_p = None  # (len(syn_idx),) draw probabilities of the synthetic samples; None: uniform passes
+        self.batch_size, self.share = batch_size, real_share
         self.seed, self.rank, self.world, self.epoch = seed, rank, world, 0
         self.total = max(math.ceil(len(self.real_idx) / self.n_real), math.ceil(len(self.syn_idx) / self.n_syn))
-
-    def ramp_to(self, end: float, steps: int) -> None:
-        """Move the real share linearly from `real_share` (step 0) to `end` (step `steps` - 1, and after)."""
-        if not 0 < end <= 1:
-            raise ShardError(f"--real-share-end must be in (0, 1], got {end}")
-        self.ramp = (float(end), int(steps))
-
-    def weigh_synthetic(self, weights: np.ndarray) -> None:
-        """Draw the synthetic samples (in `syn_idx` order) with probabilities proportional to weights."""
-        w = np.asarray(weights, np.float64)
-        if w.shape != self.syn_idx.shape or not np.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
-            raise ShardError(f"synthetic sample weights: {len(self.syn_idx)} finite weights >= 0 needed")
-        self.syn_p = w / w.sum()
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
     def __len__(self) -> int:
         return self.total // self.world
-
-    def real_counts(self) -> np.ndarray:
-        """Real samples in each of the epoch's `total` batches (all ranks'), (total,) int."""
-        if self.ramp is None:
-            return np.full(self.total, self.n_real)
-        end, steps = self.ramp
-        step = self.epoch * len(self) + np.arange(self.total) // self.world  # the optimiser step of each batch
-        share = self.share + (end - self.share) * np.minimum(step / max(steps - 1, 1), 1.0)
-        return np.clip(np.rint(self.batch_size * share).astype(int), 1, self.batch_size)
 
     def __iter__(self) -> Iterator[list[int]]:
         rng = np.random.default_rng([self.seed, self.epoch])
@@ -259,27 +179,12 @@ class BalancedBatchSampler(Sampler[list[int]]):
             reps = math.ceil(n / len(idx))
             return np.concatenate([idx[:0]] + [rng.permutation(idx) for _ in range(reps)])[:n]
 
-        n_real = self.real_counts()  # (total,)
+        n_real = np.full(self.total, self.n_real)
         real = np.split(stream(self.real_idx, int(n_real.sum())), np.cumsum(n_real)[:-1])
         n_syn = self.batch_size - n_real
-        drawn = (stream(self.syn_idx, int(n_syn.sum())) if self.syn_p is None
-                 else rng.choice(self.syn_idx, int(n_syn.sum()), p=self.syn_p))
-        syn = np.split(drawn, np.cumsum(n_syn)[:-1])
+        syn = np.split(stream(self.syn_idx, int(n_syn.sum())), np.cumsum(n_syn)[:-1])
         for b in range(self.rank, len(self) * self.world, self.world):
             yield rng.permutation(np.concatenate([real[b], syn[b]])).tolist()
-
-
-SPEED_BINS = (1.0, 5.0, 10.0, 15.0)  # m/s, edges of the past-speed bins of `speed_balance_weights`
-
-
-def speed_balance_weights(past: np.ndarray, power: float) -> np.ndarray:
-    """Per-sample draw weights (N,) that flatten the past-speed distribution: share(bin)^-power, the bin of the
-    mean speed over the past's last second (`SPEED_BINS`). power 0: all 1; 1: every occupied bin drawn equally
-    often. past (N, 20, 2) metres, 10 Hz."""
-    speed = np.linalg.norm(past[:, -1] - past[:, -10], axis=-1) / 0.9  # (N,) m/s
-    bins = np.digitize(speed, SPEED_BINS)
-    share = np.bincount(bins, minlength=len(SPEED_BINS) + 1) / len(bins)
-    return share[bins] ** -float(power)
 
 
 def mirror(past: torch.Tensor, crops: torch.Tensor, futures: torch.Tensor, flip: torch.Tensor):

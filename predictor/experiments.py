@@ -47,6 +47,9 @@ from predictor.evaluate import evaluate_model, write_text_atomic
 from predictor.metrics import evaluate_arrays
 from predictor.model import ModelConfig
 from predictor.train import MAX_SAMPLES, MAX_STEPS, TrainConfig, train
+from predictor.train import PAPER as PAPER_TRAINING
+from synthtraj.chain import ChainConfig
+from synthtraj.settings import default_of
 from synthtraj.options import CLUSTERS, MAX_THREADS, SEED32_MAX, InputPath, OutputDir, OutputFile, seed_type
 from synthtraj.samples import CONTINUATIONS, KITTI_LANES, scaled_cell_holes
 
@@ -116,10 +119,10 @@ class Budget:
     steps: int  # optimiser steps per run, the same for every row of a family
     batch_size: int
     synthetic: int  # synthetic samples generated per generator setting (paper: ~16k)
-    lr: float = 1e-3
-    workers: int = 1  # DataLoader worker processes
-    precision: str = "auto"  # bf16 autocast where the hardware runs it fast (AMX CPUs, CUDA), else fp32
-    threads: int | None = None  # torch CPU threads (None: every core; 1 is far faster on a busy machine)
+    lr: float = default_of(TrainConfig, "lr")
+    workers: int = default_of(TrainConfig, "workers")  # DataLoader worker processes
+    precision: str = default_of(TrainConfig, "precision")
+    threads: int | None = default_of(TrainConfig, "threads")  # torch CPU threads (1 is far faster on a busy machine)
     checkpoint_every: int = 250  # last.pt every N steps as well as every epoch (an interrupted run loses little)
 
 
@@ -137,28 +140,24 @@ class Run:
     name: str
     real: bool = True  # train on the KITTI train split
     synthetic: bool = False  # train on synthetic shards
-    loss: str = "multimodality"
-    single_future: bool = False  # keep only the first ground truth of each sample (the paper's MSE/Variety)
+    loss: str = default_of(TrainConfig, "loss")
+    single_future: bool = default_of(TrainConfig, "single_future")  # the paper's MSE/Variety rows
     generator: tuple[tuple[str, object], ...] = ()  # GeneratorConfig overrides
-    chain_order: int = 2
-    chain_clusters: int = CLUSTERS  # the embedded chain's (0.5.0 and before: 40)
-    attention: bool = True
-    anchors: bool = True  # K k-means anchors of the training futures (ours; False: the paper's head)
-    leftover: str = "none"  # multimodality's unmatched predictions: "none" (ours) or "nearest" (the paper)
-    velocity_prior: bool = True  # decode residuals over constant velocity (ours; False: the paper)
-    prior: str = "mlp"  # what the offsets are residuals over: "mlp" (recipe 6), "velocity" (recipe 5 and before,
-    #   with the anchors) or "linear" (predictor.train --prior; ours)
-    mirror: bool = True  # mirror half the training samples (ours; False: the paper)
-    schedule: str = "cosine"  # learning rate (ours; "constant": the paper, which gives none)
-    weighting: str = "sample"  # loss per "sample" first (ours, recipe 5) or over all matched pairs (the paper)
+    chain_order: int = default_of(ChainConfig, "order")
+    chain_clusters: int = default_of(ChainConfig, "clusters")  # the embedded chain's
+    attention: bool = default_of(ModelConfig, "attention")
+    anchors: bool = True  # K k-means anchors where the prior takes them (velocity, linear; False: the paper's head)
+    leftover: str = default_of(TrainConfig, "leftover")
+    velocity_prior: bool = default_of(ModelConfig, "velocity_prior")
+    prior: str = default_of(ModelConfig, "prior")
+    mirror: bool = default_of(TrainConfig, "mirror")
+    schedule: str = default_of(TrainConfig, "schedule")
+    weighting: str = default_of(TrainConfig, "weighting")
     train_protocol: str = "mantra"  # KITTI train split protocol; "clean" keeps MANTRA's zeroed windows real
     steps_scale: int = 1  # times the budget's steps (2 with mixed data: as many real samples as real-only)
-    order: str = "random"  # training order without mixing: "random" or "chunks" (predictor.train --order)
-    real_share: float = 0.5  # mixed: the real share of every batch (predictor.train --real-share)
+    real_share: float = default_of(TrainConfig, "real_share")  # mixed: the real share of every batch
     pretrain: bool = False  # start from the synthetic-only run of the same settings (then train on real)
-    lr: float | None = None  # peak learning rate; None: the budget's (1e-3)
-    map_dropout: float = 0.0  # share of training samples whose map is blanked (predictor.train --map-dropout;
-    #   1: a past-only network, what the map is worth)
+    lr: float | None = None  # peak learning rate; None: the budget's
 
     def key(self) -> str:
         """Folder name of the run: its settings, not its name, so equal rows of two families share one run
@@ -172,12 +171,10 @@ class Run:
         parts += [f"lr-{self.schedule}"] * (self.schedule != "cosine") + ["wpair"] * (self.weighting != "sample")
         if self.real:
             parts += [f"train-{self.train_protocol}"] * (self.train_protocol != "mantra")
-        parts += [f"order-{self.order}"] * (self.order != "random")
         parts += [f"rs{self.real_share:g}"] * (self.real_share != 0.5)
         parts += [f"from-{self.data_key()}"] * self.pretrain
         parts += [f"x{self.steps_scale}"] * (self.steps_scale != 1)
         parts += [f"lr{self.lr:g}"] if self.lr is not None else []
-        parts += [f"md{self.map_dropout:g}"] * (self.map_dropout != 0)
         return "_".join(parts).replace("=", "-")
 
     def pretraining(self) -> Run:
@@ -202,10 +199,9 @@ MIXED = Run("mixed", real=True, synthetic=True)
 REAL = Run("real", real=True)
 # The synthetic-only run, then the real split from its last model (as many real steps as real-only)
 FINE_TUNED = Run("synthetic, then real (fine-tuned)", real=True, pretrain=True)
-# The paper's own recipe: its head (no anchors, leftovers to the nearest future), no velocity prior, no mirror,
-# a constant learning rate (the paper gives no schedule).
-PAPER_RECIPE = {"anchors": False, "leftover": "nearest", "prior": "velocity", "velocity_prior": False, "mirror": False,
-                "schedule": "constant", "weighting": "pair"}
+# The paper's own recipe (predictor.train --preset paper): its head (no anchors, leftovers to the nearest
+# future), no velocity prior, no mirror, a constant learning rate (the paper gives no schedule).
+PAPER_RECIPE = {**PAPER_TRAINING["train"], **PAPER_TRAINING["model"]}
 FAIR = {"weighting": "sample", "train_protocol": "clean"}
 # Maps measured like KITTI's (synthtraj compare; data/README.md "Road widths"): the vehicle's road 1..8 lanes
 # as wide as KITTI's at the present (--lanes kitti), cell holes x1.3 of 0.6.0's (x1.08 of 0.7.0's) to keep
@@ -262,14 +258,6 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="keep speed (--keep-speed --keep-speed-min 10)",
                 generator=(("keep_speed", True), ("keep_speed_min", 10.0))),
     ],
-    # What the map is worth: the same network with every training map blanked (past only), on real data alone
-    # and mixed; the synthetic half then adds trajectories only. "real" and "mixed" are main's runs.
-    "map": [
-        REAL,
-        replace(REAL, name="real, no map (past only: --map-dropout 1)", map_dropout=1.0),
-        MIXED,
-        replace(MIXED, name="mixed, no map (past only: --map-dropout 1)", map_dropout=1.0),
-    ],
     # Is mixing weighed fairly? Each switch alone, then all together; "real" and "mixed" are main's runs.
     "mixing": [
         REAL,
@@ -279,7 +267,6 @@ FAMILIES: dict[str, list[Run]] = {
         replace(FINE_TUNED, name="synthetic pre-training, real fine-tuning"),
         # the same pre-training, then as many real steps as the long budget (its real row: 6000 steps)
         replace(FINE_TUNED, name="synthetic pre-training, real fine-tuning at 4x steps", steps_scale=4),
-        replace(REAL, name="real, chunk-shuffled order", order="chunks"),
         replace(REAL, name="real, clean train", train_protocol="clean"),
         replace(MIXED, name="mixed, clean train", train_protocol="clean"),
         replace(REAL, name="real, 2x steps", steps_scale=2),
@@ -399,7 +386,7 @@ def run_one(run: Run, family: str, budget: Budget, kitti: Path, work: Path, seed
                       mix="balanced" if run.real and run.synthetic else "none", real_share=run.real_share, init=init,
                       batch_size=budget.batch_size, lr=run.lr or budget.lr, schedule=run.schedule, seed=seed, max_steps=steps,
                       single_future=run.single_future, mirror=run.mirror, leftover=run.leftover,
-                      weighting=run.weighting, map_dropout=run.map_dropout, order=run.order, workers=budget.workers, precision=budget.precision,
+                      weighting=run.weighting, workers=budget.workers, precision=budget.precision,
                       threads=budget.threads, checkpoint_every=budget.checkpoint_every, resume=last.exists())
     log(f"[{family}] {run.name}: {len(probe)} training samples, {steps} steps of {budget.batch_size}")
     if not (last.exists() and load_checkpoint(last)[1].get("step", 0) >= steps):  # else: killed after training

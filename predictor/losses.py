@@ -2,8 +2,7 @@
 
 Shapes: pred (B, K, T, 2) and futures (B, F, T, 2) in metres, mask (B, F) bool (True = a real future; every
 sample has at least one). The cost of a prediction/future pair is the mean over the T steps of the squared
-Euclidean distance (m², `cost="squared"`, the paper's) or of the distance itself (m, `cost="distance"`, ours:
-the unit of ADE/FDE, so a window 20 m off does not weigh 400 times one 1 m off).
+Euclidean distance (m², the paper's).
 
 Weighting of the trained terms: `pair` (the paper; our default) averages over every trained (prediction,
 future) pair of the batch, so a sample with more futures (or more matched predictions) weighs more; `sample`
@@ -27,8 +26,6 @@ class Loss(str, Enum):
 
 
 WEIGHTS = ("pair", "sample")
-COSTS = ("squared", "distance")
-DISTANCE_EPS = 1e-6  # m², under the square root: a finite gradient where a prediction is exact
 
 
 def reduce_terms(cost: torch.Tensor, weight: torch.Tensor, weighting: str = "pair") -> torch.Tensor:
@@ -39,12 +36,10 @@ def reduce_terms(cost: torch.Tensor, weight: torch.Tensor, weighting: str = "pai
     return ((cost * weight).flatten(1).sum(1) / weight.flatten(1).sum(1)).mean()
 
 
-def pair_costs(pred: torch.Tensor, futures: torch.Tensor, cost: str = "squared") -> torch.Tensor:
-    """Cost of every prediction/future pair, (B, K, F): the mean over the steps of the squared distance (m²)
-    or, with `cost="distance"`, of the Euclidean distance (m)."""
+def pair_costs(pred: torch.Tensor, futures: torch.Tensor) -> torch.Tensor:
+    """Cost of every prediction/future pair, (B, K, F): the mean over the steps of the squared distance (m²)."""
     diff = pred.unsqueeze(2) - futures.unsqueeze(1)  # (B, K, F, T, 2)
-    sq = diff.square().sum(-1)  # (B, K, F, T), m²
-    return (sq if cost == "squared" else (sq + DISTANCE_EPS).sqrt()).mean(-1)
+    return diff.square().sum(-1).mean(-1)
 
 
 def greedy_assignment(costs: torch.Tensor, mask: torch.Tensor, leftover: str = "nearest") -> torch.Tensor:
@@ -76,13 +71,13 @@ def greedy_assignment(costs: torch.Tensor, mask: torch.Tensor, leftover: str = "
 
 
 def multimodality_loss(pred: torch.Tensor, futures: torch.Tensor, mask: torch.Tensor,
-                       leftover: str = "nearest", weighting: str = "pair", cost: str = "squared") -> torch.Tensor:
-    """Mean cost of the predictions against the futures the greedy matching gives them (scalar, m² or m).
+                       leftover: str = "nearest", weighting: str = "pair") -> torch.Tensor:
+    """Mean cost of the predictions against the futures the greedy matching gives them (scalar, m²).
 
     leftover "nearest" (the paper): every prediction is trained, the left-over ones towards their closest
     future, so with one ground truth all K collapse onto it. "none" (ours): only matched predictions are
     trained, so with one ground truth this is the Variety loss and the other K - 1 keep their own modes."""
-    costs = pair_costs(pred, futures, cost)  # (B, K, F)
+    costs = pair_costs(pred, futures)  # (B, K, F)
     assign = greedy_assignment(costs, mask, leftover)  # (B, K), -1 = not trained
     matched = (assign >= 0).to(costs.dtype)
     picked = costs.gather(2, assign.clamp(min=0).unsqueeze(2)).squeeze(2)  # (B, K)
@@ -90,16 +85,16 @@ def multimodality_loss(pred: torch.Tensor, futures: torch.Tensor, mask: torch.Te
 
 
 def variety_loss(pred: torch.Tensor, futures: torch.Tensor, mask: torch.Tensor,
-                 weighting: str = "pair", cost: str = "squared") -> torch.Tensor:
-    """Best of K: for every real future the cost of its closest prediction, averaged (scalar, m² or m)."""
-    best = pair_costs(pred, futures, cost).min(dim=1).values  # (B, F)
+                 weighting: str = "pair") -> torch.Tensor:
+    """Best of K: for every real future the cost of its closest prediction, averaged (scalar, m²)."""
+    best = pair_costs(pred, futures).min(dim=1).values  # (B, F)
     return reduce_terms(best, mask.to(best.dtype), weighting)
 
 
 def mse_loss(pred: torch.Tensor, futures: torch.Tensor, mask: torch.Tensor,
-             weighting: str = "pair", cost: str = "squared") -> torch.Tensor:
+             weighting: str = "pair") -> torch.Tensor:
     """Every prediction against every real future (no multimodality: all K collapse to the mean)."""
-    costs = pair_costs(pred, futures, cost)  # (B, K, F)
+    costs = pair_costs(pred, futures)  # (B, K, F)
     return reduce_terms(costs, mask.unsqueeze(1).to(costs.dtype).expand_as(costs), weighting)
 
 
@@ -107,19 +102,15 @@ LOSSES = {Loss.multimodality: multimodality_loss, Loss.variety: variety_loss, Lo
 LEFTOVER = ("nearest", "none")
 
 
-def loss_fn(name: str | Loss, leftover: str = "nearest", weighting: str = "pair", cost: str = "squared"):
+def loss_fn(name: str | Loss, leftover: str = "nearest", weighting: str = "pair"):
     """The loss function called `name` (multimodality, variety or mse); `leftover` applies to multimodality,
-    `weighting` (pair or sample) and `cost` (squared or distance) to all three."""
+    `weighting` (pair or sample) to all three."""
     if leftover not in LEFTOVER:
         raise ValueError(f"leftover must be one of {LEFTOVER}, got {leftover!r}")
     if weighting not in WEIGHTS:
         raise ValueError(f"weighting must be one of {WEIGHTS}, got {weighting!r}")
-    if cost not in COSTS:
-        raise ValueError(f"cost must be one of {COSTS}, got {cost!r}")
     fn = LOSSES[Loss(name)]
     kw = {"weighting": weighting} if weighting != "pair" else {}
-    if cost != "squared":
-        kw["cost"] = cost
     if fn is multimodality_loss and leftover != "nearest":
         kw["leftover"] = leftover
     return functools.partial(fn, **kw) if kw else fn

@@ -5,8 +5,7 @@ crops (B, 3, S, S) uint8 ──one-hot──▶ CNN (4 conv blocks, ELU, FC) per
 controller GRU cell (W): h₀ = context, input = past code, run K times; σ(W·h_k) ⊙ context = attended code k
 decoder GRU 3×W (dropout 0.2) over 40 steps, the K codes batched as B·K sequences ──linear──▶ offsets ──cumsum──▶
 positions (B, K, 40, 2), metres, canonical frame. With `velocity_prior` (ours, default) the offsets are
-residuals over the last observed step (or, with `velocity_points` > 2, the least-squares velocity of the last
-points), so an untrained model starts at the constant-velocity baseline.
+residuals over the last observed step, so an untrained model starts at the constant-velocity baseline.
 With `anchors` (ours, default) future k is also offset by a fixed anchor trajectory (K, 40, 2), the k-th
 k-means centre of the training futures around that baseline (`fit_anchors`, set by `predictor.train`): the K
 heads start apart (slower, faster, left, right, ...) instead of as K copies of one guess.
@@ -30,50 +29,73 @@ from torch import nn
 
 from predictor.baselines import MLPBaseline
 from predictor.metrics import LinearRegressor, slope_weights
+from synthtraj.settings import check, setting
 
 PRIORS = ("velocity", "linear", "mlp")
+MAX_WIDTH = 4096
+# what a checkpoint written before a field existed ran with, where that differs from today's default
+LEGACY = {"prior": "velocity", "anchors": True}
+# settings deleted since, and the one value the code still runs: a checkpoint holding another is refused
+DELETED = {"velocity_points": 2}
 
 
 @dataclass
 class ModelConfig:
-    """Hyper-parameters; the defaults are the paper's model (`width` 256 everywhere)."""
+    """Hyper-parameters, each with its default, range and help (synthtraj.settings): the paper's network
+    (`width` 256 everywhere), residuals over a past-only MLP's K futures (ours; the paper's head: prior velocity
+    without velocity_prior and anchors, `--preset paper`)."""
 
-    past_len: int = 20  # observed points, 10 Hz (2 s)
-    future_len: int = 40  # predicted points, 10 Hz (4 s)
-    k: int = 5  # futures predicted per sample
-    width: int = 256  # hidden size of every GRU and code (paper: 256; `--width 64` is a quick CPU model)
-    traj_layers: int = 2  # trajectory encoder GRU layers
-    decoder_layers: int = 3  # decoder GRU layers
-    dropout: float = 0.2  # between decoder GRU layers
-    attention: bool = True  # False: the controller state is the code itself (the paper's ablation)
-    velocity_prior: bool = True  # decoded offsets are residuals over the last observed step (ours)
-    velocity_points: int = 2  # the prior's velocity: least-squares slope of the last N past points (2: last step)
-    anchors: bool = True  # future k starts from anchor k: k-means of the training futures (ours, `fit_anchors`)
-    prior: str = "velocity"  # what the decoded offsets are residuals over (ours): "velocity" (as `velocity_prior`
-    #   says), "linear" (a least-squares affine map of the past, `fit_linear_prior`) or "mlp" (the K futures of
-    #   a past-only MLP, `fit_mlp_prior`, no anchors); the last two are fitted on the training samples when
-    #   training starts. "velocity" here so that checkpoints written before the field load as they were
-    #   trained; predictor.train's --prior defaults to "mlp" (recipe 6)
-    classes: int = 3  # map labels 0 background, 1 road, 2 sidewalk
-    crop: int = 120  # side of each square crop, pixels (0.5 m/px: 60 m, 4 s at 54 km/h) (ours)
-    crop_shift: int = 40  # lateral offset of the left/right crops from the straight one, px (ours)
-    crop_back: int = 10  # rows behind the present kept in each crop, px (ours)
-    cnn_channels: tuple[int, ...] = (16, 32, 64, 64)  # the 4 conv blocks (3×3, stride 2, ELU)
+    past_len: int = setting(20, "Observed points, 10 Hz (2 s).", range="[2, 1000]")
+    future_len: int = setting(40, "Predicted points, 10 Hz (4 s).", range="[1, 1000]")
+    k: int = setting(5, "Futures predicted per sample (paper: 5).", range="[1, 100]")
+    width: int = setting(256, "Hidden size of every GRU and code (paper: 256; 64: a quick CPU model).",
+                         range=f"[4, {MAX_WIDTH}]")
+    traj_layers: int = setting(2, "Trajectory encoder GRU layers.", range="[1, 16]")
+    decoder_layers: int = setting(3, "Decoder GRU layers (paper: 3).", range="[1, 16]")
+    dropout: float = setting(0.2, "Dropout between the decoder's GRU layers (paper: 0.2).", range="[0, 0.95]")
+    attention: bool = setting(True, "The controller's attention over the map; off: the controller state is the "
+                              "code itself (the paper's ablation).")
+    velocity_prior: bool = setting(True, "prior velocity: decoded offsets are residuals over the last observed "
+                                   "step; off: over standing still (the paper's plain offsets).")
+    anchors: bool = setting(False, "prior velocity or linear: future k starts from the k-th k-means anchor of the "
+                            "training futures (fit_anchors); off: the paper's head.")
+    prior: str = setting("mlp", "What the decoded offsets are residuals over: the K futures of a past-only MLP "
+                         "fitted when training starts (mlp), the last step (velocity) or a least-squares affine "
+                         "map of the past (linear).", choices=PRIORS)
+    classes: int = setting(3, "Map labels: 0 background, 1 road, 2 sidewalk.", range="[1, 255]")
+    crop: int = setting(120, "Side of each square crop, pixels (0.5 m/px: 60 m).", range="[8, 360]")
+    crop_shift: int = setting(40, "Lateral offset of the left/right crops from the straight one, px.",
+                              range="[0, 180]")
+    crop_back: int = setting(10, "Rows behind the present kept in each crop, px.", range="[0, 180]")
+    cnn_channels: tuple[int, ...] = setting((16, 32, 64, 64), "Channels of the 4 conv blocks (3x3, stride 2, ELU).",
+                                            type=tuple)
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
         """Inverse of `asdict`; unknown keys raise ValueError (a checkpoint of another version)."""
         names = {f.name for f in fields(cls)}
+        gone = [k for k, v in DELETED.items() if k in d and d[k] != v]
+        if gone:
+            raise ValueError(f"model config {gone[0]} = {d[gone[0]]}: a setting this version no longer has")
+        d = {k: v for k, v in d.items() if k not in DELETED}
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"unknown model config keys {sorted(unknown)}")
-        d = dict(d)
+        d = LEGACY | dict(d)
         if "cnn_channels" in d:
             d["cnn_channels"] = tuple(d["cnn_channels"])
         return cls(**d)
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def validate(self) -> None:
+        """PredictorError naming the setting (--width, else the field) for a bad value or combination."""
+        from predictor.errors import PredictorError
+
+        check(self, PredictorError, ("width",))
+        if self.prior == "mlp" and self.anchors:
+            raise PredictorError("prior mlp gives K futures of its own: use it with anchors = false")
 
 
 class ContextEncoder(nn.Module):
@@ -150,8 +172,6 @@ class Predictor(nn.Module):
     def __init__(self, cfg: ModelConfig | None = None):
         super().__init__()
         self.cfg = cfg = cfg or ModelConfig()
-        if not 2 <= cfg.velocity_points <= cfg.past_len:
-            raise ValueError(f"velocity_points must be in 2..{cfg.past_len}, got {cfg.velocity_points}")
         w = cfg.width
         self.traj = TrajectoryEncoder(cfg)
         self.context = ContextEncoder(cfg)
@@ -169,8 +189,8 @@ class Predictor(nn.Module):
             raise ValueError("prior mlp gives K futures of its own: use it without anchors")
         if cfg.prior == "mlp":  # fitted by train, then frozen
             self.mlp = MLPBaseline(cfg.past_len, cfg.future_len, cfg.k).requires_grad_(False)
-        self.register_buffer("slope", torch.from_numpy(slope_weights(cfg.velocity_points)).float(),
-                             persistent=False)  # (N,), the prior velocity's weights over the last N points
+        self.register_buffer("slope", torch.from_numpy(slope_weights(2)).float(),
+                             persistent=False)  # (2,), the prior velocity: the last step
 
     def forward(self, past: torch.Tensor, crops: torch.Tensor) -> torch.Tensor:
         cfg = self.cfg
@@ -235,17 +255,17 @@ def fit_mlp_prior(model: Predictor, past: np.ndarray, futures: np.ndarray, seed:
     model.mlp.requires_grad_(False)
 
 
-def base_path(past: np.ndarray, steps: int, velocity_prior: bool, velocity_points: int = 2,
+def base_path(past: np.ndarray, steps: int, velocity_prior: bool,
               linear: np.ndarray | None = None) -> np.ndarray:
     """What the model predicts before it learns anything: past (N, P, 2) -> (N, steps, 2) metres, the linear
-    prior (`linear` weights, `fit_linear_prior`), constant velocity (`velocity_prior`: the last step, or the
-    least-squares slope of the last `velocity_points` points) or standing still."""
+    prior (`linear` weights, `fit_linear_prior`), constant velocity (`velocity_prior`: the last step) or
+    standing still."""
     if linear is not None:
         x = np.concatenate([past.reshape(len(past), -1), np.ones((len(past), 1), past.dtype)], axis=1)
         return (x @ linear).reshape(len(past), steps, 2).astype(past.dtype)
     if not velocity_prior:
         return np.repeat(past[:, -1:], steps, axis=1)
-    v = (past[:, -velocity_points:] * slope_weights(velocity_points)[:, None]).sum(1).astype(past.dtype)  # (N, 2)
+    v = past[:, -1] - past[:, -2]  # (N, 2) metres per step
     return past[:, -1:] + v[:, None] * np.arange(1, steps + 1, dtype=past.dtype)[None, :, None]
 
 
@@ -261,7 +281,7 @@ def fit_anchors(past: np.ndarray, futures: np.ndarray, cfg: ModelConfig, seed: i
     from sklearn.cluster import KMeans
 
     moving = np.abs(past).reshape(len(past), -1).sum(1) > 0
-    dev = (futures - base_path(past, futures.shape[1], cfg.velocity_prior, cfg.velocity_points, linear))[moving]
+    dev = (futures - base_path(past, futures.shape[1], cfg.velocity_prior, linear))[moving]
     if len(dev) < cfg.k:
         raise ValueError(f"fit_anchors: {len(dev)} moving windows, fewer than K = {cfg.k}")
     if len(dev) > max_samples:

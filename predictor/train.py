@@ -19,7 +19,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import click
@@ -30,139 +30,98 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import BatchSampler, DataLoader, DistributedSampler, Sampler
 
 from predictor.checkpoint import load_checkpoint, save_checkpoint
-from predictor.cli import Command, Progress, pick_device, set_threads, use_bf16
-from predictor.data import (
-    BalancedBatchSampler,
-    ChunkShuffleSampler,
-    ShardDataset,
-    collate,
-    mirror,
-    speed_balance_weights,
-    trajectories,
-)
+from predictor.cli import Command, Progress, note, pick_device, set_threads, use_bf16
+from predictor.data import BalancedBatchSampler, ShardDataset, collate, mirror, trajectories
 from predictor.errors import PredictorError
-from predictor.evaluate import evaluate_model
+from predictor.evaluate import evaluate_model, write_text_atomic
 from predictor.guards import cap_to_cpus, check_shard_sets, refuse_inside
-from predictor.losses import COSTS, LEFTOVER, WEIGHTS, Loss, loss_fn
-from predictor.model import PRIORS, ModelConfig, Predictor, fit_anchors, fit_linear_prior, fit_mlp_prior
+from predictor.losses import LEFTOVER, WEIGHTS, Loss, loss_fn
+from predictor.model import ModelConfig, Predictor, fit_anchors, fit_linear_prior, fit_mlp_prior
 from synthtraj.files import atomic_write
-from synthtraj.options import MAX_THREADS, MAX_WORKERS, SEED32_MAX, Finite, InputPath, OutputDir, seed_type
+from synthtraj.limits import MAX_THREADS, MAX_WORKERS, SEED32_MAX
+from synthtraj.options import InputPath, OutputDir
 from synthtraj.outdir import OutputLock
+from synthtraj.settings import check, config_options, options, resolve, setting, table, to_toml
 
-MAX_EPOCHS = 100_000  # documented maxima of the training options
+MAX_EPOCHS = 100_000  # documented maxima of the training settings
 MAX_STEPS = 10**9
 MAX_BATCH = 65536
 MAX_SAMPLES = 10**8
-MAX_WIDTH = 4096
 MAX_LR = 10.0
-ANCHOR_SOURCES = ("all", "real")  # --anchor-source
-PRIOR_FUTURES = ("first", "every")  # --prior-futures
 
 
 @dataclass
 class TrainConfig:
-    """Training options (the CLI's flags). Optimiser settings are ours: the paper does not give them."""
+    """Training settings, each with its default, range and help (synthtraj.settings). Optimiser settings are
+    ours: the paper does not give them."""
 
-    shards: list[str] = field(default_factory=list)  # training shard directories
-    val_shards: list[str] = field(default_factory=list)  # evaluated after every epoch; best.pt by their FDE@4s
-    eval_shards: list[str] = field(default_factory=list)  # evaluated after every epoch, reported only
-    out: str = "runs/default"
-    epochs: int = 10
-    loss: str = Loss.multimodality.value
-    mix: str = "none"  # "balanced": a fixed share of real samples in every batch, the rest synthetic
-    real_share: float = 0.5  # --mix balanced: the real share of every batch (0.5: the paper's half and half)
-    real_share_end: float | None = None  # --mix balanced: the share at the last step, linear from real_share (ours)
-    syn_speed_balance: float = 0.0  # --mix balanced: draw synthetic samples by share(speed bin)^-this (ours; 0: uniform)
-    init: str | None = None  # a checkpoint whose weights (anchors included) start a fresh run: fine-tuning
-    order: str = "random"  # --mix none: "random" or "chunks" (chunk-aware shuffle: sequential read speed, but
-    #   batches of neighbouring KITTI windows; see README "Training notes")
-    synthetic: str = "none"  # "on-the-fly": fresh generated samples every epoch (predictor.stream)
-    synthetic_per_epoch: int = 16000  # generated samples per epoch, all processes (paper: ≈16k synthetic)
-    batch_size: int = 64  # per process
-    lr: float = 1e-3  # Adam (ours)
-    schedule: str = "cosine"  # "cosine": lr decays to 0 over the run (max_steps or epochs), "constant" (ours)
-    grad_clip: float = 1.0  # max gradient norm (ours; 0: no clipping)
-    seed: int = 0
-    max_steps: int | None = None  # stop after this many optimiser steps in total (short runs)
-    limit: int | None = None  # first N samples of each training directory
-    eval_limit: int | None = None  # first N samples of each val and eval directory
-    workers: int = 1  # DataLoader worker processes per training process
-    device: str = "auto"
-    precision: str = "auto"  # auto | bf16 | fp32 (autocast; weights and optimiser stay fp32)
-    threads: int | None = None
-    resume: bool = False
-    single_future: bool = False  # train on the first ground truth only (the paper's MSE and Variety rows)
-    mirror: bool = True  # left-right mirror half the training samples at random (ours)
-    mirror_anchors: bool = True  # fit the anchors on the samples and their mirror images (ours, recipe 4)
-    map_dropout: float = 0.0  # blank the map crops (all background) of this share of training samples (ours;
-    #   1: a past-only network, the diagnostic of what the map gives)
-    anchor_source: str = "all"  # fit the anchors on "all" training samples, or on the "real" ones where any (ours)
-    prior_futures: str = "first"  # the mlp prior fitted on each sample's "first" future, or on "every" future
-    #   (a synthetic sample's forks as further rows of its past; real samples have one) (ours)
-    leftover: str = "none"  # multimodality: predictions left unmatched: "nearest" (paper) or "none" (ours)
-    weighting: str = "sample"  # loss terms averaged per sample first (ours, since recipe 5), or over all
-    #   (prediction, future) pairs of the batch ("pair", the paper's: a sample with F futures weighs F times)
-    cost: str = "squared"  # a pair's cost: mean squared distance over the steps (the paper's), or "distance" (ours)
-    checkpoint_every: int | None = None  # also write last.pt every N optimiser steps (mid-epoch, resumable)
-    dump_rank_weights: bool = False  # write rank{r}.pt at the end (the distributed test compares them)
+    shards: list[str] = setting(help="Training shard directory (repeatable: real and synthetic).", factory=list)
+    val_shards: list[str] = setting(help="Validation shards (e.g. synthtraj convert --split val), evaluated every "
+                                    "epoch; best.pt is the epoch with their lowest FDE@4s (repeatable).",
+                                    factory=list)
+    eval_shards: list[str] = setting(help="Test shards, evaluated every epoch and reported in metrics.jsonl only, "
+                                     "never used to pick a model (repeatable).", factory=list)
+    out: str | None = setting(None, "Run folder (default: runs/<date>-<time>/).", type=str)
+    epochs: int = setting(10, "Passes over the training set (or its larger half with --mix balanced).",
+                          range=f"[1, {MAX_EPOCHS}]")
+    max_steps: int | None = setting(None, "Stop after this many optimiser steps in all.", type=int,
+                                    range=f"[1, {MAX_STEPS}]")
+    loss: str = setting(Loss.multimodality.value, "The paper's three losses: multimodality (every future "
+                        "matched to a prediction), variety (best of K) or mse.", choices=tuple(m.value for m in Loss))
+    mix: str = setting("none", "balanced: every batch a fixed share real (any converted set), the rest synthetic.",
+                       choices=("none", "balanced"))
+    real_share: float = setting(0.5, "mix balanced: the share of real samples in every batch (paper: half).",
+                                range="(0, 1)")
+    init: str | None = setting(None, "Start from this checkpoint's weights (fine-tuning): a new optimiser and "
+                               "schedule; --resume goes on from OUT instead.", type=str)
+    synthetic: str = setting("none", "on-the-fly: fresh synthetic samples every epoch, generated in the loader "
+                             "workers (predictor.stream).", choices=("none", "on-the-fly"))
+    synthetic_per_epoch: int = setting(16000, "synthetic on-the-fly: generated samples per epoch, all processes.",
+                                       range=f"[1, {MAX_SAMPLES}]")
+    batch_size: int = setting(64, "Samples per batch and process.", range=f"[1, {MAX_BATCH}]")
+    lr: float = setting(1e-3, "Peak learning rate of Adam.", range=f"(0, {MAX_LR:g}]")
+    schedule: str = setting("cosine", "Learning rate: cosine decay to 0 over the run, or constant.",
+                            choices=("cosine", "constant"))
+    grad_clip: float = setting(1.0, "Clip the gradient's norm to this before every step (0: no clipping).",
+                               range="[0, 1e6]")
+    seed: int = setting(0, "Seed of the weights, batches, flips and dropout.", range=f"[0, {SEED32_MAX}]")
+    limit: int | None = setting(None, "First N samples of each training directory.", type=int,
+                                range=f"[1, {MAX_SAMPLES}]")
+    eval_limit: int | None = setting(None, "First N samples of each val and eval directory.", type=int,
+                                     range=f"[1, {MAX_SAMPLES}]")
+    workers: int = setting(1, "DataLoader worker processes per training process (0: load in the training "
+                           "process).", range=f"[0, {MAX_WORKERS}]")
+    device: str = setting("auto", "auto (cuda where available), cpu, cuda, cuda:1 ...")
+    precision: str = setting("auto", "auto: bf16 autocast on CPUs with AMX and on CUDA, else fp32.",
+                             choices=("auto", "bf16", "fp32"))
+    threads: int | None = setting(None, "Torch CPU threads per process (default: the CPUs this process may run "
+                                  "on, shared among the processes of this machine).", type=int,
+                                  range=f"[1, {MAX_THREADS}]")
+    resume: bool = setting(False, "Continue the run in OUT from its last.pt.")
+    single_future: bool = setting(False, "Train on the first ground truth only (the paper's MSE and Variety "
+                                  "rows).")
+    mirror: bool = setting(True, "Mirror half the training samples left-right at random (ours).")
+    leftover: str = setting("none", "multimodality: predictions left unmatched go to their nearest future "
+                            "(nearest, the paper's) or are not trained (none, ours).", choices=LEFTOVER)
+    weighting: str = setting("sample", "Loss terms averaged per sample first (ours), or over all (prediction, "
+                             "future) pairs of the batch (pair, the paper's).", choices=WEIGHTS)
+    checkpoint_every: int | None = setting(None, "Also write last.pt every N optimiser steps (mid-epoch, "
+                                           "resumable).", type=int, range=f"[1, {MAX_STEPS}]")
+    dump_rank_weights: bool = setting(False, "Write rank{r}.pt at the end (the distributed test compares them).")
 
     def validate(self) -> None:
+        """PredictorError naming the setting (its flag where train has one) for a bad value or combination."""
+        check(self, PredictorError, TRAIN_FLAGS)
         if not self.shards and self.synthetic == "none":
-            raise PredictorError("--shards: give at least one training shard directory (or --synthetic "
-                                 "on-the-fly)")
-        if self.order not in ("chunks", "random"):
-            raise PredictorError(f"--order must be chunks or random, got {self.order!r}")
-        if self.synthetic not in ("none", "on-the-fly"):
-            raise PredictorError(f"--synthetic must be none or on-the-fly, got {self.synthetic!r}")
-        if self.epochs < 1:
-            raise PredictorError(f"--epochs must be >= 1, got {self.epochs}")
-        if self.batch_size < 1:
-            raise PredictorError(f"--batch-size must be >= 1, got {self.batch_size}")
-        if self.mix not in ("none", "balanced"):
-            raise PredictorError(f"--mix must be none or balanced, got {self.mix!r}")
-        if not (isinstance(self.real_share, (int, float)) and 0 < self.real_share < 1):
-            raise PredictorError(f"--real-share must be in (0, 1), got {self.real_share}")
-        if self.real_share_end is not None:
-            if self.mix != "balanced":
-                raise PredictorError("--real-share-end needs --mix balanced (it ramps the real share of a batch)")
-            if not (isinstance(self.real_share_end, (int, float)) and 0 < self.real_share_end <= 1):
-                raise PredictorError(f"--real-share-end must be in (0, 1], got {self.real_share_end}")
-        if self.max_steps is not None and self.max_steps < 1:
-            raise PredictorError(f"--max-steps must be >= 1, got {self.max_steps}")
-        if self.schedule not in ("cosine", "constant"):
-            raise PredictorError(f"--schedule must be cosine or constant, got {self.schedule!r}")
-        if not (isinstance(self.lr, (int, float)) and 0 < self.lr <= MAX_LR):
-            raise PredictorError(f"--lr must be in (0, {MAX_LR:g}], got {self.lr}")
-        if not 0 <= self.seed <= SEED32_MAX:
-            raise PredictorError(f"--seed must be in 0..{SEED32_MAX}, got {self.seed}")
-        if not 0 <= self.workers <= MAX_WORKERS:
-            raise PredictorError(f"--workers must be in 0..{MAX_WORKERS}, got {self.workers}")
-        if Path(self.out).exists() and not Path(self.out).is_dir():
+            raise PredictorError("--shards: give at least one training shard directory (or synthetic = "
+                                 "\"on-the-fly\" in --config)")
+        if self.out is not None and Path(self.out).exists() and not Path(self.out).is_dir():
             raise PredictorError(f"-o/--out {self.out}: exists and is not a folder")
-        Loss(self.loss)
-        if self.leftover not in LEFTOVER:
-            raise PredictorError(f"--leftover must be one of {', '.join(LEFTOVER)}, got {self.leftover!r}")
-        if self.prior_futures not in PRIOR_FUTURES:
-            raise PredictorError(f"--prior-futures must be one of {', '.join(PRIOR_FUTURES)}, got "
-                                 f"{self.prior_futures!r}")
-        if self.anchor_source not in ANCHOR_SOURCES:
-            raise PredictorError(f"--anchor-source must be one of {', '.join(ANCHOR_SOURCES)}, got "
-                                 f"{self.anchor_source!r}")
-        if self.weighting not in WEIGHTS:
-            raise PredictorError(f"--weighting must be one of {', '.join(WEIGHTS)}, got {self.weighting!r}")
-        if not (isinstance(self.grad_clip, (int, float)) and math.isfinite(self.grad_clip) and self.grad_clip >= 0):
-            raise PredictorError(f"--grad-clip must be a finite number >= 0, got {self.grad_clip}")
-        if not (isinstance(self.syn_speed_balance, (int, float)) and 0 <= self.syn_speed_balance <= 1):
-            raise PredictorError(f"--syn-speed-balance must be in [0, 1], got {self.syn_speed_balance}")
-        if self.syn_speed_balance > 0 and (self.mix != "balanced" or self.synthetic != "none"):
-            raise PredictorError("--syn-speed-balance needs --mix balanced over shard directories (it weighs "
-                                 "the synthetic half of each batch)")
-        if self.cost not in COSTS:
-            raise PredictorError(f"--cost must be one of {', '.join(COSTS)}, got {self.cost!r}")
-        if not (isinstance(self.map_dropout, (int, float)) and 0 <= self.map_dropout <= 1):
-            raise PredictorError(f"--map-dropout must be in [0, 1], got {self.map_dropout}")
-        if self.checkpoint_every is not None and self.checkpoint_every < 1:
-            raise PredictorError(f"--checkpoint-every must be >= 1, got {self.checkpoint_every}")
+
+
+# the settings `python -m predictor.train` has a flag for (with ModelConfig's `width`); the rest: --config
+TRAIN_FLAGS = ("shards", "val_shards", "eval_shards", "out", "epochs", "max_steps", "loss", "mix", "init",
+               "batch_size", "lr", "seed", "workers", "device", "threads", "resume")
 
 
 def _write_metrics(path: Path, record: dict) -> None:
@@ -186,30 +145,36 @@ def _distributed() -> tuple[int, int, int]:
     return int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_WORLD_SIZE", str(world)))
 
 
-def _anchor_trajectories(cfg: TrainConfig, model_cfg: ModelConfig, n: int = 20000,
-                         every_future: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Past (N, 20, 2) and first future (N, 40, 2) of up to n training samples, metres, to fit the anchors on:
-    evenly spread over the training shards (over their real samples only with `anchor_source` "real", where
-    there are any), or the stream's first samples when training on-the-fly only; `every_future`: a row per
-    future of those samples (data.trajectories)."""
+def _anchor_trajectories(cfg: TrainConfig, model_cfg: ModelConfig, n: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+    """Past (N, 20, 2) and first future (N, 40, 2) of up to n training samples, metres, to fit the prior and
+    anchors on: evenly spread over the training shards, or the stream's first samples when training on-the-fly
+    only."""
     if cfg.shards:
         ds = ShardDataset(cfg.shards, model_cfg, limit=cfg.limit)
-        real = np.flatnonzero(ds.real)
-        pool = real if cfg.anchor_source == "real" and len(real) else np.arange(len(ds))
-        return trajectories(ds, pool[np.unique(np.linspace(0, len(pool) - 1, min(n, len(pool))).astype(int))],
-                            every_future)
+        return trajectories(ds, np.unique(np.linspace(0, len(ds) - 1, min(n, len(ds))).astype(int)))
     from predictor.stream import GeneratedSamples
 
     ds = GeneratedSamples(min(n, 2000), model_cfg, seed=cfg.seed)
     ds.prefetch(list(range(len(ds))))
-    return trajectories(ds, every_future=every_future)
+    return trajectories(ds)
+
+
+def default_run_folder(world: int = 1) -> Path:
+    """runs/<date>-<time>/ (runs/<date>-<time>-2/ ... where taken); a distributed run must name its own."""
+    if world > 1:
+        raise PredictorError("-o/--out: name the run folder of a distributed run (every process writes there)")
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    path, k = Path("runs") / stamp, 2
+    while path.exists():
+        path, k = Path("runs") / f"{stamp}-{k}", k + 1
+    return path
 
 
 def train(cfg: TrainConfig, model_cfg: ModelConfig, log=print) -> dict:
-    """Run training; returns the last epoch's record. Rank 0 writes the output folder."""
+    """Run training; returns the last epoch's record. Rank 0 writes the output folder (cfg.out, or a new
+    runs/<date>-<time>/) and, last, a line naming the checkpoint written."""
     cfg.validate()
-    _check_paths(cfg)
-    cfg.workers = cap_to_cpus(cfg.workers, "--workers")
+    model_cfg.validate()
     rank, world, local_world = _distributed()
     set_threads(cfg.threads, local_world)
     device = pick_device(cfg.device)
@@ -218,14 +183,19 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, log=print) -> dict:
             device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
             torch.cuda.set_device(device)
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    if cfg.out is None:
+        cfg = replace(cfg, out=str(default_run_folder(world)))
+    _check_paths(cfg)
+    cfg.workers = cap_to_cpus(cfg.workers, "--workers")
     created = not Path(cfg.out).exists()
     try:
         with OutputLock(cfg.out, "-o/--out") if rank == 0 else contextlib.nullcontext():
             return _train(cfg, model_cfg, rank, world, device, log)
     except Exception:
         out = Path(cfg.out)
-        if rank == 0 and created and out.is_dir() and not any(out.iterdir()):
-            out.rmdir()  # a run that failed before its first checkpoint leaves no empty folder
+        if rank == 0 and created and out.is_dir() and {p.name for p in out.iterdir()} <= {"config.toml"}:
+            (out / "config.toml").unlink(missing_ok=True)
+            out.rmdir()  # a run that failed before its first checkpoint leaves no folder
         raise
     finally:
         if world > 1:
@@ -285,26 +255,15 @@ def build_loader(cfg: TrainConfig, model_cfg: ModelConfig, train_ds: ShardDatase
     if cfg.synthetic == "on-the-fly":  # generated in the loader workers; --mix as over shard directories
         from predictor.stream import stream_loader
 
-        stream, loader = stream_loader(cfg, model_cfg, train_ds, rank, world)
-        if cfg.real_share_end is not None:  # validate(): only with --mix balanced
-            stream.sampler.ramp_to(cfg.real_share_end, run_steps(cfg, stream.n_batches))
-        return stream, loader
+        return stream_loader(cfg, model_cfg, train_ds, rank, world)
     if cfg.mix == "balanced":
         batches = BalancedBatchSampler(train_ds.real, cfg.batch_size, cfg.seed, rank, world, cfg.real_share)
-        if cfg.real_share_end is not None:
-            batches.ramp_to(cfg.real_share_end, run_steps(cfg, len(batches)))
-        if cfg.syn_speed_balance > 0:
-            past, _ = trajectories(train_ds, batches.syn_idx)
-            batches.weigh_synthetic(speed_balance_weights(past, cfg.syn_speed_balance))
     else:
         if len(train_ds) < cfg.batch_size * world:
             raise PredictorError(f"--shards: {len(train_ds)} samples, fewer than one batch of "
                                  f"{cfg.batch_size} per process ({world} processes); lower --batch-size")
-        if cfg.order == "chunks":
-            order = ChunkShuffleSampler(train_ds.chunk_starts(), len(train_ds), seed=cfg.seed, rank=rank, world=world)
-        else:
-            order = DistributedSampler(train_ds, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed,
-                                       drop_last=True)
+        order = DistributedSampler(train_ds, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed,
+                                   drop_last=True)
         batches = BatchSampler(order, cfg.batch_size, drop_last=True)
     sampler = SkipBatches(batches)
     loader = DataLoader(train_ds, batch_sampler=sampler, num_workers=cfg.workers, collate_fn=collate,
@@ -344,9 +303,71 @@ def _evaluate(record: dict, prefix: str, model: Predictor, ds: ShardDataset | No
     return metrics["fde_4s"]
 
 
+@dataclass
+class _State:
+    """Where a run stands: the epoch to run next, batches of it already done (a mid-epoch resume) and their
+    partial sums, optimiser steps, the best validation metric, the RNG state to restore after the loader."""
+
+    epoch: int = 0
+    skip: int = 0
+    step: int = 0
+    best_metric: float = math.inf
+    partial: dict = field(default_factory=dict)
+    rng_after_iter: torch.Tensor | None = None
+
+
+def _restore(cfg: TrainConfig, ckpt: dict, model: Predictor, opt, last: Path) -> _State:
+    """Weights, optimiser and position of a run resumed from checkpoint `ckpt`."""
+    model.load_state_dict(ckpt["model"])
+    opt.load_state_dict(ckpt["optimizer"])
+    st = _State(step=ckpt.get("step", 0), best_metric=ckpt["best_metric"])
+    if ckpt.get("batch") is not None:  # written mid-epoch: go on inside that epoch
+        st.epoch, st.skip, st.partial = ckpt["epoch"], ckpt["batch"], ckpt.get("partial", {})
+        st.rng_after_iter = ckpt.get("rng")  # the epoch's loader iterator had drawn its seed before it
+    else:
+        st.epoch = ckpt["epoch"] + 1
+        if "rng" in ckpt:  # dropout (and loader seeds) continue as if never interrupted
+            torch.set_rng_state(ckpt["rng"])
+    if st.epoch >= cfg.epochs or (cfg.max_steps is not None and st.step >= cfg.max_steps):
+        raise PredictorError(f"{last}: already trained {st.epoch} epochs ({st.step} steps); raise --epochs "
+                             "or --max-steps to continue")
+    return st
+
+
+def _fit_prior(cfg: TrainConfig, model_cfg: ModelConfig, model: Predictor, talk: bool) -> None:
+    """Fit the prior (mlp, linear) and the anchors of a fresh run on the training samples (before DDP, which
+    broadcasts rank 0's buffers and weights)."""
+    note(f"fitting the {model_cfg.prior} prior{' and anchors' if model_cfg.anchors else ''} on the training "
+         "samples ...", talk)
+    past, fut = _anchor_trajectories(cfg, model_cfg)
+    linear = None
+    if model_cfg.prior == "linear":
+        linear = fit_linear_prior(past, fut, mirror=cfg.mirror)
+        model.linear.copy_(torch.from_numpy(linear))
+    elif model_cfg.prior == "mlp":
+        fit_mlp_prior(model, past, fut, seed=cfg.seed, mirror=cfg.mirror)
+    if model_cfg.anchors:
+        try:
+            anchors = fit_anchors(past, fut, model_cfg, seed=cfg.seed, mirror=True, linear=linear)
+        except ValueError as e:
+            raise PredictorError(f"--shards: {e} to fit the anchors on (more samples, or anchors = false in "
+                                 "--config)") from None
+        model.anchors.copy_(torch.from_numpy(anchors))
+
+
+def _datasets(cfg: TrainConfig, model_cfg: ModelConfig, talk: bool):
+    """Training, validation and test datasets (None where not given)."""
+    train_ds = ShardDataset(cfg.shards, model_cfg, limit=cfg.limit) if cfg.shards else None
+    val_ds = ShardDataset(cfg.val_shards, model_cfg, limit=cfg.eval_limit) if cfg.val_shards else None
+    eval_ds = ShardDataset(cfg.eval_shards, model_cfg, limit=cfg.eval_limit) if cfg.eval_shards else None
+    sizes = [f"{len(d)} {name}" for name, d in (("training", train_ds), ("validation", val_ds), ("test", eval_ds))
+             if d is not None]
+    note(f"loading shards: {', '.join(sizes) or 'on-the-fly synthetic'} samples ...", talk)
+    return train_ds, val_ds, eval_ds
+
+
 def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, device: torch.device, log) -> dict:
-    out = Path(cfg.out)
-    main_rank = rank == 0
+    out, main_rank = Path(cfg.out), rank == 0
     last, best = out / "last.pt", out / "best.pt"
     ckpt = _open_run(cfg, model_cfg, last)
     check_shard_sets({"--shards": cfg.shards, "--val-shards": cfg.val_shards, "--eval-shards": cfg.eval_shards})
@@ -354,268 +375,178 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
     np.random.seed(cfg.seed)
     model = Predictor(model_cfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    start_epoch, skip, step, best_metric, partial, rng_after_iter = 0, 0, 0, math.inf, {}, None
+    st = _State() if ckpt is None else _restore(cfg, ckpt, model, opt, last)
     if ckpt is None and cfg.init:  # fine-tuning: the weights (and anchors) of another run, a fresh optimiser
         model.load_state_dict(_load_same_model(cfg.init, model_cfg, f"--init {cfg.init}")["model"])
-    if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        step, best_metric = ckpt.get("step", 0), ckpt["best_metric"]
-        if ckpt.get("batch") is not None:  # written mid-epoch: go on inside that epoch
-            start_epoch, skip, partial = ckpt["epoch"], ckpt["batch"], ckpt.get("partial", {})
-            rng_after_iter = ckpt.get("rng")  # the epoch's loader iterator had drawn its seed before it
-        else:
-            start_epoch = ckpt["epoch"] + 1
-            if "rng" in ckpt:  # dropout (and loader seeds) continue as if never interrupted
-                torch.set_rng_state(ckpt["rng"])
-        if start_epoch >= cfg.epochs or (cfg.max_steps is not None and step >= cfg.max_steps):
-            raise PredictorError(f"{last}: already trained {start_epoch} epochs ({step} steps); raise --epochs "
-                                 "or --max-steps to continue")
-
-    train_ds = ShardDataset(cfg.shards, model_cfg, limit=cfg.limit) if cfg.shards else None
-    val_ds = ShardDataset(cfg.val_shards, model_cfg, limit=cfg.eval_limit) if cfg.val_shards else None
-    eval_ds = ShardDataset(cfg.eval_shards, model_cfg, limit=cfg.eval_limit) if cfg.eval_shards else None
+    train_ds, val_ds, eval_ds = _datasets(cfg, model_cfg, main_rank)
     sampler, loader = build_loader(cfg, model_cfg, train_ds, rank, world)
     if cfg.synthetic == "on-the-fly":
         train_ds = sampler
-    if ckpt is None and (model_cfg.anchors or model_cfg.prior != "velocity") and not cfg.init:  # before DDP,
-        past, fut = _anchor_trajectories(cfg, model_cfg,  # which broadcasts rank 0's buffers and weights
-                                         every_future=model_cfg.prior == "mlp" and cfg.prior_futures == "every")
-        linear = None
-        if model_cfg.prior == "linear":
-            linear = fit_linear_prior(past, fut, mirror=cfg.mirror)
-            model.linear.copy_(torch.from_numpy(linear))
-        elif model_cfg.prior == "mlp":
-            fit_mlp_prior(model, past, fut, seed=cfg.seed, mirror=cfg.mirror)
-        if model_cfg.anchors:
-            try:
-                anchors = fit_anchors(past, fut, model_cfg, seed=cfg.seed, mirror=cfg.mirror_anchors, linear=linear)
-            except ValueError as e:
-                raise PredictorError(f"--shards: {e} to fit the anchors on (more samples, or --no-anchors)") from None
-            model.anchors.copy_(torch.from_numpy(anchors))
+    if ckpt is None and (model_cfg.anchors or model_cfg.prior != "velocity") and not cfg.init:
+        _fit_prior(cfg, model_cfg, model, main_rank)
     net = DistributedDataParallel(model) if world > 1 else model
     bf16 = use_bf16(cfg.precision, device)
-    criterion = loss_fn(cfg.loss, cfg.leftover, cfg.weighting, cfg.cost)
     if main_rank:
         out.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(out / "config.toml", to_toml({"train": table(cfg), "model": table(model_cfg)}))
         n_params = sum(p.numel() for p in model.parameters())
         log(f"train {len(train_ds)} samples ({int(train_ds.real.sum())} real) from {', '.join(cfg.shards) or '-'}"
             f"{' + on-the-fly synthetic' if cfg.synthetic != 'none' else ''}; "
             f"val {len(val_ds) if val_ds else 0}; eval {len(eval_ds) if eval_ds else 0}; model "
             f"{n_params / 1e6:.2f}M params, width {model_cfg.width}; {world} process(es) x batch {cfg.batch_size}; "
             f"{device}, {'bf16 autocast' if bf16 else 'fp32'}, {torch.get_num_threads()} threads"
-            f"{f'; resumed at epoch {start_epoch + 1}, step {step}' if ckpt is not None else ''}")
+            f"{f'; resumed at epoch {st.epoch + 1}, step {st.step}' if ckpt is not None else ''}")
 
     def state(epoch: int, batch: int | None = None, **extra) -> dict:
         return {"model": model.state_dict(), "optimizer": opt.state_dict(), "config": model_cfg.to_dict(),
-                "train_config": asdict(cfg), "epoch": epoch, "batch": batch, "step": step,
-                "best_metric": best_metric, "metric": "val_fde_4s" if val_ds is not None else None,
+                "train_config": asdict(cfg), "epoch": epoch, "batch": batch, "step": st.step,
+                "best_metric": st.best_metric, "metric": "val_fde_4s" if val_ds is not None else None,
                 "rng": torch.get_rng_state(), **extra}
 
     record: dict = {}
     total_steps = run_steps(cfg, len(loader))
-    for epoch in range(start_epoch, cfg.epochs):
-        flips = torch.Generator().manual_seed((cfg.seed * 100_003 + epoch) * 1024 + rank)  # resumes alike
-        blanks = torch.Generator().manual_seed(int(np.random.SeedSequence([cfg.seed, epoch, rank, 1]).generate_state(1)[0]))
-        for _ in range(skip):  # the flips and blanked maps of the batches done before the resume
-            if cfg.mirror:
-                torch.rand(cfg.batch_size, generator=flips)
-            if cfg.map_dropout > 0:
-                torch.rand(cfg.batch_size, generator=blanks)
-        sampler.set_epoch(epoch)
-        sampler.skip = skip
-        model.train()
-        t0 = time.perf_counter() - partial.get("seconds", 0.0)
-        seen, loss_sum, n_batches = partial.get("seen", 0), partial.get("loss_sum", 0.0), partial.get("batches", 0)
-        bar = Progress(len(loader), f"epoch {epoch + 1}/{cfg.epochs}", main_rank)
-        batches = iter(loader)
-        if rng_after_iter is not None:
-            torch.set_rng_state(rng_after_iter)
-            rng_after_iter = None
-        for j, batch in enumerate(batches, start=skip):
-            past, crops = batch["past"].to(device), batch["crops"].to(device)
-            futures, mask = batch["futures"].to(device), batch["mask"].to(device)
-            if cfg.single_future:
-                mask = mask & (torch.arange(mask.shape[1], device=device) == 0)
-            if cfg.mirror:
-                flip = torch.rand(len(past), generator=flips) < 0.5
-                past, crops, futures = mirror(past, crops, futures, flip.to(device))
-            if cfg.map_dropout > 0:  # these samples' maps say nothing: the past alone must carry them
-                blank = torch.rand(len(past), generator=blanks) < cfg.map_dropout
-                crops = torch.where(blank.to(device)[:, None, None, None], torch.zeros_like(crops), crops)
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-                pred = net(past, crops)
-            loss = criterion(pred.float(), futures, mask)
-            if not math.isfinite(loss_value := loss.item()):
-                raise _diverged(step + 1, "loss", pred, batch["index"], train_ds)
-            for g in opt.param_groups:  # from the step count alone, so a resumed run continues alike
-                g["lr"] = cfg.lr * (0.5 + 0.5 * math.cos(math.pi * min(step / total_steps, 1.0))
-                                    if cfg.schedule == "cosine" else 1.0)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip > 0 and not torch.isfinite(
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)):
-                raise _diverged(step + 1, "gradient", pred, batch["index"], train_ds)
-            opt.step()
-            step += 1
-            seen += len(past)
-            loss_sum += loss_value
-            n_batches += 1
-            rate = seen * world / (time.perf_counter() - t0)
-            bar.update(j + 1, f"loss {loss_sum / n_batches:.3f} {rate:.0f} samples/s")
-            if cfg.max_steps is not None and step >= cfg.max_steps:
-                break
-            if (main_rank and cfg.checkpoint_every and step % cfg.checkpoint_every == 0
-                    and j + 1 < len(loader)):
-                partial = {"seen": seen, "loss_sum": loss_sum, "batches": n_batches,
-                           "seconds": time.perf_counter() - t0}
-                save_checkpoint(state(epoch, j + 1, partial=partial), last)
-        skip, partial = 0, {}
-        train_time = time.perf_counter() - t0
-        record = {"epoch": epoch, "step": step, "train_loss": loss_sum / max(n_batches, 1), "loss": cfg.loss,
-                  "train_samples": seen * world, "train_seconds": round(train_time, 2),
-                  "samples_per_s": round(seen * world / train_time, 1)}
+    step_fn = _make_step(cfg, net, model, opt, loss_fn(cfg.loss, cfg.leftover, cfg.weighting), device,
+                         bf16, total_steps, train_ds)
+    run = {"sampler": sampler, "loader": loader, "step": step_fn, "world": world, "rank": rank, "state": state,
+           "last": last, "model": model, "device": device}
+    for epoch in range(st.epoch, cfg.epochs):
+        record = _epoch(cfg, epoch, st, run)
         if main_rank:
             metric = _evaluate(record, "val", model, val_ds, device, bf16)
             _evaluate(record, "eval", model, eval_ds, device, bf16)
-            improved = metric < best_metric
-            best_metric = min(best_metric, metric)
-            record["best_metric"] = best_metric
+            improved = metric < st.best_metric
+            st.best_metric = min(st.best_metric, metric)
+            record["best_metric"] = st.best_metric if math.isfinite(st.best_metric) else None
             save_checkpoint(state(epoch), last)  # the checkpoint first: metrics.jsonl never lists an epoch
             if improved:                          # without it
                 save_checkpoint(state(epoch), best)
             _write_metrics(out / "metrics.jsonl", record)
             shown = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in record.items()}
-            log(json.dumps(shown))
+            log(json.dumps(shown, allow_nan=False))
         if world > 1:
             dist.barrier()
-        if cfg.max_steps is not None and step >= cfg.max_steps:
+        if cfg.max_steps is not None and st.step >= cfg.max_steps:
             break
     if cfg.dump_rank_weights:
         save_checkpoint({k: v.cpu() for k, v in model.state_dict().items()}, out / f"rank{rank}.pt")
+    if main_rank:
+        log(f"wrote {last}" + (f" and {best} (lowest validation FDE@4s)" if best.exists() else ""))
     return record
 
 
+def _make_step(cfg: TrainConfig, net, model: Predictor, opt, criterion, device: torch.device, bf16: bool,
+               total_steps: int | float, train_ds):
+    """One optimiser step on a batch (past, crops, futures, mask on `device`; `index` its items of train_ds)
+    at run step `step`; its loss. A loss or gradient that is not finite stops the run (`_diverged`)."""
+    def step_fn(past, crops, futures, mask, step: int, index: torch.Tensor) -> float:
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+            pred = net(past, crops)
+        loss = criterion(pred.float(), futures, mask)
+        if not math.isfinite(loss_value := loss.item()):
+            raise _diverged(step + 1, "loss", pred, index, train_ds)
+        for g in opt.param_groups:  # from the step count alone, so a resumed run continues alike
+            g["lr"] = cfg.lr * (0.5 + 0.5 * math.cos(math.pi * min(step / total_steps, 1.0))
+                                if cfg.schedule == "cosine" else 1.0)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0 and not torch.isfinite(torch.nn.utils.clip_grad_norm_(model.parameters(),
+                                                                                   cfg.grad_clip)):
+            raise _diverged(step + 1, "gradient", pred, index, train_ds)
+        opt.step()
+        return loss_value
+
+    return step_fn
+
+
+def _on_device(batch: dict, cfg: TrainConfig, device: torch.device,
+               flips: torch.Generator) -> tuple[torch.Tensor, ...]:
+    """A batch's past, crops, futures and mask on `device`, augmented as the config says: first future only,
+    mirrored (the flips drawn from the epoch's generator)."""
+    past, crops = batch["past"].to(device), batch["crops"].to(device)
+    futures, mask = batch["futures"].to(device), batch["mask"].to(device)
+    if cfg.single_future:
+        mask = mask & (torch.arange(mask.shape[1], device=device) == 0)
+    if cfg.mirror:
+        flip = torch.rand(len(past), generator=flips) < 0.5
+        past, crops, futures = mirror(past, crops, futures, flip.to(device))
+    return past, crops, futures, mask
+
+
+def _epoch(cfg: TrainConfig, epoch: int, st: _State, run: dict) -> dict:
+    """The batches of one epoch (from `st.skip` on), with the progress bar and mid-epoch checkpoints; its
+    record (epoch, step, train loss, samples, seconds). `run`: sampler, loader, step, world, rank, state (the
+    checkpoint dict maker), last (its path), model, device."""
+    sampler, loader, world, rank = run["sampler"], run["loader"], run["world"], run["rank"]
+    main_rank = rank == 0
+    flips = torch.Generator().manual_seed((cfg.seed * 100_003 + epoch) * 1024 + rank)  # resumes alike
+    for _ in range(st.skip if cfg.mirror else 0):  # the flips of the batches done before the resume
+        torch.rand(cfg.batch_size, generator=flips)
+    sampler.set_epoch(epoch)
+    sampler.skip = st.skip
+    run["model"].train()
+    t0 = time.perf_counter() - st.partial.get("seconds", 0.0)
+    p = st.partial
+    seen, loss_sum, n_batches = p.get("seen", 0), p.get("loss_sum", 0.0), p.get("batches", 0)
+    left = len(loader) if cfg.max_steps is None else min(len(loader), st.skip + cfg.max_steps - st.step)
+    bar = Progress(left, f"epoch {epoch + 1}/{cfg.epochs}", main_rank)
+    batches = iter(loader)
+    if st.rng_after_iter is not None:
+        torch.set_rng_state(st.rng_after_iter)
+        st.rng_after_iter = None
+    for j, batch in enumerate(batches, start=st.skip):
+        past, crops, futures, mask = _on_device(batch, cfg, run["device"], flips)
+        loss = run["step"](past, crops, futures, mask, st.step, batch["index"])
+        st.step += 1
+        seen += len(past)
+        loss_sum += loss
+        n_batches += 1
+        bar.update(j + 1, f"loss {loss_sum / n_batches:.3f} {seen * world / (time.perf_counter() - t0):.0f} samples/s")
+        if cfg.max_steps is not None and st.step >= cfg.max_steps:
+            break
+        if main_rank and cfg.checkpoint_every and st.step % cfg.checkpoint_every == 0 and j + 1 < len(loader):
+            partial = {"seen": seen, "loss_sum": loss_sum, "batches": n_batches, "seconds": time.perf_counter() - t0}
+            save_checkpoint(run["state"](epoch, j + 1, partial=partial), run["last"])
+    bar.close()
+    st.skip, st.partial = 0, {}
+    train_time = time.perf_counter() - t0
+    return {"epoch": epoch, "step": st.step, "train_loss": loss_sum / max(n_batches, 1), "loss": cfg.loss,
+            "train_samples": seen * world, "train_seconds": round(train_time, 2),
+            "samples_per_s": round(seen * world / train_time, 1)}
+
+
+# The seed paper's recipe as its text gives it: its head (no anchors, leftovers to the nearest future, plain
+# offsets), the loss over all pairs, no mirroring, a constant learning rate (it gives no schedule)
+PAPER = {"train": {"leftover": "nearest", "weighting": "pair", "mirror": False, "schedule": "constant"},
+         "model": {"prior": "velocity", "velocity_prior": False, "anchors": False}}
+PRESETS = {"paper": PAPER}
+
+
+def resolve_configs(ctx) -> tuple[TrainConfig, ModelConfig]:
+    """TrainConfig and ModelConfig from the defaults, --preset, --config and the flags."""
+    objs = resolve(ctx, {"train": TrainConfig(), "model": ModelConfig()},
+                   {"train": TRAIN_FLAGS, "model": ("width",)}, PRESETS, PredictorError)
+    return objs["train"], objs["model"]
+
+
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
-@click.option("--shards", multiple=True, type=InputPath(), help="Training shard directory "
-              "(repeatable: real and synthetic).")
-@click.option("--val-shards", multiple=True, type=InputPath(), help="Validation shards "
-              "(e.g. from `synthtraj convert --split val`), evaluated every epoch; best.pt is the epoch with their "
-              "lowest FDE@4s. Without them there is no best.pt (repeatable).")
-@click.option("--eval-shards", multiple=True, type=InputPath(), help="Test shards, evaluated "
-              "every epoch and reported in metrics.jsonl only: never used to pick a model (repeatable).")
-@click.option("-o", "--out", required=True, type=OutputDir(), help="Run folder.")
-@click.option("--epochs", default=10, show_default=True, type=click.IntRange(1, MAX_EPOCHS))
-@click.option("--loss", type=click.Choice([m.value for m in Loss]), default="multimodality", show_default=True)
-@click.option("--mix", type=click.Choice(["none", "balanced"]), default="none", show_default=True,
-              help="balanced: every batch half real (any converted set: kitti, av2, ...), half synthetic.")
-@click.option("--real-share", default=0.5, show_default=True, type=Finite(0, 1, min_open=True, max_open=True),
-              help="--mix balanced: the share of real samples in every batch (0.5: half and half, the paper).")
-@click.option("--real-share-end", type=Finite(0, 1, min_open=True),
-              help="--mix balanced: a curriculum: the real share moves linearly from --real-share at the first "
-              "step to this at the last (1: the run ends on real batches only).")
-@click.option("--init", "init", type=InputPath(), help="Start from this checkpoint's weights (e.g. a run on "
-              "synthetic data, to fine-tune on real): new optimiser and schedule; --resume goes on from OUT.")
-@click.option("--order", type=click.Choice(["chunks", "random"]), default="random", show_default=True,
-              help="--mix none: random: plain random access (a chunk decoded per sample); chunks shuffles the "
-              "compressed chunks, then the samples within a few chunks (each chunk decoded once per epoch: "
-              "~5x faster reads, but a batch holds neighbouring windows; it trained KITTI worse, see README).")
-@click.option("--synthetic", type=click.Choice(["none", "on-the-fly"]), default="none", show_default=True,
-              help="on-the-fly: add fresh synthetic samples every epoch, generated in the loader workers.")
-@click.option("--synthetic-per-epoch", default=16000, show_default=True, type=click.IntRange(1, MAX_SAMPLES),
-              help="--synthetic on-the-fly: generated samples per epoch (all processes).")
-@click.option("--batch-size", default=64, show_default=True, type=click.IntRange(1, MAX_BATCH), help="Per process.")
-@click.option("--lr", default=1e-3, show_default=True, type=Finite(0, MAX_LR, min_open=True))
-@click.option("--schedule", type=click.Choice(["cosine", "constant"]), default="cosine", show_default=True,
-              help="Learning rate: cosine decay to 0 over the run (--max-steps or --epochs), or constant.")
-@click.option("--seed", default=0, show_default=True, type=seed_type(SEED32_MAX), help=f"0..{SEED32_MAX}.")
-@click.option("--max-steps", type=click.IntRange(1, MAX_STEPS), help="Stop after this many optimiser steps.")
-@click.option("--limit", type=click.IntRange(min=1), help="First N samples of each training directory.")
-@click.option("--eval-limit", type=click.IntRange(min=1), help="First N samples of each val and eval directory.")
-@click.option("--width", default=256, show_default=True, type=click.IntRange(4, MAX_WIDTH),
-              help="Hidden size of every GRU and code; 256 = the paper, 64 = a quick CPU model.")
-@click.option("--dropout", default=0.2, show_default=True, type=Finite(0, 0.95),
-              help="Dropout between the decoder's GRU layers (0.2: the paper's).")
-@click.option("--no-attention", is_flag=True, help="Ablation: the controller state is the code itself.")
-@click.option("--no-velocity-prior", is_flag=True, help="Decode plain offsets, not residuals over the last "
-              "observed step.")
-@click.option("--velocity-points", default=2, show_default=True, type=click.IntRange(2, 20),
-              help="The velocity prior: least-squares slope of the last N past points (2: the last step).")
-@click.option("--workers", default=1, show_default=True, type=click.IntRange(0, MAX_WORKERS))
-@click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:1 ...")
-@click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True,
-              help="auto: bf16 autocast on CPUs with AMX and on CUDA, else fp32.")
-@click.option("--threads", type=click.IntRange(1, MAX_THREADS), help="Torch CPU threads per process.")
-@click.option("--resume", is_flag=True, help="Continue from OUT/last.pt.")
-@click.option("--single-future", is_flag=True,
-              help="Train on the first ground truth of each sample only (the paper's MSE and Variety rows).")
-@click.option("--mirror/--no-mirror", default=True, show_default=True,
-              help="Augment: mirror half the training samples left-right at random.")
-@click.option("--mirror-anchors/--no-mirror-anchors", default=True, show_default=True,
-              help="Fit the K anchors on the training futures and their left-right mirror images (the "
-              "distribution --mirror trains on: left and right turns alike), or on the futures as stored.")
-@click.option("--anchor-source", type=click.Choice(ANCHOR_SOURCES), default="all", show_default=True,
-              help="Fit the prior (mlp, linear) or the K anchors on all training samples, or on the real ones only "
-              "(the test domain's futures; all of them where the training set has no real samples).")
-@click.option("--prior-futures", type=click.Choice(PRIOR_FUTURES), default="first", show_default=True,
-              help="--prior mlp: fit the prior's K futures on each sample's first future, or on every future "
-              "(a synthetic sample's forks as further rows of its past: K modes the map network starts from; "
-              "real samples have one future, so real-only runs do not change).")
-@click.option("--leftover", type=click.Choice(LEFTOVER), default="none", show_default=True,
-              help="Multimodality loss: predictions left unmatched go to their nearest future (the paper) or "
-              "are not trained (none: with one ground truth, only the best prediction learns).")
-@click.option("--weighting", type=click.Choice(WEIGHTS), default="sample", show_default=True,
-              help="Loss terms averaged per sample first (every sample weighs the same whatever its number of "
-              "futures; the default since recipe 5, adopted on validation drives), or over all trained "
-              "(prediction, future) pairs of the batch (pair: the paper's; a synthetic sample with three "
-              "futures then weighs three KITTI windows).")
-@click.option("--syn-speed-balance", default=0.0, show_default=True, type=Finite(0, 1),
-              help="--mix balanced: draw the synthetic half of each batch with weight share^-B, share the part of "
-              "the synthetic set in the sample's past-speed bin (<1, 1-5, 5-10, 10-15, >=15 m/s): 0 as generated, "
-              "1 every speed bin equally often (more of the fast motion real windows have few of).")
-@click.option("--grad-clip", default=1.0, show_default=True, type=Finite(0, 1e6),
-              help="Clip the gradient's norm to this before every step (0: no clipping). At 1.0 it binds on "
-              "every step of a cpu-budget run (norms 8-90), so each batch moves the weights by the same amount "
-              "whatever its loss.")
-@click.option("--cost", type=click.Choice(COSTS), default="squared", show_default=True,
-              help="A (prediction, future) pair's cost in every loss: the mean over the 40 steps of the squared "
-              "distance (m², the paper's), or of the distance itself (m, the unit of ADE/FDE: far-off windows "
-              "weigh in proportion, not squared).")
-@click.option("--map-dropout", default=0.0, show_default=True, type=Finite(0, 1),
-              help="Blank the map crops (all background) of this share of the training samples, drawn per "
-              "sample from the seed: a regulariser against learning the training maps by heart (1: a "
-              "past-only network, what the map is worth).")
-@click.option("--checkpoint-every", type=click.IntRange(min=1), help="Also write last.pt every N steps "
-              "(mid-epoch; --resume continues from there).")
-@click.option("--prior", type=click.Choice(PRIORS), default="mlp", show_default=True,
-              help="What the decoded offsets are residuals over: the K futures of a past-only MLP (mlp, no anchors; "
-              "recipe 6), the last step plus K anchors (velocity, recipe 5 and before; --no-velocity-prior: "
-              "standing still) or a least-squares affine map of the past plus K anchors (linear); mlp and linear "
-              "are fitted on the training samples and their mirror images when training starts and kept in the "
-              "checkpoint. --velocity-points applies to velocity only, --no-anchors and --mirror-anchors to "
-              "velocity and linear.")
-@click.option("--no-anchors", is_flag=True, help="Start the K futures from one baseline, not from K k-means "
-              "anchors of the training futures.")
-@click.option("--dump-rank-weights", is_flag=True, hidden=True)
-def main(shards, val_shards, eval_shards, out, epochs, loss, mix, real_share, real_share_end, init, order, synthetic,
-         synthetic_per_epoch, batch_size, lr, schedule, seed, max_steps, limit, eval_limit, width, dropout, no_attention, no_velocity_prior, velocity_points,
-         workers, device,
-         precision, threads, resume, single_future, mirror, mirror_anchors, anchor_source, prior_futures, leftover, weighting, syn_speed_balance, grad_clip, cost, map_dropout, checkpoint_every,
-         no_anchors, prior, dump_rank_weights) -> None:
-    """Train the paper's multi-future predictor on shard directories."""
-    cfg = TrainConfig(shards=[str(s) for s in shards], val_shards=[str(s) for s in val_shards],
-                      eval_shards=[str(s) for s in eval_shards], out=str(out),
-                      epochs=epochs, loss=loss, mix=mix, real_share=real_share,
-                      real_share_end=real_share_end,
-                      init=str(init) if init else None, order=order, synthetic=synthetic,
-                      synthetic_per_epoch=synthetic_per_epoch, batch_size=batch_size, lr=lr, schedule=schedule, seed=seed,
-                      max_steps=max_steps, limit=limit, eval_limit=eval_limit, workers=workers, device=device,
-                      precision=precision, threads=threads, resume=resume, single_future=single_future,
-                      mirror=mirror, mirror_anchors=mirror_anchors, anchor_source=anchor_source, prior_futures=prior_futures, leftover=leftover, weighting=weighting, syn_speed_balance=syn_speed_balance, grad_clip=grad_clip, cost=cost,
-                      map_dropout=map_dropout, checkpoint_every=checkpoint_every,
-                      dump_rank_weights=dump_rank_weights)
-    model_cfg = ModelConfig(width=width, dropout=dropout, attention=not no_attention, velocity_prior=not no_velocity_prior,
-                            velocity_points=velocity_points, anchors=not no_anchors and prior != "mlp", prior=prior)
+@options(TrainConfig, TRAIN_FLAGS[:8], types={"shards": InputPath(), "val_shards": InputPath(),
+                                              "eval_shards": InputPath(), "out": OutputDir()}, short={"out": "-o"})
+@options(TrainConfig, TRAIN_FLAGS[8:10], types={"init": InputPath()})
+@options(ModelConfig, ("width",))
+@options(TrainConfig, TRAIN_FLAGS[10:])
+@config_options(tuple(PRESETS))
+@click.pass_context
+def main(ctx: click.Context, **_) -> None:
+    """Train the paper's multi-future predictor on shard directories.
+
+    Every setting has a default (shown below; the rest in --print-config); --preset paper starts from the seed
+    paper's recipe, --config FILE.toml from a file. The run folder gets config.toml, metrics.jsonl, last.pt and,
+    with --val-shards, best.pt.
+    """
+    cfg, model_cfg = resolve_configs(ctx)
+    if ctx.params["print_config"]:
+        click.echo(to_toml({"train": table(cfg), "model": table(model_cfg)}), nl=False)
+        return
     train(cfg, model_cfg, log=lambda s: print(s, flush=True))
 
 

@@ -33,8 +33,9 @@ from synthtraj import __version__
 from synthtraj.errors import ChainError
 from synthtraj.files import atomic_write
 from synthtraj.geometry import FUTURE_LEN, PAST_LEN, from_offsets, wrap_degrees
-from synthtraj.options import CLUSTERS, MAX_CLUSTERS
+from synthtraj.limits import CLUSTERS, MAX_CLUSTERS, SEED32_MAX
 from synthtraj.safety import loads_json
+from synthtraj.settings import check, setting
 
 FORMAT_VERSION = 5  # the .npz layout written by MarkovChain.save (2: initial-state weights, 3: jitter,
 #   4: window speeds, 5: the tracker-noise model replaces the jitter bank)
@@ -54,32 +55,37 @@ class ChainConfig:
     are ours (data/README.md; clusters=40, smooth=1, still=0, regime=0, sqrt_rho=False cluster raw offsets as
     the paper does)."""
 
-    clusters: int = CLUSTERS  # K-means clusters C (paper: 40)
-    order: int = 2  # states of N consecutive clusters, 1..3
-    seed: int = 0  # K-means seed
-    smooth: int = 9  # points (odd) of the moving average of positions that gives headings; 1 = raw headings
-    still: float = 0.1  # m/step: smoothed steps shorter than this are still: heading held, smoothed length
-    regime: int = 41  # points (odd) of the moving average of step lengths clustered with each step; 0 = none
-    sqrt_rho: bool = True  # K-means on sqrt(rho): finer clusters at low speed, where tracker noise is
-    n_init: int = 4  # K-means restarts (the best inertia wins)
-    standardize: bool = True  # K-means coordinates divided by their standard deviations
-    max_jump: float = 1.0  # m/step: a step this much longer than the step before or after is a tracker
-    #   glitch (10 m/s in 0.1 s), clustered but never drawn (`glitch_offsets`); 0 = draw every step
+    clusters: int = setting(CLUSTERS, "K-means clusters C over the (rho m, theta deg) offsets (paper: 40).",
+                            range=f"[1, {MAX_CLUSTERS}]")
+    order: int = setting(2, "States are N consecutive clusters (paper: 2; 1 is its single-state ablation).",
+                         range="[1, 3]")
+    seed: int = setting(0, "K-means seed.", range=f"[0, {SEED32_MAX}]")
+    smooth: int = setting(9, "Points (odd) of the moving average of positions that gives headings; 1: raw "
+                          "headings.", range="[1, 1001]")
+    still: float = setting(0.1, "m/step: smoothed steps shorter than this are still (heading held).",
+                           range="[0, inf)")
+    regime: int = setting(41, "Points (odd) of the moving average of step lengths clustered with each step; "
+                          "0: none.", range="[0, 1001]")
+    sqrt_rho: bool = setting(True, "K-means on sqrt(rho): finer clusters at low speed, where tracker noise is.")
+    n_init: int = setting(4, "K-means restarts (the best inertia wins).", range="[1, 100]")
+    standardize: bool = setting(True, "K-means coordinates divided by their standard deviations.")
+    max_jump: float = setting(1.0, "m/step: a step this much longer than the step before or after it is a "
+                              "tracker glitch (1.0: 10 m/s in 0.1 s), clustered but never drawn; 0 draws every "
+                              "step.", range="[0, 100]")
 
     def validate(self) -> None:
-        """Raise ChainError naming the option for values outside their range."""
-        if not 1 <= self.clusters <= MAX_CLUSTERS:
-            raise ChainError(f"--clusters must be in 1..{MAX_CLUSTERS}, got {self.clusters}")
-        if not 1 <= self.order <= 3:
-            raise ChainError(f"--order must be 1, 2 or 3, got {self.order}")
-        if self.smooth < 1 or self.smooth % 2 == 0:
+        """Raise ChainError naming the setting for values outside their range."""
+        check(self, ChainError, FIT_CHAIN_FLAGS)
+        if self.smooth % 2 == 0:
             raise ChainError(f"smooth must be an odd number of points >= 1, got {self.smooth}")
-        if self.regime < 0 or (self.regime and self.regime % 2 == 0):
+        if self.regime and self.regime % 2 == 0:
             raise ChainError(f"regime must be 0 or an odd number of points, got {self.regime}")
-        if self.still < 0:
-            raise ChainError(f"still must be >= 0 (m/step), got {self.still}")
-        if not (np.isfinite(self.max_jump) and self.max_jump >= 0):
-            raise ChainError(f"--max-jump must be >= 0 (m/step), got {self.max_jump}")
+
+
+FIT_CHAIN_FLAGS = ("clusters", "order", "seed", "max_jump")  # the settings `synthtraj fit-chain` has a flag for
+# The seed paper's chain as its text gives it (fit-chain --preset paper): C = 40 clusters of the raw (rho,
+# theta) offsets, states of N = 2 clusters, every step drawn
+PAPER = {"clusters": 40, "smooth": 1, "still": 0.0, "regime": 0, "sqrt_rho": False, "max_jump": 0.0}
 
 
 @dataclass

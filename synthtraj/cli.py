@@ -6,83 +6,23 @@ dataclass and calls one library function.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import click
 
 from synthtraj import __version__
-from synthtraj.errors import SynthtrajError, os_error_message
-from synthtraj.options import (
-    CLUSTERS,
-    MAX_BANK_SIZE,
-    MAX_BRANCHING,
-    MAX_CELL_HOLES,
-    MAX_CLUSTERS,
-    MAX_LANE_WIDTH,
-    MAX_LATERAL_ACCEL,
-    MAX_SIDEWALK,
-    MAX_WORKERS,
-    SEED32_MAX,
-    SEED_MAX,
-    Finite,
-    InputPath,
-    LaneProbs,
-    OutputDir,
-    OutputFile,
-    seed_type,
-)
+from synthtraj.chain import FIT_CHAIN_FLAGS, ChainConfig
+from synthtraj.clierrors import CliError, Group
+from synthtraj.engines import RUN_FLAGS, RunConfig
+from synthtraj.limits import MAX_WORKERS
+from synthtraj.options import InputPath, OutputDir, OutputFile
 from synthtraj.safety import SafeStderr, cap_workers, check_outputs
-
-
-class CliError(click.ClickException):
-    """A one-line user error, exit code 2 (like click's own usage errors)."""
-
-    exit_code = 2
-
-    def show(self, file=None) -> None:
-        """The error line on stderr; on stdout when stderr cannot be written (a full disk, a closed pipe)."""
-        try:
-            click.echo(f"error: {self.format_message()}", file=file or sys.stderr)
-        except (OSError, ValueError):
-            click.echo(f"error: {self.format_message()}")
-
-
-class OneLineErrors:
-    """Mixin for click commands and groups: usage errors, library errors and I/O errors (permission, disk full,
-    file too large, is a directory: `error: PATH: reason`) end as one line `error: …`, exit 2. The library's
-    writers remove their temp files before the error gets here."""
-
-    def make_context(self, info_name, args, parent=None, **extra):
-        try:
-            return super().make_context(info_name, args, parent=parent, **extra)
-        except click.UsageError as e:
-            raise CliError(_usage_message(e)) from None
-
-    def invoke(self, ctx: click.Context):
-        try:
-            return super().invoke(ctx)
-        except SynthtrajError as e:
-            raise CliError(str(e)) from None
-        except click.UsageError as e:
-            raise CliError(_usage_message(e)) from None
-        except OSError as e:
-            raise CliError(os_error_message(e)) from None
-
-
-def _usage_message(e: click.UsageError) -> str:
-    """click's message; a bad value as `--flag: message` (the flag as written in --help)."""
-    if isinstance(e, click.BadParameter) and not isinstance(e, click.MissingParameter) and e.param is not None \
-            and e.param_hint is None:
-        p = e.param
-        name = "/".join(p.opts) if isinstance(p, click.Option) else p.human_readable_name
-        return f"{name}: {e.message}"
-    return e.format_message()
-
-
-class Group(OneLineErrors, click.Group):
-    """The `synthtraj` group: every subcommand's bad input ends as one line, exit 2."""
+from synthtraj.samples import GENERATE_FLAGS, GeneratorConfig
+from synthtraj.settings import config_options, options, resolve, table, to_toml
 
 
 @click.group(cls=Group, context_settings={"help_option_names": ["-h", "--help"]})
@@ -91,7 +31,7 @@ def cli() -> None:
     """Build trajectory-prediction datasets from synthetic Markov-chain trajectories.
 
     \b
-    synthtraj fit-chain PATH -o chain.npz        fit the Markov chain on real tracks
+    synthtraj fit-chain PATH                     fit the Markov chain on real tracks (chain.npz)
     synthtraj generate -o shards/                synthetic samples into MCAP shards
     synthtraj convert PATH -o real-test/         real windows (KITTI, tracks, AV2) into the same format
     synthtraj inspect PATH                       summarise a chain file or a shard directory
@@ -133,42 +73,43 @@ def _dataset_options(f):
     return f
 
 
+CHAIN_PRESETS = {"paper": {"chain": __import__("synthtraj.chain", fromlist=["PAPER"]).PAPER}}
+
+
 @cli.command("fit-chain")
 @click.argument("path", type=InputPath())
-@click.option("-o", "--output", required=True, type=OutputFile(),
+@click.option("-o", "--output", default="chain.npz", show_default=True, type=OutputFile(),
               help="Chain file to write (.npz); its folder must exist. Written atomically.")
-@click.option("--clusters", default=CLUSTERS, show_default=True, type=click.IntRange(1, MAX_CLUSTERS),
-              help=f"K-means clusters C over the (rho m, theta deg) offsets (1..{MAX_CLUSTERS}; the paper: "
-                   "40).")
-@click.option("--order", default=2, show_default=True, type=click.IntRange(1, 3),
-              help="States are N consecutive clusters (1..3).")
+@options(ChainConfig, FIT_CHAIN_FLAGS[:2])
 @click.option("--split", type=click.Choice(["train", "test", "all"]),
               help="kitti: drives to fit on (DESIRE split; default train).")
-@click.option("--seed", default=0, show_default=True, type=seed_type(SEED32_MAX),
-              help=f"K-means seed (0..{SEED32_MAX}).")
-@click.option("--max-jump", default=1.0, show_default=True, type=Finite(0, 100),
-              help="m/step: a step this much longer than the step before or after it is a tracker glitch "
-                   "(1.0: 10 m/s in 0.1 s), never drawn; 0 keeps every step (0.7.0's chain).")
+@options(ChainConfig, FIT_CHAIN_FLAGS[2:])
 @click.option("--classes",
               help="Tracks to fit on: vehicles (default; kitti Car, Van, Truck, the embedded chain's choice; "
                    "av2 vehicle, bus; tracks car, van, truck, bus, vehicle, any case), all, or a comma list "
                    "such as Car,Van. A table without a class column keeps every track.")
 @_dataset_options
-def fit_chain(path: Path, output: Path, clusters: int, order: int, split: str | None, seed: int,
-              max_jump: float, classes: str | None, fmt: str, hz: float | None, min_speed: float | None, still_time: float,
-              focal_only: bool, time_unit: str, xy_unit: str) -> None:
+@config_options(tuple(CHAIN_PRESETS))
+@click.pass_context
+def fit_chain(ctx: click.Context, path: Path, output: Path, split: str | None, classes: str | None, fmt: str,
+              hz: float | None, min_speed: float | None, still_time: float, focal_only: bool, time_unit: str,
+              xy_unit: str, **_) -> None:
     """Fit the Markov chain of polar offsets on the real tracks in PATH.
 
     PATH is a MANTRA-format KITTI folder (kitti_dataset.json), a track table or a folder of them, or AV2
     scenarios (see README "Your own data"). Offsets are steps of rho metres and theta degrees of heading
-    change at 10 Hz.
+    change at 10 Hz. --preset paper fits the seed paper's chain (C = 40 clusters of the raw offsets).
     """
-    from synthtraj.chain import ChainConfig, MarkovChain
+    from synthtraj.chain import MarkovChain
     from synthtraj.datasets import Filters, fit_tracks
 
+    config = resolve(ctx, {"chain": ChainConfig()}, {"chain": FIT_CHAIN_FLAGS}, CHAIN_PRESETS)["chain"]
+    if ctx.params["print_config"]:
+        click.echo(to_toml({"chain": table(config)}), nl=False)
+        return
+    config.validate()
     check_outputs([path], files={"-o/--output": output})
     t0 = time.perf_counter()
-    config = ChainConfig(clusters=clusters, order=order, seed=seed, max_jump=max_jump)
     tracks, sources, provenance = fit_tracks(path, fmt, split, Filters(classes, min_speed, still_time,
                                                                        focal_only), hz,
                                              time_unit=time_unit, xy_unit=xy_unit)
@@ -254,14 +195,26 @@ def _inspect_shards(path: Path, png: Path | None, n_png: int | None, check: bool
         click.echo(f"wrote {foxglove} ({count} samples, one per second)")
 
 
-def _workers(value: str) -> int:
-    """--workers: 'auto' (the CPUs available) or 1..MAX_WORKERS, capped at the CPUs available (with a note)."""
-    if value == "auto":
+class Workers(click.ParamType):
+    """--workers: 'auto' (None) or an integer (its range: RunConfig's, or compare's 1..MAX_WORKERS)."""
+
+    name = "auto|N"
+
+    def convert(self, value, param, ctx):
+        if value is None or value == "auto" or isinstance(value, int):
+            return None if value == "auto" else value
+        try:
+            return int(value)
+        except ValueError:
+            self.fail(f"must be 'auto' or an integer in 1..{MAX_WORKERS}, got {value!r}", param, ctx)
+
+
+def _workers(value: str | int | None) -> int:
+    """--workers: 'auto' or None (the CPUs available) or 1..MAX_WORKERS, capped at the CPUs available (with a
+    note)."""
+    n = Workers().convert(value, None, None)
+    if n is None:
         return cap_workers(MAX_WORKERS)[0]
-    try:
-        n = int(value)
-    except ValueError:
-        raise click.UsageError(f"--workers must be 'auto' or an integer in 1..{MAX_WORKERS}, got {value!r}") from None
     if not 1 <= n <= MAX_WORKERS:
         raise click.UsageError(f"--workers must be 'auto' or an integer in 1..{MAX_WORKERS}, got {value}")
     n, note = cap_workers(n)
@@ -296,111 +249,52 @@ class _Progress:
             click.echo("note: stderr could not be written; no progress was shown")
 
 
+GENERATE_PRESETS = {"paper": {"generator": __import__("synthtraj.samples", fromlist=["PAPER"]).PAPER}}
+_PAPER_MAP = ("lane_width", "two_lane_prob", "sidewalk_max")  # the paper's map parameters, then its ablations
+
+
 @cli.command("generate")
-@click.option("-o", "--output", required=True, type=OutputDir(),
+@click.option("-o", "--output", type=OutputDir(),
               help="Shard directory to write (created; must be empty unless --resume/--overwrite).")
-@click.option("--n", "n", default=16000, show_default=True, type=click.IntRange(min=1), help="Samples.")
-@click.option("--branching", default=5, show_default=True, type=click.IntRange(1, MAX_BRANCHING),
-              help="Branching factor b in 1..B, at least the futures: b - 1 forks/crossroads (1 = no "
-              f"intersection; paper: up to 5; at most {MAX_BRANCHING}).")
-@click.option("--max-futures", default=5, show_default=True, type=click.IntRange(1, 5),
-              help="Futures wanted per sample: uniform in 1..F, each extra one leaving the own future 0.2-1.5 s "
-                   "ahead (paper: 5).")
-@click.option("--fork-share", default=1.0, show_default=True, type=Finite(0, 1),
-              help="Share of extra futures that turn onto a fork road (0..1); the others continue the chain "
-                   "from their point of the future with other transitions (mostly other speeds on the same "
-                   "road). Default 1 since 0.9.0, adopted on validation drives; 0.8.0 and before: 0 "
-                   "(data/README.md, \"Futures\").")
-@click.option("--fork-fallback/--no-fork-fallback", default=True, show_default=True,
-              help="Keep the extra futures that continuations would keep, each on its fork where the fork ends "
-                   "more than a lane off the vehicle's path, else the continuation (futures per sample and speeds "
-                   "as with --fork-share 0); without it a fork that stays near the path is dropped.")
-@click.option("--lateral-accel", default=2.0, show_default=True, type=Finite(0, MAX_LATERAL_ACCEL, min_open=True),
-              help="Most lateral acceleration in m/s2 of a future turning onto its fork; 2 keeps the yaw rates "
-                   f"over every future KITTI-like (0.8.0 and before: 3; data/README.md; at most {MAX_LATERAL_ACCEL:g}).")
-@click.option("--chain", "chain_path", type=InputPath(),
-              help="Chain file from fit-chain (default: the embedded KITTI chain). An order-1 chain gives the "
-                   "paper's single-state ablation.")
-@click.option("--seed", default=0, show_default=True, type=seed_type(SEED_MAX),
-              help="Run seed (0..2**63-1): sample i depends only on (seed, i).")
-@click.option("--workers", default="auto", show_default=True,
-              help="Processes (auto = CPU cores); any number gives the same bytes.")
-@click.option("--shard-size", default=1000, show_default=True, type=click.IntRange(min=1),
-              help="Samples per shard file.")
-@click.option("--resume", is_flag=True, help="Finish an interrupted run with the same options.")
+@options(RunConfig, ("n",))
+@options(GeneratorConfig, ("branching", "max_futures"))
+@options(RunConfig, RUN_FLAGS[1:], types={"chain": InputPath(), "workers": Workers()})
+@click.option("--resume", is_flag=True, help="Finish an interrupted run with the same settings.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing shard directory.")
-@click.option("--lane-width", default=6.0, show_default=True, type=Finite(0, MAX_LANE_WIDTH, min_open=True),
-              help=f"Metres per lane (paper: 6; at most {MAX_LANE_WIDTH:g}).")
-@click.option("--two-lane-prob", default=0.3, show_default=True, type=Finite(0, 1),
-              help="Share of roads with two lanes (double width).")
-@click.option("--lanes", "lane_probs", default="paper", show_default=True, type=LaneProbs(),
-              help="Lanes of the vehicle's road: 'paper' (one, or two with --two-lane-prob, like every other "
-                   "road), 'kitti' (1..8 lanes, fitted to the road width at the present of KITTI's maps; "
-                   "data/README.md) or probabilities of 1, 2, ... lanes, e.g. 0.5,0.3,0.2.")
-@click.option("--sidewalk-max", default=1.5, show_default=True, type=Finite(0, MAX_SIDEWALK),
-              help=f"Widest sidewalk in metres (paper: 1.5; at most {MAX_SIDEWALK:g}); the width varies along "
-                   "each road.")
-@click.option("--cell-holes", default=1.0, show_default=True, type=Finite(0, MAX_CELL_HOLES),
-              help="Multiply the probabilities of the LiDAR noise's 1, 2 and 4 m cell holes (0.096, 0.084, "
-                   f"0.132: fitted to KITTI's hole shares) by this (at most {MAX_CELL_HOLES:g}); 1.08 with --lanes "
-                   "kitti keeps KITTI's hole shares on the wider roads (data/README.md).")
-@click.option("--bank-size", default=1024, show_default=True, type=click.IntRange(16, MAX_BANK_SIZE),
-              help="Chain walks of 400 steps drawn once per run and process, that every sample's motion "
-                   f"is spliced from (16..{MAX_BANK_SIZE}); more walks: more varied motion, slower to draw.")
-@click.option("--no-lidar-noise", is_flag=True, help="Ablation: no LiDAR-like noise.")
-@click.option("--no-shift", is_flag=True, help="Ablation: no lateral shift of the trajectory on its road.")
-@click.option("--no-unreachable", is_flag=True, help="Ablation: no unreachable roads.")
-@click.option("--match-speeds/--no-match-speeds", default=True, show_default=True,
-              help="Start each vehicle's motion where the chain's next 10 s average the speed of a real window "
-                   "(the chain's window speeds): sample speeds like the real data's, not the chain's long run.")
-@click.option("--keep-speed/--no-keep-speed", default=False, show_default=True,
-              help="Each join of the vehicle's motion takes, of 4 fitting chain pieces, the one that keeps it nearest "
-                   "its own 10 s mean speed: fast vehicles stay fast, as KITTI's do (the chain alone regresses to "
-                   "its mean speed; compare's fast_speed_change).")
-@click.option("--keep-speed-min", default=0.0, show_default=True, type=Finite(0, 100), metavar="M/S",
-              help="--keep-speed holds only vehicles whose first 10 s average at least this speed (slower ones "
-                   "start and stop as the chain has them).")
-@click.option("--pull-away/--no-pull-away", default=True, show_default=True,
-              help="Let the extra futures of a vehicle that stands pull away (chain motion that stands, then "
-                   "goes), so standing vehicles get several futures too.")
-@click.option("--engine", default="local", show_default=True, type=click.Choice(["local", "ray"]),
-              help="local: a process pool here; ray: one Ray task per shard (pip install 'synthtraj[ray]'), "
-                   "the same bytes. Ray nodes must all see OUTPUT.")
-@click.option("--address", help="--engine ray: 'auto' (this machine's cluster) or HOST:PORT; default: start a "
-                                "local Ray with --workers CPUs.")
-def generate(output: Path, n: int, branching: int, max_futures: int, fork_share: float, fork_fallback: bool,
-             lateral_accel: float, chain_path: Path | None, seed: int,
-             workers: str, shard_size: int, resume: bool, overwrite: bool, lane_width: float,
-             two_lane_prob: float, lane_probs: tuple[float, ...], sidewalk_max: float, cell_holes: float,
-             bank_size: int, no_lidar_noise: bool,
-             no_shift: bool, no_unreachable: bool, match_speeds: bool, keep_speed: bool, keep_speed_min: float,
-             pull_away: bool, engine: str,
-             address: str | None) -> None:
-    """Generate synthetic samples (map, past, 1..5 futures) into MCAP shards in OUTPUT."""
+@options(GeneratorConfig, _PAPER_MAP + ("lidar_noise", "shift", "unreachable"))
+@config_options(tuple(GENERATE_PRESETS))
+@click.pass_context
+def generate(ctx: click.Context, output: Path | None, resume: bool, overwrite: bool, **_) -> None:
+    """Generate synthetic samples (map, past, 1..5 futures) into MCAP shards in OUTPUT.
+
+    Every setting has a default (shown below; the rest in --print-config); --preset paper starts from the seed
+    paper's recipe, --config FILE.toml from a file (a shard directory's manifest records its settings).
+    """
     from synthtraj import engines
     from synthtraj.chain import MarkovChain, default_chain
-    from synthtraj.samples import GeneratorConfig, scaled_cell_holes
 
+    objs = resolve(ctx, {"run": RunConfig(), "generator": GeneratorConfig()},
+                   {"run": RUN_FLAGS, "generator": GENERATE_FLAGS}, GENERATE_PRESETS)
+    run, config = objs["run"], objs["generator"]
+    if ctx.params["print_config"]:
+        click.echo(to_toml({"run": table(run), "generator": table(config)}), nl=False)
+        return
+    if output is None:
+        raise click.UsageError("Missing option '-o' / '--output'.")
     if resume and overwrite:
         raise click.UsageError("--resume and --overwrite exclude each other")
-    check_outputs([chain_path], folders={"-o/--output": output})
-    n_workers = _workers(workers)
-    chain = MarkovChain.load(chain_path) if chain_path is not None else default_chain()
-    config = GeneratorConfig(lane_width=lane_width, two_lane_prob=two_lane_prob, lane_probs=lane_probs,
-                             sidewalk_max=sidewalk_max,
-                             branching=branching, max_futures=max_futures, fork_share=fork_share,
-                             fork_fallback=fork_fallback, lateral_accel=lateral_accel,
-                             lidar_noise=not no_lidar_noise,
-                             shift=not no_shift, unreachable=not no_unreachable,
-                             match_speeds=match_speeds, keep_speed=keep_speed, keep_speed_min=keep_speed_min,
-                             pull_away=pull_away,
-                             bank_size=bank_size,
-                             **scaled_cell_holes(cell_holes))
-    engines.check(engine, address)
-    progress = _Progress(n, "generate")
-    manifest = engines.generate(output, n, config, chain, seed=seed, shard_size=shard_size, workers=n_workers,
-                                resume=resume, overwrite=overwrite, on_shard=progress, engine=engine,
-                                address=address)
+    run.validate()
+    config.validate()
+    if run.engine == "ray" and run.address is None and os.environ.get("RAY_ADDRESS"):
+        run = replace(run, address=os.environ["RAY_ADDRESS"])  # Ray's own way to name a cluster
+    check_outputs([run.chain], folders={"-o/--output": output})
+    n_workers = _workers(run.workers)
+    chain = MarkovChain.load(Path(run.chain)) if run.chain is not None else default_chain()
+    engines.check(run.engine, run.address)
+    progress = _Progress(run.n, "generate")
+    manifest = engines.generate(output, run.n, config, chain, seed=run.seed, shard_size=run.shard_size,
+                                workers=n_workers, resume=resume, overwrite=overwrite, on_shard=progress,
+                                engine=run.engine, address=run.address)
     progress.finish(manifest)
 
 

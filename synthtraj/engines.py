@@ -26,10 +26,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from synthtraj.errors import ShardError, SynthtrajError
+from synthtraj.limits import MAX_WORKERS, SEED_MAX
+from synthtraj.settings import check as check_settings, setting
 
 ENGINES = ("local", "ray")
 RAY_MISSING = "--engine ray needs Ray: pip install 'synthtraj[ray]'"
-CONNECT_TIMEOUT = 5.0  # seconds to reach --address HOST:PORT
+CONNECT_TIMEOUT = 5.0  # seconds to reach address HOST:PORT
 
 
 def import_ray():
@@ -99,7 +101,7 @@ class RayEngine:
                 socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT).close()
             except OSError as e:
                 reason = e.strerror or str(e) or type(e).__name__
-                raise SynthtrajError(f"--address {self.address}: cannot reach Ray ({reason})") from None
+                raise SynthtrajError(f"address {self.address}: cannot reach Ray ({reason})") from None
         kwargs = {"include_dashboard": False, "logging_level": logging.WARNING, "log_to_driver": True}
         try:
             if self.address is None:
@@ -107,7 +109,7 @@ class RayEngine:
             else:
                 ray.init(address=self.address, **kwargs)
         except (ConnectionError, RuntimeError, ValueError) as e:
-            where = f"--address {self.address}" if self.address else "--engine ray"
+            where = f"address {self.address}" if self.address else "--engine ray"
             raise SynthtrajError(f"{where}: cannot start or reach Ray ({str(e).splitlines()[0]})") from None
         return True
 
@@ -127,22 +129,22 @@ class RayEngine:
 
 
 def parse_address(value: str | None) -> str | None:
-    """--address: None, "auto" or "HOST:PORT" (also ray://HOST:PORT); SynthtrajError otherwise."""
+    """address: None, "auto" or "HOST:PORT" (also ray://HOST:PORT); SynthtrajError otherwise."""
     if value is None or value == "auto":
         return value
     host, _, port = value.removeprefix("ray://").rpartition(":")
     if not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise SynthtrajError(f"--address must be 'auto' or HOST:PORT, got {value!r}")
+        raise SynthtrajError(f"address must be 'auto' or HOST:PORT, got {value!r}")
     return value
 
 
 def check(engine: str, address: str | None) -> str | None:
-    """Validate --engine / --address before anything runs or is written; returns the parsed address."""
+    """Validate --engine and address before anything runs or is written; returns the parsed address."""
     if engine not in ENGINES:
         raise SynthtrajError(f"--engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     if engine == "local":
         if address is not None:
-            raise SynthtrajError("--address needs --engine ray")
+            raise SynthtrajError("address (RAY_ADDRESS or [run] address in --config) needs --engine ray")
         return None
     import_ray()
     return parse_address(address)
@@ -224,24 +226,41 @@ def run_metadata(config, chain, seed: int, n: int, shard_size: int) -> dict:
             "seed": seed, "n": n, "shard_size": shard_size, "synthtraj_version": __version__}
 
 
+@dataclass
+class RunConfig:
+    """A generate run besides its samples' recipe (GeneratorConfig): how many, which seed, how stored, where
+    run. Each setting with its default, range and help (synthtraj.settings)."""
+
+    n: int = setting(16000, "Samples (paper: about 16k).", range=f"[1, {MAX_SAMPLES}]")
+    seed: int = setting(0, "Run seed: sample i depends only on (seed, i).", range=f"[0, {SEED_MAX}]")
+    shard_size: int = setting(1000, "Samples per shard file.", range=f"[1, {MAX_SAMPLES}]")
+    workers: int | None = setting(None, "Processes (default auto: the CPUs this process may use); any number "
+                                  "gives the same bytes.", type=int, range=f"[1, {MAX_WORKERS}]")
+    engine: str = setting("local", "local: a process pool here; ray: one Ray task per shard (pip install "
+                          "'synthtraj[ray]'), the same bytes; Ray nodes must all see OUTPUT.",
+                          choices=("local", "ray"))
+    address: str | None = setting(None, "engine ray: 'auto' (this machine's cluster) or HOST:PORT (default: "
+                                  "$RAY_ADDRESS; none: start a local Ray with `workers` CPUs).", type=str)
+    chain: str | None = setting(None, "Chain file from fit-chain (default: the embedded KITTI chain); an order-1 "
+                                "chain gives the paper's single-state ablation.", type=str)
+
+    def validate(self) -> int:
+        """Raise SynthtrajError naming the setting for a bad value; returns the shard count."""
+        check_settings(self, SynthtrajError, RUN_FLAGS)
+        shards = -(-self.n // self.shard_size)
+        if shards > MAX_SHARDS:
+            raise SynthtrajError(f"--n {self.n} with --shard-size {self.shard_size} makes {shards} shard files; "
+                                 f"at most {MAX_SHARDS:,} (raise --shard-size to at least "
+                                 f"{-(-self.n // MAX_SHARDS)})")
+        return shards
+
+
+RUN_FLAGS = ("n", "chain", "seed", "workers", "shard_size", "engine")  # the RunConfig settings generate has a flag for
+
+
 def _check_size(n: int, shard_size: int, workers: int | None, seed: int) -> int:
-    """Validate the run's size options (ints, in range) without building anything; returns the shard count."""
-    for name, v in (("--n", n), ("--shard-size", shard_size), ("--seed", seed)):
-        if not isinstance(v, int) or isinstance(v, bool):
-            raise SynthtrajError(f"{name} must be an integer, got {v!r}")
-    if not 1 <= n <= MAX_SAMPLES:
-        raise SynthtrajError(f"--n must be in 1..2**63 (sample indices are uint64), got {n}")
-    if shard_size < 1:
-        raise SynthtrajError(f"--shard-size must be >= 1, got {shard_size}")
-    if workers is not None and workers < 1:
-        raise SynthtrajError(f"--workers must be >= 1, got {workers}")
-    if seed < 0:
-        raise SynthtrajError(f"--seed must be >= 0, got {seed}")
-    shards = -(-n // shard_size)
-    if shards > MAX_SHARDS:
-        raise SynthtrajError(f"--n {n} with --shard-size {shard_size} makes {shards} shard files; at most "
-                             f"{MAX_SHARDS:,} (raise --shard-size to at least {-(-n // MAX_SHARDS)})")
-    return shards
+    """Validate the run's size settings (RunConfig's ranges) without building anything; the shard count."""
+    return RunConfig(n=n, seed=seed, shard_size=shard_size, workers=workers).validate()
 
 
 def _resume_check(metadata: dict):

@@ -12,20 +12,10 @@ from pathlib import Path
 
 import click
 
-# Documented maxima (also checked by the library's config dataclasses)
-MAX_CLUSTERS = 1000  # chain clusters C: the transition tables hold states x C counts
-CLUSTERS = 80  # the default C (the paper's is 40; data/README.md "Clusters" measures both)
-MAX_BRANCHING = 20  # forks/crossroads per map (paper: 5); memory grows with it
-MAX_LANE_WIDTH = 30.0  # m per lane; the map is 180 m wide
-MAX_SIDEWALK = 10.0  # m, widest sidewalk
-MAX_BANK_SIZE = 16384  # chain walks of a run's bank: 16384 x 400 steps is ~410 MiB per process
-MAX_CELL_HOLES = 9.0  # x the cell-hole probabilities: the largest default (0.11) stays below 1
-MAX_LATERAL_ACCEL = 20.0  # m/s2, most lateral acceleration of a turn onto a fork (2 g: any car is below)
-MAX_WORKERS = 256  # processes of a local pool, DataLoader workers
-MAX_THREADS = 1024  # torch CPU threads
+from synthtraj.limits import CLUSTERS, MAX_BANK_SIZE, MAX_CLUSTERS, MAX_THREADS, MAX_WORKERS, SEED32_MAX, SEED_MAX
 
-SEED_MAX = 2**63 - 1  # numpy's SeedSequence takes any int >= 0; int64 keeps seeds portable (JSON, torch)
-SEED32_MAX = 2**32 - 1  # what np.random.seed and scikit-learn's random_state accept
+__all__ = ["CLUSTERS", "MAX_BANK_SIZE", "MAX_CLUSTERS", "MAX_THREADS", "MAX_WORKERS", "SEED32_MAX", "SEED_MAX",
+           "Finite", "InputPath", "OutputDir", "OutputFile", "seed_type"]
 
 
 class Finite(click.FloatRange):
@@ -38,34 +28,6 @@ class Finite(click.FloatRange):
         if not math.isfinite(rv):
             self.fail(f"{rv} is not a finite number.", param, ctx)
         return super().convert(rv, param, ctx)
-
-
-class LaneProbs(click.ParamType):
-    """Lane counts of the vehicle's road: "paper" (one or two lanes, --two-lane-prob), "kitti" (1..8 lanes fitted
-    to KITTI's road widths) or comma-separated probabilities of 1, 2, ... lanes that sum to 1. Converts to a tuple
-    (empty for "paper")."""
-
-    name = "lanes"
-
-    def convert(self, value, param, ctx):
-        from synthtraj.errors import SynthtrajError
-        from synthtraj.samples import KITTI_LANES, GeneratorConfig
-
-        if isinstance(value, tuple):
-            return value
-        if value == "paper":
-            return ()
-        if value == "kitti":
-            return KITTI_LANES
-        try:
-            probs = tuple(float(v) for v in str(value).split(","))
-        except ValueError:
-            self.fail(f"{value!r} is not 'paper', 'kitti' or comma-separated probabilities.", param, ctx)
-        try:  # the rule lives in GeneratorConfig.validate
-            GeneratorConfig(lane_probs=probs).validate()
-        except SynthtrajError as e:
-            self.fail(str(e).removeprefix("--lanes: "), param, ctx)  # the flag is named by click
-        return probs
 
 
 def seed_type(maximum: int = SEED_MAX) -> click.IntRange:

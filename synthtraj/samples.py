@@ -78,8 +78,9 @@ from synthtraj.maps import (
     plan_maps,
     resample_rows,
 )
-from synthtraj.options import MAX_BANK_SIZE
+from synthtraj.limits import MAX_BANK_SIZE
 from synthtraj.sample import Sample
+from synthtraj.settings import check, setting
 
 __all__ = ["GeneratorConfig", "Sample", "build_sample", "build_samples", "generate_sample", "generate_samples",
            "iter_samples", "make_bank"]
@@ -87,87 +88,80 @@ __all__ = ["GeneratorConfig", "Sample", "build_sample", "build_samples", "genera
 
 @dataclass
 class GeneratorConfig:
-    """Every parameter of the map and sample recipe. Defaults are the paper's values where it gives one
-    (lane 6 m, sidewalk up to 1.5 m, branching factor up to 5, up to 5 futures, every augmentation on); the
-    others are ours and say so."""
+    """Every parameter of the map and sample recipe, each with its default, range and help (synthtraj.settings):
+    the paper's values where it gives one (lane 6 m, sidewalk up to 1.5 m, branching factor up to 5, up to 5
+    futures, every augmentation on); the others are ours, fitted to KITTI where the help says so."""
 
-    lane_width: float = 6.0  # m, one lane (paper)
-    two_lane_prob: float = 0.3  # share of roads with two lanes, double width (paper: "some"; ours)
-    lane_probs: tuple[float, ...] = ()  # probabilities of 1, 2, ... lanes of the vehicle's road, replacing
-    #   two_lane_prob there where given (the other roads keep it); KITTI_LANES matches the road width at the
-    #   present of KITTI's maps (data/README.md, "Road widths") (ours)
-    sidewalk_max: float = 1.5  # m, widest sidewalk (paper); width varies along the road in 0..max
-    sidewalk_piece: float = 12.0  # m, mean length of a stretch of constant sidewalk width (ours)
-    branching: int = 5  # branching factor b in 1..branching, at least the futures: b - 1 intersections (paper)
-    crossroad_prob: float = 0.5  # an intersection off the future crosses its road (else a T / fork) (ours)
-    max_futures: int = 5  # futures wanted per sample: uniform in 1..max_futures, at most b (paper)
-    min_future_sep: float = 4.0  # m, final points of two futures at least this far apart (ours)
-    fork_share: float = 1.0  # share of extra futures that steer onto a fork road; the others continue the
-    #   chain from a point of the future (mostly other speeds on the same road). 1 since 0.9.0, adopted on
-    #   validation drives (data/README.md, "Futures"); 0.5.0-0.8.0: 0 (ours)
-    fork_fallback: bool = True  # the tries kept are those continuations would keep, each on its fork where
-    #   that ends a lane width off the own path, else the continuation: futures per sample (and the speeds over
-    #   every future) stay those of fork_share 0; False: a fork near the path is dropped (0.4.0-0.8.0) (ours)
-    turn_min: float = 30.0  # degrees, least turn of a fork ahead off the vehicle's heading (ours)
-    turn_max: float = 90.0  # degrees, largest turn of a fork ahead (ours)
-    lateral_accel: float = 2.0  # m/s2, most lateral acceleration when a future steers onto its fork: 2 keeps
-    #   the yaw rates over every future KITTI-like (0.4.0-0.8.0: 3) (ours)
-    max_yaw_rate: float = 30.0  # degrees/s, fastest turn onto a fork (ours)
-    unreachable: bool = True  # roads not connected to the vehicle's road, or behind it (paper)
-    max_unreachable: int = 2  # unreachable roads: uniform in 1..max_unreachable (ours)
-    lidar_noise: bool = True  # LiDAR-like holes: road/sidewalk pixels turned to background (paper)
-    hole_sidewalk: float = 0.3  # drop probability of a sidewalk pixel: ragged borders (ours, fitted to KITTI)
-    hole_road: float = 0.01  # of a road pixel (ours, fitted to KITTI; see maps.Holes)
-    hole_cell2: float = 0.096  # of a 1 m cell (ours, fitted to KITTI: every distance band's hole share
-    hole_cell4: float = 0.084  # of a 2 m cell    within 0.05 of KITTI's; 0.6.0: 0.08, 0.07, 0.11, the 30-60 m
-    hole_cell8: float = 0.132  # of a 4 m cell    band 0.06 short; data/README.md "Hole bands")
-    hole_growth: float = 1.0  # relative growth of those per 180 m from the centre (ours, fitted to KITTI)
-    shift: bool = True  # shift the trajectory orthogonally to its road (paper)
-    shift_mean: float = 0.25  # mean lateral offset as a share of the road width, > 0 = right (ours)
-    shift_std: float = 0.15  # std of the lateral offset, share of the road width (ours)
-    bank_size: int = 1024  # chain trajectories drawn once per run and process (ours; see synthtraj.bank)
-    bank_steps: int = 400  # steps per bank trajectory (ours)
-    piece: int = 20  # steps of each bank piece a vehicle's motion is spliced from (ours)
-    match_speeds: bool = True  # the vehicle's motion starts where the bank's next 10 s average the speed of a
-    #   real window (chain.window_speeds): sample speeds follow KITTI's, not the chain's long run (ours)
-    pull_away: bool = True  # a standing vehicle's extra futures pull away (bank starts where a vehicle stands,
-    #   then goes), where they would otherwise stand too and be dropped (ours; data/README.md "Speeds")
-    keep_speed: bool = False  # each join of the vehicle's motion takes, of 4 fitting bank starts, the one whose
-    #   piece keeps it nearest its first 10 s mean speed: fast vehicles stay fast as KITTI's do, where the chain
-    #   regresses to its mean speed (ours, opt-in; compare's fast_speed_change; no further random draw)
-    keep_speed_min: float = 0.0  # m/s: keep_speed holds only vehicles whose first 10 s average at least this
+    lane_width: float = setting(6.0, "Metres per lane (paper: 6).", range="(0, 30]")
+    two_lane_prob: float = setting(0.3, "Share of roads with two lanes, double width (paper: 'some').",
+                                   range="[0, 1]")
+    lane_probs: tuple[float, ...] = setting((), "Probabilities of 1, 2, ... lanes of the vehicle's road, in place "
+                                            "of two_lane_prob there (KITTI_LANES: the road widths at the present "
+                                            "of KITTI's maps); empty: two_lane_prob.", type=tuple)
+    sidewalk_max: float = setting(1.5, "Widest sidewalk in metres (paper: 1.5); the width varies along each road.",
+                                  range="[0, 10]")
+    sidewalk_piece: float = setting(12.0, "Mean length in metres of a stretch of constant sidewalk width.",
+                                    range="(0, inf)")
+    branching: int = setting(5, "Branching factor b: 1..b - 1 forks or crossroads per map, at least the futures "
+                             "(1: no intersection; paper: up to 5).", range="[1, 20]")
+    crossroad_prob: float = setting(0.5, "Share of intersections off the future that cross its road (else a T "
+                                    "or fork).", range="[0, 1]")
+    max_futures: int = setting(5, "Futures per sample: uniform in 1..F, each extra one leaving the own future "
+                               "0.2-1.5 s ahead onto a fork (paper: 5).", range="[1, 5]")
+    min_future_sep: float = setting(4.0, "Metres between the final points of two futures, at least.",
+                                    range="[0, inf)")
+    fork_share: float = setting(1.0, "Share of extra futures that steer onto a fork road.", range="[0, 1]")
+    fork_fallback: bool = setting(True, "Keep the extra futures continuations would keep, each on its fork where "
+                                  "that ends a lane off the path.")
+    turn_min: float = setting(30.0, "Degrees, least turn of a fork ahead off the vehicle's heading.",
+                              range="[0, 180]")
+    turn_max: float = setting(90.0, "Degrees, largest turn of a fork ahead.", range="[0, 180]")
+    lateral_accel: float = setting(2.0, "Most lateral acceleration in m/s2 of a future steering onto its fork "
+                                   "(keeps the yaw rates over every future KITTI-like).", range="(0, 20]")
+    max_yaw_rate: float = setting(30.0, "Degrees/s, fastest turn onto a fork.", range="(0, inf)")
+    unreachable: bool = setting(True, "Roads not connected to the vehicle's road, or behind it (paper; off: its "
+                                "ablation).", flag="--no-unreachable")
+    max_unreachable: int = setting(2, "Unreachable roads per map: uniform in 1..this.", range="[1, 100]")
+    lidar_noise: bool = setting(True, "LiDAR-like holes, road and sidewalk pixels turned to background (paper; "
+                                "off: its ablation).", flag="--no-lidar-noise")
+    hole_sidewalk: float = setting(0.3, "Drop probability of a sidewalk pixel: ragged borders (fitted to KITTI).",
+                                   range="[0, 1]")
+    hole_road: float = setting(0.01, "Drop probability of a road pixel (fitted to KITTI; maps.Holes).",
+                               range="[0, 1]")
+    hole_cell2: float = setting(0.096, "Drop probability of a 1 m cell (fitted to KITTI's hole shares per "
+                                "distance band).", range="[0, 1]")
+    hole_cell4: float = setting(0.084, "Drop probability of a 2 m cell (fitted to KITTI).", range="[0, 1]")
+    hole_cell8: float = setting(0.132, "Drop probability of a 4 m cell (fitted to KITTI).", range="[0, 1]")
+    hole_growth: float = setting(1.0, "Relative growth of the hole probabilities per 180 m from the centre "
+                                 "(fitted to KITTI).", range="[0, inf)")
+    shift: bool = setting(True, "Shift the trajectory across its road (paper; off: its ablation).",
+                          flag="--no-shift")
+    shift_mean: float = setting(0.25, "Mean lateral offset as a share of the road width, > 0 = right.",
+                                range="[-1, 1]")
+    shift_std: float = setting(0.15, "Std of the lateral offset, share of the road width.", range="[0, 1]")
+    bank_size: int = setting(1024, "Chain walks drawn once per run and process that every sample's motion is "
+                             "spliced from (synthtraj.bank).", range=f"[16, {MAX_BANK_SIZE}]")
+    bank_steps: int = setting(400, "Steps per bank walk.", range="[200, 100000]")
+    piece: int = setting(20, "Steps of each bank piece a vehicle's motion is spliced from.",
+                         range=f"[{TURN_STEPS + 1}, {WINDOW}]")
+    match_speeds: bool = setting(True, "Start the vehicle's motion where the chain's next 10 s average a real "
+                                 "window's speed (chain.window_speeds): sample speeds like the real data's.")
+    pull_away: bool = setting(True, "A standing vehicle's extra futures may pull away (chain motion that stands, "
+                              "then goes).")
+    keep_speed: bool = setting(False, "Each join of the vehicle's motion keeps it nearest its first 10 s mean "
+                               "speed.")
+    keep_speed_min: float = setting(0.0, "m/s: keep_speed holds only vehicles at least this fast.",
+                                    range="[0, 100]")
 
     def validate(self) -> None:
-        """Raise SynthtrajError naming the option for out-of-range values."""
-        checks = [
-            (self.lane_width > 0, f"--lane-width must be > 0, got {self.lane_width}"),
-            (0 <= self.two_lane_prob <= 1, f"--two-lane-prob must be in 0..1, got {self.two_lane_prob}"),
-            (len(self.lane_probs) <= MAX_LANES and all(0 <= p <= 1 for p in self.lane_probs)  # NaN fails too
-             and (not self.lane_probs or abs(sum(self.lane_probs) - 1) < 1e-6),
-             f"--lanes: at most {MAX_LANES} probabilities in 0..1 that sum to 1, got {list(self.lane_probs)}"),
-            (self.sidewalk_max >= 0, f"--sidewalk-max must be >= 0, got {self.sidewalk_max}"),
-            (self.sidewalk_piece > 0, f"sidewalk_piece must be > 0, got {self.sidewalk_piece}"),
-            (self.branching >= 1, f"--branching must be >= 1, got {self.branching}"),
-            (0 <= self.crossroad_prob <= 1, f"crossroad_prob must be in 0..1, got {self.crossroad_prob}"),
-            (1 <= self.max_futures <= 5, f"--max-futures must be in 1..5, got {self.max_futures}"),
-            (self.min_future_sep >= 0, f"--min-future-sep must be >= 0, got {self.min_future_sep}"),
-            (0 <= self.fork_share <= 1, f"--fork-share must be in 0..1, got {self.fork_share}"),
-            (0 <= self.turn_min <= self.turn_max <= 180, "turn_min..turn_max must lie in 0..180 degrees"),
-            (self.lateral_accel > 0 and self.max_yaw_rate > 0, "lateral_accel and max_yaw_rate must be > 0"),
-            (self.max_unreachable >= 1, f"--max-unreachable must be >= 1, got {self.max_unreachable}"),
-            (all(0 <= p <= 1 for p in (self.hole_sidewalk, self.hole_road, self.hole_cell2, self.hole_cell4,
-                                       self.hole_cell8)) and self.hole_growth >= 0,
-             "hole probabilities must be in 0..1 and hole_growth >= 0"),
-            (self.shift_std >= 0, f"shift_std must be >= 0, got {self.shift_std}"),
-            (16 <= self.bank_size <= MAX_BANK_SIZE,
-             f"--bank-size must be in 16..{MAX_BANK_SIZE}, got {self.bank_size}"),
-            (self.bank_steps >= 200, f"bank_steps must be >= 200, got {self.bank_steps}"),
-            (TURN_STEPS < self.piece <= WINDOW, f"piece must be in {TURN_STEPS + 1}..{WINDOW}, got {self.piece}"),
-            (0 <= self.keep_speed_min <= 100, f"--keep-speed-min must be in 0..100 m/s, got {self.keep_speed_min}"),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise SynthtrajError(message)
+        """Raise SynthtrajError naming the setting (its flag where generate has one) for a bad value."""
+        check(self, SynthtrajError, GENERATE_FLAGS)
+        if len(self.lane_probs) > MAX_LANES or not all(0 <= p <= 1 for p in self.lane_probs) or (
+                self.lane_probs and abs(sum(self.lane_probs) - 1) >= 1e-6):  # NaN fails too
+            raise SynthtrajError(f"lane_probs: at most {MAX_LANES} probabilities in 0..1 that sum to 1, got "
+                                 f"{list(self.lane_probs)}")
+        if self.turn_min > self.turn_max:
+            raise SynthtrajError("turn_min..turn_max must lie in 0..180 degrees")
 
     def to_dict(self) -> dict:
         """The run's settings as written into its shards; lane_probs only where set and fork_fallback only where
@@ -192,6 +186,13 @@ class GeneratorConfig:
 
 
 MAX_LANES = 16  # longest lane_probs
+# The seed paper's recipe as its text gives it (generate --preset paper): extra futures that continue the chain
+# from a point of the future with other transitions, and none of our motion stages (speed matching, pull-away,
+# speed smoothing, tracker jitter); its lane, sidewalk, branching and future counts are the defaults already
+PAPER = {"fork_share": 0.0, "match_speeds": False, "pull_away": False}
+# the settings `synthtraj generate` has a flag for (their errors name the flag; the others live in --config)
+GENERATE_FLAGS = ("lane_width", "two_lane_prob", "sidewalk_max", "branching", "max_futures", "unreachable",
+                  "lidar_noise", "shift")
 # Lane counts 1..8 of the vehicle's road (6 m lanes) matching the road width at the present of KITTI train's
 # maps (compare's road_width, clean protocol, 7965 windows whose present is on the road; width w ->
 # round((w - 0.5) / 6) lanes, clipped to 1..8)
@@ -666,13 +667,13 @@ def scaled_cell_holes(scale: float) -> dict[str, float]:
 
 def check_chain(config: GeneratorConfig, chain: MarkovChain) -> None:
     """SynthtrajError unless `chain` holds what `config` draws from (the tracker-noise windows, the real
-    window speeds of --match-speeds): a chain fitted on no track of SEGMENT points holds neither."""
+    window speeds of `match_speeds`): a chain fitted on no track of SEGMENT points holds neither."""
     if len(chain.noise.starts) == 0:
         raise SynthtrajError(f"the chain has no tracker-noise windows (fitted on no track of {SEGMENT} points); "
                              "refit it on longer tracks")
     if config.match_speeds and len(chain.window_speeds) == 0:
-        raise SynthtrajError(f"--match-speeds: the chain has no real window speeds (fitted on no track of {SEGMENT} "
-                             "points); pass --no-match-speeds")
+        raise SynthtrajError(f"match_speeds: the chain has no real window speeds (fitted on no track of "
+                             f"{SEGMENT} points); set match_speeds = false in --config")
 
 
 def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,

@@ -41,7 +41,7 @@ from synthtraj.chain import DEFAULT_CHAIN_PATH, ChainConfig, MarkovChain
 from synthtraj.cli import cli
 
 ROOT = Path(__file__).resolve().parents[1]
-FAST_TRAIN = ["--width", "8", "--batch-size", "4", "--workers", "0", "--precision", "fp32", "--threads", "1"]
+FAST_TRAIN = ["--width", "8", "--batch-size", "4", "--workers", "0", "--threads", "1"]
 GEN = ["--n", "3", "--shard-size", "3", "--workers", "1"]
 
 
@@ -420,6 +420,15 @@ def _fit(*extra):
     return lambda w, t: ["fit-chain", w.kitti, "-o", t / "c.npz", "--clusters", "3", *extra]
 
 
+def _toml(t: Path, table: str, name: str = "s", **values) -> Path:
+    """A settings file with one table, under the case's own folder."""
+    from synthtraj.settings import to_toml
+
+    path = t / f"{name}.toml"
+    path.write_text(to_toml({table: values}))
+    return path
+
+
 def _gen(*extra, out=None):
     return lambda w, t: ["generate", "-o", out(w, t) if out else t / "out", *GEN, *extra]
 
@@ -452,7 +461,6 @@ for flag, values in {"--clusters": ["0", "-3", "1001", "100000", "x", "1.5", ""]
         add(f"fit-chain {flag} {v!r}", "synthtraj", _fit(flag, v), (flag,))
 add("fit-chain --classes Bogus", "synthtraj", _fit("--classes", "Bogus"), ("--classes Bogus",))
 add("fit-chain --bogus", "synthtraj", _fit("--bogus"), ("--bogus",))
-add("fit-chain no -o", "synthtraj", lambda w, t: ["fit-chain", w.kitti], ("-o",))
 add("fit-chain no PATH", "synthtraj", lambda w, t: ["fit-chain", "-o", t / "c.npz"], ("PATH",))
 add("fit-chain extra argument", "synthtraj", lambda w, t: ["fit-chain", w.kitti, w.kitti, "-o", t / "c.npz"])
 # fit-chain: inputs
@@ -534,18 +542,25 @@ GEN_BAD = {"--n": ["0", "-5", "2.5", "x"], "--branching": ["0", "21", "100000", 
            "--seed": ["-1", str(2**63), str(2**64), "x"], "--shard-size": ["0", "-1", "x"],
            "--workers": ["0", "-1", "many", "257", "1.5"],
            "--two-lane-prob": ["1.5", "-0.1", "nan", "inf"],
-           "--lanes": ["0.5,0.4", "1.5,-0.5", "nan,1", "x", "", "1,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0"],
            "--lane-width": ["0", "-1", "inf", "nan", "1e300", "31", "-inf"],
-           "--sidewalk-max": ["-1", "inf", "nan", "11", "1e300"], "--fork-share": ["-0.1", "1.5", "nan", "x"],
-           "--cell-holes": ["-0.5", "inf", "nan", "9.5", "x"],
-           "--lateral-accel": ["0", "-1", "inf", "nan", "21", "x"], "--keep-speed-min": ["-1", "nan", "101", "x"],
-           "--bank-size": ["15", "0", "16385", "2.5", "x"],
-           "--engine": ["bogus"]}
+           "--sidewalk-max": ["-1", "inf", "nan", "11", "1e300"],
+           "--engine": ["bogus"], "--preset": ["bogus"]}
 for flag, values in GEN_BAD.items():
     for v in values:
         add(f"generate {flag} {v!r}", "synthtraj", _gen(flag, v), (flag,))
 add("generate --resume --overwrite", "synthtraj", _gen("--resume", "--overwrite"), ("--resume", "--overwrite"))
-add("generate --address without ray", "synthtraj", _gen("--address", "auto"), ("--address", "--engine ray"))
+add("generate address without ray", "synthtraj", lambda w, t: _gen("--config", _toml(t, "run", address="auto"))(w, t),
+    ("address", "--engine ray"))
+# generate and train: settings files (the config-only settings are checked there, naming file or setting)
+GEN_CONFIG_BAD = {"lane_probs": [[0.5, 0.4], [1.5, -0.5]], "fork_share": [-0.1, 1.5], "lateral_accel": [0.0, 21.0],
+                  "keep_speed_min": [-1.0, 101.0], "bank_size": [15, 16385, 2.5, "x"],
+                  "hole_road": [1.5], "bogus": [1]}
+for key, values in GEN_CONFIG_BAD.items():
+    for v in values:
+        add(f"generate --config {key} = {v!r}", "synthtraj",
+            lambda w, t, k=key, v=v: _gen("--config", _toml(t, "generator", **{k: v}))(w, t), (key,))
+add("generate --config missing", "synthtraj", _gen("--config", "none.toml"), ("--config", "none.toml"))
+add("generate --config not TOML", "synthtraj", lambda w, t: _gen("--config", w.file)(w, t), ("--config", "not TOML"))
 add("generate --chain missing", "synthtraj", _gen("--chain", "none.npz"), ("none.npz",))
 add("generate --chain empty", "synthtraj", _gen("--chain", ""), ("--chain", "empty"))
 add("generate --chain folder", "synthtraj", lambda w, t: ["generate", "-o", t / "out", *GEN, "--chain", w.empty],
@@ -607,12 +622,13 @@ for opt in ("--png", "--json"):
 # predictor train
 TRAIN_BAD = {"--epochs": ["0", "-1", "x", str(10**9)], "--batch-size": ["0", "-1", "x", str(10**6)],
              "--lr": ["0", "-1", "inf", "nan", "1e9", "x", "-inf"], "--seed": ["-1", str(2**32), str(2**64), "x"],
-             "--max-steps": ["0", "-1", str(10**12)], "--limit": ["0", "-1"], "--width": ["3", str(10**6)],
+             "--max-steps": ["0", "-1", str(10**12)], "--width": ["3", str(10**6)],
              "--workers": ["-1", "1000"], "--threads": ["0", str(10**6)], "--loss": ["huber"], "--mix": ["x"],
-             "--synthetic": ["x"], "--precision": ["fp8"], "--synthetic-per-epoch": ["0", str(10**12)],
-             "--schedule": ["linear"], "--leftover": ["x"], "--eval-limit": ["0"],
-             "--velocity-points": ["1", "21", "x"], "--cost": ["huber"], "--dropout": ["-0.1", "1", "nan"],
-             "--grad-clip": ["-1", "inf", "x"], "--syn-speed-balance": ["-0.5", "2", "nan"]}
+             "--preset": ["bogus"]}
+TRAIN_CONFIG_BAD = {"train": {"limit": [0, -1], "synthetic": ["x"], "precision": ["fp8"], "eval_limit": [0],
+                              "synthetic_per_epoch": [0, 10**12], "schedule": ["linear"], "leftover": ["x"],
+                              "grad_clip": [-1.0], "real_share": [0.0, 1.0, 1.5], "epochs": ["2"], "bogus": [1]},
+                    "model": {"dropout": [-0.1, 1.0], "prior": ["x"], "k": [0]}}
 for flag, values in TRAIN_BAD.items():
     for v in values:
         add(f"train {flag} {v!r}", "train", _train(flag, v), (flag,))
@@ -628,8 +644,11 @@ add("train --shards link outside", "train", _train(shards=lambda w: w.extra["sha
 add("train --eval-shards empty", "train", _train("--eval-shards", "", ), ("--eval-shards",))
 add("train --eval-shards missing", "train", lambda w, t: [*_train()(w, t), "--eval-shards", w.base / "gone"], ("gone",))
 add("train --mix balanced one source", "train", _train("--mix", "balanced"), ("both real",))
-for v in ("0", "1", "1.5", "-0.5", "nan", "inf", "x"):
-    add(f"train --real-share {v}", "train", _train("--real-share", v), ("--real-share",))
+for table, bad in TRAIN_CONFIG_BAD.items():
+    for key, values in bad.items():
+        for v in values:
+            add(f"train --config {table}.{key} = {v!r}", "train",
+                lambda w, t, tb=table, k=key, v=v: _train("--config", _toml(t, tb, **{k: v}))(w, t), (key,))
 add("train --init missing", "train", _train("--init", "gone.pt"), ("gone.pt",))
 add("train --init garbage", "train", lambda w, t: _train("--init", w.extra["run:garbage"] / "last.pt")(w, t),
     ("last.pt", "not a readable checkpoint"))
@@ -641,8 +660,10 @@ add("train existing run without --resume", "train",
 add("train --resume garbage last.pt", "train", _train("--resume", out=lambda w, t: w.extra["run:garbage"]),
     ("last.pt", "not a readable checkpoint"))
 add("train batch larger than the data", "train", _train("--batch-size", "64"), ("--batch-size",))
-add("train too few samples for the anchors", "train", _train("--batch-size", "2", "--limit", "2", "--prior", "velocity"),
-    ("--shards", "--no-anchors"))
+add("train too few samples for the anchors", "train", lambda w, t: _train(
+    "--batch-size", "2", "--config", _toml(t, "train", limit=2), "--config", _toml(t, "model", prior="velocity",
+                                                                                    anchors=True, name="m"))(w, t),
+    ("--shards", "anchors = false"))
 add("train -o empty", "train", lambda w, t: ["--shards", w.shards, "-o", "", *FAST_TRAIN], ("-o/--out", "empty"))
 add("train -o file", "train", lambda w, t: ["--shards", w.shards, "-o", w.file, *FAST_TRAIN], ("-o/--out", "file"))
 add("train -o special", "train", lambda w, t: ["--shards", w.shards, "-o", w.fifo, *FAST_TRAIN], ("-o/--out",))
@@ -776,12 +797,12 @@ def test_disk_full(command: str, world: World, tmp_path: Path) -> None:
 
 # ------------------------------------------------------------------------------------------------- the rest
 def test_ray_address_that_refuses_fails_fast_and_leaves_nothing(tmp_path: Path) -> None:
-    """--address HOST:PORT where nothing listens: one line within seconds (a TCP probe, not Ray's minutes of
+    """RAY_ADDRESS HOST:PORT where nothing listens: one line within seconds (a TCP probe, not Ray's minutes of
     retries), and no output folder or plan."""
     pytest.importorskip("ray")
-    res = CliRunner().invoke(cli, ["generate", "-o", str(tmp_path / "out"), *GEN, "--engine", "ray",
-                                   "--address", "127.0.0.1:1"])
-    assert_one_line(res, [], ("--address 127.0.0.1:1", "cannot reach Ray"))
+    res = CliRunner().invoke(cli, ["generate", "-o", str(tmp_path / "out"), *GEN, "--engine", "ray"],
+                             env={"RAY_ADDRESS": "127.0.0.1:1"})
+    assert_one_line(res, [], ("address 127.0.0.1:1", "cannot reach Ray"))
     assert not (tmp_path / "out").exists()
 
 
@@ -806,7 +827,7 @@ def test_metrics_line_only_after_its_checkpoint(world: World, tmp_path: Path, mo
     import torch
 
     assert torch.load(out / "last.pt", weights_only=True)["epoch"] == 0
-    assert sorted(p.name for p in out.iterdir()) == ["last.pt", "metrics.jsonl"]  # no temp file (no val: no best.pt)
+    assert sorted(p.name for p in out.iterdir()) == ["config.toml", "last.pt", "metrics.jsonl"]  # no temp, no best
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")

@@ -229,11 +229,11 @@ def test_bad_tracks_and_options():
         MarkovChain.fit([np.zeros((1, 2)), np.zeros((2, 2))])
     with pytest.raises(ChainError, match="--clusters 1000 is larger"):
         MarkovChain.fit(good, ChainConfig(clusters=1000))
-    with pytest.raises(ChainError, match="--clusters must be in 1..1000, got 10000"):
+    with pytest.raises(ChainError, match=r"--clusters must be in \[1, 1000\], got 10000"):
         MarkovChain.fit(good, ChainConfig(clusters=10000))
-    with pytest.raises(ChainError, match="--clusters must be in 1..1000"):
+    with pytest.raises(ChainError, match=r"--clusters must be in \[1, 1000\]"):
         MarkovChain.fit(good, ChainConfig(clusters=0))
-    with pytest.raises(ChainError, match="--order must be 1, 2 or 3"):
+    with pytest.raises(ChainError, match=r"--order must be in \[1, 3\]"):
         MarkovChain.fit(good, ChainConfig(order=4))
     for bad, match in (({"smooth": 4}, "smooth"), ({"regime": 20}, "regime"), ({"still": -1.0}, "still")):
         with pytest.raises(ChainError, match=match):

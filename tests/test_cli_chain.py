@@ -135,7 +135,7 @@ def test_tracks_too_short(tmp_path):
 @pytest.mark.parametrize(
     ("args", "needles"),
     [
-        (("--clusters", "100000"), ("--clusters", "1<=x<=1000")),
+        (("--clusters", "100000"), ("--clusters", "[1, 1000]")),
         (("--clusters", "0"), ("--clusters",)),
         (("--clusters", "-3"), ("--clusters",)),
         (("--order", "0"), ("--order",)),
@@ -155,8 +155,28 @@ def test_output_in_missing_folder(tmp_path, folder):
     assert not (tmp_path / "nope").exists()
 
 
-def test_missing_output_option(folder):
-    assert_one_line_error(run("fit-chain", folder), "-o")
+def test_output_defaults_to_chain_npz_here(folder, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    res = run("fit-chain", folder, "--clusters", "5")
+    assert res.exit_code == 0, res.output
+    assert res.output.strip().splitlines()[-1] == "wrote chain.npz" and MarkovChain.load("chain.npz").config.clusters == 5
+
+
+def test_config_file_and_preset_set_the_chain(folder, tmp_path):
+    """--preset paper is the paper's chain (C = 40, raw offsets); --config sets any ChainConfig field, a flag
+    overrides both; --print-config writes what would be fitted."""
+    res = run("fit-chain", folder, "--preset", "paper", "--print-config")
+    assert res.exit_code == 0 and "clusters = 40" in res.output and "sqrt_rho = false" in res.output
+    toml = tmp_path / "c.toml"
+    toml.write_text("[chain]\nclusters = 7\nsmooth = 3\n")
+    out = tmp_path / "c.npz"
+    assert run("fit-chain", folder, "-o", out, "--config", toml, "--seed", "2").exit_code == 0
+    cfg = MarkovChain.load(out).config
+    assert (cfg.clusters, cfg.smooth, cfg.seed) == (7, 3, 2)
+    toml.write_text("[chain]\nsmooth = 4\n")
+    assert_one_line_error(run("fit-chain", folder, "-o", out, "--config", toml), "smooth", "odd")
+    toml.write_text("[chain]\nclusterz = 4\n")
+    assert_one_line_error(run("fit-chain", folder, "-o", out, "--config", toml), "clusterz")
 
 
 @pytest.fixture()

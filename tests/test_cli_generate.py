@@ -44,11 +44,6 @@ def assert_user_error(res, *words: str) -> None:
         (["--workers", "0"], ["--workers"]),
         (["--workers", "many"], ["--workers"]),
         (["--two-lane-prob", "1.5"], ["--two-lane-prob"]),
-        (["--lanes", "0.5,0.4"], ["--lanes"]),
-        (["--lanes", "wide"], ["--lanes"]),
-        (["--cell-holes", "-1"], ["--cell-holes"]),
-        (["--cell-holes", "10"], ["--cell-holes"]),
-        (["--bank-size", "8"], ["--bank-size"]),
         (["--resume", "--overwrite"], ["--resume", "--overwrite"]),
     ],
 )
@@ -154,9 +149,9 @@ def test_workers_one_and_two_identical(tmp_path):
 
 
 def test_cell_holes_scale_the_cell_probabilities_like_the_experiments(tmp_path):
-    """--lanes kitti --cell-holes 1.3 scales the default cell holes (0.096, 0.084, 0.132) by 1.3 and writes
-    those samples, with more holes than --lanes kitti alone; 1.0 is the default config itself; 1.3 / 1.2 gives
-    predictor.experiments' KITTI_MAPS holes (0.6.0's x 1.3)."""
+    """scaled_cell_holes(1.3) scales the default cell holes (0.096, 0.084, 0.132) by 1.3; a --config with those
+    and KITTI's lanes writes those samples, with more holes than the lanes alone; 1.0 is the default config
+    itself; 1.3 / 1.2 gives predictor.experiments' KITTI_MAPS holes (0.6.0's x 1.3)."""
     from dataclasses import replace
 
     from synthtraj.chain import default_chain
@@ -167,8 +162,11 @@ def test_cell_holes_scale_the_cell_probabilities_like_the_experiments(tmp_path):
     assert scaled_cell_holes(1.3) == {"hole_cell2": 0.1248, "hole_cell4": 0.1092, "hole_cell8": 0.1716}
     assert GeneratorConfig(**scaled_cell_holes(1.0)) == GeneratorConfig()
     out, plain = tmp_path / "holes", tmp_path / "plain"
-    assert run("generate", "-o", out, "--n", "6", *FAST, "--lanes", "kitti", "--cell-holes", "1.3").exit_code == 0
-    assert run("generate", "-o", plain, "--n", "6", *FAST, "--lanes", "kitti").exit_code == 0
+    lanes, holes = tmp_path / "lanes.toml", tmp_path / "holes.toml"
+    lanes.write_text(f"[generator]\nlane_probs = {list(KITTI_LANES)}\n")
+    holes.write_text(lanes.read_text() + "".join(f"{k} = {v}\n" for k, v in scaled_cell_holes(1.3).items()))
+    assert run("generate", "-o", out, "--n", "6", *FAST, "--config", holes).exit_code == 0
+    assert run("generate", "-o", plain, "--n", "6", *FAST, "--config", lanes).exit_code == 0
     cfg = replace(GeneratorConfig(), lane_probs=KITTI_LANES, hole_cell2=0.1248, hole_cell4=0.1092, hole_cell8=0.1716)
     got, base = list(ShardReader(out)), list(ShardReader(plain))
     for i, s in enumerate(got):
@@ -177,7 +175,7 @@ def test_cell_holes_scale_the_cell_probabilities_like_the_experiments(tmp_path):
 
 
 def test_bank_size_is_the_generators_and_recorded(tmp_path):
-    """--bank-size N writes the samples of GeneratorConfig(bank_size=N), records N in the shards' config (so a
+    """bank_size = N in --config writes the samples of GeneratorConfig(bank_size=N), records N in the shards' config (so a
     resume with another size is refused), and changes the motion: the samples splice from other walks."""
     import json
 
@@ -186,7 +184,9 @@ def test_bank_size_is_the_generators_and_recorded(tmp_path):
     from synthtraj.shards import ShardReader
 
     out, plain = tmp_path / "big", tmp_path / "plain"
-    assert run("generate", "-o", out, "--n", "4", *FAST, "--bank-size", "2048").exit_code == 0
+    toml = tmp_path / "bank.toml"
+    toml.write_text("[generator]\nbank_size = 2048\n")
+    assert run("generate", "-o", out, "--n", "4", *FAST, "--config", toml).exit_code == 0
     assert run("generate", "-o", plain, "--n", "4", *FAST).exit_code == 0
     got, base = list(ShardReader(out)), list(ShardReader(plain))
     cfg = GeneratorConfig(bank_size=2048)
@@ -196,3 +196,77 @@ def test_bank_size_is_the_generators_and_recorded(tmp_path):
     assert json.loads((out / MANIFEST).read_text())["metadata"]["generator_config"]["bank_size"] == 2048
     res = run("generate", "-o", out, "--n", "4", *FAST, "--resume")
     assert_user_error(res, "bank_size")
+
+
+def test_print_config_then_config_redoes_the_run(tmp_path):
+    """--print-config writes the effective settings; --config takes them back: the same bytes, the same
+    config (and the manifest records it)."""
+    import json
+
+    from synthtraj.samples import GeneratorConfig
+    from synthtraj.settings import apply
+
+    flags = ["--n", "4", "--seed", "7", "--branching", "3", "--lane-width", "5", "--no-shift", *FAST]
+    a, b, toml = tmp_path / "a", tmp_path / "b", tmp_path / "run.toml"
+    assert run("generate", "-o", a, *flags).exit_code == 0
+    res = run("generate", *flags, "--print-config")
+    assert res.exit_code == 0 and "[run]" in res.output and "lane_width = 5.0" in res.output
+    toml.write_text(res.output)
+    assert run("generate", "--config", toml, "--print-config").output == res.output
+    assert run("generate", "-o", b, "--config", toml).exit_code == 0
+    assert listing(a) == listing(b)
+    import tomllib
+
+    cfg = apply(GeneratorConfig(), tomllib.loads(res.output)["generator"], "test")
+    assert json.loads((b / MANIFEST).read_text())["metadata"]["generator_config"] == cfg.to_dict()
+
+
+def test_preset_paper_and_precedence(tmp_path):
+    """--preset paper is the seed paper's recipe (continuations, none of our motion stages); a --config file
+    overrides the preset and a flag both."""
+    res = run("generate", "--preset", "paper", "--print-config")
+    assert res.exit_code == 0
+    for line in ("fork_share = 0.0", "match_speeds = false", "pull_away = false", "branching = 5"):
+        assert line in res.output.splitlines()
+    toml = tmp_path / "c.toml"
+    toml.write_text("[generator]\nbranching = 2\nmax_futures = 2\n")
+    res = run("generate", "--preset", "paper", "--config", toml, "--max-futures", "1", "--print-config")
+    lines = res.output.splitlines()
+    assert "branching = 2" in lines and "max_futures = 1" in lines and "fork_share = 0.0" in lines
+
+
+@pytest.mark.parametrize(("text", "words"), [
+    ("[generator]\nbank_size = 8\n", ["bank_size", "[16, 16384]"]),
+    ("[generator]\nlane_width = \"wide\"\n", ["lane_width", "float"]),
+    ("[generator]\nlanes = 2\n", ["lanes"]),
+    ("[bogus]\n", ["bogus"]),
+    ("not toml ===", ["not TOML"]),
+])
+def test_generate_bad_config_file(tmp_path, text, words):
+    toml = tmp_path / "bad.toml"
+    toml.write_text(text)
+    res = run("generate", "-o", tmp_path / "out", "--config", toml)
+    assert_user_error(res, "bad.toml" if "bank_size" not in text else "bank_size", *words)
+    assert not (tmp_path / "out").exists()
+
+
+def test_help_has_at_most_20_options_each_with_help():
+    """generate and predictor.train: at most 20 options, every one with help, no version or recipe numbers."""
+    import re
+
+    import click
+
+    from synthtraj.cli import fit_chain, generate
+
+    commands = [generate, fit_chain]
+    try:
+        from predictor.train import main as train_main
+        commands.append(train_main)
+    except ImportError:  # no torch
+        pass
+    for cmd in commands:
+        opts = [p for p in cmd.params if isinstance(p, click.Option) and not p.hidden]
+        assert cmd is fit_chain or len(opts) <= 20, (cmd.name, len(opts))
+        for p in opts:
+            assert p.help, (cmd.name, p.opts)
+            assert not re.search(r"\d+\.\d+\.\d|recipe \d|session \d", p.help), (cmd.name, p.opts, p.help)

@@ -53,11 +53,14 @@ def test_ray_missing_is_one_line(tmp_path, monkeypatch):
 @pytest.mark.parametrize(
     ("args", "words"),
     [
-        (["--address", "auto"], ["--address needs --engine ray"]),
+        (["address"], ["address (RAY_ADDRESS or [run] address in --config) needs --engine ray"]),
         (["--engine", "spark"], ["--engine"]),
     ],
 )
 def test_engine_bad_options(tmp_path, args, words):
+    if args == ["address"]:
+        (tmp_path / "a.toml").write_text('[run]\naddress = "auto"\n')
+        args = ["--config", tmp_path / "a.toml"]
     assert_user_error(run("generate", "-o", tmp_path / "out", "--n", "4", *args), *words)
     assert not (tmp_path / "out").exists()
 
@@ -68,7 +71,7 @@ def test_parse_address():
     assert engines.parse_address("10.0.0.5:6379") == "10.0.0.5:6379"
     assert engines.parse_address("ray://head:10001") == "ray://head:10001"
     for bad in ["head", "head:", ":6379", "head:port", "head:70000"]:
-        with pytest.raises(SynthtrajError, match="--address"):
+        with pytest.raises(SynthtrajError, match="address"):
             engines.parse_address(bad)
 
 

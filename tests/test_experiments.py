@@ -225,23 +225,6 @@ def test_learning_rate_rows_train_at_their_rate(tmp_path, tiny_data):
     assert rows[-1]["run"]["lr"] == 2e-3
 
 
-def test_no_map_rows_blank_every_map(tmp_path, tiny_data):
-    """The past-only rows train with --map-dropout 1 in a folder of their own; the other rows keep theirs."""
-    out, work = tiny_data["out"], tiny_data["work"]
-    rows = experiments.run_family("map", TINY, tmp_path, work, out, seed=0)
-    by = {r["name"]: r for r in rows}
-    for name, synthetic in [("real, no map (past only: --map-dropout 1)", False),
-                            ("mixed, no map (past only: --map-dropout 1)", True)]:
-        run = next(r for r in experiments.FAMILIES["map"] if r.name == name)
-        folder = experiments.run_folder(run, TINY, work, 0)
-        assert folder.name.endswith("_md1") and run.synthetic == synthetic
-        assert torch.load(folder / "last.pt", weights_only=True)["train_config"]["map_dropout"] == 1.0
-        assert by[name]["run"]["map_dropout"] == 1.0
-    for name, run in [("real", experiments.REAL), ("mixed", experiments.MIXED)]:  # main's runs, their folders
-        assert "md" not in run.key() and by[name]["run"]["map_dropout"] == 0.0
-    assert "## map (tiny budget" in (out / "README.md").read_text()
-
-
 def test_hardware_names_the_cpu_generation():
     """Two CPUs with one model name ("AMD EPYC") train the same seed to different numbers: rows say which."""
     hw = experiments.hardware()

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from predictor.data import ChunkShuffleSampler, ShardDataset
+from predictor.data import ShardDataset
 from synthtraj.chain import default_chain
 from synthtraj.engines import generate_dataset
 from synthtraj.errors import ShardError, SynthtrajError
@@ -170,40 +170,11 @@ def test_corrupt_plan_is_one_line(tmp_path, text):
     assert listing(out) == before
 
 
-@pytest.mark.parametrize("n, shard_size, match", [(10**12, 1000, "shard files"), (10**30, 1000, "2\\*\\*63")])
+@pytest.mark.parametrize("n, shard_size, match", [(10**12, 1000, "shard files"), (10**30, 1000, "9223372036854775808")])
 def test_impossible_sizes_refused_at_once(tmp_path, n, shard_size, match):
     with pytest.raises(SynthtrajError, match=match):
         generate_dataset(tmp_path / "o", n, SMALL, default_chain(), shard_size=shard_size)
     assert not (tmp_path / "o").exists()
-
-
-def test_chunk_shuffle_sampler():
-    starts = np.array([0, 8, 16, 24, 30, 38, 46])  # chunks of 8, 8, 8, 6, 8, 8, 4 items
-    n = 50
-    s = ChunkShuffleSampler(starts, n, buffer_chunks=2, seed=1)
-    s.set_epoch(0)
-    e0 = list(s)
-    assert sorted(e0) == list(range(n)) and e0 == list(s)  # every item once; deterministic
-    s.set_epoch(1)
-    e1 = list(s)
-    assert sorted(e1) == list(range(n)) and e1 != e0
-    assert e0 != list(range(n))
-    # a window of the order touches only a few chunks
-    chunk = np.searchsorted(starts, e0, side="right") - 1
-    assert max(len(set(chunk[w : w + 16])) for w in range(0, n, 16)) <= 4
-    ranks = []
-    for r in range(3):
-        t = ChunkShuffleSampler(starts, n, buffer_chunks=2, seed=1, rank=r, world=3)
-        t.set_epoch(0)
-        ranks.append(list(t))
-    assert all(len(x) == 17 for x in ranks) and set(np.concatenate(ranks)) == set(range(n))
-    assert ranks[0] != ranks[1]
-
-
-def test_dataset_chunk_starts(tmp_path):
-    d = write_dir(tmp_path / "ds", 30, shard_size=12)
-    starts = ShardDataset([d, d], limit=25).chunk_starts()
-    assert starts[0] == 0 and np.all(np.diff(starts) > 0) and starts[-1] < 50 and 25 in starts
 
 
 def test_foxglove_view_and_doctor(tmp_path):

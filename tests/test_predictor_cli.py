@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
+import tempfile
+from dataclasses import fields as dataclass_fields
 import subprocess
 import sys
 from dataclasses import replace
@@ -19,9 +22,23 @@ from predictor import evaluate, train
 from predictor.checkpoint import save_checkpoint
 from predictor.data import BalancedBatchSampler, ShardDataset, trajectories
 from predictor.model import ModelConfig, Predictor, fit_anchors, fit_linear_prior, fit_mlp_prior
+from synthtraj.settings import to_toml
 from synthtraj.shards import ShardWriter
 
-FAST = ["--width", "8", "--batch-size", "4", "--workers", "0", "--precision", "fp32", "--threads", "1"]
+_TMP = Path(tempfile.mkdtemp(prefix="predictor-cli-"))
+(_TMP / "fp32.toml").write_text('[train]\nprecision = "fp32"\n')
+FAST = ["--width", "8", "--batch-size", "4", "--workers", "0", "--config", _TMP / "fp32.toml", "--threads", "1"]
+_COUNT = itertools.count()
+
+
+def conf(**settings) -> list:
+    """["--config", FILE] setting TrainConfig and ModelConfig fields (each into its table), for the settings
+    that have no flag."""
+    model = {f.name for f in dataclass_fields(ModelConfig)}
+    path = _TMP / f"c{next(_COUNT)}.toml"
+    path.write_text(to_toml({"train": {k: v for k, v in settings.items() if k not in model},
+                             "model": {k: v for k, v in settings.items() if k in model}}))
+    return ["--config", path]
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +58,7 @@ def train_args(shards, out, *extra) -> list:
 
 def test_train_then_evaluate(shards, tmp_path):
     out = tmp_path / "run"
-    r = run(train.main, train_args(shards, out, "--epochs", "2", "--limit", "8", "--val-shards", shards["real"]))
+    r = run(train.main, train_args(shards, out, "--epochs", "2", *conf(limit=8), "--val-shards", shards["real"]))
     assert r.exit_code == 0, r.output
     lines = [json.loads(s) for s in (out / "metrics.jsonl").read_text().splitlines()]
     assert [x["epoch"] for x in lines] == [0, 1] and lines[1]["step"] == 4  # 8 samples / batch 4, 2 epochs
@@ -76,53 +93,12 @@ def test_train_then_evaluate(shards, tmp_path):
     assert len(list(png.glob("sample_*.png"))) == 2
 
 
-def test_anchor_source_real_fits_on_the_real_samples_only(shards, tmp_path):
-    """--anchor-source real: a mixed run's anchors are those of its real samples alone; a run without real
-    samples falls back to all of them (the default's anchors)."""
-    def anchors(out, *extra):
-        r = run(train.main, ["--shards", shards["syn"], *extra, "-o", out, *FAST, "--epochs", "1", "--max-steps", "1",
-                             "--prior", "velocity"])  # recipe 5's head: the anchors
-        assert r.exit_code == 0, r.output
-        return torch.load(out / "last.pt", weights_only=True)["model"]["anchors"].numpy()
-
-    past, fut = trajectories(ShardDataset([shards["real"]]))  # every real sample
-    mixed = ["--shards", shards["real"], "--mix", "balanced"]
-    got = anchors(tmp_path / "real", *mixed, "--anchor-source", "real")
-    np.testing.assert_allclose(got, fit_anchors(past, fut, ModelConfig(width=8), mirror=True), rtol=1e-5)
-    assert not np.allclose(got, anchors(tmp_path / "all", *mixed))  # the default also fits the synthetic ones
-    assert np.array_equal(anchors(tmp_path / "syn-real", "--anchor-source", "real"), anchors(tmp_path / "syn-all"))
-
-
-def test_prior_futures_every_fits_the_mlp_on_every_future(shards, tmp_path):
-    """--prior-futures every: the MLP prior is fitted on one row per future (a sample's past repeated), so a
-    multi-future set gives another prior than the first futures do, and a single-future (real) set the same."""
-    def mlp(out, data, *extra):
-        r = run(train.main, ["--shards", data, "-o", out, *FAST, "--epochs", "1", "--max-steps", "1", *extra])
-        assert r.exit_code == 0, r.output
-        return torch.load(out / "last.pt", weights_only=True)["model"]
-
-    ds = ShardDataset([shards["syn"]])
-    past, fut = trajectories(ds, every_future=True)
-    assert len(past) == sum(len(ds.sample(i).futures) for i in range(len(ds))) > len(ds)
-    want = Predictor(ModelConfig(width=8, prior="mlp", anchors=False))
-    fit_mlp_prior(want, past, fut, seed=0)
-    got = mlp(tmp_path / "every", shards["syn"], "--prior-futures", "every")
-    first = mlp(tmp_path / "first", shards["syn"])
-    for name, value in want.mlp.state_dict().items():
-        torch.testing.assert_close(got[f"mlp.{name}"], value)
-    assert not torch.allclose(got["mlp.net.0.weight"], first["mlp.net.0.weight"])
-    real_every, real_first = mlp(tmp_path / "re", shards["real"], "--prior-futures", "every"), mlp(tmp_path / "rf", shards["real"])
-    assert all(torch.equal(real_every[k], real_first[k]) for k in real_first)  # one future each: the same run
-    r = run(train.main, ["--shards", shards["syn"], "-o", tmp_path / "bad", *FAST, "--prior-futures", "all"])
-    assert r.exit_code == 2 and "--prior-futures" in r.output
-
-
 def test_linear_prior_is_fitted_when_training_starts_and_kept_in_the_checkpoint(shards, tmp_path):
     """--prior linear: the checkpoint holds the least-squares map of the training samples (and their mirror
     images), the anchors are fitted around it, and evaluate's predictions from that checkpoint use it."""
     out = tmp_path / "lp"
     r = run(train.main, ["--shards", shards["syn"], "-o", out, *FAST, "--epochs", "1", "--max-steps", "1",
-                         "--prior", "linear"])
+                         *conf(prior="linear", anchors=True)])
     assert r.exit_code == 0, r.output
     state = torch.load(out / "last.pt", weights_only=True)
     past, fut = trajectories(ShardDataset([shards["syn"]]))
@@ -135,11 +111,11 @@ def test_linear_prior_is_fitted_when_training_starts_and_kept_in_the_checkpoint(
     r = run(evaluate.main, ["--checkpoint", out / "last.pt", "--shards", shards["test"], "--precision", "fp32"])
     assert r.exit_code == 0, r.output
     off = tmp_path / "off"
-    assert run(train.main, ["--shards", shards["syn"], "-o", off, *FAST, "--epochs", "1", "--max-steps", "1"]).exit_code == 0
+    assert run(train.main, ["--shards", shards["syn"], "-o", off, *FAST, "--epochs", "1", "--max-steps",
+                            "1"]).exit_code == 0
     assert "linear" not in torch.load(off / "last.pt", weights_only=True)["model"]  # the default: no such buffer
-    mlp = tmp_path / "mlp"  # --prior mlp: the fitted MLP in the checkpoint, no anchors
-    r = run(train.main, ["--shards", shards["syn"], "-o", mlp, *FAST, "--epochs", "1", "--max-steps", "1",
-                         "--prior", "mlp"])
+    mlp = tmp_path / "mlp"  # prior mlp (the default): the fitted MLP in the checkpoint, no anchors
+    r = run(train.main, ["--shards", shards["syn"], "-o", mlp, *FAST, "--epochs", "1", "--max-steps", "1"])
     assert r.exit_code == 0, r.output
     state = torch.load(mlp / "last.pt", weights_only=True)
     assert state["config"]["prior"] == "mlp" and state["config"]["anchors"] is False
@@ -150,22 +126,21 @@ def test_linear_prior_is_fitted_when_training_starts_and_kept_in_the_checkpoint(
 
 def test_without_val_shards_there_is_no_best(shards, tmp_path):
     out = tmp_path / "run"
-    r = run(train.main, train_args(shards, out, "--epochs", "2", "--limit", "8"))  # test shards: report only
+    r = run(train.main, train_args(shards, out, "--epochs", "2", *conf(limit=8)))  # test shards: report only
     assert r.exit_code == 0, r.output
     assert (out / "last.pt").exists() and not (out / "best.pt").exists()
     assert torch.load(out / "last.pt", weights_only=True)["metric"] is None
 
 
-@pytest.mark.parametrize("crash_at, map_dropout", [(2, 0.0), (4, 0.0), (2, 0.5)])
-def test_mid_epoch_resume_equals_an_uninterrupted_run(shards, tmp_path, monkeypatch, crash_at, map_dropout):
+@pytest.mark.parametrize("crash_at", [2, 4])
+def test_mid_epoch_resume_equals_an_uninterrupted_run(shards, tmp_path, monkeypatch, crash_at):
     """Killed right after a mid-epoch checkpoint (epoch 0 at step 4, or epoch 1 at step 8), a resumed run
-    ends with the weights of one never stopped: the same batches, mirror flips, blanked maps, dropout and
-    learning rates."""
+    ends with the weights of one never stopped: the same batches, mirror flips, dropout and learning rates."""
     def cfg(name: str, resume: bool = False) -> train.TrainConfig:
         # 12 synthetic + 10 real, balanced batches of 4: 6 steps an epoch; last.pt at steps 2, 4, 6 (epoch end)
         return train.TrainConfig(shards=[str(shards["syn"]), str(shards["real"])], mix="balanced", epochs=2,
                                  batch_size=4, workers=0, precision="fp32", threads=1, checkpoint_every=2,
-                                 map_dropout=map_dropout, out=str(tmp_path / name), resume=resume)
+                                 out=str(tmp_path / name), resume=resume)
 
     model_cfg = ModelConfig(width=8)
     train.train(cfg("whole"), model_cfg, log=lambda s: None)
@@ -227,10 +202,10 @@ def test_evaluate_by_tag(tmp_path):
 
 def test_resume_continues_and_checks_the_config(shards, tmp_path):
     out = tmp_path / "run"
-    assert run(train.main, train_args(shards, out, "--epochs", "1", "--limit", "8")).exit_code == 0
-    r = run(train.main, train_args(shards, out, "--epochs", "1", "--limit", "8"))
+    assert run(train.main, train_args(shards, out, "--epochs", "1", *conf(limit=8))).exit_code == 0
+    r = run(train.main, train_args(shards, out, "--epochs", "1", *conf(limit=8)))
     assert r.exit_code == 2 and "--resume" in r.output  # never overwrites a run silently
-    r = run(train.main, train_args(shards, out, "--epochs", "2", "--limit", "8", "--resume"))
+    r = run(train.main, train_args(shards, out, "--epochs", "2", *conf(limit=8), "--resume"))
     assert r.exit_code == 0, r.output
     lines = [json.loads(s) for s in (out / "metrics.jsonl").read_text().splitlines()]
     assert [x["epoch"] for x in lines] == [0, 1] and lines[-1]["step"] == 4
@@ -280,82 +255,72 @@ def test_real_share_reaches_the_sampler(shards, tmp_path, monkeypatch):
     shares = []
     monkeypatch.setattr(train, "BalancedBatchSampler", lambda *a: shares.append(a[-1]) or BalancedBatchSampler(*a))
     r = run(train.main, ["--shards", shards["syn"], "--shards", shards["real"], "--mix", "balanced", *FAST,
-                         "--max-steps", "1", "--real-share", "0.75", "-o", tmp_path / "rs"])
+                         "--max-steps", "1", *conf(real_share=0.75), "-o", tmp_path / "rs"])
     assert r.exit_code == 0, r.output
     assert shares == [0.75]
     assert torch.load(tmp_path / "rs" / "last.pt", weights_only=True)["train_config"]["real_share"] == 0.75
-    for bad in ("1", "0", "nan"):
-        r = run(train.main, ["--shards", shards["syn"], *FAST, "--real-share", bad, "-o", tmp_path / "bad"])
-        assert r.exit_code == 2 and "--real-share" in r.output
+    for bad in (1, 0, float("nan")):
+        r = run(train.main, ["--shards", shards["syn"], *FAST, *conf(real_share=bad), "-o", tmp_path / "bad"])
+        assert r.exit_code == 2 and "real_share" in r.output
 
 
-def test_real_share_end_ramps_the_sampler_over_the_run(shards, tmp_path, monkeypatch):
-    ramps = []
-    real_ramp = BalancedBatchSampler.ramp_to
-    monkeypatch.setattr(BalancedBatchSampler, "ramp_to", lambda self, *a: ramps.append(a) or real_ramp(self, *a))
-    r = run(train.main, ["--shards", shards["syn"], "--shards", shards["real"], "--mix", "balanced", *FAST,
-                         "--max-steps", "2", "--real-share-end", "1", "-o", tmp_path / "ramp"])
+def test_dropout_and_clip_settings_reach_the_run(shards, tmp_path):
+    """dropout (the decoder's) and grad_clip (0: unclipped) set in --config reach the run and are recorded;
+    bad values exit 2 naming the setting."""
+    r = run(train.main, ["--shards", shards["syn"], *FAST, "--epochs", "1", *conf(dropout=0.0, grad_clip=0.0),
+                         "-o", tmp_path / "run"])
     assert r.exit_code == 0, r.output
-    assert ramps == [(1.0, 2)]  # to all real at the run's last step (--max-steps)
-    assert torch.load(tmp_path / "ramp" / "last.pt", weights_only=True)["train_config"]["real_share_end"] == 1.0
-    for args, bad in [(["--mix", "balanced", "--shards", shards["real"]], "0"), ([], "1")]:
-        r = run(train.main, ["--shards", shards["syn"], *args, *FAST, "--real-share-end", bad, "-o", tmp_path / "bad"])
-        assert r.exit_code == 2 and "--real-share-end" in r.output, r.output
+    ckpt = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
+    assert ckpt["config"]["dropout"] == 0.0 and ckpt["train_config"]["grad_clip"] == 0.0
+    for name, bad in [("dropout", 1.5), ("dropout", float("nan")), ("grad_clip", -1.0), ("grad_clip", float("inf"))]:
+        r = run(train.main, train_args(shards, tmp_path / "bad", *conf(**{name: bad})))
+        assert r.exit_code == 2 and name in r.output, r.output
         assert not (tmp_path / "bad" / "last.pt").exists()
 
 
-def test_map_dropout_blanks_the_share_of_maps_it_names(shards, tmp_path, monkeypatch):
-    """--map-dropout P: each training sample's three crops become all background (label 0) with probability P,
-    drawn from the seed; 0 leaves every map as it is, 1 gives a past-only network."""
-    from predictor.model import Predictor
-
-    seen = []
-    real_forward = Predictor.forward
-    monkeypatch.setattr(Predictor, "forward", lambda self, past, crops: seen.append(crops.flatten(1).amax(1))
-                        or real_forward(self, past, crops))
-
-    def blank_share(p: str, out: str) -> float:
-        seen.clear()
-        r = run(train.main, ["--shards", shards["syn"], *FAST, "--epochs", "3", "--map-dropout", p, "-o", tmp_path / out])
-        assert r.exit_code == 0, r.output
-        assert len(seen) == 9  # 12 samples / batch 4, 3 epochs; nothing evaluated
-        return float((torch.cat(seen) == 0).float().mean())
-
-    assert blank_share("0", "p0") == 0  # every toy map has road in its crops
-    assert blank_share("1", "p1") == 1
-    half = blank_share("0.5", "p05")
-    assert 0.2 < half < 0.8  # 36 draws
-    assert blank_share("0.5", "p05b") == half  # the same seed blanks the same samples
-    assert torch.load(tmp_path / "p05" / "last.pt", weights_only=True)["train_config"]["map_dropout"] == 0.5
-    for bad in ("1.5", "-0.1", "nan"):
-        r = run(train.main, train_args(shards, tmp_path / "bad", "--map-dropout", bad))
-        assert r.exit_code == 2 and "--map-dropout" in r.output, r.output
-        assert not (tmp_path / "bad" / "last.pt").exists()
+def test_print_config_then_config_redoes_the_run(shards, tmp_path):
+    """--print-config writes the effective settings (flags, file, preset); --config takes them back: the same
+    config, and the run folder's config.toml is that file."""
+    args = ["--shards", shards["syn"], *FAST, "--max-steps", "1", "--lr", "0.002", "--preset", "paper"]
+    printed = run(train.main, [*args, "-o", tmp_path / "a", "--print-config"])
+    assert printed.exit_code == 0 and 'leftover = "nearest"' in printed.output and "lr = 0.002" in printed.output
+    assert 'prior = "velocity"' in printed.output and "velocity_prior = false" in printed.output
+    toml = tmp_path / "run.toml"
+    toml.write_text(printed.output)
+    assert run(train.main, ["--config", toml, "--print-config"]).output == printed.output
+    assert run(train.main, ["--config", toml]).exit_code == 0
+    assert (tmp_path / "a" / "config.toml").read_text() == printed.output
+    ckpt = torch.load(tmp_path / "a" / "last.pt", weights_only=True)
+    assert ckpt["train_config"]["leftover"] == "nearest" and ckpt["config"]["anchors"] is False
 
 
-def test_cost_dropout_clip_and_balance_flags_reach_the_run(shards, tmp_path):
-    """--cost distance trains on the distance (a loss in metres: the same run's squared loss is larger on these
-    far-off toy samples), --dropout sets the decoder's, --grad-clip 0 trains unclipped, --syn-speed-balance
-    weighs a balanced mix's synthetic draws; all are recorded; bad values exit 2."""
-    losses = {}
-    for cost, clip in (("squared", "1"), ("distance", "0")):
-        r = run(train.main, ["--shards", shards["syn"], *FAST, "--epochs", "1", "--cost", cost, "--dropout", "0",
-                             "--grad-clip", clip, "-o", tmp_path / cost])
-        assert r.exit_code == 0, r.output
-        losses[cost] = json.loads((tmp_path / cost / "metrics.jsonl").read_text().splitlines()[0])["train_loss"]
-        ckpt = torch.load(tmp_path / cost / "last.pt", weights_only=True)
-        assert ckpt["train_config"]["cost"] == cost and ckpt["config"]["dropout"] == 0.0
-        assert ckpt["train_config"]["grad_clip"] == float(clip)
-    assert 0 < losses["distance"] < losses["squared"]
-    mixed = ["--shards", shards["syn"], "--shards", shards["real"], "--mix", "balanced", *FAST, "--epochs", "1"]
-    r = run(train.main, [*mixed, "--syn-speed-balance", "1", "-o", tmp_path / "balanced"])
+def test_train_talks(shards, tmp_path):
+    """Progress from the start (loading, fitting the prior), a bar that counts the steps --max-steps allows,
+    JSON lines that are JSON (no Infinity), and a last line naming the checkpoint."""
+    r = CliRunner().invoke(train.main, [str(a) for a in ["--shards", shards["syn"], *FAST, "--epochs", "5",
+                                                         "--max-steps", "2", "-o", tmp_path / "r"]])
     assert r.exit_code == 0, r.output
-    assert torch.load(tmp_path / "balanced" / "last.pt", weights_only=True)["train_config"]["syn_speed_balance"] == 1
-    for flag, bad in [("--cost", "huber"), ("--dropout", "1.5"), ("--dropout", "nan"), ("--grad-clip", "-1"),
-                      ("--grad-clip", "inf"), ("--syn-speed-balance", "1.5"), ("--syn-speed-balance", "0.5")]:
-        r = run(train.main, train_args(shards, tmp_path / "bad", flag, bad))  # 0.5 without --mix balanced
-        assert r.exit_code == 2 and flag in r.output, r.output
-        assert not (tmp_path / "bad" / "last.pt").exists()
+    out = r.stdout.strip().splitlines()
+    assert out[-1] == f"wrote {tmp_path / 'r' / 'last.pt'}"
+    assert json.loads(out[-2])["best_metric"] is None and "Infinity" not in r.stdout
+    assert "loading shards" in r.stderr and "fitting the mlp prior" in r.stderr
+    assert "2/2" in r.stderr and "/3" not in r.stderr  # 12 samples / 4: 3 batches an epoch, 2 steps allowed
+
+
+def test_threads_follow_the_cpu_affinity(monkeypatch):
+    """Without --threads, torch gets the CPUs this process may run on (taskset, cpusets), not the machine's."""
+    from predictor import cli
+
+    before = torch.get_num_threads()
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {3}, raising=False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 64)
+    try:
+        cli.set_threads(None)
+        assert cli.cpu_count() == 1 and torch.get_num_threads() == 1
+        cli.set_threads(None, local_world=4)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
 
 
 def corrupt_checkpoint(path: Path, tmp_path: Path) -> Path:
@@ -384,8 +349,7 @@ def test_bad_input_is_one_line_exit_2(shards, tmp_path):
         (train.main, ["--shards", manifest_dir, "-o", tmp_path / "x"], "schema version"),
         (train.main, ["--shards", shards["syn"], "--epochs", "0", "-o", tmp_path / "x"], "--epochs"),
         (train.main, ["--shards", shards["syn"], "--loss", "huber", "-o", tmp_path / "x"], "--loss"),
-        (train.main, ["--shards", shards["syn"], "--anchor-source", "synthetic", "-o", tmp_path / "x"],
-         "--anchor-source"),
+        (train.main, ["--shards", shards["syn"], *conf(leftover="synthetic"), "-o", tmp_path / "x"], "leftover"),
         (train.main, ["-o", tmp_path / "x"], "--shards"),
         (train.main, ["--shards", shards["syn"], "--eval-shards", empty, "-o", tmp_path / "x"], "manifest"),
         (evaluate.main, ["--checkpoint", garbage, "--shards", shards["test"]], "garbage.pt"),
@@ -406,8 +370,8 @@ def test_bad_input_is_one_line_exit_2(shards, tmp_path):
 def test_two_processes_end_with_identical_weights(shards, tmp_path):
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m",
-           "predictor.train", "--shards", str(shards["syn"]), "-o", str(out), *FAST, "--epochs", "3",
-           "--dump-rank-weights"]
+           "predictor.train", "--shards", str(shards["syn"]), "-o", str(out), *map(str, FAST), "--epochs", "3",
+           *map(str, conf(dump_rank_weights=True))]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     p = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=180, env=env)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
@@ -422,15 +386,3 @@ def test_two_processes_end_with_identical_weights(shards, tmp_path):
     assert [r["step"] for r in recs] == [1, 2, 3] and recs[0]["train_samples"] == 8
 
 
-def test_train_flag_defaults_are_the_config_defaults():
-    """`python -m predictor.train` and TrainConfig train the same recipe: every flag with a default has the
-    config field's (the per-sample loss weight of recipe 5 included)."""
-    from dataclasses import fields
-
-    from predictor.train import TrainConfig, main
-
-    config = {f.name: f.default for f in fields(TrainConfig)}
-    flags = {p.name: p.default for p in main.params if p.name in config}
-    set_ = {k: v for k, v in flags.items() if v is not None and type(v).__name__ != "Sentinel"}  # click's UNSET
-    assert "weighting" in set_ and set_["weighting"] == config["weighting"] == "sample"
-    assert {k: config[k] for k in set_} == set_

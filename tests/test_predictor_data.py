@@ -17,7 +17,6 @@ from predictor.data import (
     crop_boxes,
     cut_crops,
     mirror,
-    speed_balance_weights,
 )
 from predictor.model import ModelConfig
 from synthtraj.errors import ShardError
@@ -129,61 +128,6 @@ def test_balanced_sampler_keeps_the_ratio_in_every_batch():
     assert batches == list(BalancedBatchSampler(real, batch_size=8, seed=3))  # seeded
     s.set_epoch(1)
     assert list(s) != batches
-
-
-def test_speed_balance_weights_flatten_the_past_speeds():
-    """share(bin)^-power: power 0 leaves every sample at 1; power 1 draws each occupied speed bin equally."""
-    speeds = np.array([0.0] * 60 + [7.0] * 30 + [20.0] * 10)  # m/s: three of the five bins, 60 / 30 / 10 %
-    past = (speeds[:, None, None] * np.linspace(-1.9, 0, 20)[None, :, None] * np.array([0, 1])).astype(np.float32)
-    np.testing.assert_array_equal(speed_balance_weights(past, 0), np.ones(100))
-    w = speed_balance_weights(past, 1)
-    drawn = [w[speeds == v].sum() / w.sum() for v in (0, 7, 20)]
-    np.testing.assert_allclose(drawn, [1 / 3] * 3)
-    half = speed_balance_weights(past, 0.5)
-    assert half[0] < half[60] < half[99] and half[99] / half[0] == pytest.approx(6 ** 0.5)
-
-
-def test_balanced_sampler_weighs_the_synthetic_draws():
-    """weigh_synthetic(w): the synthetic half of every batch is drawn by w (a zero weight never), the real half
-    and the batch sizes as before; seeded like the unweighted sampler."""
-    real = np.array([True] * 40 + [False] * 60)
-    s = BalancedBatchSampler(real, batch_size=8, seed=2)
-    w = np.ones(60)
-    w[:30] = 0  # synthetic samples 40..69 never drawn, 70..99 uniformly
-    s.weigh_synthetic(w)
-    batches = [b for epoch in range(4) for b in (s.set_epoch(epoch), list(s))[1]]
-    assert all(len(b) == 8 and real[b].sum() == 4 for b in batches)
-    syn = [i for b in batches for i in b if not real[i]]
-    assert min(syn) >= 70 and len(set(syn)) > 25
-    s2 = BalancedBatchSampler(real, batch_size=8, seed=2)
-    s2.weigh_synthetic(w)
-    assert list(s2) == batches[:len(s2)]
-    for bad in (np.ones(59), np.zeros(60), np.full(60, np.nan)):
-        with pytest.raises(ShardError, match="weights"):
-            s.weigh_synthetic(bad)
-
-
-def test_balanced_sampler_ramp_moves_the_real_share_step_by_step():
-    real = np.array([True] * 40 + [False] * 60)
-    flat = BalancedBatchSampler(real, batch_size=8, seed=1)
-    level = BalancedBatchSampler(real, batch_size=8, seed=1)
-    level.ramp_to(0.5, 30)  # a ramp from 0.5 to 0.5 is the fixed share: the same batches, draw for draw
-    assert list(level) == list(flat)
-    s = BalancedBatchSampler(real, batch_size=8, seed=1)
-    s.ramp_to(1.0, 30)
-    counts = []
-    for epoch in range(3):  # 15 batches an epoch (the starting share's length): steps 0..44
-        s.set_epoch(epoch)
-        batches = list(s)
-        assert len(batches) == len(flat) and all(len(b) == 8 and len(set(b)) == 8 for b in batches)
-        counts += [int(real[b].sum()) for b in batches]
-    assert counts[0] == 4 and counts[29:] == [8] * 16  # half real at step 0, all real from step 29 on
-    assert counts == sorted(counts) and counts[14] == 6  # linear: step 14 of 29 is 0.5 + 0.5 * 14 / 29 -> 6
-    down = BalancedBatchSampler(real, batch_size=8, seed=1, real_share=0.75)
-    down.ramp_to(0.25, 15)
-    assert [int(real[b].sum()) for b in down][:22:7] == [6, 4, 2, 2]  # steps 0, 7, 14 (the end), 21
-    with pytest.raises(ShardError, match="--real-share-end"):
-        s.ramp_to(0.0, 10)
 
 
 def test_balanced_sampler_real_share_sets_the_real_count_of_every_batch():

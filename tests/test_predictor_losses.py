@@ -28,35 +28,6 @@ def test_pair_costs_is_mean_squared_distance():
     assert pair_costs(pred, fut).item() == pytest.approx(2.0)
 
 
-def test_distance_cost_is_mean_euclidean_distance():
-    """cost="distance": the mean over the steps of the distance (m), not of its square; 3-4-5 at every step."""
-    pred = torch.zeros(1, 1, 40, 2, requires_grad=True)
-    fut = torch.tensor([3.0, 4.0]).expand(1, 1, 40, 2)
-    assert pair_costs(pred, fut, "distance").item() == pytest.approx(5.0, rel=1e-6)
-    assert pair_costs(pred, fut).item() == pytest.approx(25.0)  # the paper's squared cost
-    # half the steps exact: the mean of 0 and 5 (a squared cost would give 12.5)
-    fut2 = fut.clone()
-    fut2[..., :20, :] = 0
-    assert pair_costs(pred, fut2, "distance").item() == pytest.approx(2.5, abs=1e-3)  # eps: 1 mm per exact step
-    # an exact prediction keeps a finite gradient (the square root's eps)
-    pair_costs(pred, torch.zeros(1, 1, 40, 2), "distance").sum().backward()
-    assert torch.isfinite(pred.grad).all()
-
-
-def test_the_cost_reaches_every_loss():
-    """loss_fn(..., cost=...) changes the pair cost of all three losses, and the matching with it."""
-    pred = torch.stack([line(0, 1), line(0, 2)])[None]  # (1, 2, 40, 2)
-    futures = torch.stack([line(0, 1) + torch.tensor([3.0, 4.0])])[None]  # prediction 0 is 5 m off throughout
-    mask = torch.tensor([[True]])
-    for name in ("multimodality", "variety"):
-        assert loss_fn(name, "none", "sample", "distance")(pred, futures, mask).item() == pytest.approx(5.0, rel=1e-5)
-        assert loss_fn(name, "none", "sample")(pred, futures, mask).item() == pytest.approx(25.0, rel=1e-5)
-    d = (line(0, 2) - futures[0, 0]).norm(dim=-1).mean().item()  # prediction 1's mean distance
-    assert loss_fn("mse", cost="distance")(pred, futures, mask).item() == pytest.approx((5 + d) / 2, rel=1e-5)
-    with pytest.raises(ValueError, match="cost"):
-        loss_fn("multimodality", cost="huber")
-
-
 def test_crossed_assignment():
     # prediction 0 follows future 1 and prediction 1 follows future 0: the matching must cross
     futures = torch.stack([line(0, 1), line(1, 1)])[None]  # (1, 2, 40, 2)

@@ -10,7 +10,7 @@ from predictor.metrics import LinearRegressor, constant_velocity, slope_weights
 from predictor.model import (ModelConfig, Predictor, base_path, count_flops, fit_anchors, fit_linear_prior,
                              fit_mlp_prior)
 
-SMALL = ModelConfig(width=32, crop=32, crop_shift=16, cnn_channels=(4, 8, 8, 8))
+SMALL = ModelConfig(width=32, crop=32, crop_shift=16, cnn_channels=(4, 8, 8, 8), prior="velocity", anchors=True)
 
 
 def inputs(b: int, cfg: ModelConfig, seed: int = 0):
@@ -54,34 +54,14 @@ def test_velocity_prior_starts_at_constant_velocity():
     torch.testing.assert_close(model(past, crops), cv.expand(3, 5, 40, 2))
 
 
-def test_velocity_points_average_out_noise_and_keep_the_last_step_at_two():
-    """Two points: exactly the last step (the same floats as before the option); more points: the
-    least-squares slope, exact on straight constant-speed motion and steadier under tracker noise."""
+def test_deleted_velocity_points_loads_at_two_only():
+    """velocity_points (deleted): checkpoints that hold 2, the one value the code runs, load; others are refused."""
     assert slope_weights(2).tolist() == [-1.0, 1.0]
-    rng = np.random.default_rng(0)
-    t = np.arange(20, dtype=np.float32)[None, :, None]
-    v = rng.normal(0, 1, (500, 1, 2)).astype(np.float32)  # metres per step
-    straight = (t - 19) * v  # (500, 20, 2), the present at the origin
-    noisy = straight + rng.normal(0, 0.1, straight.shape).astype(np.float32)
-    noisy -= noisy[:, -1:]  # the present at the origin, as the model assumes
-    for n in (3, 5, 20):
-        np.testing.assert_allclose(base_path(straight, 40, True, n), constant_velocity(straight)[:, 0], atol=1e-4)
-    err = {n: np.abs(base_path(noisy, 40, True, n) - base_path(straight, 40, True, n))[:, -1].mean()
-           for n in (2, 3, 5)}
-    assert err[5] < err[3] < err[2]
-    torch.manual_seed(0)
-    cfg = ModelConfig(**{**SMALL.to_dict(), "velocity_points": 3})
-    model = Predictor(cfg).eval()
-    with torch.no_grad():  # no residual, no anchors: the model predicts its prior, the base path
-        model.out.weight.zero_()
-        model.out.bias.zero_()
-    past = torch.from_numpy(noisy[:4])
-    out = model(past, inputs(4, cfg)[1])
-    torch.testing.assert_close(out, torch.from_numpy(base_path(noisy[:4], 40, True, 3))[:, None].expand(4, 5, 40, 2),
-                               atol=1e-4, rtol=1e-5)  # a cumulative sum against v * t
-    for bad in (1, 21):
-        with pytest.raises(ValueError, match="velocity_points"):
-            Predictor(ModelConfig(**{**SMALL.to_dict(), "velocity_points": bad}))
+    d = SMALL.to_dict()
+    assert ModelConfig.from_dict({**d, "velocity_points": 2}) == SMALL
+    with pytest.raises(ValueError, match="velocity_points"):
+        ModelConfig.from_dict({**d, "velocity_points": 3})
+    assert ModelConfig.from_dict({k: v for k, v in d.items() if k not in ("prior", "anchors")}).prior == "velocity"
 
 
 def test_anchors_offset_each_future_and_are_fitted_around_the_baseline():
@@ -167,22 +147,6 @@ def test_paper_model_size_and_flops():
     # the decoder dominates: 5 futures × 40 steps × 3 GRU layers
     dec = 5 * 40 * 3 * 2 * 3 * 2 * 256 * 256
     assert dec < count_flops(cfg) < 1.3 * dec
-
-
-def test_checkpoints_saved_before_velocity_points_keep_their_prior(tmp_path):
-    """A checkpoint whose config predates `velocity_points` loads as the last-step prior it was trained with:
-    it resumes and initialises runs of the default config, and is another config for velocity over 3 points."""
-    from predictor.checkpoint import save_checkpoint
-    from predictor.errors import PredictorError
-    from predictor.train import _load_same_model
-
-    model = Predictor(SMALL)
-    old = {k: v for k, v in SMALL.to_dict().items() if k != "velocity_points"}
-    save_checkpoint({"model": model.state_dict(), "optimizer": {}, "config": old, "epoch": 1, "best_metric": None},
-                    tmp_path / "old.pt")
-    assert _load_same_model(tmp_path / "old.pt", SMALL, "old.pt")["config"] == old
-    with pytest.raises(PredictorError, match="differs in velocity_points"):
-        _load_same_model(tmp_path / "old.pt", ModelConfig(**{**SMALL.to_dict(), "velocity_points": 3}), "old.pt")
 
 
 def test_mirrored_anchors_are_left_right_symmetric():

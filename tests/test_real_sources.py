@@ -15,7 +15,7 @@ from predictor import train
 from predictor.data import BalancedBatchSampler, ShardDataset, is_real
 from synthtraj.cli import cli
 
-FAST = ["--width", "8", "--batch-size", "4", "--workers", "0", "--precision", "fp32", "--threads", "1"]
+FAST = ["--width", "8", "--batch-size", "4", "--workers", "0", "--threads", "1"]
 
 
 def test_is_real():
@@ -34,7 +34,8 @@ def test_mixed_run_with_kitti_and_av2(tmp_path):
     batches = list(BalancedBatchSampler(ds.real, 4))
     assert all(sum(ds.real[i] for i in b) == 2 for b in batches)
     assert {i for b in batches for i in b if ds.real[i]} == set(range(12))  # both real sets are drawn
-    out = tmp_path / "run"
+    out, conf = tmp_path / "run", tmp_path / "c.toml"
+    conf.write_text('[train]\nlimit = 6\nprecision = "fp32"\n')
     r = CliRunner().invoke(
         train.main,
         [
@@ -48,8 +49,8 @@ def test_mixed_run_with_kitti_and_av2(tmp_path):
                 syn,
                 "--mix",
                 "balanced",
-                "--limit",
-                "6",
+                "--config",
+                conf,
                 "--eval-shards",
                 kitti,
                 "--epochs",

@@ -247,10 +247,14 @@ def test_default_futures_leave_on_another_road(chain):
 
     cfg = GeneratorConfig()
     assert (cfg.fork_share, cfg.fork_fallback, cfg.lateral_accel) == (1.0, True, 2.0)
-    flags = {p.name: p.default for p in generate.params}
-    for name in ("branching", "max_futures", "fork_share", "fork_fallback", "lateral_accel", "lane_width",
-                 "two_lane_prob", "sidewalk_max", "bank_size", "match_speeds", "keep_speed", "pull_away"):
-        assert flags[name] == getattr(cfg, name), name
+    import tomllib
+
+    from click.testing import CliRunner
+
+    from synthtraj.settings import apply
+
+    printed = CliRunner().invoke(generate, ["--print-config"]).output  # what a run without flags generates
+    assert apply(GeneratorConfig(), tomllib.loads(printed)["generator"], "printed") == cfg
     extra = _extra_futures(SMALL, chain, 200)
     assert len(extra) > 50
     off = np.mean([_off_own_path(f, own) > SMALL.lane_width for f, own, _ in extra])
@@ -350,7 +354,7 @@ def test_paired_switches(chain):
 
 def test_a_chain_without_noise_windows_is_refused(chain):
     """A chain fitted on no track of 60 points has neither tracker-noise windows nor window speeds: generate
-    says so, naming --match-speeds for the second."""
+    says so, naming match_speeds for the second."""
     from synthtraj.chain import ChainConfig, MarkovChain
     from synthtraj.samples import check_chain
 

@@ -12,7 +12,7 @@ from test_predictor_data import make_shards
 from torch.utils.data import DataLoader
 
 from predictor.cli import PredictorError
-from predictor.data import BalancedBatchSampler, ShardDataset, collate
+from predictor.data import ShardDataset, collate
 from predictor.model import ModelConfig
 from predictor.stream import GeneratedSamples, SyntheticStream, run_seed
 from synthtraj.chain import default_chain
@@ -119,10 +119,14 @@ def test_train_with_on_the_fly_stream(tmp_path, monkeypatch):
 
     from predictor import train
 
-    fast = ["--width", "8", "--batch-size", "4", "--precision", "fp32", "--threads", "1"]
+    def conf(name: str, per_epoch: int) -> list:
+        path = tmp_path / f"{name}.toml"
+        path.write_text(f'[train]\nprecision = "fp32"\nsynthetic = "on-the-fly"\nsynthetic_per_epoch = {per_epoch}\n')
+        return ["--config", path]
+
+    fast = ["--width", "8", "--batch-size", "4", "--threads", "1"]
     out = tmp_path / "syn"
-    args = ["-o", out, "--synthetic", "on-the-fly", "--synthetic-per-epoch", "8", "--epochs", "2", "--workers", "1",
-            *fast]
+    args = ["-o", out, *conf("c8", 8), "--epochs", "2", "--workers", "1", *fast]
     r = CliRunner().invoke(train.main, [str(a) for a in args])
     assert r.exit_code == 0, r.output
     lines = [json.loads(s) for s in (out / "metrics.jsonl").read_text().splitlines()]
@@ -131,18 +135,11 @@ def test_train_with_on_the_fly_stream(tmp_path, monkeypatch):
 
     real = make_shards(tmp_path / "kitti", 6, source="kitti", n_futures=1)
     mixed = tmp_path / "mixed"
-    args = ["--shards", real, "--mix", "balanced", "-o", mixed, "--synthetic", "on-the-fly",
-            "--synthetic-per-epoch", "8", "--epochs", "1", "--workers", "0", *fast]
+    args = ["--shards", real, "--mix", "balanced", "-o", mixed, *conf("c8", 8), "--epochs", "1", "--workers", "0",
+            *fast]
     r = CliRunner().invoke(train.main, [str(a) for a in args])
     assert r.exit_code == 0, r.output
     assert json.loads((mixed / "metrics.jsonl").read_text())["train_samples"] == 16  # 4 batches of 2 + 2
-    ramped, ramps, ramp_to = tmp_path / "ramped", [], BalancedBatchSampler.ramp_to  # the curriculum reaches it too
-    monkeypatch.setattr(BalancedBatchSampler, "ramp_to", lambda self, *a: ramps.append(a) or ramp_to(self, *a))
-    r = CliRunner().invoke(train.main, [str(a) for a in args[:4] + ["-o", ramped] + args[6:] + ["--real-share-end", "1"]])
-    assert r.exit_code == 0, r.output
-    assert json.loads((ramped / "metrics.jsonl").read_text())["train_samples"] == 16 and ramps == [(1.0, 4)]
-    assert torch.load(ramped / "last.pt", weights_only=True)["train_config"]["real_share_end"] == 1.0
 
-    r = CliRunner().invoke(train.main, [str(a) for a in ["-o", tmp_path / "bad", "--synthetic", "on-the-fly",
-                                                         "--synthetic-per-epoch", "2", *fast]])
+    r = CliRunner().invoke(train.main, [str(a) for a in ["-o", tmp_path / "bad", *conf("c2", 2), *fast]])
     assert r.exit_code == 2 and r.output.strip().splitlines()[-1].startswith("error: --synthetic-per-epoch")
