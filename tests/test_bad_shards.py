@@ -9,6 +9,7 @@ import io
 import json
 import random
 import struct
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +33,10 @@ from synthtraj.inspection import check_dir
 from synthtraj.outdir import OutputLock
 from synthtraj.shards import MANIFEST, ShardReader, ShardWriter
 
-FAST = ["--width", "8", "--batch-size", "4", "--workers", "0", "--precision", "fp32", "--threads", "1"]
+_TMP = Path(tempfile.mkdtemp(prefix="bad-shards-"))
+(_TMP / "fp32.toml").write_text('[train]\nprecision = "fp32"\n')
+(_TMP / "ckpt2.toml").write_text('[train]\nprecision = "fp32"\ncheckpoint_every = 2\n')
+FAST = ["--width", "8", "--batch-size", "4", "--workers", "0", "--config", str(_TMP / "fp32.toml"), "--threads", "1"]
 
 
 def run(main, args) -> tuple[int, str]:
@@ -171,7 +175,7 @@ def test_a_nan_loss_stops_training_naming_step_and_samples(tmp_path, monkeypatch
         return loss
 
     monkeypatch.setattr(train, "loss_fn", poisoned)
-    args = ["--shards", good["syn"], "-o", out, "--epochs", "5", "--checkpoint-every", "2", *FAST]
+    args = ["--shards", good["syn"], "-o", out, "--epochs", "5", *FAST, "--config", _TMP / "ckpt2.toml"]
     code, output = run(train.main, args)
     one_error(code, output, "step 3", "loss is not finite", str(good["syn"]), "sample")
     kept = load_checkpoint(out / "last.pt")[1]

@@ -316,7 +316,7 @@ def test_threads_follow_the_cpu_affinity(monkeypatch):
     monkeypatch.setattr(os, "cpu_count", lambda: 64)
     try:
         cli.set_threads(None)
-        assert cli.cpu_count() == 1 and torch.get_num_threads() == 1
+        assert cli.available_cpus() == 1 and torch.get_num_threads() == 1
         cli.set_threads(None, local_world=4)
         assert torch.get_num_threads() == 1
     finally:
