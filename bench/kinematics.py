@@ -123,7 +123,7 @@ def main() -> None:
         f"{every}\n\n"
         "## Against the vehicle windows (Car, Van, Truck)\n\n"
         f"{veh}\n\n"
-        "The embedded default chain is the one `synthtraj generate` uses; data/README.md records how it is "
+        "The embedded default chain is the one `synthtraj generate` uses; docs/experiments.md says how it is "
         "fitted and why. Real accelerations and yaw rates are noisy too: KITTI's tracks come from a tracker, "
         "and the chain re-orders their real steps.\n"
     )

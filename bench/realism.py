@@ -1,6 +1,5 @@
-"""Generator and chain variants against real data, side by side: the figures of data/README.md "Synthetic
-samples" (what each of 0.7.0's motion stages does; 0.9.0's futures against 0.8.0's), "Road widths
-(`--lanes`)" and the chain variants.
+"""Generator and chain variants against real data, side by side: the realism figures behind
+docs/experiments.md (what each motion stage does, the futures, road widths) and the chain variants.
 
     python bench/realism.py REAL_SHARDS [--kitti KITTI_DIR] [--n 16000] [--seed 0] [--only NAME ...]
 

@@ -7,7 +7,7 @@ python -m predictor.experiments ablations --budget cpu -o results/   # Table 4: 
 python -m predictor.experiments clusters  --budget cpu -o results/   # Fig. 4: C = 20, 40, 60, 80
 python -m predictor.experiments mixing    --budget cpu -o results/   # fair mixing: pair weight (the paper's), clean train, 2x steps,
                                                                      # 3/4 real per batch, synthetic pre-training
-python -m predictor.experiments futures|maps|motion ...              # generator variants, mixed (data/README.md)
+python -m predictor.experiments futures|maps|motion ...              # generator variants, mixed
 python -m predictor.experiments map       --budget cpu -o results/   # real / mixed with and without the map (past only)
 python -m predictor.experiments report -o results/                   # results/README.md (+ README headline) from the JSON
 
@@ -203,7 +203,7 @@ FINE_TUNED = Run("synthetic, then real (fine-tuned)", real=True, pretrain=True)
 # future), no velocity prior, no mirror, a constant learning rate (the paper gives no schedule).
 PAPER_RECIPE = {**PAPER_TRAINING["train"], **PAPER_TRAINING["model"]}
 FAIR = {"weighting": "sample", "train_protocol": "clean"}
-# Maps measured like KITTI's (synthtraj compare; data/README.md "Road widths"): the vehicle's road 1..8 lanes
+# Maps measured like KITTI's (synthtraj compare; docs/experiments.md): the vehicle's road 1..8 lanes
 # as wide as KITTI's at the present (--lanes kitti), cell holes x1.3 of 0.6.0's (x1.08 of 0.7.0's) to keep
 # KITTI's hole shares on wider roads
 KITTI_MAPS = (("lane_probs", KITTI_LANES), *scaled_cell_holes(1.3 / 1.2).items())  # --lanes kitti --cell-holes 1.08
@@ -243,7 +243,7 @@ FAMILIES: dict[str, list[Run]] = {
     "maps": [
         replace(MIXED, name="paper lanes (default)"),
         replace(MIXED, name="KITTI road widths, holes x1.08 (--lanes kitti --cell-holes 1.08)", generator=KITTI_MAPS),
-        # the cell holes of 0.6.0 (its 30-60 m band 0.06 short of KITTI's hole share; data/README.md)
+        # the cell holes of 0.6.0 (its 30-60 m band 0.06 short of KITTI's hole share; docs/experiments.md)
         replace(MIXED, name="0.6.0's holes (--cell-holes 0.833)",
                 generator=tuple(scaled_cell_holes(1 / 1.2).items())),
     ],
@@ -254,7 +254,7 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="no speed matching (--no-match-speeds)", generator=(("match_speeds", False),)),
         replace(MIXED, name="no pull-away (--no-pull-away)", generator=(("pull_away", False),)),
         # session 23, opt-in: joins that hold vehicles faster than 10 m/s near their own speed (weighed on
-        # validation drives and not adopted; data/README.md "Fast vehicles that keep their speed")
+        # validation drives and not adopted; docs/experiments.md)
         replace(MIXED, name="keep speed (--keep-speed --keep-speed-min 10)",
                 generator=(("keep_speed", True), ("keep_speed_min", 10.0))),
     ],
@@ -273,7 +273,7 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="mixed, 2x steps (real exposure of real)", steps_scale=2),
         replace(REAL, name="real, fair (clean train, 2x steps)", train_protocol="clean", steps_scale=2),
         replace(MIXED, name="mixed, fair (per-sample, clean train, 2x steps)", steps_scale=2, **FAIR),
-        # twice the peak learning rate (weighed on validation drives 9, 17, 51, 60 of KITTI train: README, Results)
+        # twice the peak learning rate (weighed on validation drives 9, 17, 51, 60: docs/experiments.md)
         replace(REAL, name="real, lr 2e-3", lr=2e-3),
         replace(MIXED, name="mixed, lr 2e-3", lr=2e-3),
     ],

@@ -27,7 +27,7 @@ from synthtraj.kitti import Track, Window
 from synthtraj.tracks import TableConfig, WorldMap
 
 FORMATS = ("auto", "kitti", "tracks", "av2")
-FIT_MIN_SPEED = 1.0  # m/s, the fit-chain default for tracks and av2 (measured: data/README.md)
+FIT_MIN_SPEED = 1.0  # m/s, the fit-chain default for tracks and av2 (measured: docs/experiments.md)
 STILL_TIME = 1.0  # s
 VEHICLES = {"kitti": kitti.VEHICLES, "tracks": ("car", "van", "truck", "bus", "vehicle"), "av2": av2.VEHICLES}
 MANY_SOURCES = 20  # more source files than this are recorded as one digest of their listing

@@ -1,8 +1,8 @@
 """KITTI adapter for the MANTRA-format folder (`kitti_dataset.json` + `maps/`): split, windows, raw tracks.
 
-Windows follow MANTRA's loader (DESIGN.md): drives in split order, tracks in file order, 20 past + 40 future
-points with stride 1 while `len(track) - start > 60`, giving 8613 train and 2907 test windows. Each window is
-moved to the canonical frame (origin past[-1], past[-5] on -y) with its 360 x 360 map crop.
+Windows follow MANTRA's loader (docs/design.md): drives in split order, tracks in file order, 20 past + 40
+future points with stride 1 while `len(track) - start > 60`, giving 8613 train and 2907 test windows. Each
+window is moved to the canonical frame (origin past[-1], past[-5] on -y) with its 360 x 360 map crop.
 
 Protocols: `mantra` reproduces MANTRA's stationary-past quirk (a past whose x and y variances are both below
 0.1 m^2 is zeroed, and so is its future: the loader tests the past twice; the map is then not rotated);

@@ -7,7 +7,7 @@ schemas, channels, statistics, chunk indexes, metadata indexes and summary offse
 reads it. The non-message records are written with the `mcap` package's record classes. Chunks are zstd level 1
 (ZSTD_LEVEL) with parameters for a ~128 KiB input and a smaller hash table and longer matches (ZSTD_TUNING): on
 these packed maps that writes faster than level 3 (the `mcap` writer's default) and ~5 % smaller, and
-decompresses as fast (data/README.md "Sizes and speed").
+decompresses as fast (bench/generate.py).
 Each chunk's zstd frame carries a content checksum (xxhash64 of the chunk's records), which every zstd
 decoder, and so every MCAP reader, checks when it decompresses the chunk: a changed byte in a chunk fails to
 decompress instead of decoding silently wrong. The MCAP chunk CRC (CRC32 of the same records) is left at 0
@@ -48,7 +48,7 @@ _MESSAGE_INDEX = struct.Struct("<BQHI")  # opcode, record length, channel id, en
 ZSTD_LEVEL = 1  # one 2000-sample shard: 107 us CPU per sample to write and 3727 B, against 123 us and 3841 B at
 # level 3 (both untuned); decompression the same (20.5 against 20.9 us per sample)
 ZSTD_TUNING = {"hash_log": 11, "min_match": 7}  # level 1's hash table (13) and match length (6) changed: the same
-# shard 101 against 108 us and 3643 against 3727 B; KITTI's converted maps within 1 % (data/README.md)
+# shard 101 against 108 us and 3643 against 3727 B; KITTI's converted maps within 1 % (bench/generate.py)
 
 
 def zstd_params(message_size: int = 1 << 17, checksum: bool = True) -> zstandard.ZstdCompressionParameters:
