@@ -553,8 +553,8 @@ def tracker_noise(noise: TrackerNoise, past: np.ndarray, futures: np.ndarray, ke
     about the speed of the own smooth 6 s path; mirrored across with probability 1/2) laid onto the smooth
     past + each kept future, (n, 20, 2) and (n, F, 40, 2) metres (`kept` (n, F); the own future, column 0,
     always is), along and across each path's direction. A standing window replaces the own path by its mean
-    point (the other futures keep their way from it), turned so that its past[-5] lies behind past[-1] along
-    the road. Then past and futures are re-expressed in the frame of
+    point, turned so that its past[-5] lies behind past[-1] along the road; a future that pulls away from it
+    goes on smooth from where it leaves. Then past and futures are re-expressed in the frame of
     the noisy past (origin past[-1], past[-5] on -y), as `convert` takes a real track's frame from its noisy
     points; the map is not moved. Futures not kept are returned as they came."""
     r, f = np.nonzero(kept)  # row-major: each sample's own future first
@@ -568,10 +568,17 @@ def tracker_noise(noise: TrackerNoise, past: np.ndarray, futures: np.ndarray, ke
     # below stays the road's, so the map and the ways the other futures pull away along it stay aligned
     turn = canonical_angles(res[:, PAST_LEN - 5] - res[:, PAST_LEN - 1])[r, None]  # (m, 1)
     phi = np.where(standing, turn, held_headings(tracks))  # (m, 60)
-    base = np.where(standing[..., None], tracks - own[r] + own.mean(axis=1)[r, None], tracks)
     a, b = res[r, :, 0], res[r, :, 1]
     c, s = np.cos(phi), np.sin(phi)
-    tracks = base + np.stack([c * a - s * b, s * a + c * b], axis=-1)
+    shift = np.stack([c * a - s * b, s * a + c * b], axis=-1)  # (m, 60, 2) road frame
+    # standing: every track moves by what moves the own path onto its mean point plus the window; a future
+    # that pulls away keeps the shift of the point where it leaves the own path (a standing tracker's jumps
+    # are no moving vehicle's noise)
+    shared = np.maximum.accumulate(np.where((tracks == own[r]).all(axis=-1), np.arange(SEGMENT), 0), axis=1)
+    at = shared[..., None]
+    still = (tracks - np.take_along_axis(own[r], at, axis=1)) + np.take_along_axis(own.mean(axis=1)[r, None]
+                                                                                   + shift, at, axis=1)
+    tracks = np.where(standing[..., None], still, tracks + shift)  # the own path exactly its point + window
     own = tracks[f == 0]
     origin = own[:, PAST_LEN - 1]
     angle = canonical_angles(own[:, PAST_LEN - 5] - origin)  # (n,)

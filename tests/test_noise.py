@@ -144,3 +144,24 @@ def test_the_point_cap_keeps_whole_tracks(toy):
     assert len(small.points) == 1000 and len(small.starts) == 5 * (200 - WINDOW + 1)
     assert len(tracker_noise(flat, seed=3, max_points=1000).starts) == len(small.starts)
     np.testing.assert_array_equal(tracker_noise(flat, seed=3, max_points=1000).points, small.points)
+
+
+def test_a_standing_vehicle_pulls_away_smoothly(toy):
+    """A standing window replaces the own path by its mean point plus the window, turned along the road so
+    that the frame stays the road's; an extra future that pulls away keeps the shift of the point where it
+    leaves and goes on as smooth as it came (a standing tracker's jumps are no moving vehicle's noise)."""
+    _, noise = toy
+    n, j = 200, 25  # the extra future leaves the own (still) path after point j of the 6 s window
+    path = np.zeros((n, WINDOW, 2))
+    path[..., 1] = 0.001 * (np.arange(WINDOW) - (PAST_LEN - 1))  # creeping: a standing window's regime
+    away = path.copy()
+    away[:, j + 1 :, 1] = path[:, j, 1, None] + 0.3 * np.arange(1, WINDOW - j)  # pulls away at 3 m/s
+    futures = np.stack([path[:, PAST_LEN:], away[:, PAST_LEN:]], axis=1)
+    rng = np.random.default_rng(4)
+    past, fut = lay_noise(noise, path[:, :PAST_LEN], futures, np.ones((n, 2), bool),
+                          {"window": rng.random((n, 1)), "mirror": rng.random((n, 1))})
+    step = np.diff(fut[:, 1, j - PAST_LEN :], axis=1)  # from the point it leaves on
+    np.testing.assert_allclose(step, np.diff(away[:, j:], axis=1), atol=1e-9)  # the frame is the road's
+    own = np.concatenate([past, fut[:, 0]], axis=1)
+    assert (np.hypot(*np.diff(own, axis=1).transpose(2, 0, 1)) < 1e-6).mean() > 0.9  # still, as planted
+    np.testing.assert_allclose(fut[:, 1, : j - PAST_LEN + 1], fut[:, 0, : j - PAST_LEN + 1])  # shared before
