@@ -236,8 +236,6 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="continuations (0.8.0's default: --fork-share 0)",
                 generator=tuple(CONTINUATIONS.items())),
         replace(MIXED, name="half forks (--fork-share 0.5)", generator=(("fork_share", 0.5),)),
-        replace(MIXED, name="forks only, near-path forks dropped (--no-fork-fallback)",
-                generator=(("fork_fallback", False),)),
     ],
     # Maps like KITTI's against the paper's one- or two-lane roads
     "maps": [
@@ -248,15 +246,11 @@ FAMILIES: dict[str, list[Run]] = {
                 generator=tuple(scaled_cell_holes(1 / 1.2).items())),
     ],
     # What each of 0.7.0's motion stages does, switched off alone (each switch changes only its own feature):
-    # speeds matched to the real windows', pull-away futures of standing vehicles; and one switched on
+    # speeds matched to the real windows', pull-away futures of standing vehicles
     "motion": [
         replace(MIXED, name="default"),
         replace(MIXED, name="no speed matching (--no-match-speeds)", generator=(("match_speeds", False),)),
         replace(MIXED, name="no pull-away (--no-pull-away)", generator=(("pull_away", False),)),
-        # session 23, opt-in: joins that hold vehicles faster than 10 m/s near their own speed (weighed on
-        # validation drives and not adopted; docs/experiments.md)
-        replace(MIXED, name="keep speed (--keep-speed --keep-speed-min 10)",
-                generator=(("keep_speed", True), ("keep_speed_min", 10.0))),
     ],
     # Is mixing weighed fairly? Each switch alone, then all together; "real" and "mixed" are main's runs.
     "mixing": [

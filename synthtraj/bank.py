@@ -27,7 +27,6 @@ TURN_BINS = 16  # starts are grouped by that turn into bins of equal count
 KEY_SPAN = 1000.0  # start key = turn bin * KEY_SPAN + speed before the start (speeds are < 100 m/step)
 WINDOW = 100  # longest window cut from one start (steps); also the span a start's speed is averaged over
 NEAREST = 32  # a speed-matched first start is one of this many starts of closest mean speed
-KEEP_CANDIDATES = 4  # keep_speed: a join takes the one of this many fitting starts whose piece keeps the speed best
 GO_STILL = 0.1  # m/step (1 m/s, the chain's still steps): a vehicle this slow throughout stands
 GO_STEPS, GO_DISTANCE = 40, 5.0  # a pull-away start travels more than GO_DISTANCE m in GO_STEPS steps (4 s)
 GO_MOVING, GO_STOP = 0.2, 0.05  # m/step (2 and 0.5 m/s, compare's moving and stopped): once moving, no stop
@@ -131,27 +130,15 @@ def make_bank(chain: MarkovChain, seed: int, size: int, steps: int) -> Trajector
     return bank
 
 
-def pick(bank: TrajectoryBank, speed: np.ndarray, turn: np.ndarray, u: np.ndarray, tol: np.ndarray,
-         regime: np.ndarray | None = None, ahead: int = WINDOW) -> np.ndarray:
+def pick(bank: TrajectoryBank, speed: np.ndarray, turn: np.ndarray, u: np.ndarray, tol: np.ndarray) -> np.ndarray:
     """(n, 2) bank starts (trajectory, step) whose previous step has about the given speeds (n,) m/step
     (within tol (n,)) and whose last second turned about `turn` (n,) radians (the same bin), chosen by
-    uniforms u (n,) among those; the nearest speed of the bin when none is within tol.
-
-    With `regime` (n,) m/step: of KEEP_CANDIDATES such starts (u, u + 1/4, ... mod 1: no further random draw),
-    the one whose next `ahead` steps average closest to it, so that a spliced vehicle stays near its own
-    speed instead of drifting to the chain's mean; rows whose regime is NaN pick as without one."""
+    uniforms u (n,) among those; the nearest speed of the bin when none is within tol."""
     k = np.searchsorted(bank.turn_edges, turn)
     first, end = bank.bin_start[k], bank.bin_start[k + 1]
     lo = np.clip(np.searchsorted(bank.key, k * KEY_SPAN + speed - tol), first, end - 1)
     hi = np.clip(np.searchsorted(bank.key, k * KEY_SPAN + speed + tol), lo + 1, end)
-    shifts = np.arange(1 if regime is None else KEEP_CANDIDATES) / KEEP_CANDIDATES
-    uc = (u[:, None] + shifts[None, :]) % 1.0  # (n, C); C = 1 without a regime: u itself
-    cand = bank.starts[lo[:, None] + np.minimum((uc * (hi - lo)[:, None]).astype(np.int64), (hi - lo - 1)[:, None])]
-    if regime is None:
-        return cand[:, 0]
-    free = np.isnan(regime)  # rows without a regime take the uniform start, as without one
-    off = np.abs(mean_speed(bank.arc, cand[..., 0], cand[..., 1], ahead) - np.where(free, 0, regime)[:, None])
-    return cand[np.arange(len(u)), np.where(free, 0, off.argmin(axis=1))]
+    return bank.starts[lo + np.minimum((u * (hi - lo)).astype(np.int64), hi - lo - 1)]
 
 
 def first_starts(bank: TrajectoryBank, target: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -193,16 +180,12 @@ def motion(bank: TrajectoryBank, start: np.ndarray, length: int, heading: np.nda
 
 
 def splice(bank: TrajectoryBank, u_first: np.ndarray, u_next: np.ndarray, length: int, piece: int,
-           first: np.ndarray | None = None, keep_speed: bool = False,
-           keep_min: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+           first: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Motion of `length` steps per row from pieces of `piece` steps: the first at a uniform bank start
     (u_first (n,)) or at the given starts `first` (n, 2; first_starts), each next one (u_next (n, P-1)) at a
-    start that matches the speed and the 1 s turn where the last one ended (`keep_speed`: and of those, the
-    one that keeps the row nearest the mean speed of the first start's WINDOW steps, its regime; `pick`; only
-    rows whose regime is at least `keep_min` m/step).
-    Returns speeds (n, length)
-    m/step, headings (n, length) radians and the bank step each step was taken from (n, length) int64
-    (trajectory * L + step: what tells whether two samples share motion)."""
+    start that matches the speed and the 1 s turn where the last one ended (`pick`).
+    Returns speeds (n, length) m/step, headings (n, length) radians and the bank step each step was taken from
+    (n, length) int64 (trajectory * L + step: what tells whether two samples share motion)."""
     n_pieces = -(-length // piece)
     n = len(u_first)
     start = (bank.starts[np.minimum((u_first * len(bank.starts)).astype(np.int64), len(bank.starts) - 1)]
@@ -211,17 +194,13 @@ def splice(bank: TrajectoryBank, u_first: np.ndarray, u_next: np.ndarray, length
     heading = np.empty((n, n_pieces * piece))
     ids = np.empty((n, n_pieces * piece), np.int64)
     h = bank.heading[start[:, 0], start[:, 1] - 1]
-    regime = None
-    if keep_speed:
-        regime = mean_speed(bank.arc, start[:, 0], start[:, 1], WINDOW)
-        regime = np.where(regime >= keep_min, regime, np.nan)  # (n,) m/step; NaN: picked as without
     for p in range(n_pieces):
         e = (p + 1) * piece
         speed[:, e - piece : e], heading[:, e - piece : e] = motion(bank, start, piece, h)
         ids[:, e - piece : e] = (start[:, :1] * bank.speed.shape[1] + start[:, 1:]) + np.arange(piece)
         if p + 1 < n_pieces:
             v, h = speed[:, e - 1], heading[:, e - 1]
-            start = pick(bank, v, wrap(h - heading[:, e - 1 - TURN_STEPS]), u_next[:, p], join_tol(v), regime, piece)
+            start = pick(bank, v, wrap(h - heading[:, e - 1 - TURN_STEPS]), u_next[:, p], join_tol(v))
     return speed[:, :length], heading[:, :length], ids[:, :length]
 
 

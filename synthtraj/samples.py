@@ -4,15 +4,13 @@ The recipe (paper, DESIGN.md "Maps and samples"), one function per stage, called
 `iter_samples`:
 1. `vehicle_road`: the vehicle's motion, spliced from pieces of the run's chain bank (bank.splice), its first
    piece where the chain's next 10 s average a real window's speed (--match-speeds, bank.first_starts),
-   each next piece one that keeps it near that speed with --keep-speed (opt-in; no further draw),
    holds the 60-point segment (20 past + 40 future); its road is that motion prolonged straight at both ends
    so it leaves the map ("roads are born from agents' paths"), one or two lanes wide. Everything is then in
    the road frame: origin at the present, past[-5] on the -y axis.
 2. `extra_futures`: up to max_futures - 1 more futures leaving the own one 0.2-1.5 s ahead: chain
-   continuations from that point (the paper's mechanism; a standing vehicle's pull away, --pull-away), each
-   kept one steering onto a fork road of its own where that fork leaves the path (the default since 0.9.0:
-   --fork-share 1 --fork-fallback). Kept when they end at least min_future_sep from the others; one that
-   ends off the vehicle's path gets its road.
+   continuations from that point (the paper's mechanism; a standing vehicle's pull away, `pull_away`), each
+   kept one steering onto a fork road of its own where that fork leaves the path (`fork_share` 1). Kept when
+   they end at least min_future_sep from the others; one that ends off the vehicle's path gets its road.
 3. `forks`: the other intersections of the b - 1 (forks, T junctions and crossroads) start at points of the
    vehicle's road away from its future: behind the vehicle or beyond its reach. b = 1 is a road without
    intersections.
@@ -29,9 +27,8 @@ The recipe (paper, DESIGN.md "Maps and samples"), one function per stage, called
 
 Sample i depends only on (config, chain, seed, i). Each stage draws from its own random stream (`_stream`:
 sample i owns a fixed stretch of the stage's PCG64 stream, a function of seed and i only), so switching a
-stage off (--no-lidar-noise, --no-unreachable, --no-shift, --no-match-speeds, --no-pull-away;
---keep-speed on) leaves every other draw of every sample as it was: the switches are paired. The bank is a function of (chain,
-seed, bank size); every array operation of a batch acts on each sample's own rows. So the same seed gives the
+stage off (--no-lidar-noise, --no-unreachable, --no-shift; match_speeds, pull_away in --config) leaves every
+other draw of every sample as it was: the switches are paired. The bank is a function of (chain, seed, bank size); every array operation of a batch acts on each sample's own rows. So the same seed gives the
 same samples for any number of workers, and an interrupted run can resume.
 """
 
@@ -64,7 +61,7 @@ from synthtraj.bank import (
 )
 from synthtraj.chain import NOISE_STANDING, MarkovChain, TrackerNoise, held_headings
 from synthtraj.errors import SynthtrajError
-from synthtraj.geometry import FPS, FUTURE_LEN, MAP_SIZE, PAST_LEN, canonical_angles
+from synthtraj.geometry import FUTURE_LEN, MAP_SIZE, PAST_LEN, canonical_angles
 from synthtraj.maps import (
     HALF,
     SIDEWALK_LEVELS,
@@ -88,70 +85,76 @@ __all__ = ["GeneratorConfig", "Sample", "build_sample", "build_samples", "genera
 
 @dataclass
 class GeneratorConfig:
-    """Every parameter of the map and sample recipe, each with its default, range and help (synthtraj.settings):
-    the paper's values where it gives one (lane 6 m, sidewalk up to 1.5 m, branching factor up to 5, up to 5
-    futures, every augmentation on); the others are ours, fitted to KITTI where the help says so."""
+    """Every parameter of the map and sample recipe, each with its default, range and help
+    (synthtraj.settings): the paper's values where it gives one (lane 6 m, sidewalk up to 1.5 m, branching
+    factor up to 5, up to 5 futures, every augmentation on); the others are ours, fitted to KITTI where the
+    help says so."""
 
     lane_width: float = setting(6.0, "Metres per lane (paper: 6).", range="(0, 30]")
     two_lane_prob: float = setting(0.3, "Share of roads with two lanes, double width (paper: 'some').",
                                    range="[0, 1]")
-    lane_probs: tuple[float, ...] = setting((), "Probabilities of 1, 2, ... lanes of the vehicle's road, in place "
-                                            "of two_lane_prob there (KITTI_LANES: the road widths at the present "
-                                            "of KITTI's maps); empty: two_lane_prob.", type=tuple)
-    sidewalk_max: float = setting(1.5, "Widest sidewalk in metres (paper: 1.5); the width varies along each road.",
-                                  range="[0, 10]")
+    lane_probs: tuple[float, ...] = setting(
+        (), "Probabilities of 1, 2, ... lanes of the vehicle's road, in place of two_lane_prob there "
+        "(KITTI_LANES: the road widths at the present of KITTI's maps); empty: two_lane_prob.", type=tuple)
+    sidewalk_max: float = setting(
+        1.5, "Widest sidewalk in metres (paper: 1.5); the width varies along each road.", range="[0, 10]")
     sidewalk_piece: float = setting(12.0, "Mean length in metres of a stretch of constant sidewalk width.",
                                     range="(0, inf)")
-    branching: int = setting(5, "Branching factor b: 1..b - 1 forks or crossroads per map, at least the futures "
-                             "(1: no intersection; paper: up to 5).", range="[1, 20]")
-    crossroad_prob: float = setting(0.5, "Share of intersections off the future that cross its road (else a T "
-                                    "or fork).", range="[0, 1]")
-    max_futures: int = setting(5, "Futures per sample: uniform in 1..F, each extra one leaving the own future "
-                               "0.2-1.5 s ahead onto a fork (paper: 5).", range="[1, 5]")
+    branching: int = setting(
+        5, "Branching factor b: 1..b - 1 forks or crossroads per map, at least the futures (1: no "
+        "intersection; paper: up to 5).", range="[1, 20]")
+    crossroad_prob: float = setting(
+        0.5, "Share of intersections off the future that cross its road (else a T or fork).", range="[0, 1]")
+    max_futures: int = setting(
+        5, "Futures per sample: uniform in 1..F, each extra one leaving the own future 0.2-1.5 s ahead onto "
+        "a fork (paper: 5).", range="[1, 5]")
     min_future_sep: float = setting(4.0, "Metres between the final points of two futures, at least.",
                                     range="[0, inf)")
-    fork_share: float = setting(1.0, "Share of extra futures that steer onto a fork road.", range="[0, 1]")
-    fork_fallback: bool = setting(True, "Keep the extra futures continuations would keep, each on its fork where "
-                                  "that ends a lane off the path.")
+    fork_share: float = setting(
+        1.0, "Share of extra futures that steer onto a fork road where it leaves the path; the others, and "
+        "the forks that stay near it, continue the chain (0: the paper's continuations).", range="[0, 1]")
     turn_min: float = setting(30.0, "Degrees, least turn of a fork ahead off the vehicle's heading.",
                               range="[0, 180]")
     turn_max: float = setting(90.0, "Degrees, largest turn of a fork ahead.", range="[0, 180]")
-    lateral_accel: float = setting(2.0, "Most lateral acceleration in m/s2 of a future steering onto its fork "
-                                   "(keeps the yaw rates over every future KITTI-like).", range="(0, 20]")
+    lateral_accel: float = setting(
+        2.0, "Most lateral acceleration in m/s2 of a future steering onto its fork (keeps the yaw rates over "
+        "every future KITTI-like).", range="(0, 20]")
     max_yaw_rate: float = setting(30.0, "Degrees/s, fastest turn onto a fork.", range="(0, inf)")
-    unreachable: bool = setting(True, "Roads not connected to the vehicle's road, or behind it (paper; off: its "
-                                "ablation).", flag="--no-unreachable")
+    unreachable: bool = setting(
+        True, "Roads not connected to the vehicle's road, or behind it (paper; off: its ablation).",
+        flag="--no-unreachable")
     max_unreachable: int = setting(2, "Unreachable roads per map: uniform in 1..this.", range="[1, 100]")
-    lidar_noise: bool = setting(True, "LiDAR-like holes, road and sidewalk pixels turned to background (paper; "
-                                "off: its ablation).", flag="--no-lidar-noise")
-    hole_sidewalk: float = setting(0.3, "Drop probability of a sidewalk pixel: ragged borders (fitted to KITTI).",
-                                   range="[0, 1]")
+    lidar_noise: bool = setting(
+        True, "LiDAR-like holes, road and sidewalk pixels turned to background (paper; off: its ablation).",
+        flag="--no-lidar-noise")
+    hole_sidewalk: float = setting(
+        0.3, "Drop probability of a sidewalk pixel: ragged borders (fitted to KITTI).", range="[0, 1]")
     hole_road: float = setting(0.01, "Drop probability of a road pixel (fitted to KITTI; maps.Holes).",
                                range="[0, 1]")
-    hole_cell2: float = setting(0.096, "Drop probability of a 1 m cell (fitted to KITTI's hole shares per "
-                                "distance band).", range="[0, 1]")
+    hole_cell2: float = setting(
+        0.096, "Drop probability of a 1 m cell (fitted to KITTI's hole shares per distance band).",
+        range="[0, 1]")
     hole_cell4: float = setting(0.084, "Drop probability of a 2 m cell (fitted to KITTI).", range="[0, 1]")
     hole_cell8: float = setting(0.132, "Drop probability of a 4 m cell (fitted to KITTI).", range="[0, 1]")
-    hole_growth: float = setting(1.0, "Relative growth of the hole probabilities per 180 m from the centre "
-                                 "(fitted to KITTI).", range="[0, inf)")
+    hole_growth: float = setting(
+        1.0, "Relative growth of the hole probabilities per 180 m from the centre (fitted to KITTI).",
+        range="[0, inf)")
     shift: bool = setting(True, "Shift the trajectory across its road (paper; off: its ablation).",
                           flag="--no-shift")
     shift_mean: float = setting(0.25, "Mean lateral offset as a share of the road width, > 0 = right.",
                                 range="[-1, 1]")
     shift_std: float = setting(0.15, "Std of the lateral offset, share of the road width.", range="[0, 1]")
-    bank_size: int = setting(1024, "Chain walks drawn once per run and process that every sample's motion is "
-                             "spliced from (synthtraj.bank).", range=f"[16, {MAX_BANK_SIZE}]")
+    bank_size: int = setting(
+        1024, "Chain walks drawn once per run and process that every sample's motion is spliced from "
+        "(synthtraj.bank).", range=f"[16, {MAX_BANK_SIZE}]")
     bank_steps: int = setting(400, "Steps per bank walk.", range="[200, 100000]")
     piece: int = setting(20, "Steps of each bank piece a vehicle's motion is spliced from.",
                          range=f"[{TURN_STEPS + 1}, {WINDOW}]")
-    match_speeds: bool = setting(True, "Start the vehicle's motion where the chain's next 10 s average a real "
-                                 "window's speed (chain.window_speeds): sample speeds like the real data's.")
-    pull_away: bool = setting(True, "A standing vehicle's extra futures may pull away (chain motion that stands, "
-                              "then goes).")
-    keep_speed: bool = setting(False, "Each join of the vehicle's motion keeps it nearest its first 10 s mean "
-                               "speed.")
-    keep_speed_min: float = setting(0.0, "m/s: keep_speed holds only vehicles at least this fast.",
-                                    range="[0, 100]")
+    match_speeds: bool = setting(
+        True, "Start the vehicle's motion where the chain's next 10 s average a real window's speed "
+        "(chain.window_speeds): sample speeds like the real data's.")
+    pull_away: bool = setting(
+        True, "A standing vehicle's extra futures may pull away (chain motion that stands, then goes).")
 
     def validate(self) -> None:
         """Raise SynthtrajError naming the setting (its flag where generate has one) for a bad value."""
@@ -164,15 +167,9 @@ class GeneratorConfig:
             raise SynthtrajError("turn_min..turn_max must lie in 0..180 degrees")
 
     def to_dict(self) -> dict:
-        """The run's settings as written into its shards; lane_probs only where set and fork_fallback only where
-        on (as before they existed)."""
+        """The run's settings as written into its shards; lane_probs only where set (as before it existed)."""
         d = asdict(self)
-        if not self.fork_fallback:  # off: the shards and resume metadata of runs begun before it existed
-            del d["fork_fallback"]
-        if not self.keep_speed:  # off: as before it existed
-            del d["keep_speed"]
-        if not self.keep_speed or not self.keep_speed_min:
-            del d["keep_speed_min"]
+        d["fork_fallback"] = True  # recorded as before its setting was deleted: the shards' bytes stay
         if not self.lane_probs:
             del d["lane_probs"]
         else:
@@ -198,7 +195,7 @@ GENERATE_FLAGS = ("lane_width", "two_lane_prob", "sidewalk_max", "branching", "m
 # round((w - 0.5) / 6) lanes, clipped to 1..8)
 KITTI_LANES = (0.11, 0.23, 0.15, 0.16, 0.12, 0.08, 0.04, 0.11)
 # 0.5.0-0.8.0's default futures, the chain's continuations only (mostly other speeds on the same road): with no
-# fork, fork_fallback and lateral_accel change nothing, so this alone gives 0.8.0's samples
+# fork, lateral_accel changes nothing, so this alone gives 0.8.0's samples (and the paper's mechanism)
 CONTINUATIONS = {"fork_share": 0.0}
 
 PRE = (10, 60)  # road steps before the past (uniform range)
@@ -332,8 +329,7 @@ def vehicle_road(config: GeneratorConfig, bank: TrajectoryBank, d: dict, speeds:
     span = pre + SEGMENT + POST[0] + _floor_int(d["post"][:, 0], POST[1] - POST[0])
     first = None if speeds is None else first_starts(bank, speeds[_floor_int(d["first"][:, 0], len(speeds))],
                                                       d["near"][:, 0])
-    speed, heading, ids = splice(bank, d["first"][:, 0], d["joins"], SPAN_MAX, config.piece, first, config.keep_speed,
-                                 config.keep_speed_min / FPS)
+    speed, heading, ids = splice(bank, d["first"][:, 0], d["joins"], SPAN_MAX, config.piece, first)
     speed, heading = smooth_motion(speed, heading, bank.smooth)
     z = positions(speed, heading, np.zeros((n, 2))).view(np.complex128)[..., 0]  # (n, SPAN_MAX + 1)
     p0 = pre + PAST_LEN - 1  # the present
@@ -378,11 +374,10 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
                   roads: Roads) -> tuple[np.ndarray, np.ndarray]:
     """Stage 2: want - 1 (n,) extra futures tried, each leaving the own future 0.2-1.5 s ahead and continuing
     the chain from that point with other transitions (the paper's "new trajectories initialised from points
-    in the future segment"). A share `fork_share` of the tries steer onto a fork road (alternate sides). With
-    `fork_fallback` the tries kept are those a continuation would keep, each taking its fork where the fork
-    ends farther than a lane width from the own path (prolonged), else its continuation; without it a fork
-    that stays near the path is dropped. Every kept future ends at least min_future_sep from the other
-    futures' ends; the ones that end off the own path get a road.
+    in the future segment"). A share `fork_share` of the tries steer onto a fork road (alternate sides). The
+    tries kept are those a continuation would keep, each taking its fork where the fork ends farther than a
+    lane width from the own path (prolonged), else its continuation. Every kept future ends at least
+    min_future_sep from the other futures' ends; the ones that end off the own path get a road.
     Returns the futures (n, max_futures, 40, 2) metres (own first) and which are kept (n, max_futures)."""
     n, ne = len(vehicle.future), config.max_futures - 1
     futures = np.repeat(vehicle.future[:, None], ne + 1, axis=1)
@@ -436,21 +431,18 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
     cand = candidates(speed, heading + ramp)  # forks where `fork`, continuations elsewhere
     ends = cand[:, :, -1].copy()  # (n, NE, 2)
     off = _distance_to_path(ends, path) > config.lane_width
-    if not config.fork_fallback:
-        for k in range(ne):
-            kept[:, k + 1] = (k < want - 1) & (off[:, k] | ~fork[:, k]) & separate(ends[:, k], ends, kept)
-    else:  # keep as continuations would be kept; each kept try takes its fork where that leaves the path
-        cont = candidates(speed, heading) if fork.any() else cand
-        c_end, c_kept = cont[:, :, -1], kept.copy()
-        chosen = np.zeros((n, ne), bool)
-        for k in range(ne):
-            c_kept[:, k + 1] = (k < want - 1) & separate(c_end[:, k], c_end, c_kept)
-            chosen[:, k] = c_kept[:, k + 1] & fork[:, k] & off[:, k] & separate(ends[:, k], ends, kept)
-            ends[:, k] = np.where(chosen[:, k, None], ends[:, k], c_end[:, k])
-            kept[:, k + 1] = c_kept[:, k + 1] & separate(ends[:, k], ends, kept)
-        cand = np.where(chosen[..., None, None], cand, cont)
-        off = np.where(chosen, True, _distance_to_path(c_end, path) > config.lane_width)
-        alpha = alpha * chosen.ravel()  # a road drawn for a continuation that ends off the path goes straight on
+    # keep as continuations would be kept; each kept try takes its fork where that leaves the path
+    cont = candidates(speed, heading) if fork.any() else cand
+    c_end, c_kept = cont[:, :, -1], kept.copy()
+    chosen = np.zeros((n, ne), bool)
+    for k in range(ne):
+        c_kept[:, k + 1] = (k < want - 1) & separate(c_end[:, k], c_end, c_kept)
+        chosen[:, k] = c_kept[:, k + 1] & fork[:, k] & off[:, k] & separate(ends[:, k], ends, kept)
+        ends[:, k] = np.where(chosen[:, k, None], ends[:, k], c_end[:, k])
+        kept[:, k + 1] = c_kept[:, k + 1] & separate(ends[:, k], ends, kept)
+    cand = np.where(chosen[..., None, None], cand, cont)
+    off = np.where(chosen, True, _distance_to_path(c_end, path) > config.lane_width)
+    alpha = alpha * chosen.ravel()  # a road drawn for a continuation that ends off the path goes straight on
     futures[:, 1:] = cand
     owner, slot = np.nonzero(kept[:, 1:] & off)
     speed, heading, ramp = steer(owner * ne + slot, ROAD_STEPS, alpha[owner * ne + slot])

@@ -553,7 +553,7 @@ add("generate address without ray", "synthtraj", lambda w, t: _gen("--config", _
     ("address", "--engine ray"))
 # generate and train: settings files (the config-only settings are checked there, naming file or setting)
 GEN_CONFIG_BAD = {"lane_probs": [[0.5, 0.4], [1.5, -0.5]], "fork_share": [-0.1, 1.5], "lateral_accel": [0.0, 21.0],
-                  "keep_speed_min": [-1.0, 101.0], "bank_size": [15, 16385, 2.5, "x"],
+                  "max_unreachable": [0, 101], "bank_size": [15, 16385, 2.5, "x"],
                   "hole_road": [1.5], "bogus": [1]}
 for key, values in GEN_CONFIG_BAD.items():
     for v in values:

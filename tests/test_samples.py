@@ -225,31 +225,13 @@ def _on_road(f: np.ndarray, m: np.ndarray) -> tuple[int, int]:
     return int((m[rc[inside, 1], rc[inside, 0]] > 0).sum()), int(inside.sum())
 
 
-def test_extra_futures_leave_on_another_road(chain):
-    """With fork_share 1 and no fallback (0.4.0's forks) every extra future turns onto a fork: it ends more
-    than a lane width off the own future's path, on a road of the noise-free map; moving vehicles mostly have
-    several futures."""
-    cfg = replace(SMALL, fork_share=1.0, fork_fallback=False)
-    samples = [s for s, _ in build_samples(cfg, chain, 0, range(120))]
-    moving = [s for s in samples if np.linalg.norm(s.futures[0, -1]) > 20]  # > 5 m/s
-    assert len(moving) > 20
-    assert np.mean([len(s.futures) > 1 for s in moving]) > 0.5
-    extra = _extra_futures(cfg, chain)
-    assert len(extra) > 30
-    # a standing vehicle's own future is its tracker's noise about a point: prolonged, it points anywhere
-    going = [(f, own) for f, own, _ in extra if np.linalg.norm(own[-1] - own[0]) > 1.0]
-    assert len(going) > 30 and all(_off_own_path(f, own) > SMALL.lane_width for f, own in going)
-    on, total = np.sum([_on_road(f, m) for f, _, m in extra], axis=0)
-    assert on / total > 0.97
-
-
 def test_default_futures_leave_on_another_road(chain):
     """Since 0.9.0 the default turns every kept extra future onto a fork where that leaves the path (#10:
     at least half of the extra futures on another road), and `synthtraj generate` has the config's defaults."""
     from synthtraj.cli import generate
 
     cfg = GeneratorConfig()
-    assert (cfg.fork_share, cfg.fork_fallback, cfg.lateral_accel) == (1.0, True, 2.0)
+    assert (cfg.fork_share, cfg.lateral_accel) == (1.0, 2.0)
     import tomllib
 
     from click.testing import CliRunner
@@ -264,9 +246,9 @@ def test_default_futures_leave_on_another_road(chain):
     assert off > 0.5
     on, total = np.sum([_on_road(f, m) for f, _, m in extra], axis=0)
     assert on / total > 0.97
-    # --fork-share 0 alone gives 0.8.0's continuations: without forks the fallback and the turn limit are idle
+    # fork_share 0 alone gives 0.8.0's continuations: without forks the turn limit is idle
     cont = [generate_sample(replace(SMALL, fork_share=0.0, **kw), chain, 0, i) for i in range(40)
-            for kw in ({}, {"fork_fallback": False, "lateral_accel": 3.0})]
+            for kw in ({}, {"lateral_accel": 3.0})]
     assert all(np.array_equal(a.futures, b.futures) and np.array_equal(a.map, b.map) for a, b in zip(cont[::2], cont[1::2]))
     assert sum(len(s.futures) for s in cont) > len(cont)
 
@@ -274,8 +256,7 @@ def test_default_futures_leave_on_another_road(chain):
 def test_continuations_are_other_speeds_of_the_chain(chain):
     """With fork_share 0 the extra futures continue the chain from a point of the own future (the paper's
     mechanism): they keep its heading within a few degrees, differ from it by at least min_future_sep at
-    the end, and stay on a road. fork_share 0.5 without fallback mixes both kinds: at least half of the
-    extra futures leave on another road."""
+    the end, and stay on a road."""
     cont = _extra_futures(replace(SMALL, fork_share=0.0, pull_away=False), chain, 200)
     assert len(cont) > 10
     ends = np.array([np.linalg.norm(f[-1] - own[-1]) for f, own, _ in cont])
@@ -289,22 +270,19 @@ def test_continuations_are_other_speeds_of_the_chain(chain):
     assert np.median(turn) < 10
     on, total = np.sum([_on_road(f, m) for f, _, m in cont], axis=0)
     assert on / total > 0.97
-    mixed = _extra_futures(replace(SMALL, fork_share=0.5, fork_fallback=False), chain)
-    off = np.mean([_off_own_path(f, own) > SMALL.lane_width for f, own, _ in mixed])
-    assert 0.5 <= off < 1.0
 
 
-def test_fork_fallback_keeps_the_continuations_count(chain):
-    """With fork_fallback the tries kept are the ones continuations would keep, each on its fork where that
+def test_forks_keep_the_continuations_count(chain):
+    """With forks (fork_share 1) the tries kept are the ones continuations would keep, each on its fork where that
     leaves the path, else the continuation itself: futures per sample as without forks (so the speeds over
     every future stay), the past and own future paired, most extra futures on another road, every future on
     a road of the noise-free map."""
-    base = replace(SMALL, fork_share=0.0, fork_fallback=False)
-    fb = replace(SMALL, fork_share=1.0, fork_fallback=True)
+    base = replace(SMALL, fork_share=0.0)
+    fb = replace(SMALL, fork_share=1.0)
     a = [s for s, _ in build_samples(base, chain, 0, range(200))]
     b = [s for s, _ in build_samples(fb, chain, 0, range(200))]
     assert all(np.array_equal(x.past, y.past) and np.array_equal(x.futures[0], y.futures[0]) for x, y in zip(a, b))
-    assert "fork_fallback" not in base.to_dict() and fb.to_dict()["fork_fallback"] is True  # old runs resume
+    assert base.to_dict()["fork_fallback"] is True  # recorded as before the setting was deleted
     same = np.mean([len(x.futures) == len(y.futures) for x, y in zip(a, b)])
     assert same > 0.97 and sum(len(s.futures) for s in b) > 250
     extra = _extra_futures(fb, chain, 200)
@@ -376,48 +354,12 @@ def test_every_switch_keeps_the_other_draws():
     from synthtraj.samples import stage_draws
 
     base = stage_draws(SMALL, 3, list(range(50)))
-    for switch in ("lidar_noise", "shift", "unreachable", "match_speeds", "pull_away", "keep_speed"):
+    for switch in ("lidar_noise", "shift", "unreachable", "match_speeds", "pull_away"):
         other = stage_draws(replace(SMALL, **{switch: not getattr(SMALL, switch)}), 3, list(range(50)))
         assert set(base) - set(other) <= {"noise", "shift", "unreachable"}
         for stage, fields in other.items():
             for name, values in fields.items():
                 np.testing.assert_array_equal(values, base[stage][name], err_msg=f"{switch}: {stage}.{name}")
-
-
-def test_keep_speed_holds_fast_vehicles_near_their_speed(chain):
-    """--keep-speed: the joins of a spliced motion keep it near its first 10 s mean speed, where the chain
-    alone regresses to its mean (fast vehicles brake, KITTI's do not: compare's fast_speed_change). Same first
-    piece, same draws; off, the splice is the one of before, step for step."""
-    from synthtraj.bank import first_starts, make_bank, splice
-
-    bank = make_bank(chain, 0, SMALL.bank_size, SMALL.bank_steps)
-    rng = np.random.default_rng(0)
-    n = 400
-    u_first, u_next, u_near = rng.random(n), rng.random((n, 12)), rng.random(n)
-    first = first_starts(bank, np.full(n, 1.6), u_near)  # 16 m/s over the first 10 s
-    free = splice(bank, u_first, u_next, 240, 20, first)
-    kept = splice(bank, u_first, u_next, 240, 20, first, keep_speed=True)
-    np.testing.assert_array_equal(free[0][:, :20], kept[0][:, :20])  # the first piece is the start's
-    for a, b in zip(free, splice(bank, u_first, u_next, 240, 20, first, keep_speed=False)):
-        np.testing.assert_array_equal(a, b)
-    # keep_min: rows whose first 10 s are slower splice as without keep_speed, the others as with it
-    regime = (bank.arc[first[:, 0], first[:, 1] + 100] - bank.arc[first[:, 0], first[:, 1]]) / 100
-    some = splice(bank, u_first, u_next, 240, 20, first, keep_speed=True, keep_min=float(np.median(regime)))
-    slow = regime < np.median(regime)
-    assert 100 < slow.sum() < 300
-    np.testing.assert_array_equal(some[0][slow], free[0][slow])
-    np.testing.assert_array_equal(some[0][~slow], kept[0][~slow])
-    drift_free = np.abs(free[0][:, 100:].mean(1) - 1.6).mean()  # m/step, away from 16 m/s after 10 s
-    drift_kept = np.abs(kept[0][:, 100:].mean(1) - 1.6).mean()
-    assert drift_kept < 0.6 * drift_free, (drift_kept, drift_free)
-    # in generated samples: the fast pasts' futures brake less (speed of the last second minus the past's)
-    def braking(cfg) -> float:
-        own = np.stack([np.concatenate([s.past, s.futures[0]]) for s, _ in build_samples(cfg, chain, 2, range(600))])
-        v0, v1 = (np.linalg.norm(own[:, 19] - own[:, 9], axis=1), np.linalg.norm(own[:, 59] - own[:, 49], axis=1))
-        fast = v0 >= 12
-        assert fast.sum() > 20
-        return float(np.median(v1[fast] - v0[fast]))
-    assert braking(replace(SMALL, keep_speed=True)) > braking(SMALL) + 0.1  # m/s: -0.23 -> +0.02 here
 
 
 def test_smooth_motion_makes_speed_changes_last(chain):
