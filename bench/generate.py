@@ -199,7 +199,8 @@ def read_speed(path: Path) -> tuple[float, float, float]:
     seq = len(r) / (time.perf_counter() - t)
     r = ShardReader(path)
     starts = np.append(r.chunk_starts(), len(r))
-    order = [i for c in np.random.default_rng(0).permutation(len(starts) - 1) for i in range(starts[c], starts[c + 1])]
+    chunks = np.random.default_rng(0).permutation(len(starts) - 1)
+    order = [i for c in chunks for i in range(starts[c], starts[c + 1])]
     r = ShardReader(path)
     t = time.perf_counter()
     for i in order:

@@ -49,9 +49,9 @@ from predictor.model import ModelConfig
 from predictor.train import MAX_SAMPLES, MAX_STEPS, TrainConfig, train
 from predictor.train import PAPER as PAPER_TRAINING
 from synthtraj.chain import ChainConfig
-from synthtraj.settings import default_of
 from synthtraj.options import CLUSTERS, MAX_THREADS, SEED32_MAX, InputPath, OutputDir, OutputFile, seed_type
 from synthtraj.samples import CONTINUATIONS, KITTI_LANES, scaled_cell_holes
+from synthtraj.settings import default_of
 
 
 # The paper's numbers (KITTI, K = 5, metres), per family: the table they come from, its rows (ADE and FDE at
@@ -122,7 +122,7 @@ class Budget:
     lr: float = default_of(TrainConfig, "lr")
     workers: int = default_of(TrainConfig, "workers")  # DataLoader worker processes
     precision: str = default_of(TrainConfig, "precision")
-    threads: int | None = default_of(TrainConfig, "threads")  # torch CPU threads (1 is far faster on a busy machine)
+    threads: int | None = default_of(TrainConfig, "threads")  # torch CPU threads (1: far faster on a busy CPU)
     checkpoint_every: int = 250  # last.pt every N steps as well as every epoch (an interrupted run loses little)
 
 
@@ -146,7 +146,7 @@ class Run:
     chain_order: int = default_of(ChainConfig, "order")
     chain_clusters: int = default_of(ChainConfig, "clusters")  # the embedded chain's
     attention: bool = default_of(ModelConfig, "attention")
-    anchors: bool = True  # K k-means anchors where the prior takes them (velocity, linear; False: the paper's head)
+    anchors: bool = True  # K k-means anchors where the prior takes them (velocity, linear; False: paper's head)
     leftover: str = default_of(TrainConfig, "leftover")
     velocity_prior: bool = default_of(ModelConfig, "velocity_prior")
     prior: str = default_of(ModelConfig, "prior")

@@ -37,7 +37,8 @@ def reduce_terms(cost: torch.Tensor, weight: torch.Tensor, weighting: str = "pai
 
 
 def pair_costs(pred: torch.Tensor, futures: torch.Tensor) -> torch.Tensor:
-    """Cost of every prediction/future pair, (B, K, F): the mean over the steps of the squared distance (m²)."""
+    """Cost of every prediction/future pair, (B, K, F): the mean over the steps of the squared distance
+    (m²)."""
     diff = pred.unsqueeze(2) - futures.unsqueeze(1)  # (B, K, F, T, 2)
     return diff.square().sum(-1).mean(-1)
 

@@ -42,8 +42,8 @@ DELETED = {"velocity_points": 2}
 @dataclass
 class ModelConfig:
     """Hyper-parameters, each with its default, range and help (synthtraj.settings): the paper's network
-    (`width` 256 everywhere), residuals over a past-only MLP's K futures (ours; the paper's head: prior velocity
-    without velocity_prior and anchors, `--preset paper`)."""
+    (`width` 256 everywhere), residuals over a past-only MLP's K futures (ours; the paper's head: prior
+    velocity without velocity_prior and anchors, `--preset paper`)."""
 
     past_len: int = setting(20, "Observed points, 10 Hz (2 s).", range="[2, 1000]")
     future_len: int = setting(40, "Predicted points, 10 Hz (4 s).", range="[1, 1000]")
@@ -52,23 +52,28 @@ class ModelConfig:
                          range=f"[4, {MAX_WIDTH}]")
     traj_layers: int = setting(2, "Trajectory encoder GRU layers.", range="[1, 16]")
     decoder_layers: int = setting(3, "Decoder GRU layers (paper: 3).", range="[1, 16]")
-    dropout: float = setting(0.2, "Dropout between the decoder's GRU layers (paper: 0.2).", range="[0, 0.95]")
-    attention: bool = setting(True, "The controller's attention over the map; off: the controller state is the "
-                              "code itself (the paper's ablation).")
-    velocity_prior: bool = setting(True, "prior velocity: decoded offsets are residuals over the last observed "
-                                   "step; off: over standing still (the paper's plain offsets).")
-    anchors: bool = setting(False, "prior velocity or linear: future k starts from the k-th k-means anchor of the "
-                            "training futures (fit_anchors); off: the paper's head.")
-    prior: str = setting("mlp", "What the decoded offsets are residuals over: the K futures of a past-only MLP "
-                         "fitted when training starts (mlp), the last step (velocity) or a least-squares affine "
-                         "map of the past (linear).", choices=PRIORS)
+    dropout: float = setting(0.2, "Dropout between the decoder's GRU layers (paper: 0.2).",
+                             range="[0, 0.95]")
+    attention: bool = setting(
+        True, "The controller's attention over the map; off: the controller state is the code itself (the "
+        "paper's ablation).")
+    velocity_prior: bool = setting(
+        True, "prior velocity: decoded offsets are residuals over the last observed step; off: over standing "
+        "still (the paper's plain offsets).")
+    anchors: bool = setting(
+        False, "prior velocity or linear: future k starts from the k-th k-means anchor of the training "
+        "futures (fit_anchors); off: the paper's head.")
+    prior: str = setting(
+        "mlp", "What the decoded offsets are residuals over: the K futures of a past-only MLP fitted when "
+        "training starts (mlp), the last step (velocity) or a least-squares affine map of the past (linear).",
+        choices=PRIORS)
     classes: int = setting(3, "Map labels: 0 background, 1 road, 2 sidewalk.", range="[1, 255]")
     crop: int = setting(120, "Side of each square crop, pixels (0.5 m/px: 60 m).", range="[8, 360]")
     crop_shift: int = setting(40, "Lateral offset of the left/right crops from the straight one, px.",
                               range="[0, 180]")
     crop_back: int = setting(10, "Rows behind the present kept in each crop, px.", range="[0, 180]")
-    cnn_channels: tuple[int, ...] = setting((16, 32, 64, 64), "Channels of the 4 conv blocks (3x3, stride 2, ELU).",
-                                            type=tuple)
+    cnn_channels: tuple[int, ...] = setting(
+        (16, 32, 64, 64), "Channels of the 4 conv blocks (3x3, stride 2, ELU).", type=tuple)
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:

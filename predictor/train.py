@@ -55,29 +55,36 @@ class TrainConfig:
     """Training settings, each with its default, range and help (synthtraj.settings). Optimiser settings are
     ours: the paper does not give them."""
 
-    shards: list[str] = setting(help="Training shard directory (repeatable: real and synthetic).", factory=list)
-    val_shards: list[str] = setting(help="Validation shards (e.g. synthtraj convert --split val), evaluated every "
-                                    "epoch; best.pt is the epoch with their lowest FDE@4s (repeatable).",
-                                    factory=list)
-    eval_shards: list[str] = setting(help="Test shards, evaluated every epoch and reported in metrics.jsonl only, "
-                                     "never used to pick a model (repeatable).", factory=list)
+    shards: list[str] = setting(
+        help="Training shard directory (repeatable: real and synthetic).", factory=list)
+    val_shards: list[str] = setting(
+        help="Validation shards (e.g. synthtraj convert --split val), evaluated every epoch; best.pt is the "
+        "epoch with their lowest FDE@4s (repeatable).", factory=list)
+    eval_shards: list[str] = setting(
+        help="Test shards, evaluated every epoch and reported in metrics.jsonl only, never used to pick a "
+        "model (repeatable).", factory=list)
     out: str | None = setting(None, "Run folder (default: runs/<date>-<time>/).", type=str)
     epochs: int = setting(10, "Passes over the training set (or its larger half with --mix balanced).",
                           range=f"[1, {MAX_EPOCHS}]")
     max_steps: int | None = setting(None, "Stop after this many optimiser steps in all.", type=int,
                                     range=f"[1, {MAX_STEPS}]")
-    loss: str = setting(Loss.multimodality.value, "The paper's three losses: multimodality (every future "
-                        "matched to a prediction), variety (best of K) or mse.", choices=tuple(m.value for m in Loss))
-    mix: str = setting("none", "balanced: every batch a fixed share real (any converted set), the rest synthetic.",
-                       choices=("none", "balanced"))
+    loss: str = setting(
+        Loss.multimodality.value, "The paper's three losses: multimodality (every future matched to a "
+        "prediction), variety (best of K) or mse.", choices=tuple(m.value for m in Loss))
+    mix: str = setting(
+        "none", "balanced: every batch a fixed share real (any converted set), the rest synthetic.",
+        choices=("none", "balanced"))
     real_share: float = setting(0.5, "mix balanced: the share of real samples in every batch (paper: half).",
                                 range="(0, 1)")
-    init: str | None = setting(None, "Start from this checkpoint's weights (fine-tuning): a new optimiser and "
-                               "schedule; --resume goes on from OUT instead.", type=str)
-    synthetic: str = setting("none", "on-the-fly: fresh synthetic samples every epoch, generated in the loader "
-                             "workers (predictor.stream).", choices=("none", "on-the-fly"))
-    synthetic_per_epoch: int = setting(16000, "synthetic on-the-fly: generated samples per epoch, all processes.",
-                                       range=f"[1, {MAX_SAMPLES}]")
+    init: str | None = setting(
+        None, "Start from this checkpoint's weights (fine-tuning): a new optimiser and schedule; --resume "
+        "goes on from OUT instead.", type=str)
+    synthetic: str = setting(
+        "none", "on-the-fly: fresh synthetic samples every epoch, generated in the loader workers "
+        "(predictor.stream).", choices=("none", "on-the-fly"))
+    synthetic_per_epoch: int = setting(
+        16000, "synthetic on-the-fly: generated samples per epoch, all processes.",
+        range=f"[1, {MAX_SAMPLES}]")
     batch_size: int = setting(64, "Samples per batch and process.", range=f"[1, {MAX_BATCH}]")
     lr: float = setting(1e-3, "Peak learning rate of Adam.", range=f"(0, {MAX_LR:g}]")
     schedule: str = setting("cosine", "Learning rate: cosine decay to 0 over the run, or constant.",
@@ -89,25 +96,30 @@ class TrainConfig:
                                 range=f"[1, {MAX_SAMPLES}]")
     eval_limit: int | None = setting(None, "First N samples of each val and eval directory.", type=int,
                                      range=f"[1, {MAX_SAMPLES}]")
-    workers: int = setting(1, "DataLoader worker processes per training process (0: load in the training "
-                           "process).", range=f"[0, {MAX_WORKERS}]")
+    workers: int = setting(
+        1, "DataLoader worker processes per training process (0: load in the training process).",
+        range=f"[0, {MAX_WORKERS}]")
     device: str = setting("auto", "auto (cuda where available), cpu, cuda, cuda:1 ...")
     precision: str = setting("auto", "auto: bf16 autocast on CPUs with AMX and on CUDA, else fp32.",
                              choices=("auto", "bf16", "fp32"))
-    threads: int | None = setting(None, "Torch CPU threads per process (default: the CPUs this process may run "
-                                  "on, shared among the processes of this machine).", type=int,
-                                  range=f"[1, {MAX_THREADS}]")
+    threads: int | None = setting(
+        None, "Torch CPU threads per process (default: the CPUs this process may run on, shared among the "
+        "processes of this machine).", type=int, range=f"[1, {MAX_THREADS}]")
     resume: bool = setting(False, "Continue the run in OUT from its last.pt.")
-    single_future: bool = setting(False, "Train on the first ground truth only (the paper's MSE and Variety "
-                                  "rows).")
+    single_future: bool = setting(
+        False, "Train on the first ground truth only (the paper's MSE and Variety rows).")
     mirror: bool = setting(True, "Mirror half the training samples left-right at random (ours).")
-    leftover: str = setting("none", "multimodality: predictions left unmatched go to their nearest future "
-                            "(nearest, the paper's) or are not trained (none, ours).", choices=LEFTOVER)
-    weighting: str = setting("sample", "Loss terms averaged per sample first (ours), or over all (prediction, "
-                             "future) pairs of the batch (pair, the paper's).", choices=WEIGHTS)
-    checkpoint_every: int | None = setting(None, "Also write last.pt every N optimiser steps (mid-epoch, "
-                                           "resumable).", type=int, range=f"[1, {MAX_STEPS}]")
-    dump_rank_weights: bool = setting(False, "Write rank{r}.pt at the end (the distributed test compares them).")
+    leftover: str = setting(
+        "none", "multimodality: predictions left unmatched go to their nearest future (nearest, the paper's) "
+        "or are not trained (none, ours).", choices=LEFTOVER)
+    weighting: str = setting(
+        "sample", "Loss terms averaged per sample first (ours), or over all (prediction, future) pairs of "
+        "the batch (pair, the paper's).", choices=WEIGHTS)
+    checkpoint_every: int | None = setting(
+        None, "Also write last.pt every N optimiser steps (mid-epoch, resumable).", type=int,
+        range=f"[1, {MAX_STEPS}]")
+    dump_rank_weights: bool = setting(
+        False, "Write rank{r}.pt at the end (the distributed test compares them).")
 
     def validate(self) -> None:
         """PredictorError naming the setting (its flag where train has one) for a bad value or combination."""
@@ -145,7 +157,8 @@ def _distributed() -> tuple[int, int, int]:
     return int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_WORLD_SIZE", str(world)))
 
 
-def _anchor_trajectories(cfg: TrainConfig, model_cfg: ModelConfig, n: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+def _anchor_trajectories(cfg: TrainConfig, model_cfg: ModelConfig,
+                         n: int = 20000) -> tuple[np.ndarray, np.ndarray]:
     """Past (N, 20, 2) and first future (N, 40, 2) of up to n training samples, metres, to fit the prior and
     anchors on: evenly spread over the training shards, or the stream's first samples when training on-the-fly
     only."""
@@ -162,7 +175,8 @@ def _anchor_trajectories(cfg: TrainConfig, model_cfg: ModelConfig, n: int = 2000
 def default_run_folder(world: int = 1) -> Path:
     """runs/<date>-<time>/ (runs/<date>-<time>-2/ ... where taken); a distributed run must name its own."""
     if world > 1:
-        raise PredictorError("-o/--out: name the run folder of a distributed run (every process writes there)")
+        raise PredictorError("-o/--out: name the run folder of a distributed run (every process writes "
+                             "there)")
     stamp = time.strftime("%Y%m%d-%H%M%S")
     path, k = Path("runs") / stamp, 2
     while path.exists():
@@ -360,8 +374,8 @@ def _datasets(cfg: TrainConfig, model_cfg: ModelConfig, talk: bool):
     train_ds = ShardDataset(cfg.shards, model_cfg, limit=cfg.limit) if cfg.shards else None
     val_ds = ShardDataset(cfg.val_shards, model_cfg, limit=cfg.eval_limit) if cfg.val_shards else None
     eval_ds = ShardDataset(cfg.eval_shards, model_cfg, limit=cfg.eval_limit) if cfg.eval_shards else None
-    sizes = [f"{len(d)} {name}" for name, d in (("training", train_ds), ("validation", val_ds), ("test", eval_ds))
-             if d is not None]
+    named = (("training", train_ds), ("validation", val_ds), ("test", eval_ds))
+    sizes = [f"{len(d)} {name}" for name, d in named if d is not None]
     note(f"loading shards: {', '.join(sizes) or 'on-the-fly synthetic'} samples ...", talk)
     return train_ds, val_ds, eval_ds
 
@@ -407,8 +421,8 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
     total_steps = run_steps(cfg, len(loader))
     step_fn = _make_step(cfg, net, model, opt, loss_fn(cfg.loss, cfg.leftover, cfg.weighting), device,
                          bf16, total_steps, train_ds)
-    run = {"sampler": sampler, "loader": loader, "step": step_fn, "world": world, "rank": rank, "state": state,
-           "last": last, "model": model, "device": device}
+    run = {"sampler": sampler, "loader": loader, "step": step_fn, "world": world, "rank": rank,
+           "state": state, "last": last, "model": model, "device": device}
     for epoch in range(st.epoch, cfg.epochs):
         record = _epoch(cfg, epoch, st, run)
         if main_rank:
@@ -500,11 +514,13 @@ def _epoch(cfg: TrainConfig, epoch: int, st: _State, run: dict) -> dict:
         seen += len(past)
         loss_sum += loss
         n_batches += 1
-        bar.update(j + 1, f"loss {loss_sum / n_batches:.3f} {seen * world / (time.perf_counter() - t0):.0f} samples/s")
+        rate = seen * world / (time.perf_counter() - t0)
+        bar.update(j + 1, f"loss {loss_sum / n_batches:.3f} {rate:.0f} samples/s")
         if cfg.max_steps is not None and st.step >= cfg.max_steps:
             break
         if main_rank and cfg.checkpoint_every and st.step % cfg.checkpoint_every == 0 and j + 1 < len(loader):
-            partial = {"seen": seen, "loss_sum": loss_sum, "batches": n_batches, "seconds": time.perf_counter() - t0}
+            partial = {"seen": seen, "loss_sum": loss_sum, "batches": n_batches,
+                       "seconds": time.perf_counter() - t0}
             save_checkpoint(run["state"](epoch, j + 1, partial=partial), run["last"])
     bar.close()
     st.skip, st.partial = 0, {}
@@ -529,8 +545,8 @@ def resolve_configs(ctx) -> tuple[TrainConfig, ModelConfig]:
 
 
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
-@options(TrainConfig, TRAIN_FLAGS[:8], types={"shards": InputPath(), "val_shards": InputPath(),
-                                              "eval_shards": InputPath(), "out": OutputDir()}, short={"out": "-o"})
+@options(TrainConfig, TRAIN_FLAGS[:8], short={"out": "-o"}, types={
+    "shards": InputPath(), "val_shards": InputPath(), "eval_shards": InputPath(), "out": OutputDir()})
 @options(TrainConfig, TRAIN_FLAGS[8:10], types={"init": InputPath()})
 @options(ModelConfig, ("width",))
 @options(TrainConfig, TRAIN_FLAGS[10:])
@@ -539,9 +555,9 @@ def resolve_configs(ctx) -> tuple[TrainConfig, ModelConfig]:
 def main(ctx: click.Context, **_) -> None:
     """Train the paper's multi-future predictor on shard directories.
 
-    Every setting has a default (shown below; the rest in --print-config); --preset paper starts from the seed
-    paper's recipe, --config FILE.toml from a file. The run folder gets config.toml, metrics.jsonl, last.pt and,
-    with --val-shards, best.pt.
+    Every setting has a default (shown below; the rest in --print-config); --preset paper starts from the
+    seed paper's recipe, --config FILE.toml from a file. The run folder gets config.toml, metrics.jsonl,
+    last.pt and, with --val-shards, best.pt.
     """
     cfg, model_cfg = resolve_configs(ctx)
     if ctx.params["print_config"]:

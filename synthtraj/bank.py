@@ -130,7 +130,8 @@ def make_bank(chain: MarkovChain, seed: int, size: int, steps: int) -> Trajector
     return bank
 
 
-def pick(bank: TrajectoryBank, speed: np.ndarray, turn: np.ndarray, u: np.ndarray, tol: np.ndarray) -> np.ndarray:
+def pick(bank: TrajectoryBank, speed: np.ndarray, turn: np.ndarray, u: np.ndarray,
+         tol: np.ndarray) -> np.ndarray:
     """(n, 2) bank starts (trajectory, step) whose previous step has about the given speeds (n,) m/step
     (within tol (n,)) and whose last second turned about `turn` (n,) radians (the same bin), chosen by
     uniforms u (n,) among those; the nearest speed of the bin when none is within tol."""

@@ -66,12 +66,13 @@ class ChainConfig:
                            range="[0, inf)")
     regime: int = setting(41, "Points (odd) of the moving average of step lengths clustered with each step; "
                           "0: none.", range="[0, 1001]")
-    sqrt_rho: bool = setting(True, "K-means on sqrt(rho): finer clusters at low speed, where tracker noise is.")
+    sqrt_rho: bool = setting(
+        True, "K-means on sqrt(rho): finer clusters at low speed, where tracker noise is.")
     n_init: int = setting(4, "K-means restarts (the best inertia wins).", range="[1, 100]")
     standardize: bool = setting(True, "K-means coordinates divided by their standard deviations.")
-    max_jump: float = setting(1.0, "m/step: a step this much longer than the step before or after it is a "
-                              "tracker glitch (1.0: 10 m/s in 0.1 s), clustered but never drawn; 0 draws every "
-                              "step.", range="[0, 100]")
+    max_jump: float = setting(
+        1.0, "m/step: a step this much longer than the step before or after it is a tracker glitch (1.0: "
+        "10 m/s in 0.1 s), clustered but never drawn; 0 draws every step.", range="[0, 100]")
 
     def validate(self) -> None:
         """Raise ChainError naming the setting for values outside their range."""
@@ -82,7 +83,7 @@ class ChainConfig:
             raise ChainError(f"regime must be 0 or an odd number of points, got {self.regime}")
 
 
-FIT_CHAIN_FLAGS = ("clusters", "order", "seed", "max_jump")  # the settings `synthtraj fit-chain` has a flag for
+FIT_CHAIN_FLAGS = ("clusters", "order", "seed", "max_jump")  # the settings fit-chain has a flag for
 # The seed paper's chain as its text gives it (fit-chain --preset paper): C = 40 clusters of the raw (rho,
 # theta) offsets, states of N = 2 clusters, every step drawn
 PAPER = {"clusters": 40, "smooth": 1, "still": 0.0, "regime": 0, "sqrt_rho": False, "max_jump": 0.0}

@@ -1,5 +1,6 @@
-"""The one place command lines turn bad input into one line `error: …` and exit code 2: usage errors, library
-errors (SynthtrajError, the predictor's included) and I/O errors. Both CLIs (synthtraj, predictor) use it."""
+"""The one place command lines turn bad input into one line `error: …` and exit code 2: usage errors,
+library errors (SynthtrajError, the predictor's included) and I/O errors. Both CLIs (synthtraj, predictor)
+use it."""
 
 from __future__ import annotations
 
@@ -24,9 +25,9 @@ class CliError(click.ClickException):
 
 
 class OneLineErrors:
-    """Mixin for click commands and groups: usage errors, library errors and I/O errors (permission, disk full,
-    file too large, is a directory: `error: PATH: reason`) end as one line `error: …`, exit 2. The library's
-    writers remove their temp files before the error gets here."""
+    """Mixin for click commands and groups: usage errors, library errors and I/O errors (permission, disk
+    full, file too large, is a directory: `error: PATH: reason`) end as one line `error: …`, exit 2. The
+    library's writers remove their temp files before the error gets here."""
 
     def make_context(self, info_name, args, parent=None, **extra):
         try:
@@ -47,8 +48,8 @@ class OneLineErrors:
 
 def usage_message(e: click.UsageError) -> str:
     """click's message; a bad value as `--flag: message` (the flag as written in --help)."""
-    if isinstance(e, click.BadParameter) and not isinstance(e, click.MissingParameter) and e.param is not None \
-            and e.param_hint is None:
+    bad_value = isinstance(e, click.BadParameter) and not isinstance(e, click.MissingParameter)
+    if bad_value and e.param is not None and e.param_hint is None:
         p = e.param
         name = "/".join(p.opts) if isinstance(p, click.Option) else p.human_readable_name
         return f"{name}: {e.message}"

@@ -27,7 +27,8 @@ from pathlib import Path
 
 from synthtraj.errors import ShardError, SynthtrajError
 from synthtraj.limits import MAX_WORKERS, SEED_MAX
-from synthtraj.settings import check as check_settings, setting
+from synthtraj.settings import check as check_settings
+from synthtraj.settings import setting
 
 ENGINES = ("local", "ray")
 RAY_MISSING = "--engine ray needs Ray: pip install 'synthtraj[ray]'"
@@ -241,21 +242,22 @@ class RunConfig:
                           choices=("local", "ray"))
     address: str | None = setting(None, "engine ray: 'auto' (this machine's cluster) or HOST:PORT (default: "
                                   "$RAY_ADDRESS; none: start a local Ray with `workers` CPUs).", type=str)
-    chain: str | None = setting(None, "Chain file from fit-chain (default: the embedded KITTI chain); an order-1 "
-                                "chain gives the paper's single-state ablation.", type=str)
+    chain: str | None = setting(
+        None, "Chain file from fit-chain (default: the embedded KITTI chain); an order-1 chain gives the "
+        "paper's single-state ablation.", type=str)
 
     def validate(self) -> int:
         """Raise SynthtrajError naming the setting for a bad value; returns the shard count."""
         check_settings(self, SynthtrajError, RUN_FLAGS)
         shards = -(-self.n // self.shard_size)
         if shards > MAX_SHARDS:
-            raise SynthtrajError(f"--n {self.n} with --shard-size {self.shard_size} makes {shards} shard files; "
-                                 f"at most {MAX_SHARDS:,} (raise --shard-size to at least "
+            raise SynthtrajError(f"--n {self.n} with --shard-size {self.shard_size} makes {shards} shard "
+                                 f"files; at most {MAX_SHARDS:,} (raise --shard-size to at least "
                                  f"{-(-self.n // MAX_SHARDS)})")
         return shards
 
 
-RUN_FLAGS = ("n", "chain", "seed", "workers", "shard_size", "engine")  # the RunConfig settings generate has a flag for
+RUN_FLAGS = ("n", "chain", "seed", "workers", "shard_size", "engine")  # RunConfig's settings with a flag
 
 
 def _check_size(n: int, shard_size: int, workers: int | None, seed: int) -> int:

@@ -12,10 +12,18 @@ from pathlib import Path
 
 import click
 
-from synthtraj.limits import CLUSTERS, MAX_BANK_SIZE, MAX_CLUSTERS, MAX_THREADS, MAX_WORKERS, SEED32_MAX, SEED_MAX
+from synthtraj.limits import (  # re-exported: the size constants' home is synthtraj.limits
+    CLUSTERS,
+    MAX_BANK_SIZE,
+    MAX_CLUSTERS,
+    MAX_THREADS,
+    MAX_WORKERS,
+    SEED32_MAX,
+    SEED_MAX,
+)
 
-__all__ = ["CLUSTERS", "MAX_BANK_SIZE", "MAX_CLUSTERS", "MAX_THREADS", "MAX_WORKERS", "SEED32_MAX", "SEED_MAX",
-           "Finite", "InputPath", "OutputDir", "OutputFile", "seed_type"]
+__all__ = ["CLUSTERS", "MAX_BANK_SIZE", "MAX_CLUSTERS", "MAX_THREADS", "MAX_WORKERS", "SEED32_MAX",
+           "SEED_MAX", "Finite", "InputPath", "OutputDir", "OutputFile", "seed_type"]
 
 
 class Finite(click.FloatRange):

@@ -28,7 +28,8 @@ The recipe (paper, DESIGN.md "Maps and samples"), one function per stage, called
 Sample i depends only on (config, chain, seed, i). Each stage draws from its own random stream (`_stream`:
 sample i owns a fixed stretch of the stage's PCG64 stream, a function of seed and i only), so switching a
 stage off (--no-lidar-noise, --no-unreachable, --no-shift; match_speeds, pull_away in --config) leaves every
-other draw of every sample as it was: the switches are paired. The bank is a function of (chain, seed, bank size); every array operation of a batch acts on each sample's own rows. So the same seed gives the
+other draw of every sample as it was: the switches are paired. The bank is a function of (chain, seed, bank
+size); every array operation of a batch acts on each sample's own rows. So the same seed gives the
 same samples for any number of workers, and an interrupted run can resume.
 """
 
@@ -62,6 +63,7 @@ from synthtraj.bank import (
 from synthtraj.chain import NOISE_STANDING, MarkovChain, TrackerNoise, held_headings
 from synthtraj.errors import SynthtrajError
 from synthtraj.geometry import FUTURE_LEN, MAP_SIZE, PAST_LEN, canonical_angles
+from synthtraj.limits import MAX_BANK_SIZE
 from synthtraj.maps import (
     HALF,
     SIDEWALK_LEVELS,
@@ -75,7 +77,6 @@ from synthtraj.maps import (
     plan_maps,
     resample_rows,
 )
-from synthtraj.limits import MAX_BANK_SIZE
 from synthtraj.sample import Sample
 from synthtraj.settings import check, setting
 
@@ -183,9 +184,9 @@ class GeneratorConfig:
 
 
 MAX_LANES = 16  # longest lane_probs
-# The seed paper's recipe as its text gives it (generate --preset paper): extra futures that continue the chain
-# from a point of the future with other transitions, and none of our motion stages (speed matching, pull-away,
-# speed smoothing, tracker jitter); its lane, sidewalk, branching and future counts are the defaults already
+# The seed paper's recipe as its text gives it (generate --preset paper): extra futures that continue the
+# chain from a point of the future with other transitions, and neither speed matching nor pull-away; its
+# lane, sidewalk, branching and future counts are the defaults already
 PAPER = {"fork_share": 0.0, "match_speeds": False, "pull_away": False}
 # the settings `synthtraj generate` has a flag for (their errors name the flag; the others live in --config)
 GENERATE_FLAGS = ("lane_width", "two_lane_prob", "sidewalk_max", "branching", "max_futures", "unreachable",

@@ -12,10 +12,11 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-import tomllib
 from dataclasses import MISSING, fields, replace
 from pathlib import Path
 from typing import Any
+
+import tomllib
 
 from synthtraj.errors import SynthtrajError
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 import itertools
 import json
 import os
-import tempfile
-from dataclasses import fields as dataclass_fields
 import subprocess
 import sys
+import tempfile
+from dataclasses import fields as dataclass_fields
 from dataclasses import replace
 from pathlib import Path
 

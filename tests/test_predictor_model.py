@@ -7,8 +7,15 @@ import pytest
 import torch
 
 from predictor.metrics import LinearRegressor, constant_velocity, slope_weights
-from predictor.model import (ModelConfig, Predictor, base_path, count_flops, fit_anchors, fit_linear_prior,
-                             fit_mlp_prior)
+from predictor.model import (
+    ModelConfig,
+    Predictor,
+    base_path,
+    count_flops,
+    fit_anchors,
+    fit_linear_prior,
+    fit_mlp_prior,
+)
 
 SMALL = ModelConfig(width=32, crop=32, crop_shift=16, cnn_channels=(4, 8, 8, 8), prior="velocity", anchors=True)
 

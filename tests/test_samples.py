@@ -233,7 +233,6 @@ def test_default_futures_leave_on_another_road(chain):
     cfg = GeneratorConfig()
     assert (cfg.fork_share, cfg.lateral_accel) == (1.0, 2.0)
     import tomllib
-
     from click.testing import CliRunner
 
     from synthtraj.settings import apply
