@@ -1,5 +1,6 @@
 """Generator and chain variants against real data, side by side: the realism figures behind
-docs/experiments.md (what each motion stage does, the futures, road widths) and the chain variants.
+docs/experiments.md (what each motion stage does, the futures, the fitted maps against the paper's) and the
+chain variants.
 
     python bench/realism.py REAL_SHARDS [--kitti KITTI_DIR] [--n 16000] [--seed 0] [--only NAME ...]
 
@@ -25,10 +26,8 @@ import numpy as np
 from synthtraj import compare, kitti
 from synthtraj.chain import MarkovChain, default_chain
 from synthtraj.engines import generate_dataset
-from synthtraj.samples import CONTINUATIONS, KITTI_LANES, GeneratorConfig, scaled_cell_holes
+from synthtraj.samples import CONTINUATIONS, GeneratorConfig
 
-HOLES_X108 = scaled_cell_holes(1.3 / 1.2)  # predictor.experiments.KITTI_MAPS: 0.6.0's holes x 1.3
-HOLES_060 = scaled_cell_holes(1 / 1.2)  # 0.6.0's cell holes (0.08, 0.07, 0.11)
 ROWS = ["speed", "acceleration", "yaw_rate", "net_turn", "turn_persistence", "stop_and_go", "slow_past",
         "road_share", "road_width", "hole_share_0_30", "hole_share_30_60", "hole_share_60_90", "other_road"]
 # name: (generator overrides, chain: None = embedded, else (mirror, smooth))
@@ -37,10 +36,9 @@ VARIANTS = {
     "0.8.0's futures (continuations, --fork-share 0)": (CONTINUATIONS, None),
     "no speed matching (--no-match-speeds)": ({"match_speeds": False}, None),
     "no pull-away (--no-pull-away)": ({"pull_away": False}, None),
-    "0.6.0's holes (--cell-holes 0.833)": (HOLES_060, None),
-    "0.6.0's generator (speed matching, pull-away off, continuations)": (
-        {"match_speeds": False, "pull_away": False, **HOLES_060, **CONTINUATIONS}, None),
-    "lanes kitti, holes x1.08": ({"lane_probs": KITTI_LANES, **HOLES_X108}, None),
+    "0.6.0's generator (speed matching, pull-away off, continuations, paper maps)": (
+        {"match_speeds": False, "pull_away": False, "maps": "paper", **CONTINUATIONS}, None),
+    "paper maps (--maps paper)": ({"maps": "paper"}, None),
     "chain mirrored": ({}, (True, 9)),
     "chain mirrored, smooth 3": ({}, (True, 3)),
 }

@@ -50,7 +50,7 @@ from predictor.train import MAX_SAMPLES, MAX_STEPS, TrainConfig, train
 from predictor.train import PAPER as PAPER_TRAINING
 from synthtraj.chain import ChainConfig
 from synthtraj.options import CLUSTERS, MAX_THREADS, SEED32_MAX, InputPath, OutputDir, OutputFile, seed_type
-from synthtraj.samples import CONTINUATIONS, KITTI_LANES, scaled_cell_holes
+from synthtraj.samples import CONTINUATIONS
 from synthtraj.settings import default_of
 
 
@@ -203,10 +203,6 @@ FINE_TUNED = Run("synthetic, then real (fine-tuned)", real=True, pretrain=True)
 # future), no velocity prior, no mirror, a constant learning rate (the paper gives no schedule).
 PAPER_RECIPE = {**PAPER_TRAINING["train"], **PAPER_TRAINING["model"]}
 FAIR = {"weighting": "sample", "train_protocol": "clean"}
-# Maps measured like KITTI's (synthtraj compare; docs/experiments.md): the vehicle's road 1..8 lanes
-# as wide as KITTI's at the present (--lanes kitti), cell holes x1.3 of 0.6.0's (x1.08 of 0.7.0's) to keep
-# KITTI's hole shares on wider roads
-KITTI_MAPS = (("lane_probs", KITTI_LANES), *scaled_cell_holes(1.3 / 1.2).items())  # --lanes kitti --cell-holes 1.08
 FAMILIES: dict[str, list[Run]] = {
     "main": [REAL, Run("synthetic", real=False, synthetic=True), MIXED, FINE_TUNED,
              replace(REAL, name="paper recipe (real)", **PAPER_RECIPE),
@@ -237,13 +233,10 @@ FAMILIES: dict[str, list[Run]] = {
                 generator=tuple(CONTINUATIONS.items())),
         replace(MIXED, name="half forks (--fork-share 0.5)", generator=(("fork_share", 0.5),)),
     ],
-    # Maps like KITTI's against the paper's one- or two-lane roads
+    # Maps like the real ones the chain was fitted with (the default) against the paper's roads across the map
     "maps": [
-        replace(MIXED, name="paper lanes (default)"),
-        replace(MIXED, name="KITTI road widths, holes x1.08 (--lanes kitti --cell-holes 1.08)", generator=KITTI_MAPS),
-        # the cell holes of 0.6.0 (its 30-60 m band 0.06 short of KITTI's hole share; docs/experiments.md)
-        replace(MIXED, name="0.6.0's holes (--cell-holes 0.833)",
-                generator=tuple(scaled_cell_holes(1 / 1.2).items())),
+        replace(MIXED, name="fitted maps (default)"),
+        replace(MIXED, name="paper maps (--maps paper)", generator=(("maps", "paper"),)),
     ],
     # What each of 0.7.0's motion stages does, switched off alone (each switch changes only its own feature):
     # speeds matched to the real windows', pull-away futures of standing vehicles
@@ -561,7 +554,7 @@ def _results_files(out: Path) -> list[tuple[Path, dict]]:
 # spread"): real-only for the data families, the full/default setting for the ablations and generator variants.
 REFERENCE = {"main": "real", "mixing": "real", "map": "real", "losses": "multimodality", "ablations": "full model",
              "clusters": "C=40", "futures": "forks where they leave the path (default since 0.9.0)",
-             "maps": "paper lanes (default)", "motion": "default"}
+             "maps": "fitted maps (default)", "motion": "default"}
 
 
 def paired(rows: list[dict], ref: list[dict]) -> tuple[str, str]:

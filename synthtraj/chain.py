@@ -30,10 +30,11 @@ import numpy as np
 from sklearn.cluster import KMeans
 
 from synthtraj import __version__
-from synthtraj.errors import ChainError
+from synthtraj.errors import ChainError, SynthtrajError
 from synthtraj.files import atomic_write
 from synthtraj.geometry import FUTURE_LEN, PAST_LEN, from_offsets, wrap_degrees
 from synthtraj.limits import CLUSTERS, MAX_CLUSTERS, SEED32_MAX
+from synthtraj.mapfit import NO_MAPS, MapStats
 from synthtraj.safety import loads_json
 from synthtraj.settings import check, setting
 
@@ -310,6 +311,7 @@ class MarkovChain:
         meta: dict,
         noise: TrackerNoise,
         speeds: np.ndarray,
+        maps: MapStats | None = None,
     ) -> None:
         self.config = config
         self.centroids = centroids  # (C, 2) float64 [rho m, theta deg]
@@ -321,7 +323,16 @@ class MarkovChain:
         self.meta = meta  # provenance: sources, counts, package version
         self.noise = noise  # what real tracks do around their smoothed path (tracker_noise)
         self.window_speeds = speeds  # (W,) float32 mean step length (m/step) of each real window (window_speeds)
+        # map statistics fitted from the real maps the tracks come with (synthtraj.mapfit); None: fitted without
+        # maps (a tracks table), the generator draws the paper's maps
+        self.maps = maps
         self.sha256 = self._digest()
+
+    def with_maps(self, maps: MapStats | None) -> MarkovChain:
+        """This chain carrying `maps` (fit-chain adds them where the tracks come with maps)."""
+        meta = dict(self.meta, maps=maps.source if maps is not None else None)
+        return MarkovChain(self.config, self.centroids, self.members, self.member_start, self.tables,
+                           self.unigram, self.initial, meta, self.noise, self.window_speeds, maps)
 
     # ---------------------------------------------------------------- fit
     @classmethod
@@ -526,6 +537,8 @@ class MarkovChain:
         arrays["noise_starts"] = self.noise.starts.astype(np.int32)
         arrays["noise_speed"] = self.noise.speed.astype(np.float32)
         arrays["noise_window"] = np.int64(self.noise.window)
+        if self.maps is not None:  # optional keys: absent from chains fitted without maps
+            arrays |= self.maps.to_arrays()
         return arrays
 
     def _digest(self) -> str:
@@ -593,8 +606,13 @@ class MarkovChain:
             initial = data["initial"].astype(np.int64)
             if initial.shape != (len(tables[-1].codes),) or (initial < 0).any():
                 raise ChainError(f"{path}: corrupt chain file (initial weights do not match the states)")
+            try:
+                maps = MapStats.from_arrays(data, meta.get("maps") or "")
+            except SynthtrajError as e:
+                raise ChainError(str(e)) from None
             chain = cls(config, centroids, members, member_start, tables, unigram, initial,
-                        {k: v for k, v in meta.items() if k != "sha256"}, _checked_noise(data), _checked_speeds(data))
+                        {k: v for k, v in meta.items() if k != "sha256"}, _checked_noise(data), _checked_speeds(data),
+                        maps)
         except ChainError as e:
             msg = str(e)
             raise ChainError(msg if msg.startswith(f"{path}:") else f"{path}: corrupt chain file ({msg})") from None
@@ -626,6 +644,7 @@ class MarkovChain:
             "nonzero_transitions": nonzero,
             "dead_end_states": self.meta.get("dead_end_states"),  # seen only at a track's end: back off
             "noise_windows": len(self.noise.starts),  # real windows of tracker noise
+            "maps": self.maps.summary() if self.maps is not None else NO_MAPS,
             "seed": self.config.seed,
             **self.meta.get("provenance", {}),
             "sources": self.meta.get("sources", {}),

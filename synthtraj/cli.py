@@ -102,6 +102,7 @@ def fit_chain(ctx: click.Context, path: Path, output: Path, split: str | None, c
     """
     from synthtraj.chain import MarkovChain
     from synthtraj.datasets import Filters, fit_tracks
+    from synthtraj.mapfit import fit_path_maps
 
     config = resolve(ctx, {"chain": ChainConfig()}, {"chain": FIT_CHAIN_FLAGS}, CHAIN_PRESETS)["chain"]
     if ctx.params["print_config"]:
@@ -114,6 +115,7 @@ def fit_chain(ctx: click.Context, path: Path, output: Path, split: str | None, c
                                                                        focal_only), hz,
                                              time_unit=time_unit, xy_unit=xy_unit)
     chain = MarkovChain.fit(tracks, config, sources, provenance)
+    chain = chain.with_maps(fit_path_maps(path, fmt, split or "train"))  # where the tracks come with maps
     chain.save(output)
     _print_summary(chain.summary())
     click.echo(f"{'time:':<22}{time.perf_counter() - t0:.1f} s")
@@ -250,7 +252,7 @@ class _Progress:
 
 
 GENERATE_PRESETS = {"paper": {"generator": __import__("synthtraj.samples", fromlist=["PAPER"]).PAPER}}
-_PAPER_MAP = ("lane_width", "two_lane_prob", "sidewalk_max")  # the paper's map parameters, then its ablations
+_PAPER_MAP = ("maps", "lane_width", "two_lane_prob", "sidewalk_max")  # the paper's map parameters, then its ablations
 
 
 @cli.command("generate")
@@ -290,6 +292,10 @@ def generate(ctx: click.Context, output: Path | None, resume: bool, overwrite: b
     check_outputs([run.chain], folders={"-o/--output": output})
     n_workers = _workers(run.workers)
     chain = MarkovChain.load(Path(run.chain)) if run.chain is not None else default_chain()
+    if config.maps == "fitted" and chain.maps is None:
+        from synthtraj.mapfit import NO_MAPS
+
+        click.echo(f"note: the chain has {NO_MAPS}", err=True)
     engines.check(run.engine, run.address)
     progress = _Progress(run.n, "generate")
     manifest = engines.generate(output, run.n, config, chain, seed=run.seed, shard_size=run.shard_size,

@@ -5,7 +5,8 @@ A map is planned as strokes (polylines in pixels grouped by thickness and label)
 A road's sidewalk width changes from one stretch to the next (0..sidewalk_max), which gives irregular
 borders. LiDAR-like noise (`apply_holes`) turns road and sidewalk pixels to background as KITTI's LiDAR maps
 lose them: single pixels, most on the sidewalks that border the drivable area, and 1, 2 and 4 m cells, a
-little more far from the centre.
+little more far from the centre. Fitted maps (synthtraj.mapfit) cut a drawn map to a real map's reach around
+the path (`reach_mask`) and place the holes by distance from the path (`hole_profile`, `spare_holes`).
 
 Pixel convention (DESIGN.md): canonical point (x, y) metres falls at row 180 + 2y, column 180 + 2x; a cv2
 point is (column, row). Labels: 0 background, 1 road, 2 sidewalk.
@@ -21,6 +22,7 @@ import numpy as np
 
 from synthtraj.errors import SynthtrajError
 from synthtraj.geometry import MAP_RES, MAP_SIZE
+from synthtraj.mapfit import HOLE_BANDS
 
 BACKGROUND, ROAD, SIDEWALK = 0, 1, 2
 SHIFT = 2  # cv2 fractional bits: points are drawn with 1/4 pixel precision
@@ -118,10 +120,11 @@ def plan_roads(roads: np.ndarray, counts: np.ndarray, widths: np.ndarray, sidewa
 
 
 def plan_maps(roads: np.ndarray, counts: np.ndarray, widths: np.ndarray, owner: np.ndarray, levels: np.ndarray,
-              n_maps: int, sidewalk_max: float, piece: float) -> list[MapPlan]:
+              n_maps: int, sidewalk_max: float | np.ndarray, piece: float) -> list[MapPlan]:
     """Plan the roads of several maps at once: roads (R, K, 2) canonical metres, SPACING apart, padded after
     counts (R,); widths (R,) metres; owner (R,) the map of each road (0..n_maps-1); levels (R, P) sidewalk
-    levels 0..SIDEWALK_LEVELS-1 of each road's stretches (stretch p uses column p mod P).
+    levels 0..SIDEWALK_LEVELS-1 of each road's stretches (stretch p uses column p mod P); sidewalk_max metres,
+    one for every map or one per map (n_maps,).
 
     Sidewalk width is constant on stretches of `piece` metres and takes one of SIDEWALK_LEVELS values in
     0..sidewalk_max on each stretch (irregular borders); stretches share end points, so there are no gaps.
@@ -133,7 +136,8 @@ def plan_maps(roads: np.ndarray, counts: np.ndarray, widths: np.ndarray, owner: 
     px = to_pixels(roads)  # (R, K, 2)
     road_px = np.maximum(np.rint(np.asarray(widths, dtype=np.float64) / MAP_RES).astype(np.int64), 1)
     _group(plans, ROAD, owner, road_px, px)
-    if sidewalk_max <= 0:
+    side_max = np.broadcast_to(np.asarray(sidewalk_max, np.float64), (n_maps,))
+    if not (side_max > 0).any():
         return plans
     k = roads.shape[1]
     step = max(round(piece / SPACING), 1)  # segments per stretch
@@ -147,7 +151,7 @@ def plan_maps(roads: np.ndarray, counts: np.ndarray, widths: np.ndarray, owner: 
     level = levels[:, np.arange(n_pieces) % levels.shape[1]]
     keep = (level > 0) & inside & (first[None, :] < counts[:, None] - 1)
     rr, pp = np.nonzero(keep)
-    step_px = sidewalk_max / MAP_RES / (SIDEWALK_LEVELS - 1)
+    step_px = side_max[owner[rr]] / MAP_RES / (SIDEWALK_LEVELS - 1)
     thick = road_px[rr] + 2 * np.rint(level[rr, pp] * step_px).astype(np.int64)
     _group(plans, SIDEWALK, owner[rr], thick, px[rr[:, None], idx[pp]])
     return plans
@@ -215,13 +219,15 @@ CELL_MARGIN = 16  # px a cell mask is larger than the map: 17 x 17 windows of ea
 
 
 @functools.lru_cache(maxsize=2)
-def noise_texture(seed: int, holes: Holes) -> tuple[np.ndarray, np.ndarray]:
+def noise_texture(seed: int, holes: Holes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """What the noise of run `seed` draws from, once per process: a pixel-hole texture (TEXTURE, TEXTURE)
-    uint8 (a map uses a window at its own offset; see `pixel_keep`) and CELL_MASKS cell masks (M, 376, 376)
-    uint8 (`cell_masks`; a map uses a 360 px window)."""
+    uint8 (a map uses a window at its own offset; see `pixel_keep`), CELL_MASKS cell masks (M, 376, 376)
+    uint8 (`cell_masks`; a map uses a 360 px window) and a texture of random bytes (TEXTURE, TEXTURE) that
+    fitted maps thin their holes with (`hole_spare`; drawn last, so the others are as without it)."""
     rng = np.random.default_rng([seed, 0x4015E])
     pixels = pixel_keep(rng.integers(0, 256, (TEXTURE, TEXTURE), dtype=np.uint8), holes)
-    return pixels, cell_masks(rng, holes, CELL_MASKS, MAP_SIZE + CELL_MARGIN)
+    masks = cell_masks(rng, holes, CELL_MASKS, MAP_SIZE + CELL_MARGIN)
+    return pixels, masks, rng.integers(0, 256, (TEXTURE, TEXTURE), dtype=np.uint8)
 
 
 def pixel_keep(u: np.ndarray, holes: Holes) -> np.ndarray:
@@ -254,6 +260,64 @@ def apply_holes(canvas: np.ndarray, pixels: np.ndarray, cells: np.ndarray) -> No
     `pixel_keep`), and the cell holes of `cells` (360, 360) uint8 (0 = hole, 255 = kept): two ANDs."""
     np.bitwise_and(canvas, pixels, out=canvas)
     np.bitwise_and(canvas, cells, out=canvas)
+
+
+def hole_profile(holes: Holes, shares: np.ndarray, headroom: float = 1.0) -> tuple[Holes, np.ndarray]:
+    """Holes placed by distance from the vehicle's path as the real maps have them (mapfit.MapStats.holes: the
+    hole share per mapfit.HOLE_BANDS band, (B,)). The road-pixel and cell probabilities are scaled by one
+    factor so that a road pixel is a hole with the largest band's share (no radial growth: the distance from
+    the path replaces it); a lookup (HOLE_LUT,) uint8 per 1/4 m of that distance keeps a hole where a random
+    byte is below it (the band's share / the largest). `headroom` >= 1 raises the largest share by that factor
+    (capped at 0.9), so that a map with more holes than the mean (`spare_holes`' scale) can have them.
+    Returns the scaled Holes and the lookup."""
+    top = float(np.clip(shares.max() * headroom, 1e-6, 0.9))
+    probs = np.array([holes.road, holes.cell2, holes.cell4, holes.cell8])
+    lo, hi = 0.0, 1.0 / max(probs.max(), 1e-9)
+    for _ in range(40):  # bisection: 1 - prod(1 - k p) = top, increasing in k
+        k = (lo + hi) / 2
+        lo, hi = (k, hi) if 1 - np.prod(1 - k * probs) < top else (lo, k)
+    p = np.minimum(lo * probs, 1.0)
+    scaled = Holes(holes.sidewalk, *map(float, p), 0.0)
+    band = np.searchsorted(np.asarray(HOLE_BANDS), np.arange(HOLE_LUT) / 4.0, side="right") - 1
+    return scaled, np.rint(255 * np.minimum(shares[band] / top, 1.0)).astype(np.uint8)
+
+
+HOLE_BLOCK = 8  # px (4 m): fitted maps keep or drop the holes of a block together (real holes come in clumps)
+HOLE_LUT = 4 * int(HOLE_BANDS[-1]) + 1  # entries of hole_profile's lookup: 1/4 m steps up to the last band
+
+
+def spare_holes(pixels: np.ndarray, cells: np.ndarray, spare: np.ndarray, lut: np.ndarray,
+                dist: np.ndarray, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """The pixel and cell masks (360, 360) uint8 of `apply_holes` with the holes that `hole_profile`'s lookup
+    `lut` drops, by each pixel's distance `dist` (360, 360) metres from the path, turned back to kept: a hole
+    stays where the random byte `spare` (360, 360) uint8 is below lut[distance] x `scale` (this map's hole
+    share relative to the mean map's); `dist` may be mapfit's coarse grid, repeated to the pixels. Sidewalk
+    pixel holes stay."""
+    idx = _to_map(np.minimum(dist * 4, len(lut) - 1).astype(np.uint8))
+    spare = _to_map(np.ascontiguousarray(spare[::HOLE_BLOCK, ::HOLE_BLOCK]))  # one byte per block: holes in clumps
+    table = np.minimum(np.rint(lut * scale), 255).astype(np.uint8) if scale != 1.0 else lut
+    spared = (spare >= table[idx]).view(np.uint8) * np.uint8(255)
+    return pixels | (spared & np.uint8(1)), cells | spared
+
+
+def _to_map(grid: np.ndarray) -> np.ndarray:
+    """A uint8 grid (k, k) repeated to the map's pixels (360, 360) (nearest neighbour); a map-sized one as it is."""
+    if grid.shape[0] == MAP_SIZE:
+        return grid
+    return cv2.resize(grid, (MAP_SIZE, MAP_SIZE), interpolation=cv2.INTER_NEAREST)
+
+
+def reach_mask(canvas: np.ndarray, dist: np.ndarray, arc: np.ndarray, reach: np.ndarray,
+               paths: list[np.ndarray], radius: float) -> None:
+    """Show only what a real map of the vehicle's surroundings shows (mapfit), in place: road and sidewalk
+    pixels of canvas (360, 360) stay within reach[3] metres of the path line (`dist`) and between reach[1]
+    metres behind and reach[2] ahead along it (`arc`; both (360, 360) or mapfit's coarse grids), and within `radius` metres of the trajectories `paths`
+    (each (k, 2) canonical metres: the past and every future stay on their road)."""
+    keep = _to_map(((dist <= reach[3]) & (arc >= -reach[1]) & (arc <= reach[2])).view(np.uint8))
+    px = max(round(2 * radius / MAP_RES), 1)
+    pts = [to_pixels(np.asarray(p, np.float64)) for p in paths]
+    cv2.polylines(keep, pts, False, 1, px, cv2.LINE_8, SHIFT)
+    np.multiply(canvas, keep, out=canvas)
 
 
 def lidar_noise(canvas: np.ndarray, rng: np.random.Generator, holes: Holes | None = None) -> None:

@@ -17,9 +17,14 @@ The recipe (paper, DESIGN.md "Maps and samples"), one function per stage, called
 4. `unreachable_roads`: road fragments that touch no other road (checked on a coarse grid).
 5. `shift_offset`: the trajectory shifted across its road, biased to the driver's right (-x canonical, as
    measured on real KITTI samples): the map moves, the trajectory stays in the canonical frame.
-6. `rasterise`: roads and sidewalks planned as strokes and drawn (maps).
+6. `rasterise`: roads and sidewalks planned as strokes and drawn (maps). With fitted maps (the default,
+   --maps fitted; the chain's map statistics, synthtraj.mapfit) each map then shows only what a real map
+   around a vehicle shows (`show_reach`): the vehicle's road as wide, its sidewalks as wide, and the map
+   reaching as far behind, ahead and sideways of the path as in one real window drawn at random (stage
+   "maps"), so side roads are stubs and the map fades with distance; the roads under the past and every
+   future stay. --maps paper (or a chain fitted without maps): the paper's roads across the whole map.
 7. `noise_windows`: holes like those of KITTI's LiDAR maps (maps.apply_holes), applied to each map as it is
-   drawn.
+   drawn; with fitted maps placed by distance from the path as in the real maps (few under the path).
 8. `tracker_noise`: the residual sequence of a real window of the vehicle's speed regime (the chain's
    tracker-noise model, chain.tracker_noise) laid onto the smooth motion of the past and every future (the
    chain's splice smoothed as the real tracks were: bank.smooth_motion), the frame re-taken from the noisy
@@ -64,6 +69,7 @@ from synthtraj.chain import NOISE_STANDING, MarkovChain, TrackerNoise, held_head
 from synthtraj.errors import SynthtrajError
 from synthtraj.geometry import FUTURE_LEN, MAP_SIZE, PAST_LEN, canonical_angles
 from synthtraj.limits import MAX_BANK_SIZE
+from synthtraj.mapfit import line_fields, path_line
 from synthtraj.maps import (
     HALF,
     SIDEWALK_LEVELS,
@@ -73,9 +79,12 @@ from synthtraj.maps import (
     apply_holes,
     draw,
     group_rows,
+    hole_profile,
     noise_texture,
     plan_maps,
+    reach_mask,
     resample_rows,
+    spare_holes,
 )
 from synthtraj.sample import Sample
 from synthtraj.settings import check, setting
@@ -91,12 +100,14 @@ class GeneratorConfig:
     factor up to 5, up to 5 futures, every augmentation on); the others are ours, fitted to KITTI where the
     help says so."""
 
+    maps: str = setting(
+        "fitted", "fitted: maps like the real ones the chain was fitted with (its map statistics, "
+        "synthtraj.mapfit): the vehicle's road, sidewalks, side roads and the map's reach as in a real "
+        "window, holes by distance from the path; paper: the paper's one- or two-lane roads across the whole "
+        "map (also what a chain fitted without maps gives).", choices=("fitted", "paper"))
     lane_width: float = setting(6.0, "Metres per lane (paper: 6).", range="(0, 30]")
     two_lane_prob: float = setting(0.3, "Share of roads with two lanes, double width (paper: 'some').",
                                    range="[0, 1]")
-    lane_probs: tuple[float, ...] = setting(
-        (), "Probabilities of 1, 2, ... lanes of the vehicle's road, in place of two_lane_prob there "
-        "(KITTI_LANES: the road widths at the present of KITTI's maps); empty: two_lane_prob.", type=tuple)
     sidewalk_max: float = setting(
         1.5, "Widest sidewalk in metres (paper: 1.5); the width varies along each road.", range="[0, 10]")
     sidewalk_piece: float = setting(12.0, "Mean length in metres of a stretch of constant sidewalk width.",
@@ -160,21 +171,15 @@ class GeneratorConfig:
     def validate(self) -> None:
         """Raise SynthtrajError naming the setting (its flag where generate has one) for a bad value."""
         check(self, SynthtrajError, GENERATE_FLAGS)
-        if len(self.lane_probs) > MAX_LANES or not all(0 <= p <= 1 for p in self.lane_probs) or (
-                self.lane_probs and abs(sum(self.lane_probs) - 1) >= 1e-6):  # NaN fails too
-            raise SynthtrajError(f"lane_probs: at most {MAX_LANES} probabilities in 0..1 that sum to 1, got "
-                                 f"{list(self.lane_probs)}")
         if self.turn_min > self.turn_max:
             raise SynthtrajError("turn_min..turn_max must lie in 0..180 degrees")
 
     def to_dict(self) -> dict:
-        """The run's settings as written into its shards; lane_probs only where set (as before it existed)."""
+        """The run's settings as written into its shards; maps only where fitted (as before it existed)."""
         d = asdict(self)
         d["fork_fallback"] = True  # recorded as before its setting was deleted: the shards' bytes stay
-        if not self.lane_probs:
-            del d["lane_probs"]
-        else:
-            d["lane_probs"] = list(self.lane_probs)
+        if self.maps == "paper":
+            del d["maps"]
         return d
 
     @property
@@ -183,18 +188,15 @@ class GeneratorConfig:
                      self.hole_growth)
 
 
-MAX_LANES = 16  # longest lane_probs
 # The seed paper's recipe as its text gives it (generate --preset paper): extra futures that continue the
 # chain from a point of the future with other transitions, and neither speed matching nor pull-away; its
-# lane, sidewalk, branching and future counts are the defaults already
-PAPER = {"fork_share": 0.0, "match_speeds": False, "pull_away": False}
+# roads across the whole map; its lane, sidewalk, branching and future counts are the defaults already
+PAPER = {"fork_share": 0.0, "match_speeds": False, "pull_away": False, "maps": "paper"}
 # the settings `synthtraj generate` has a flag for (their errors name the flag; the others live in --config)
-GENERATE_FLAGS = ("lane_width", "two_lane_prob", "sidewalk_max", "branching", "max_futures", "unreachable",
-                  "lidar_noise", "shift")
-# Lane counts 1..8 of the vehicle's road (6 m lanes) matching the road width at the present of KITTI train's
-# maps (compare's road_width, clean protocol, 7965 windows whose present is on the road; width w ->
-# round((w - 0.5) / 6) lanes, clipped to 1..8)
-KITTI_LANES = (0.11, 0.23, 0.15, 0.16, 0.12, 0.08, 0.04, 0.11)
+GENERATE_FLAGS = ("maps", "lane_width", "two_lane_prob", "sidewalk_max", "branching", "max_futures",
+                  "unreachable", "lidar_noise", "shift")
+HOLE_HEADROOM = 2.5  # fitted maps' holes can reach this many times the mean real map's (capped at 0.9 a pixel)
+SIDEWALK_FIT_MAX = 6.0  # m: widest sidewalk of fitted maps (the real ratio of sidewalk to road, at its p99)
 # 0.5.0-0.8.0's default futures, the chain's continuations only (mostly other speeds on the same road): with no
 # fork, lateral_accel changes nothing, so this alone gives 0.8.0's samples (and the paper's mechanism)
 CONTINUATIONS = {"fork_share": 0.0}
@@ -215,7 +217,8 @@ QUANTUM = 1 << 16  # synthetic positions are rounded to 1/65536 m: float32 low b
 
 # ------------------------------------------------------------------------------------------------- draws
 SAMPLE_KEY = (0x5A3B, 0x1E5D)  # appended to the seed with a stage number: one random stream per stage
-STAGES = {"road": 1, "futures": 2, "forks": 3, "unreachable": 4, "shift": 5, "noise": 6, "tracker_noise": 8}
+STAGES = {"road": 1, "futures": 2, "forks": 3, "unreachable": 4, "shift": 5, "noise": 6, "tracker_noise": 8,
+          "maps": 9}
 
 
 def _draws(seed: int, stage: int, indices: list[int], size: int) -> np.ndarray:
@@ -254,15 +257,6 @@ def _floor_int(u: np.ndarray, n) -> np.ndarray:
 def _lanes(config: GeneratorConfig, u: np.ndarray) -> np.ndarray:
     """Road widths (metres) from uniforms: one lane, or two with probability two_lane_prob."""
     return config.lane_width * np.where(u < config.two_lane_prob, 2, 1)
-
-
-def _vehicle_lanes(config: GeneratorConfig, u: np.ndarray) -> np.ndarray:
-    """The vehicle's road width (metres) from uniforms: `_lanes`, or with lane_probs 1 + the number of k >= 1
-    with u < P(more than k lanes)."""
-    if not config.lane_probs:
-        return _lanes(config, u)
-    more = np.cumsum(config.lane_probs[::-1])[::-1][1:]  # P(lanes > k), k = 1, 2, ...
-    return config.lane_width * (1 + (u[..., None] < more).sum(axis=-1))
 
 
 def _levels(raw: np.ndarray, roads: int) -> np.ndarray:
@@ -346,7 +340,7 @@ def vehicle_road(config: GeneratorConfig, bank: TrajectoryBank, d: dict, speeds:
     polyline = _with_ends(road, out_s, out_e, True, True)
     past = road[rows[:, None], pre[:, None] + np.arange(PAST_LEN)]
     future = road[rows[:, None], p0[:, None] + 1 + np.arange(FUTURE_LEN)]
-    return Vehicle(road, polyline, span, p0, speed, heading, _vehicle_lanes(config, d["lanes"][:, 0]),
+    return Vehicle(road, polyline, span, p0, speed, heading, _lanes(config, d["lanes"][:, 0]),
                    _levels(d["bytes"], 1)[:, 0], past, future,
                    ids[rows[:, None], pre[:, None] + np.arange(SEGMENT - 1)])
 
@@ -583,9 +577,11 @@ def tracker_noise(noise: TrackerNoise, past: np.ndarray, futures: np.ndarray, ke
     return out[f == 0, :PAST_LEN], noisy
 
 
-def rasterise(config: GeneratorConfig, vehicle: Vehicle, roads: Roads, offset: np.ndarray) -> list[MapPlan]:
+def rasterise(config: GeneratorConfig, vehicle: Vehicle, roads: Roads, offset: np.ndarray,
+              sidewalk_max: np.ndarray | None = None) -> list[MapPlan]:
     """Stage 6: every road moved by the shift (the map is centred on the shifted present), resampled within
-    reach of the map and planned as road and sidewalk strokes, one plan per sample."""
+    reach of the map and planned as road and sidewalk strokes, one plan per sample; sidewalks up to
+    config.sidewalk_max metres wide, or `sidewalk_max` (n,) metres per sample (fitted maps)."""
     n = len(offset)
     owner = np.concatenate([np.arange(n), *roads.owner])
     # every second chain point (<= 4 m apart, the resampling's spacing) and the ends: half the work
@@ -595,23 +591,64 @@ def rasterise(config: GeneratorConfig, vehicle: Vehicle, roads: Roads, offset: n
     kmax = max(main_r.shape[1], oth_r.shape[1])
     pts = np.concatenate([_pad_to(main_r, kmax), _pad_to(oth_r, kmax)])  # (R, K, 2)
     return plan_maps(pts, np.concatenate([main_n, oth_n]), np.concatenate([vehicle.width, *roads.width]), owner,
-                     np.concatenate([vehicle.levels, *roads.levels]), n, config.sidewalk_max, config.sidewalk_piece)
+                     np.concatenate([vehicle.levels, *roads.levels]), n,
+                     config.sidewalk_max if sidewalk_max is None else sidewalk_max, config.sidewalk_piece)
 
 
-def noise_windows(config: GeneratorConfig, seed: int, d: dict) -> Callable[[np.ndarray, int], None]:
+def noise_windows(config: GeneratorConfig, seed: int, d: dict, shares: np.ndarray | None = None,
+                  level: np.ndarray | None = None) -> Callable[[np.ndarray, int, np.ndarray | None], None]:
     """Stage 7: LiDAR-like holes (maps.apply_holes) for the drawn map of row r, in place: pixel draws from a
     window of the run's texture at the sample's own offset, cell holes from a window of one of the run's cell
-    masks. Returns noise(map, r), applied to each map as it is drawn (so it is still in the CPU's cache)."""
-    texture, masks = noise_texture(seed, config.holes)
+    masks. With `shares` (fitted maps: the real maps' hole share by distance from the path, mapfit) the
+    holes are placed by each pixel's distance from the path line (maps.hole_profile), and `level` (n,) scales
+    them per map (the drawn real window's hole share relative to the mean). Returns noise(map, r, dist),
+    applied to each map as it is drawn (so it is still in the CPU's cache)."""
+    headroom = 1.0 if level is None else HOLE_HEADROOM
+    holes, lut = (config.holes, None) if shares is None else hole_profile(config.holes, shares, headroom)
+    texture, masks, spare = noise_texture(seed, holes)
     at = _floor_int(d["at"], TEXTURE - MAP_SIZE).tolist()  # (n, 2) window corners in the texture
     span = masks.shape[1] - MAP_SIZE + 1  # window offsets in a cell mask
     cell_at = _floor_int(d["mask"], [len(masks), span, span]).tolist()  # (n, 3): mask, row, column
 
-    def noise(m: np.ndarray, r: int) -> None:
+    def noise(m: np.ndarray, r: int, dist: np.ndarray | None = None) -> None:
         (y, x), (k, dy, dx) = at[r], cell_at[r]
-        apply_holes(m, texture[y : y + MAP_SIZE, x : x + MAP_SIZE], masks[k, dy : dy + MAP_SIZE, dx : dx + MAP_SIZE])
+        pixels = texture[y : y + MAP_SIZE, x : x + MAP_SIZE]
+        cells = masks[k, dy : dy + MAP_SIZE, dx : dx + MAP_SIZE]
+        if lut is not None and dist is not None:
+            scale = 1.0 if level is None else level[r]  # the lookup's largest share has the headroom
+            pixels, cells = spare_holes(pixels, cells, spare[y : y + MAP_SIZE, x : x + MAP_SIZE], lut, dist, scale)
+        apply_holes(m, pixels, cells)
 
     return noise
+
+
+def map_reach(config: GeneratorConfig, chain: MarkovChain, d: dict) -> np.ndarray | None:
+    """Fitted maps: (n, 4) metres [road width, reach behind, ahead, sideways] of one real window per sample
+    (the chain's map statistics, drawn uniformly); None for the paper's maps or a chain without them."""
+    stats = chain.maps if config.maps == "fitted" else None
+    if stats is None:
+        return None
+    return stats.windows[_floor_int(d["window"][:, 0], len(stats.windows))].astype(np.float64)
+
+
+def fitted_sidewalks(config: GeneratorConfig, reach: np.ndarray) -> np.ndarray:
+    """Fitted maps: (n,) metres, the widest sidewalk of each sample's roads, so that their mean visible width
+    (the levels' mean half of it, less the pixel holes) is the real window's sidewalk width reach[:, 4]; the
+    same with --no-lidar-noise (the switch changes only the holes)."""
+    seen = 0.5 * (1 - config.hole_sidewalk)
+    return np.minimum(reach[:, 4] / seen, SIDEWALK_FIT_MAX)
+
+
+def show_reach(config: GeneratorConfig, canvas: np.ndarray, reach: np.ndarray, past: np.ndarray,
+               futures: np.ndarray) -> np.ndarray:
+    """Fitted maps: cut canvas (360, 360) to what a real map shows around the path line of past (20, 2) and
+    the own future futures[0] (maps.reach_mask with reach (4,)); the past and every future (F, 40, 2) keep
+    their road (a lane and a sidewalk to each side). Returns the distance from the path line (mapfit's coarse
+    grid, metres), by which the noise places its holes."""
+    dist, arc = line_fields(*path_line(past, futures[0]), coarse=True)
+    radius = max(reach[0], config.lane_width) / 2 + config.sidewalk_max
+    reach_mask(canvas, dist, arc, reach, [past, *futures], radius)
+    return dist
 
 
 def _draw_mask(taken: np.ndarray, pts: np.ndarray, owner: np.ndarray, width: np.ndarray) -> None:
@@ -656,13 +693,9 @@ def stage_draws(config: GeneratorConfig, seed: int, indices: list[int]) -> dict[
     if config.lidar_noise:
         spec["noise"] = ({"at": 2, "mask": 3}, 0)
     spec["tracker_noise"] = ({"window": 1, "mirror": 1}, 0)
+    if config.maps == "fitted":
+        spec["maps"] = ({"window": 1}, 0)
     return {stage: _stream(seed, stage, indices, fields, n_bytes) for stage, (fields, n_bytes) in spec.items()}
-
-
-def scaled_cell_holes(scale: float) -> dict[str, float]:
-    """GeneratorConfig fields of the three cell-hole probabilities times `scale` (generate --cell-holes; 1.3 with
-    --lanes kitti keeps KITTI's hole shares on its wider roads: data/README.md "Road widths")."""
-    return {f: round(getattr(GeneratorConfig, f) * scale, 6) for f in ("hole_cell2", "hole_cell4", "hole_cell8")}
 
 
 def check_chain(config: GeneratorConfig, chain: MarkovChain) -> None:
@@ -692,6 +725,9 @@ def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
     roads = Roads([], [], [], [])
     check_chain(config, chain)
     vehicle = vehicle_road(config, bank, d["road"], chain.window_speeds if config.match_speeds else None)
+    reach = map_reach(config, chain, d["maps"]) if "maps" in d else None
+    if reach is not None:  # the vehicle's road as wide as the real window's
+        vehicle.width = np.maximum(reach[:, 0], 1.0)
     want = 1 + _floor_int(d["futures"]["want"][:, 0], config.max_futures)  # futures, uniform in 1..max
     low = np.minimum(want, config.branching)  # b: b - 1 intersections, room for the wanted futures if it can
     branching = low + _floor_int(d["forks"]["branching"][:, 0], config.branching - low + 1)
@@ -700,15 +736,19 @@ def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
     n_unreach = (unreachable_roads(config, bank, vehicle, roads, d["unreachable"]) if config.unreachable
                  else np.zeros(n, np.int64))
     offset = shift_offset(config, vehicle, d["shift"]) if config.shift else np.zeros((n, 2))
-    plans = rasterise(config, vehicle, roads, offset)
-    noise = noise_windows(config, seed, d["noise"]) if config.lidar_noise else None
+    plans = rasterise(config, vehicle, roads, offset, None if reach is None else fitted_sidewalks(config, reach))
+    shares = None if reach is None else chain.maps.holes.astype(np.float64)
+    level = None if reach is None else reach[:, 5].tolist()
+    noise = noise_windows(config, seed, d["noise"], shares, level) if config.lidar_noise else None
+    own_past, own_fut = vehicle.past, futures  # smooth: the reach is cut around the road's own path
     past, futures = tracker_noise(chain.noise, vehicle.past, futures, kept, d["tracker_noise"])
     q_past, q_fut = _quantize(past), _quantize(futures)
     tags = zip(branching.tolist(), n_unreach.tolist(), np.rint(vehicle.width / config.lane_width).astype(int).tolist())
     for r, (index, (b, m, k)) in enumerate(zip(indices, tags)):
         canvas = draw(plans[r])
+        dist = None if reach is None else show_reach(config, canvas, reach[r], own_past[r], own_fut[r][kept[r]])
         if noise is not None:
-            noise(canvas, r)
+            noise(canvas, r, dist)
         yield (Sample(index=index, source="synthetic", map=canvas, past=q_past[r], futures=q_fut[r][kept[r]],
                       tags={"branches": str(b), "unreachable": str(m), "lanes": str(k)}), plans[r])
 

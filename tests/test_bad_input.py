@@ -542,6 +542,7 @@ GEN_BAD = {"--n": ["0", "-5", "2.5", "x"], "--branching": ["0", "21", "100000", 
            "--seed": ["-1", str(2**63), str(2**64), "x"], "--shard-size": ["0", "-1", "x"],
            "--workers": ["0", "-1", "many", "257", "1.5"],
            "--two-lane-prob": ["1.5", "-0.1", "nan", "inf"],
+           "--maps": ["kitti", "", "x"],
            "--lane-width": ["0", "-1", "inf", "nan", "1e300", "31", "-inf"],
            "--sidewalk-max": ["-1", "inf", "nan", "11", "1e300"],
            "--engine": ["bogus"], "--preset": ["bogus"]}

@@ -79,6 +79,9 @@ def test_fit_chain_needs_no_maps(tmp_path):
     res = run("fit-chain", root, "-o", tmp_path / "c.npz", "--clusters", "4", "--classes", "Car")
     assert res.exit_code == 0, res.output
     assert "tracks:               32" in res.output
+    assert "maps:                 no map statistics" in res.output  # one line: the paper's maps
+    res = run("inspect", tmp_path / "c.npz")
+    assert res.exit_code == 0 and "maps:                 no map statistics" in res.output
 
 
 def test_help_explains_units():

@@ -44,6 +44,7 @@ def assert_user_error(res, *words: str) -> None:
         (["--workers", "0"], ["--workers"]),
         (["--workers", "many"], ["--workers"]),
         (["--two-lane-prob", "1.5"], ["--two-lane-prob"]),
+        (["--maps", "kitti"], ["--maps"]),
         (["--resume", "--overwrite"], ["--resume", "--overwrite"]),
     ],
 )
@@ -148,30 +149,11 @@ def test_workers_one_and_two_identical(tmp_path):
     assert listing(a) == listing(b)
 
 
-def test_cell_holes_scale_the_cell_probabilities_like_the_experiments(tmp_path):
-    """scaled_cell_holes(1.3) scales the default cell holes (0.096, 0.084, 0.132) by 1.3; a --config with those
-    and KITTI's lanes writes those samples, with more holes than the lanes alone; 1.0 is the default config
-    itself; 1.3 / 1.2 gives predictor.experiments' KITTI_MAPS holes (0.6.0's x 1.3)."""
-    from dataclasses import replace
-
-    from synthtraj.chain import default_chain
-    from synthtraj.samples import KITTI_LANES, GeneratorConfig, generate_sample, scaled_cell_holes
-    from synthtraj.shards import ShardReader
-
-    assert scaled_cell_holes(1.3 / 1.2) == {"hole_cell2": 0.104, "hole_cell4": 0.091, "hole_cell8": 0.143}
-    assert scaled_cell_holes(1.3) == {"hole_cell2": 0.1248, "hole_cell4": 0.1092, "hole_cell8": 0.1716}
-    assert GeneratorConfig(**scaled_cell_holes(1.0)) == GeneratorConfig()
-    out, plain = tmp_path / "holes", tmp_path / "plain"
-    lanes, holes = tmp_path / "lanes.toml", tmp_path / "holes.toml"
-    lanes.write_text(f"[generator]\nlane_probs = {list(KITTI_LANES)}\n")
-    holes.write_text(lanes.read_text() + "".join(f"{k} = {v}\n" for k, v in scaled_cell_holes(1.3).items()))
-    assert run("generate", "-o", out, "--n", "6", *FAST, "--config", holes).exit_code == 0
-    assert run("generate", "-o", plain, "--n", "6", *FAST, "--config", lanes).exit_code == 0
-    cfg = replace(GeneratorConfig(), lane_probs=KITTI_LANES, hole_cell2=0.1248, hole_cell4=0.1092, hole_cell8=0.1716)
-    got, base = list(ShardReader(out)), list(ShardReader(plain))
-    for i, s in enumerate(got):
-        assert np.array_equal(s.map, generate_sample(cfg, default_chain(), 0, i).map)
-    assert sum(int((s.map == 0).sum()) for s in got) > sum(int((s.map == 0).sum()) for s in base)
+def test_removed_map_flags_are_gone():
+    """--lanes and --cell-holes are replaced by the fitted maps (--maps): click refuses them, naming them."""
+    for flag in ("--lanes", "--cell-holes"):
+        r = run("generate", "-o", "x", flag, "1")
+        assert r.exit_code == 2 and flag in r.output
 
 
 def test_bank_size_is_the_generators_and_recorded(tmp_path):

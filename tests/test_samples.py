@@ -91,7 +91,7 @@ def test_right_hand_shift_like_kitti(chain):
 
 
 def test_augmentation_switches(chain):
-    plain = replace(SMALL, lidar_noise=False, unreachable=False, max_futures=1)
+    plain = replace(SMALL, lidar_noise=False, unreachable=False, max_futures=1, maps="paper")  # the plan, drawn
     for i in range(15):
         s, plan = build_sample(plain, chain, 0, i)
         np.testing.assert_array_equal(s.map, draw(plan))
@@ -117,29 +117,9 @@ def test_sample_depends_only_on_seed_and_index(chain):
 
 def test_config_validation():
     for bad in [{"branching": 0}, {"max_futures": 0}, {"max_futures": 6}, {"lane_width": 0},
-                {"two_lane_prob": 1.5}, {"sidewalk_max": -1}, {"lane_probs": (0.5, 0.4)},
-                {"lane_probs": (1.5, -0.5)}, {"lane_probs": (1 / 17,) * 17}]:
+                {"two_lane_prob": 1.5}, {"sidewalk_max": -1}, {"maps": "kitti"}]:
         with pytest.raises(SynthtrajError):
             replace(GeneratorConfig(), **bad).validate()
-
-
-def test_vehicle_lanes_follow_lane_probs(chain):
-    """--lanes: the vehicle's road takes 1..k lanes with the given probabilities (its width at the present
-    grows with them), the other roads keep the paper's one or two; unset, the config writes no lane_probs
-    (0.5.0's metadata, so those runs resume alike)."""
-    from synthtraj.samples import KITTI_LANES, _lanes, _vehicle_lanes
-
-    u = np.random.default_rng(0).random(200_000)
-    cfg = replace(SMALL, lane_probs=(0.2, 0.0, 0.5, 0.3))
-    lanes = _vehicle_lanes(cfg, u) / cfg.lane_width
-    shares = np.bincount(lanes.astype(int), minlength=5)[1:] / len(u)
-    np.testing.assert_allclose(shares, [0.2, 0, 0.5, 0.3], atol=0.005)
-    assert set(np.unique(_lanes(cfg, u) / cfg.lane_width)) == {1, 2}
-    np.testing.assert_array_equal(_vehicle_lanes(SMALL, u), _lanes(SMALL, u))
-    assert "lane_probs" not in SMALL.to_dict() and cfg.to_dict()["lane_probs"] == [0.2, 0.0, 0.5, 0.3]
-    assert abs(sum(KITTI_LANES) - 1) < 1e-9
-    tags = [generate_sample(replace(SMALL, lane_probs=(0, 0, 0, 1)), chain, 0, i).tags["lanes"] for i in range(5)]
-    assert tags == ["4"] * 5
 
 
 def listing(d):
@@ -306,27 +286,36 @@ def test_branching_one_is_a_road_without_intersections(chain):
         assert sum(len(a) for a in roads) == 1  # one road polyline: the vehicle's
 
 
-def test_paired_switches(chain):
-    """A switch changes only its own feature: every other draw of a sample stays the same."""
+@pytest.mark.parametrize("maps", ["fitted", "paper"])
+def test_paired_switches(chain, maps):
+    """A switch changes only its own feature: every other draw of a sample stays the same, with fitted maps
+    (the real window a map's reach is drawn from stays too) and with the paper's."""
     from synthtraj.maps import ROAD
 
-    def built(cfg, i):
-        return build_sample(cfg, chain, 9, i)
+    cfg = replace(SMALL, maps=maps)
+
+    def built(c, i):
+        return build_sample(c, chain, 9, i)
 
     for i in range(12):
-        s, plan = built(SMALL, i)
-        quiet, _quiet_plan = built(replace(SMALL, lidar_noise=False), i)  # same trajectories and noise-free map
+        s, plan = built(cfg, i)
+        quiet, quiet_plan = built(replace(cfg, lidar_noise=False), i)  # same trajectories and noise-free map
         np.testing.assert_array_equal(s.past, quiet.past)
         np.testing.assert_array_equal(s.futures, quiet.futures)
-        np.testing.assert_array_equal(draw(plan), quiet.map)
         assert s.tags == quiet.tags
-        alone, alone_plan = built(replace(SMALL, unreachable=False), i)  # same vehicle road and futures
+        if maps == "paper":
+            np.testing.assert_array_equal(draw(plan), quiet.map)
+        else:  # the same cut plan: the noise only turns pixels to background
+            np.testing.assert_array_equal(draw(plan), draw(quiet_plan))
+            assert ((s.map > 0) <= (quiet.map > 0)).all() and (s.map[s.map > 0] == quiet.map[s.map > 0]).all()
+        alone, alone_plan = built(replace(cfg, unreachable=False, lidar_noise=False), i)  # same road, futures
         np.testing.assert_array_equal(s.past, alone.past)
         np.testing.assert_array_equal(s.futures, alone.futures)
         full, part = draw(plan), draw(alone_plan)
         assert ((part == ROAD) <= (full > 0)).all()  # its roads are the full map's, less the unreachable ones
+        assert ((alone.map == ROAD) <= (quiet.map > 0)).all()  # and so is the shown map
         assert alone.tags["branches"] == s.tags["branches"] and alone.tags["unreachable"] == "0"
-        centred = built(replace(SMALL, shift=False), i)[0]  # the trajectory stays, the map moves
+        centred = built(replace(cfg, shift=False), i)[0]  # the trajectory stays, the map moves
         np.testing.assert_array_equal(s.past, centred.past)
         np.testing.assert_array_equal(s.futures, centred.futures)
         assert s.tags == centred.tags
