@@ -291,13 +291,12 @@ def spare_holes(pixels: np.ndarray, cells: np.ndarray, spare: np.ndarray, lut: n
     """The pixel and cell masks (360, 360) uint8 of `apply_holes` with the holes that `hole_profile`'s lookup
     `lut` drops, by each pixel's distance `dist` (360, 360) metres from the path, turned back to kept: a hole
     stays where the random byte `spare` (360, 360) uint8 is below lut[distance] x `scale` (this map's hole
-    share relative to the mean map's); `dist` may be mapfit's coarse grid, repeated to the pixels. Sidewalk
-    pixel holes stay."""
+    share relative to the mean map's); `dist` may be mapfit's coarse grid, repeated to the pixels."""
     idx = _to_map(np.minimum(dist * 4, len(lut) - 1).astype(np.uint8))
     spare = _to_map(np.ascontiguousarray(spare[::HOLE_BLOCK, ::HOLE_BLOCK]))  # one byte per block: holes in clumps
     table = np.minimum(np.rint(lut * scale), 255).astype(np.uint8) if scale != 1.0 else lut
     spared = (spare >= table[idx]).view(np.uint8) * np.uint8(255)
-    return pixels | (spared & np.uint8(1)), cells | spared
+    return pixels | (spared & np.uint8(3)), cells | spared
 
 
 def _to_map(grid: np.ndarray) -> np.ndarray:

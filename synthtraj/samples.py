@@ -740,13 +740,12 @@ def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
     shares = None if reach is None else chain.maps.holes.astype(np.float64)
     level = None if reach is None else reach[:, 5].tolist()
     noise = noise_windows(config, seed, d["noise"], shares, level) if config.lidar_noise else None
-    own_past, own_fut = vehicle.past, futures  # smooth: the reach is cut around the road's own path
     past, futures = tracker_noise(chain.noise, vehicle.past, futures, kept, d["tracker_noise"])
     q_past, q_fut = _quantize(past), _quantize(futures)
     tags = zip(branching.tolist(), n_unreach.tolist(), np.rint(vehicle.width / config.lane_width).astype(int).tolist())
     for r, (index, (b, m, k)) in enumerate(zip(indices, tags)):
         canvas = draw(plans[r])
-        dist = None if reach is None else show_reach(config, canvas, reach[r], own_past[r], own_fut[r][kept[r]])
+        dist = None if reach is None else show_reach(config, canvas, reach[r], past[r], futures[r][kept[r]])
         if noise is not None:
             noise(canvas, r, dist)
         yield (Sample(index=index, source="synthetic", map=canvas, past=q_past[r], futures=q_fut[r][kept[r]],

@@ -77,11 +77,12 @@ def test_generated_maps_keep_to_the_fitted_reach():
         line, present = path_line(s.past, s.futures[0])
         dist, arc = line_fields(line, present)
         shown = s.map > 0
-        own_roads = np.zeros(shown.shape, np.uint8)  # within a road's half width and sidewalk (+ 1.5 m)
-        px = int(2 * (10.0 / 2 + cfg.sidewalk_max + 1.5) / MAP_RES)
+        # the sample's paths carry the tracker noise (the frame turns by its angle): 3 m of slack
+        own_roads = np.zeros(shown.shape, np.uint8)  # within a road's half width and sidewalk (+ 3 m)
+        px = int(2 * (10.0 / 2 + cfg.sidewalk_max + 3.0) / MAP_RES)
         cv2.polylines(own_roads, [to_pixels(p.astype(np.float64)) for p in [s.past, *s.futures]], False, 1, px,
                       cv2.LINE_8, SHIFT)
-        outside = (dist > 12.0 + 1.5) & (own_roads == 0)
+        outside = (dist > 12.0 + 3.0) & (own_roads == 0)
         far += int((shown & outside).sum())
         r = np.hypot(X, Y)
         near_rings.append([shown[(r >= a) & (r < b)].mean() for a, b in ((0, 10), (20, 30), (60, 90))])
