@@ -252,7 +252,8 @@ class _Progress:
 
 
 GENERATE_PRESETS = {"paper": {"generator": __import__("synthtraj.samples", fromlist=["PAPER"]).PAPER}}
-_PAPER_MAP = ("maps", "lane_width", "two_lane_prob", "sidewalk_max")  # the paper's map parameters, then its ablations
+# the maps' preset and the paper's map parameters (two_lane_prob: --config), then its ablations
+_PAPER_MAP = ("maps", "lane_width", "sidewalk_max")
 
 
 @cli.command("generate")

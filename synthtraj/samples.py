@@ -193,8 +193,8 @@ class GeneratorConfig:
 # roads across the whole map; its lane, sidewalk, branching and future counts are the defaults already
 PAPER = {"fork_share": 0.0, "match_speeds": False, "pull_away": False, "maps": "paper"}
 # the settings `synthtraj generate` has a flag for (their errors name the flag; the others live in --config)
-GENERATE_FLAGS = ("maps", "lane_width", "two_lane_prob", "sidewalk_max", "branching", "max_futures",
-                  "unreachable", "lidar_noise", "shift")
+GENERATE_FLAGS = ("maps", "lane_width", "sidewalk_max", "branching", "max_futures", "unreachable",
+                  "lidar_noise", "shift")
 HOLE_HEADROOM = 2.5  # fitted maps' holes can reach this many times the mean real map's (capped at 0.9 a pixel)
 SIDEWALK_FIT_MAX = 6.0  # m: widest sidewalk of fitted maps (the real ratio of sidewalk to road, at its p99)
 # 0.5.0-0.8.0's default futures, the chain's continuations only (mostly other speeds on the same road): with no

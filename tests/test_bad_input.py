@@ -541,7 +541,6 @@ add("generate with a chain of no noise windows", "synthtraj", lambda w, t: ["gen
 GEN_BAD = {"--n": ["0", "-5", "2.5", "x"], "--branching": ["0", "21", "100000", "-1"], "--max-futures": ["0", "6"],
            "--seed": ["-1", str(2**63), str(2**64), "x"], "--shard-size": ["0", "-1", "x"],
            "--workers": ["0", "-1", "many", "257", "1.5"],
-           "--two-lane-prob": ["1.5", "-0.1", "nan", "inf"],
            "--maps": ["kitti", "", "x"],
            "--lane-width": ["0", "-1", "inf", "nan", "1e300", "31", "-inf"],
            "--sidewalk-max": ["-1", "inf", "nan", "11", "1e300"],

@@ -43,7 +43,6 @@ def assert_user_error(res, *words: str) -> None:
         (["--shard-size", "0"], ["--shard-size"]),
         (["--workers", "0"], ["--workers"]),
         (["--workers", "many"], ["--workers"]),
-        (["--two-lane-prob", "1.5"], ["--two-lane-prob"]),
         (["--maps", "kitti"], ["--maps"]),
         (["--resume", "--overwrite"], ["--resume", "--overwrite"]),
     ],
