@@ -3,8 +3,8 @@
 A test draws the same number of rows from both sets (at most `cap` each, chosen by `seed`), labels them by
 set and reports the out-of-fold balanced accuracy of a stratified k-fold cross-validation: 0.5 means the
 classifier cannot tell the sets apart, 1.0 that it tells every row. Rows of one group (a real drive, whose
-overlapping windows and map are near copies of each other) stay in one fold. Two classifier families judge every test,
-so that a generator is not tuned to one family's blind spots:
+overlapping windows and map are near copies of each other) stay in one fold. Two classifier families judge
+every test, so that a generator is not tuned to one family's blind spots:
 
 - `boosting`: scikit-learn's HistGradientBoostingClassifier (100 trees of 31 leaves, 64 bins per feature: a
   third faster than 255 and as accurate on compare's features; no early stopping);

@@ -56,7 +56,7 @@ future, `convert --protocol mantra`) give none: their trajectories are not measu
 Real KITTI samples have one future: the spread and other-road statistics are n/a there (null in JSON) and
 `futures` is 1 everywhere.
 
-*maps along the path* (each sample's 6 s path: its past and its own, first, future; the pixel nearest a point):
+*maps along the path* (each sample's 6 s path: its past and its own, first, future; a point's nearest pixel):
 - `past_on_road`, `future_on_road` (share): past / future points on a road pixel, pooled over the samples that
   move (mean speed over the 6 s at least `still`).
 - `road_disc` (share): road pixels / pixels of the disc of `disc_m` (20 m) around the present, mean over maps.
@@ -70,9 +70,9 @@ standardised features) judge each test; the higher is the headline. The same tes
 REAL is its reference. Each test is also run per speed bin (mean speed over the 6 s: `speed_bins`; with its
 reference) and on each feature group alone. A real drive's samples stay in one cross-validation fold: its
 overlapping windows and its map are near copies of each other, which a classifier would otherwise recognise.
-- `trajectory`: per sample the 6 s path's 59 step speeds, 58 accelerations and 58 heading changes of consecutive
-  steps both at least `moving` fast (0 elsewhere); groups: the past's steps, the future's, speed (speeds and
-  accelerations), heading.
+- `trajectory`: per sample the 6 s path's 59 step speeds, 58 accelerations and 58 heading changes of
+  consecutive steps both at least `moving` fast (0 elsewhere); groups: the past's steps, the future's, speed
+  (speeds and accelerations), heading.
 - `map`: the background, road and sidewalk shares of each cell of `cell_rings` (0, 5, 10, 20, 30, 60, 90 m) x
   `cell_sectors` (8 of 45 deg, the first centred on the direction of travel); groups: each ring, each label.
 
@@ -267,8 +267,8 @@ LABELS = ("background", "road", "sidewalk")  # map label values 0, 1, 2
 
 def track_features(tracks: np.ndarray, cfg: CompareConfig) -> np.ndarray:
     """Features of the trajectory two-sample test. tracks (T, 60, 2) metres at 10 Hz -> (T, 175) float32: the
-    59 step speeds m/s, the 58 accelerations m/s² and the 58 heading changes deg/s of consecutive steps both at
-    least `moving` fast (0 elsewhere), in this order (`track_groups` names the columns)."""
+    59 step speeds m/s, the 58 accelerations m/s² and the 58 heading changes deg/s of consecutive steps both
+    at least `moving` fast (0 elsewhere), in this order (`track_groups` names the columns)."""
     d = np.diff(tracks, axis=1)  # (T, 59, 2)
     speed = np.linalg.norm(d, axis=-1) * FPS
     h = np.rad2deg(np.arctan2(d[..., 1], d[..., 0]))
@@ -278,13 +278,14 @@ def track_features(tracks: np.ndarray, cfg: CompareConfig) -> np.ndarray:
 
 
 def track_groups() -> dict[str, np.ndarray]:
-    """Columns of `track_features` by feature group: the past's steps (columns whose points all lie at or before
-    the present), the future's (the others), speed (speeds and accelerations) and heading (heading changes)."""
+    """Columns of `track_features` by feature group: the past's steps (columns whose points all lie at or
+    before the present), the future's (the others), speed (speeds, accelerations), heading (its changes)."""
     steps = PAST_LEN + FUTURE_LEN - 1  # 59
-    last = np.concatenate([np.arange(steps) + 1, np.arange(steps - 1) + 2, np.arange(steps - 1) + 2])  # last point
+    last = np.concatenate([np.arange(steps) + 1, np.arange(steps - 1) + 2, np.arange(steps - 1) + 2])  # point
     col = np.arange(len(last))
     past = last <= PAST_LEN - 1
-    return {"past": col[past], "future": col[~past], "speed": col[: 2 * steps - 1], "heading": col[2 * steps - 1 :]}
+    speed = col < 2 * steps - 1
+    return {"past": col[past], "future": col[~past], "speed": col[speed], "heading": col[~speed]}
 
 
 @functools.lru_cache(maxsize=8)
@@ -310,9 +311,9 @@ def _cell_index(rings: tuple[float, ...], sectors: int) -> tuple[np.ndarray, int
 @functools.lru_cache(maxsize=8)
 def _regions(rings: tuple[float, ...], sectors: int, edges: tuple[float, ...], disc_m: float
              ) -> tuple[np.ndarray, tuple[int, int, int]]:
-    """(360, 360) int64 joint region of each pixel, (n cells + 1, label rings, 2) flattened: its cell of the map
-    test (`_cell_index`, n outside), its label ring (k for edges[k] <= distance < edges[k + 1], the last ring
-    open) and whether it lies inside the disc of disc_m; and that shape."""
+    """(360, 360) int64 joint region of each pixel, (n cells + 1, label rings, 2) flattened: its cell of the
+    map test (`_cell_index`, n outside), its label ring (k for edges[k] <= distance < edges[k + 1], the last
+    ring open) and whether it lies inside the disc of disc_m; and that shape."""
     dist = _pixel_polar()[0]
     cell, n = _cell_index(rings, sectors)
     ring = np.searchsorted(np.asarray(edges[1:]), dist, side="right")
@@ -331,7 +332,8 @@ def map_cells(maps: np.ndarray, cfg: CompareConfig) -> tuple[np.ndarray, np.ndar
     for lo in range(0, len(maps), 32):
         m = maps[lo : lo + 32].reshape(-1, MAP_SIZE * MAP_SIZE)
         idx = flat[None] + m + size * np.arange(len(m))[:, None]
-        counts[lo : lo + len(m)] = np.bincount(idx.reshape(-1), minlength=size * len(m)).reshape(len(m), *shape, k)
+        c = np.bincount(idx.reshape(-1), minlength=size * len(m))
+        counts[lo : lo + len(m)] = c.reshape(-1, *shape, k)
     cells = counts[:, :-1].sum((2, 3))  # (B, n, 3)
     shares = (cells / np.maximum(cells.sum(-1, keepdims=True), 1)).reshape(len(maps), -1).astype(np.float32)
     disc = counts[:, :, :, 1].sum((1, 2))  # (B, 3)
@@ -391,14 +393,14 @@ def _put_motion(m: Measures, tracks: np.ndarray, rows: np.ndarray, past: np.ndar
     _put(m, "slow_past", (pace < cfg.slow_past).astype(np.float64), past_rows)
 
 
-def _put_two_sample(m: Measures, maps: np.ndarray, past: np.ndarray, futures: list[np.ndarray], live: np.ndarray,
-                    rows: np.ndarray, cfg: CompareConfig) -> None:
+def _put_two_sample(m: Measures, maps: np.ndarray, past: np.ndarray, futures: list[np.ndarray],
+                    live: np.ndarray, rows: np.ndarray, cfg: CompareConfig) -> None:
     """The two-sample tests' features, the on-road and ring statistics and the memorisation guard's paths of a
     batch: maps (B, 360, 360), pasts (B, 20, 2), futures per sample; live (L,) the samples with motion."""
     own = np.zeros((0, PAST_LEN + FUTURE_LEN, 2))
     if len(live):
-        own = np.stack([np.concatenate([past[b], futures[b][0]]) for b in live]).astype(np.float64)  # (L, 60, 2)
-    pace = np.linalg.norm(np.diff(own, axis=1), axis=-1).sum(1) / ((PAST_LEN + FUTURE_LEN - 1) / FPS)  # (L,) m/s
+        own = np.stack([np.concatenate([past[b], futures[b][0]]) for b in live]).astype(np.float64)  # L,60,2
+    pace = np.linalg.norm(np.diff(own, axis=1), axis=-1).sum(1) / ((PAST_LEN + FUTURE_LEN - 1) / FPS)  # m/s
     _put(m, "mean_speed", pace, rows[live])
     _put(m, "c2st_track", track_features(own, cfg), rows[live])
     _put(m, "path", own.reshape(len(own), -1).astype(np.float32), rows[live])
@@ -590,21 +592,23 @@ def two_sample_tests(real: Measures, syn: Measures, first: np.ndarray, cfg: Comp
     drives = np.unique(real.groups, return_inverse=True)[1] if real.n else np.zeros(0, np.int64)
     if len(set(real.groups)) < 2 or "" in real.groups:  # untagged: every sample its own group
         drives = np.arange(real.n)
-    for kind, name, groups in (("trajectory", "c2st_track", track_groups()), ("map", "c2st_map", map_groups(cfg))):
+    kinds = (("trajectory", "c2st_track", track_groups()), ("map", "c2st_map", map_groups(cfg)))
+    for kind, name, groups in kinds:
         bins = []
         for m in (real, syn):  # each row's speed bin, -1 where the sample has no 6 s motion
             v = _per_sample(m, "mean_speed")[m.owner[name]]
-            bins.append(np.where(np.isnan(v), -1, np.searchsorted(np.asarray(cfg.speed_bins), v, side="right")))
+            k = np.searchsorted(np.asarray(cfg.speed_bins), v, side="right")
+            bins.append(np.where(np.isnan(v), -1, k))
         own = real.owner[name]
-        out[kind] = c2st.breakdown(real.values[name], syn.values[name], (first[own], ~first[own]), bins[0], bins[1],
-                                   speed_bin_names(cfg), groups, cfg.c2st_samples, cfg.c2st_folds, cfg.seed,
-                                   cfg.c2st_least, drives[own])
+        out[kind] = c2st.breakdown(real.values[name], syn.values[name], (first[own], ~first[own]), bins[0],
+                                   bins[1], speed_bin_names(cfg), groups, cfg.c2st_samples, cfg.c2st_folds,
+                                   cfg.seed, cfg.c2st_least, drives[own])
     return out
 
 
 def label_rings(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig) -> dict:
-    """Shares of each label by ring around the present, pooled over the maps of each set and of the real halves:
-    {"edges" m (the last ring open), "labels", "real", "synthetic", "real_halves"} with shares [ring][label]."""
+    """Shares of each label by ring around the present, pooled over the maps of each set and of the real
+    halves: {"edges" m (the last ring open), "labels", "real", "synthetic", "real_halves"}, [ring][label]."""
     def shares(m: Measures, keep: np.ndarray | None = None) -> list | None:
         v = m.values["label_rings"] if keep is None else m.values["label_rings"][keep[m.owner["label_rings"]]]
         if len(v) == 0:
@@ -612,16 +616,16 @@ def label_rings(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareCo
         c = v.reshape(len(v), len(cfg.label_rings), len(LABELS)).sum(0).astype(np.float64)
         return (c / np.maximum(c.sum(1, keepdims=True), 1)).round(6).tolist()
 
-    return {"edges": list(cfg.label_rings), "labels": list(LABELS), "real": shares(real), "synthetic": shares(syn),
-            "real_halves": [shares(real, first), shares(real, ~first)]}
+    return {"edges": list(cfg.label_rings), "labels": list(LABELS), "real": shares(real),
+            "synthetic": shares(syn), "real_halves": [shares(real, first), shares(real, ~first)]}
 
 
 def memorisation(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig) -> dict:
-    """Memorisation guard: the median distance of synthetic 6 s paths (canonical frame, the own future) to their
-    nearest path of the first real half, beside the same for the second (held-out) real half; over every path,
-    the moving ones (mean speed at least `still`) and per speed bin. Distance: the root mean square of the 60
-    point distances, m. "memorised" is true when synthetic's moving paths are the closer (standing vehicles'
-    paths are alike whatever made them)."""
+    """Memorisation guard: the median distance of synthetic 6 s paths (canonical frame, the own future) to
+    their nearest path of the first real half, beside the same for the second (held-out) real half; over
+    every path, the moving ones (mean speed at least `still`) and per speed bin. Distance: the root mean
+    square of the 60 point distances, m. "memorised" is true when synthetic's moving paths are the closer (standing
+    vehicles' paths are alike whatever made them)."""
     from sklearn.neighbors import NearestNeighbors
 
     paths, own = real.values["path"], real.owner["path"]
@@ -670,12 +674,13 @@ def report(real: Measures, syn: Measures, cfg: CompareConfig, real_path: str = "
         "reference": {"split": how, "samples": [ha.n, hb.n], "drives": drives},
         "config": asdict(cfg),
         "statistics": stats,
-    } | (_path_reports(real, syn, first, cfg) if "c2st_track" in real.values and "c2st_track" in syn.values else {})
+    } | (_path_reports(real, syn, first, cfg) if "path" in real.values and "path" in syn.values else {})
 
 
 def _path_reports(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig) -> dict:
-    """The two-sample tests, the label shares by ring and the memorisation guard (samples from shards only)."""
-    return {"two_sample": two_sample_tests(real, syn, first, cfg), "label_rings": label_rings(real, syn, first, cfg),
+    """The two-sample tests, the label shares by ring and the memorisation guard (sets of samples only)."""
+    return {"two_sample": two_sample_tests(real, syn, first, cfg),
+            "label_rings": label_rings(real, syn, first, cfg),
             "memorisation": memorisation(real, syn, first, cfg)}
 
 
@@ -736,15 +741,15 @@ def table(rep: dict) -> str:
 def two_sample_table(tests: dict) -> str:
     """Markdown table of the two-sample tests: per test, bin and feature group the accuracy of each classifier
     family, the higher, and the higher of the same test between the real halves (not run for groups)."""
-    lines = [("| two-sample test (5-fold balanced accuracy, 0.5 = cannot tell) | per side | boosting | logistic "
-             "| higher | real halves |"), "|---|---|---|---|---|---|"]
+    lines = [("| two-sample test (5-fold balanced accuracy, 0.5 = cannot tell) | per side | boosting "
+              "| logistic | higher | real halves |"), "|---|---|---|---|---|---|"]
     for kind, t in tests.items():
         rows = [(kind, t)] + [(f"{kind}, {b['bin']}", b) for b in t["bins"]]
         rows += [(f"{kind}, {g['group']} alone", g) for g in t["groups"]]
         for name, r in rows:
             x = r["test"]
             cells = [str(x["n"]), fmt(x["boosting"], "share"), fmt(x["logistic"], "share"),
-                     fmt(x["accuracy"], "share"), fmt(r["reference"]["accuracy"] if "reference" in r else None, "share")]
+                     fmt(x["accuracy"], "share"), fmt(r.get("reference", {}).get("accuracy"), "share")]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -760,7 +765,8 @@ def rings_table(rings: dict) -> str:
             cells = ["n/a"] * len(names) if v is None else [f"{r[k]:.3f}" for r in v]
             lines.append(f"| {label}: {who} | " + " | ".join(cells) + " |")
         a, b = rings["real_halves"]
-        cells = ["n/a"] * len(names) if a is None or b is None else [f"{x[k]:.3f} / {y[k]:.3f}" for x, y in zip(a, b)]
+        cells = (["n/a"] * len(names) if a is None or b is None
+                 else [f"{x[k]:.3f} / {y[k]:.3f}" for x, y in zip(a, b)])
         lines.append(f"| {label}: real halves | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -768,11 +774,13 @@ def rings_table(rings: dict) -> str:
 def guard_line(guard: dict) -> str:
     """One line: the memorisation guard's two medians and its verdict."""
     s, h = guard["synthetic"], guard["held_out"]
-    verdict = {None: "n/a", True: "MEMORISED: synthetic paths are closer to real ones than held-out real ones",
+    verdict = {None: "n/a", True: "MEMORISED: synthetic paths lie closer to real ones than held-out real do",
                False: "ok, synthetic is not closer than held-out real"}[guard["memorised"]]
-    return (f"memorisation guard, median distance to the nearest of {guard['index']} paths of the first real half "
+    return (f"memorisation guard, median distance to the nearest of {guard['index']} paths of the first real "
+            "half "
             f"(RMS over 60 points, m), moving paths: synthetic {fmt(s['median_moving'], 'm')}, held-out real "
-            f"{fmt(h['median_moving'], 'm')} (all paths: {fmt(s['median'], 'm')}, {fmt(h['median'], 'm')}): {verdict}")
+            f"{fmt(h['median_moving'], 'm')} (all paths: {fmt(s['median'], 'm')}, {fmt(h['median'], 'm')}): "
+            + verdict)
 
 
 REAL_BGR, SYN_BGR = (180, 90, 30), (20, 140, 250)  # blue, orange (cv2 colour order)
@@ -863,7 +871,8 @@ def render_png(rep: dict, real: Measures, syn: Measures, cols: int = 4) -> np.nd
     return np.concatenate([head, grid, two_sample_png(rep, grid.shape[1])])
 
 
-def _accuracy_bars(title: str, rows: list[tuple[str, float | None, float | None]], w: int, h: int) -> np.ndarray:
+def _accuracy_bars(title: str, rows: list[tuple[str, float | None, float | None]], w: int, h: int
+                   ) -> np.ndarray:
     """(h, w, 3) panel: per row a bar of the test's accuracy (orange) on a 0.5..1 axis and a blue tick at the
     real halves' accuracy."""
     img = np.full((h, w, 3), 255, np.uint8)
@@ -907,15 +916,16 @@ def _road_rings(rings: dict, w: int, h: int) -> np.ndarray:
         for label, thick in ((1, 2), (0, 1)):
             pts = np.stack([xs, bottom - v[:, label] * (bottom - top)], 1).astype(np.int32)
             cv2.polylines(img, [pts], False, colour, thick, cv2.LINE_AA)
-    cv2.putText(img, "road (thick) and background share by ring", (6, 16), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "road (thick) and background share by ring", (6, 16), font, 0.45, (0, 0, 0), 1,
+                cv2.LINE_AA)
     cv2.putText(img, "ring's inner edge, m from the present", (left, h - 6), font, 0.36, (60, 60, 60), 1,
                 cv2.LINE_AA)
     return img
 
 
 def two_sample_png(rep: dict, width: int) -> np.ndarray:
-    """(H, width, 3) uint8 BGR strip of the two-sample tests (bars by test, bin and feature group) and the road
-    share by ring; empty (0, width, 3) for a report without them."""
+    """(H, width, 3) uint8 BGR strip of the two-sample tests (bars by test, bin and feature group) and the
+    road share by ring; empty (0, width, 3) for a report without them."""
     if "two_sample" not in rep:
         return np.zeros((0, width, 3), np.uint8)
     w, h = width // 3, 420

@@ -50,7 +50,8 @@ def test_two_sample_draws_equal_counts_deterministically_and_reports_the_higher(
     one, two = c2st.two_sample(a, b, 1000, 5, 3, 50), c2st.two_sample(a, b, 1000, 5, 3, 50)
     assert one == two and one["n"] == 100
     assert one["accuracy"] == max(one["boosting"], one["logistic"]) and one["boosting"] > one["logistic"]
-    assert c2st.two_sample(a, b, 40, 5, 3, 50) == {"n": 40, "boosting": None, "logistic": None, "accuracy": None}
+    too_few = c2st.two_sample(a, b, 40, 5, 3, 50)
+    assert too_few == {"n": 40, "boosting": None, "logistic": None, "accuracy": None}
     ia, ib = c2st.draw(300, 120, 100, 3)
     assert len(ia) == len(ib) == 100 and len(set(ia)) == 100 and ib.max() < 120 and np.all(np.diff(ia) > 0)
 
@@ -80,7 +81,7 @@ def test_feature_groups_say_where_synthetic_differs():
     groups = cmp.track_groups()
     assert sorted(np.concatenate([groups["past"], groups["future"]]).tolist()) == list(range(175))
     assert sorted(np.concatenate([groups["speed"], groups["heading"]]).tolist()) == list(range(175))
-    assert len(groups["past"]) == 19 + 18 + 18  # steps, accelerations, heading changes that end at the present
+    assert len(groups["past"]) == 19 + 18 + 18  # steps, accelerations, heading changes ending by the present
     fa, fb = cmp.track_features(real, CFG), cmp.track_features(syn, CFG)
     none = np.full(150, -1)
     halves = (np.arange(150) < 75, np.arange(150) >= 75)
@@ -101,7 +102,8 @@ def test_map_statistics_on_a_road_disc():
     meas = cmp.measure_samples(samples(xy, m), CFG)
     rep = cmp.label_rings(meas, meas, np.array([True, False, True]), CFG)
     road = [r[1] for r in rep["real"]]
-    assert road[:2] == [1.0, 1.0] and road[2:] == [0.0] * 6 and rep["labels"] == ["background", "road", "sidewalk"]
+    assert road[:2] == [1.0, 1.0] and road[2:] == [0.0] * 6
+    assert rep["labels"] == ["background", "road", "sidewalk"]
     assert cmp.share("road_disc", meas.values["road_disc"]) == pytest.approx(0.25, abs=0.01)
     assert cmp.share("past_on_road", meas.values["past_on_road"]) == 1.0
     assert cmp.share("future_on_road", meas.values["future_on_road"]) == pytest.approx(19 / 40)
@@ -142,18 +144,19 @@ def test_memorisation_guard_flags_replayed_training_tracks():
 def test_report_and_table_carry_the_tests(monkeypatch):
     from sklearn.linear_model import LogisticRegression
 
-    monkeypatch.setattr(c2st, "classifier", lambda family, seed: LogisticRegression())  # fast: the layout counts
+    monkeypatch.setattr(c2st, "classifier", lambda family, seed: LogisticRegression())  # fast; layout counts
     cfg = cmp.CompareConfig(c2st_folds=2, c2st_least=20)
     real = np.concatenate([moving(40, 0), standing(40, 1, 0.0)])
     syn = np.concatenate([moving(40, 2), standing(40, 3, 0.05)])
     videos = [f"{i % 4:04d}" for i in range(80)]
-    rep = cmp.report(cmp.measure_samples(samples(real, videos=videos), cfg), cmp.measure_samples(samples(syn), cfg),
-                     cfg)
+    rep = cmp.report(cmp.measure_samples(samples(real, videos=videos), cfg),
+                     cmp.measure_samples(samples(syn), cfg), cfg)
     ts = rep["two_sample"]
     assert set(ts) == {"trajectory", "map"} and len(ts["map"]["groups"]) == 6 + 3
     assert ts["trajectory"]["test"]["n"] == 80 and ts["trajectory"]["reference"]["n"] == 40
     assert ts["map"]["test"]["accuracy"] <= 0.6  # one map on both sides
     assert {"index", "synthetic", "held_out", "memorised"} <= set(rep["memorisation"])
     text = cmp.table(rep)
-    assert "| trajectory, < 0.5 m/s |" in text and "| road: synthetic |" in text and "memorisation guard" in text
+    assert "| trajectory, < 0.5 m/s |" in text and "| road: synthetic |" in text
+    assert "memorisation guard" in text
     assert cmp.two_sample_png(rep, 1280).shape == (420, 1280, 3)
