@@ -582,10 +582,11 @@ def map_groups(cfg: CompareConfig) -> dict[str, np.ndarray]:
     return out | {name: col[col % k == v] for v, name in enumerate(LABELS)}
 
 
-def two_sample_tests(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig) -> dict:
+def two_sample_tests(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig, jobs: int = 1
+                     ) -> dict:
     """The trajectory and the map C2ST (synthtraj/c2st.py) of real against synthetic, each with the reference
     between the real halves (`first` (n,) bool), speed bins and feature groups; a real drive's samples stay in
-    one cross-validation fold."""
+    one cross-validation fold. The classifiers run on `jobs` processes (any number gives the same report)."""
     from synthtraj import c2st
 
     out = {}
@@ -602,7 +603,7 @@ def two_sample_tests(real: Measures, syn: Measures, first: np.ndarray, cfg: Comp
         own = real.owner[name]
         out[kind] = c2st.breakdown(real.values[name], syn.values[name], (first[own], ~first[own]), bins[0],
                                    bins[1], speed_bin_names(cfg), groups, cfg.c2st_samples, cfg.c2st_folds,
-                                   cfg.seed, cfg.c2st_least, drives[own])
+                                   cfg.seed, cfg.c2st_least, drives[own], jobs)
     return out
 
 
@@ -648,8 +649,10 @@ def memorisation(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareC
             "memorised": None if a is None or b is None else bool(a < b)}
 
 
-def report(real: Measures, syn: Measures, cfg: CompareConfig, real_path: str = "", syn_path: str = "") -> dict:
-    """The full report (JSON-ready): inputs, the reference split and one entry per statistic."""
+def report(real: Measures, syn: Measures, cfg: CompareConfig, real_path: str = "", syn_path: str = "",
+           workers: int = 1) -> dict:
+    """The full report (JSON-ready): inputs, the reference split, one entry per statistic and, for sets of
+    samples, the two-sample tests (classifiers on `workers` processes), label rings and memorisation guard."""
     first, how, drives = halves(real, cfg.seed)
     ha, hb = real.subset(first), real.subset(~first)
     stats = []
@@ -674,12 +677,13 @@ def report(real: Measures, syn: Measures, cfg: CompareConfig, real_path: str = "
         "reference": {"split": how, "samples": [ha.n, hb.n], "drives": drives},
         "config": asdict(cfg),
         "statistics": stats,
-    } | (_path_reports(real, syn, first, cfg) if "path" in real.values and "path" in syn.values else {})
+    } | (_path_reports(real, syn, first, cfg, workers) if "path" in real.values and "path" in syn.values
+         else {})
 
 
-def _path_reports(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig) -> dict:
+def _path_reports(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig, jobs: int) -> dict:
     """The two-sample tests, the label shares by ring and the memorisation guard (sets of samples only)."""
-    return {"two_sample": two_sample_tests(real, syn, first, cfg),
+    return {"two_sample": two_sample_tests(real, syn, first, cfg, jobs),
             "label_rings": label_rings(real, syn, first, cfg),
             "memorisation": memorisation(real, syn, first, cfg)}
 
@@ -693,7 +697,8 @@ def compare(real_dir: str | os.PathLike, synthetic_dir: str | os.PathLike, cfg: 
     check_set(synthetic_dir)  # both checked before minutes of measuring
     real = measure_dir(real_dir, cfg, workers)
     syn = measure_dir(synthetic_dir, cfg, workers)
-    return report(real, syn, cfg, str(real_dir), str(synthetic_dir)), real, syn
+    jobs = workers or os.cpu_count() or 1
+    return report(real, syn, cfg, str(real_dir), str(synthetic_dir), jobs), real, syn
 
 
 # ------------------------------------------------------------------------------------------------ showing

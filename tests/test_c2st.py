@@ -35,12 +35,13 @@ def samples(xy: np.ndarray, maps: np.ndarray | None = None, videos: list[str] | 
                    {"video": videos[i]} if videos else {}) for i in range(len(xy))]
 
 
-@pytest.mark.parametrize("family", c2st.FAMILIES)
-def test_same_distribution_near_half_shifted_copy_near_one(family):
+def test_same_distribution_near_half_shifted_copy_near_one():
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=(250, 6)), rng.normal(size=(250, 6))
-    assert abs(c2st.accuracy(a, b, family, 5, 0) - 0.5) < 0.1
-    assert c2st.accuracy(a, a + 1.5, family, 5, 0) > 0.9  # the same rows shifted by 1.5 sd in each feature
+    same, shifted = c2st.accuracies(a, b, 5, 0), c2st.accuracies(a, a + 1.5, 5, 0)  # shift: 1.5 sd per feature
+    for family in c2st.FAMILIES:
+        assert abs(same[family] - 0.5) < 0.1 and shifted[family] > 0.9, family
+    assert c2st.accuracies(a, b, 5, 0, jobs=2) == same  # folds on two processes: the same  # the same rows shifted by 1.5 sd in each feature
 
 
 def test_two_sample_draws_equal_counts_deterministically_and_reports_the_higher():
