@@ -73,7 +73,7 @@ def test_speed_bins_find_the_standing_vehicles_that_give_synthetic_away():
     assert fast["test"]["accuracy"] < 0.66
     assert slow["test"]["n"] < 50 and slow["test"]["accuracy"] is None  # 3-5 m/s: too few to test
     assert still["reference"]["accuracy"] < 0.6  # the real halves: exactly still on both sides
-    assert out["test"]["accuracy"] > 0.7
+    assert out["test"]["accuracy"] > 0.6  # a third of the rows differ
 
 
 def test_feature_groups_say_where_synthetic_differs():
