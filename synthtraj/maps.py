@@ -8,7 +8,7 @@ lose them: single pixels, most on the sidewalks that border the drivable area, a
 little more far from the centre. Fitted maps (synthtraj.mapfit) cut a drawn map to a real map's reach around
 the path (`reach_mask`) and place the holes by distance from the path (`hole_profile`, `spare_holes`).
 
-Pixel convention (DESIGN.md): canonical point (x, y) metres falls at row 180 + 2y, column 180 + 2x; a cv2
+Pixel convention (docs/design.md): canonical point (x, y) metres falls at row 180 + 2y, column 180 + 2x; a cv2
 point is (column, row). Labels: 0 background, 1 road, 2 sidewalk.
 """
 

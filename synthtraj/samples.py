@@ -1,6 +1,6 @@
 """Synthetic samples: the paper's recipe as named stages, computed for a batch of samples at once.
 
-The recipe (paper, DESIGN.md "Maps and samples"), one function per stage, called in this order by
+The recipe (paper, docs/design.md), one function per stage, called in this order by
 `iter_samples`:
 1. `vehicle_road`: the vehicle's motion, spliced from pieces of the run's chain bank (bank.splice), its first
    piece where the chain's next 10 s average a real window's speed (--match-speeds, bank.first_starts),
