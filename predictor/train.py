@@ -449,7 +449,7 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
 
 
 def _make_step(cfg: TrainConfig, net, model: Predictor, opt, criterion, device: torch.device, bf16: bool,
-               total_steps: int | float, train_ds):
+               total_steps: float, train_ds):
     """One optimiser step on a batch (past, crops, futures, mask on `device`; `index` its items of train_ds)
     at run step `step`; its loss. A loss or gradient that is not finite stops the run (`_diverged`)."""
     def step_fn(past, crops, futures, mask, step: int, index: torch.Tensor) -> float:

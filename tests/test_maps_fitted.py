@@ -39,7 +39,7 @@ def toy_window(width=12.0, behind=30.0, ahead=50.0, side=2.0, hole=0.3, seed=0):
 
 def test_fit_recovers_planted_values():
     w = toy_window()
-    reach, counts = measure_window(w.map, w.past, w.future)
+    reach, _counts = measure_window(w.map, w.past, w.future)
     assert reach[0] == pytest.approx(12.0, abs=1.0)  # road width at the present
     assert reach[1] == pytest.approx(30.0 - 0.02 * 80, abs=1.5)  # 2nd percentile of the arc behind
     assert reach[2] == pytest.approx(50.0 - 0.02 * 80, abs=1.5)
@@ -75,7 +75,7 @@ def test_generated_maps_keep_to_the_fitted_reach():
     far, near_rings = 0, []
     for s, _ in build_samples(cfg, chain, 0, range(20)):
         line, present = path_line(s.past, s.futures[0])
-        dist, arc = line_fields(line, present)
+        dist, _arc = line_fields(line, present)
         shown = s.map > 0
         # the sample's paths carry the tracker noise (the frame turns by its angle): 3 m of slack
         own_roads = np.zeros(shown.shape, np.uint8)  # within a road's half width and sidewalk (+ 3 m)
