@@ -11,15 +11,20 @@ from pathlib import Path
 import synthtraj
 
 
+def _run_python(code: str) -> subprocess.CompletedProcess:
+    """Run `code` in a fresh interpreter that imports this checkout's packages."""
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": f"{root}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    return subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, env=env,
+                          timeout=120)
+
+
 def test_importing_synthtraj_never_imports_torch():
     modules = sorted(f"synthtraj.{m.name}" for m in pkgutil.iter_modules(synthtraj.__path__))
     assert "synthtraj.cli" in modules and "synthtraj.samples" in modules
     code = (f"import sys; import {', '.join(modules)}; "
             "bad = sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.')); print(bad)")
-    root = Path(__file__).resolve().parents[1]
-    env = {**os.environ, "PYTHONPATH": f"{root}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
-    p = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, env=env,
-                       timeout=120)
+    p = _run_python(code)
     assert p.returncode == 0, p.stderr[-2000:]
     assert p.stdout.strip() == "[]", p.stdout
 
@@ -28,10 +33,7 @@ def test_predictor_without_torch_says_how_to_install_it():
     """python -m predictor.train without torch: one `error:` line naming the extra, exit 2, no traceback."""
     code = ("import sys, runpy; sys.modules['torch'] = None; sys.argv = ['-m', '--help']; "
             "runpy.run_module('predictor.train', run_name='__main__', alter_sys=True)")
-    root = Path(__file__).resolve().parents[1]
-    env = {**os.environ, "PYTHONPATH": f"{root}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
-    p = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, env=env,
-                       timeout=120)
+    p = _run_python(code)
     assert p.returncode == 2, p.stderr[-2000:]
     assert p.stderr.strip().splitlines() == [
         "error: the predictor needs PyTorch: pip install '.[train]' (or pip install 'synthtraj[train]')"]
