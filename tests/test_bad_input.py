@@ -79,7 +79,7 @@ def world(tmp_path_factory) -> World:
     assert r.exit_code == 0, r.output
     results = base / "results"
     results.mkdir()
-    shutil.copyfile(ROOT / "results" / "v0.3" / "main-cpu.json", results / "main-cpu.json")
+    shutil.copyfile(ROOT / "results" / "history" / "v0.3" / "main-cpu.json", results / "main-cpu.json")
     (base / "file").write_text("x")
     fifo = base / "special"
     if os.geteuid() == 0:
@@ -201,7 +201,7 @@ def _chain_variants(base: Path) -> dict[str, Path]:
 
 def _results_variants(base: Path) -> dict[str, Path]:
     """Folders holding one bad results JSON each, for `experiments report`."""
-    good = json.loads((ROOT / "results" / "v0.3" / "main-cpu.json").read_text())
+    good = json.loads((ROOT / "results" / "history" / "v0.3" / "main-cpu.json").read_text())
     trained = next(i for i, r in enumerate(good["rows"]) if not r.get("baseline"))
 
     def with_row(**kw):

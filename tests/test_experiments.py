@@ -139,7 +139,7 @@ def test_real_share_and_pretraining_rows(tmp_path, tiny_data):
 
 
 def test_report_loads_the_committed_results_and_cites_every_table(tmp_path):
-    for path in (RESULTS / "v0.3").glob("*.json"):  # results written by earlier versions still load
+    for path in (RESULTS / "history" / "v0.3").glob("*.json"):  # results written by earlier versions still load
         shutil.copy(path, tmp_path / path.name)
     text = experiments.report(tmp_path)
     assert "## main (cpu budget), over seeds" in text
