@@ -373,7 +373,10 @@ def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | Non
     check_outputs([real, synthetic], files={"--png": png, "--json": json_path})
     n_workers = _workers(workers)
     t0 = time.perf_counter()
-    report, real_m, syn_m = cmp.compare(real, synthetic, cmp.CompareConfig(futures=futures), workers=n_workers)
+    err = SafeStderr(sys.stderr)
+    note = lambda line: click.echo(f"compare: {line} ({time.perf_counter() - t0:.0f} s)", file=err)
+    report, real_m, syn_m = cmp.compare(real, synthetic, cmp.CompareConfig(futures=futures), workers=n_workers,
+                                        note=note)
     dt = time.perf_counter() - t0
     ref = report["reference"]
     zeroed = report["real"]["zeroed"]

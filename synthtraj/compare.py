@@ -87,6 +87,7 @@ import functools
 import itertools
 import multiprocessing
 import os
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import cv2
@@ -582,11 +583,12 @@ def map_groups(cfg: CompareConfig) -> dict[str, np.ndarray]:
     return out | {name: col[col % k == v] for v, name in enumerate(LABELS)}
 
 
-def two_sample_tests(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig, jobs: int = 1
-                     ) -> dict:
+def two_sample_tests(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig, jobs: int = 1,
+                     note: Callable[[str], None] | None = None) -> dict:
     """The trajectory and the map C2ST (synthtraj/c2st.py) of real against synthetic, each with the reference
     between the real halves (`first` (n,) bool), speed bins and feature groups; a real drive's samples stay in
-    one cross-validation fold. The classifiers run on `jobs` processes (any number gives the same report)."""
+    one cross-validation fold. The classifiers run on `jobs` processes (any number gives the same report);
+    `note` gets a line as each kind's tests start."""
     from synthtraj import c2st
 
     out = {}
@@ -601,9 +603,11 @@ def two_sample_tests(real: Measures, syn: Measures, first: np.ndarray, cfg: Comp
             k = np.searchsorted(np.asarray(cfg.speed_bins), v, side="right")
             bins.append(np.where(np.isnan(v), -1, k))
         own = real.owner[name]
+        say = None if note is None else functools.partial(lambda k, ln: note(f"{k} two-sample test: {ln}"),
+                                                          kind)
         out[kind] = c2st.breakdown(real.values[name], syn.values[name], (first[own], ~first[own]), bins[0],
                                    bins[1], speed_bin_names(cfg), groups, cfg.c2st_samples, cfg.c2st_folds,
-                                   cfg.seed, cfg.c2st_least, drives[own], jobs)
+                                   cfg.seed, cfg.c2st_least, drives[own], jobs, say)
     return out
 
 
@@ -650,9 +654,10 @@ def memorisation(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareC
 
 
 def report(real: Measures, syn: Measures, cfg: CompareConfig, real_path: str = "", syn_path: str = "",
-           workers: int = 1) -> dict:
+           workers: int = 1, note: Callable[[str], None] | None = None) -> dict:
     """The full report (JSON-ready): inputs, the reference split, one entry per statistic and, for sets of
-    samples, the two-sample tests (classifiers on `workers` processes), label rings and memorisation guard."""
+    samples, the two-sample tests (classifiers on `workers` processes), label rings and memorisation guard;
+    `note` gets a line per stage."""
     first, how, drives = halves(real, cfg.seed)
     ha, hb = real.subset(first), real.subset(~first)
     stats = []
@@ -677,28 +682,36 @@ def report(real: Measures, syn: Measures, cfg: CompareConfig, real_path: str = "
         "reference": {"split": how, "samples": [ha.n, hb.n], "drives": drives},
         "config": asdict(cfg),
         "statistics": stats,
-    } | (_path_reports(real, syn, first, cfg, workers) if "path" in real.values and "path" in syn.values
+    } | (_path_reports(real, syn, first, cfg, workers, note) if "path" in real.values and "path" in syn.values
          else {})
 
 
-def _path_reports(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig, jobs: int) -> dict:
+def _path_reports(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig, jobs: int,
+                  note: Callable[[str], None] | None = None) -> dict:
     """The two-sample tests, the label shares by ring and the memorisation guard (sets of samples only)."""
-    return {"two_sample": two_sample_tests(real, syn, first, cfg, jobs),
-            "label_rings": label_rings(real, syn, first, cfg),
+    note = note or (lambda line: None)
+    tests = two_sample_tests(real, syn, first, cfg, jobs, note)
+    note("memorisation guard")
+    return {"two_sample": tests, "label_rings": label_rings(real, syn, first, cfg),
             "memorisation": memorisation(real, syn, first, cfg)}
 
 
 def compare(real_dir: str | os.PathLike, synthetic_dir: str | os.PathLike, cfg: CompareConfig | None = None,
-            workers: int | None = 1) -> tuple[dict, Measures, Measures]:
-    """Measure both shard directories (on `workers` processes, None: every core) and build the report.
+            workers: int | None = 1, note: Callable[[str], None] | None = None
+            ) -> tuple[dict, Measures, Measures]:
+    """Measure both shard directories (on `workers` processes, None: every core) and build the report;
+    `note` gets a line as each stage starts (measuring each set, each two-sample test, the guard).
     Returns (report, real measures, synthetic measures); the measures feed `render_png`."""
     cfg = cfg or CompareConfig()
+    note = note or (lambda line: None)
     check_set(real_dir)
     check_set(synthetic_dir)  # both checked before minutes of measuring
+    note(f"measuring {real_dir}")
     real = measure_dir(real_dir, cfg, workers)
+    note(f"measuring {synthetic_dir}")
     syn = measure_dir(synthetic_dir, cfg, workers)
     jobs = workers or os.cpu_count() or 1
-    return report(real, syn, cfg, str(real_dir), str(synthetic_dir), jobs), real, syn
+    return report(real, syn, cfg, str(real_dir), str(synthetic_dir), jobs, note), real, syn
 
 
 # ------------------------------------------------------------------------------------------------ showing
@@ -745,18 +758,28 @@ def table(rep: dict) -> str:
 
 def two_sample_table(tests: dict) -> str:
     """Markdown table of the two-sample tests: per test, bin and feature group the accuracy of each classifier
-    family, the higher, and the higher of the same test between the real halves (not run for groups)."""
+    family, the higher with its binomial standard error, and the higher of the same test between the real
+    halves (not run for groups)."""
     lines = [("| two-sample test (5-fold balanced accuracy, 0.5 = cannot tell) | per side | boosting "
-              "| logistic | higher | real halves |"), "|---|---|---|---|---|---|"]
+              "| logistic | higher ± se | real halves ± se |"), "|---|---|---|---|---|---|"]
     for kind, t in tests.items():
         rows = [(kind, t)] + [(f"{kind}, {b['bin']}", b) for b in t["bins"]]
         rows += [(f"{kind}, {g['group']} alone", g) for g in t["groups"]]
         for name, r in rows:
             x = r["test"]
-            cells = [str(x["n"]), fmt(x["boosting"], "share"), fmt(x["logistic"], "share"),
-                     fmt(x["accuracy"], "share"), fmt(r.get("reference", {}).get("accuracy"), "share")]
+            cells = [str(x["n"]), fmt(x["boosting"], "share"), fmt(x["logistic"], "share"), _with_se(x),
+                     _with_se(r.get("reference"))]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def _with_se(test: dict | None) -> str:
+    """"0.612 ± 0.011": a test's accuracy and its standard error ("n/a" where not run; older reports without
+    the error give the accuracy alone)."""
+    if test is None or test["accuracy"] is None:
+        return "n/a"
+    se = test.get("se")
+    return fmt(test["accuracy"], "share") + ("" if se is None else f" ± {se:.3f}")
 
 
 def rings_table(rings: dict) -> str:

@@ -41,7 +41,17 @@ def test_same_distribution_near_half_shifted_copy_near_one():
     same, shifted = c2st.accuracies(a, b, 5, 0), c2st.accuracies(a, a + 1.5, 5, 0)  # shift: 1.5 sd per feature
     for family in c2st.FAMILIES:
         assert abs(same[family] - 0.5) < 0.1 and shifted[family] > 0.9, family
-    assert c2st.accuracies(a, b, 5, 0, jobs=2) == same  # folds on two processes: the same  # the same rows shifted by 1.5 sd in each feature
+    assert c2st.accuracies(a, b, 5, 0, jobs=2) == same  # folds on two processes: the same
+
+
+def test_quantise_keeps_each_columns_order_in_at_most_64_codes():
+    x = np.random.default_rng(0).normal(size=(500, 3)) * [1.0, 100.0, 0.01]
+    x[:, 2] = np.round(x[:, 2], 3)  # ties
+    q = c2st.quantise(x, np.arange(300))
+    assert q.dtype == np.uint8 and q.max() < 64 and len(np.unique(q[:300, 0])) == 64
+    for j in range(3):  # monotone: a larger value never gets a smaller code
+        order = np.argsort(x[:, j], kind="stable")
+        assert np.all(np.diff(q[order, j].astype(int)) >= 0)
 
 
 def test_two_sample_draws_equal_counts_deterministically_and_reports_the_higher():
@@ -52,7 +62,9 @@ def test_two_sample_draws_equal_counts_deterministically_and_reports_the_higher(
     assert one == two and one["n"] == 100
     assert one["accuracy"] == max(one["boosting"], one["logistic"]) and one["boosting"] > one["logistic"]
     too_few = c2st.two_sample(a, b, 40, 5, 3, 50)
-    assert too_few == {"n": 40, "boosting": None, "logistic": None, "accuracy": None}
+    assert too_few == {"n": 40, "boosting": None, "logistic": None, "accuracy": None, "se": None}
+    acc = one["accuracy"]  # balanced accuracy on 100 rows a side: se = sqrt(acc (1 - acc) / 200) when even
+    assert 0.0 < one["se"] < 0.05 and one["se"] == pytest.approx(np.sqrt(acc * (1 - acc) / 200), rel=0.2)
     ia, ib = c2st.draw(300, 120, 100, 3)
     assert len(ia) == len(ib) == 100 and len(set(ia)) == 100 and ib.max() < 120 and np.all(np.diff(ia) > 0)
 
@@ -74,6 +86,7 @@ def test_speed_bins_find_the_standing_vehicles_that_give_synthetic_away():
     assert slow["test"]["n"] < 50 and slow["test"]["accuracy"] is None  # 3-5 m/s: too few to test
     assert still["reference"]["accuracy"] < 0.6  # the real halves: exactly still on both sides
     assert out["test"]["accuracy"] > 0.6  # a third of the rows differ
+    assert out["test"] == c2st.two_sample(fa, fb, 4000, 3, 0, 50)  # pooled fits: the same as one test alone
 
 
 def test_feature_groups_say_where_synthetic_differs():
