@@ -44,9 +44,11 @@ READ_VERSIONS = (5,)  # older files hold no tracker-noise model: refit them
 NOISE_SMOOTH = 31  # points (3.1 s) of the moving average a track's tracker noise is measured around
 NOISE_STANDING, NOISE_FAST = 0.05, 0.5  # m/step (0.5 and 5 m/s): edges of the three noise regimes (fixed)
 NOISE_MAX_POINTS = 60_000  # most track points the noise model keeps (~1 MB in the file; KITTI train: 29k)
-NOISE_NEAREST = 32  # a sample's noise window is one of this many real windows of closest speed in its regime
+NOISE_NEAREST = 32  # a sample's noise blocks come from this many real windows of closest speed in its regime
 HELD = 1e-3  # m/step: a smoothed step shorter than this has no direction of its own (held_headings)
 WINDOW = PAST_LEN + FUTURE_LEN  # points of a sample; chain walks start where real windows of this length start
+NOISE_BLOCK = 20  # steps (2 s) per bootstrap block: KITTI's residual steps decorrelate within ~15 (|acf| < 0.1)
+NOISE_BLOCKS = -(-(WINDOW - 1) // NOISE_BLOCK)  # blocks that give a window's WINDOW - 1 steps (3)
 DEFAULT_CHAIN_PATH = Path(__file__).parent / "data" / "default_chain.npz"
 
 
@@ -210,8 +212,9 @@ def held_headings(xy: np.ndarray, still: float = HELD) -> np.ndarray:
 class TrackerNoise:
     """What real tracks do around their smoothed path, fitted by `tracker_noise`: the tracks' points and
     their NOISE_SMOOTH-point moving average, and every window of WINDOW points in them with the mean speed
-    of its smoothed path. A window's residual sequence (`residuals`) is what a synthetic vehicle of about
-    its speed gets on its own smooth motion (samples.tracker_noise)."""
+    of its smoothed path. A synthetic vehicle of about a window's speed gets a residual sequence put together
+    from the steps of several such windows (`replay`, a block bootstrap) on its own smooth motion
+    (samples.tracker_noise)."""
 
     points: np.ndarray  # (P, 2) float32 metres: track points, each track's first point at the origin
     smooth: np.ndarray  # (P, 2) float32 metres: their moving average (NOISE_SMOOTH points, odd reflection)
@@ -253,6 +256,29 @@ class TrackerNoise:
         phi = np.where(standing, phi[:, PAST_LEN - 1 : PAST_LEN], phi)
         c, sn = np.cos(phi), np.sin(phi)
         return np.stack([c * r[..., 0] + sn * r[..., 1], c * r[..., 1] - sn * r[..., 0]], axis=-1)
+
+    def replay(self, speed: np.ndarray, u: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """A residual sequence (n, WINDOW, 2) [along, across] metres for smooth motions of mean speeds `speed`
+        (n,) m/step, and (n,) bool: which are standing (their regime's). A moving block bootstrap of residual
+        steps: NOISE_BLOCKS blocks of NOISE_BLOCK consecutive steps, each from its own window (`pick`,
+        uniforms u["window"] (n, B)) at its own offset (u["offset"]), mirrored across where u["mirror"] < 0.5,
+        concatenated and summed up again. So the steps, their short-range correlation and the regime's scale
+        are real, and no sample replays a real window whole. A moving sequence loses its least-squares line
+        (the seams' random walk; the real residuals hover about the smoothed path), a standing one its mean
+        point (a line would make its still steps move)."""
+        n = len(speed)
+        w = self.pick(np.repeat(speed, NOISE_BLOCKS), u["window"].ravel()).reshape(n, NOISE_BLOCKS)
+        o = np.minimum((u["offset"] * (WINDOW - NOISE_BLOCK)).astype(np.int64), WINDOW - NOISE_BLOCK - 1)
+        steps = np.diff(self.residuals(w.ravel()), axis=1).reshape(n, NOISE_BLOCKS, WINDOW - 1, 2)
+        block = np.take_along_axis(steps, (o[..., None] + np.arange(NOISE_BLOCK))[..., None], axis=2)
+        block[..., 1] *= np.where(u["mirror"] < 0.5, -1.0, 1.0)[..., None]
+        flat = block.reshape(n, NOISE_BLOCKS * NOISE_BLOCK, 2)[:, : WINDOW - 1]
+        r = np.concatenate([np.zeros((n, 1, 2)), np.cumsum(flat, axis=1)], axis=1)  # (n, WINDOW, 2)
+        standing = self.speed[w[:, 0]] < NOISE_STANDING
+        t = np.arange(WINDOW) - (WINDOW - 1) / 2
+        slope = (r * t[:, None]).sum(axis=1, keepdims=True) / (t**2).sum()  # (n, 1, 2) per step
+        line = np.where(standing[:, None, None], 0.0, slope * t[:, None])
+        return r - r.mean(axis=1, keepdims=True) - line, standing
 
 
 def tracker_noise(tracks: list[np.ndarray], seed: int = 0, window: int = NOISE_SMOOTH,

@@ -25,10 +25,10 @@ The recipe (paper, docs/design.md), one function per stage, called in this order
    future stay. --maps paper (or a chain fitted without maps): the paper's roads across the whole map.
 7. `noise_windows`: holes like those of KITTI's LiDAR maps (maps.apply_holes), applied to each map as it is
    drawn; with fitted maps placed by distance from the path as in the real maps (few under the path).
-8. `tracker_noise`: the residual sequence of a real window of the vehicle's speed regime (the chain's
-   tracker-noise model, chain.tracker_noise) laid onto the smooth motion of the past and every future (the
-   chain's splice smoothed as the real tracks were: bank.smooth_motion), the frame re-taken from the noisy
-   past (the map stays, as with real tracks).
+8. `tracker_noise`: a residual sequence of the vehicle's speed regime, bootstrapped from blocks of real
+   windows' residual steps (the chain's tracker-noise model, chain.TrackerNoise.replay), laid onto the smooth
+   motion of the past and every future (the chain's splice smoothed as the real tracks were:
+   bank.smooth_motion), the frame re-taken from the noisy past (the map stays, as with real tracks).
 
 Sample i depends only on (config, chain, seed, i). Each stage draws from its own random stream (`_stream`:
 sample i owns a fixed stretch of the stage's PCG64 stream, a function of seed and i only), so switching a
@@ -65,7 +65,7 @@ from synthtraj.bank import (
     unit,
     wrap,
 )
-from synthtraj.chain import NOISE_STANDING, MarkovChain, TrackerNoise, held_headings
+from synthtraj.chain import NOISE_BLOCKS, MarkovChain, TrackerNoise, held_headings
 from synthtraj.errors import SynthtrajError
 from synthtraj.geometry import FUTURE_LEN, MAP_SIZE, PAST_LEN, canonical_angles
 from synthtraj.limits import MAX_BANK_SIZE
@@ -536,21 +536,19 @@ def shift_offset(config: GeneratorConfig, vehicle: Vehicle, d: dict) -> np.ndarr
 
 def tracker_noise(noise: TrackerNoise, past: np.ndarray, futures: np.ndarray, kept: np.ndarray,
                   d: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Stage 8, trajectories only: the residual sequence of one real window (noise.pick: of the regime and
-    about the speed of the own smooth 6 s path; mirrored across with probability 1/2) laid onto the smooth
-    past + each kept future, (n, 20, 2) and (n, F, 40, 2) metres (`kept` (n, F); the own future, column 0,
-    always is), along and across each path's direction. A standing window replaces the own path by its mean
-    point, turned so that its past[-5] lies behind past[-1] along the road; a future that pulls away from it
-    goes on smooth from where it leaves. Then past and futures are re-expressed in the frame of
-    the noisy past (origin past[-1], past[-5] on -y), as `convert` takes a real track's frame from its noisy
-    points; the map is not moved. Futures not kept are returned as they came."""
+    """Stage 8, trajectories only: a residual sequence bootstrapped from blocks of real windows' steps
+    (noise.replay: of the regime and about the speed of the own smooth 6 s path; draws d["window"],
+    d["offset"], d["mirror"] (n, NOISE_BLOCKS)) laid onto the smooth past + each kept future, (n, 20, 2) and
+    (n, F, 40, 2) metres (`kept` (n, F); the own future, column 0, always is), along and across each path's
+    direction. A standing sequence replaces the own path by its mean point, turned so that its past[-5] lies
+    behind past[-1] along the road; a future that pulls away from it goes on smooth from where it leaves.
+    Then past and futures are re-expressed in the frame of the noisy past (origin past[-1], past[-5] on -y),
+    as `convert` takes a real track's frame from its noisy points; the map is not moved. Futures not kept are returned as they came."""
     r, f = np.nonzero(kept)  # row-major: each sample's own future first
     tracks = np.concatenate([past[r], futures[r, f]], axis=1)  # (m, 60, 2): past + one kept future
     own = tracks[f == 0]  # (n, 60, 2)
-    w = noise.pick(np.hypot(*np.diff(own, axis=1).transpose(2, 0, 1)).mean(axis=1), d["window"][:, 0])
-    res = noise.residuals(w)  # (n, 60, 2) [along, across]
-    res[..., 1] *= np.where(d["mirror"][:, 0] < 0.5, -1.0, 1.0)[:, None]
-    standing = (noise.speed[w] < NOISE_STANDING)[r, None]  # (m, 1)
+    res, standing = noise.replay(np.hypot(*np.diff(own, axis=1).transpose(2, 0, 1)).mean(axis=1), d)
+    standing = standing[r, None]  # (m, 1); res (n, 60, 2) [along, across]
     # a standing window turned so that its past[-5] - past[-1] lies along the road's -y: the frame re-taken
     # below stays the road's, so the map and the ways the other futures pull away along it stay aligned
     turn = canonical_angles(res[:, PAST_LEN - 5] - res[:, PAST_LEN - 1])[r, None]  # (m, 1)
@@ -692,7 +690,7 @@ def stage_draws(config: GeneratorConfig, seed: int, indices: list[int]) -> dict[
         spec["shift"] = ({"normal": 2}, 0)
     if config.lidar_noise:
         spec["noise"] = ({"at": 2, "mask": 3}, 0)
-    spec["tracker_noise"] = ({"window": 1, "mirror": 1}, 0)
+    spec["tracker_noise"] = ({"window": NOISE_BLOCKS, "offset": NOISE_BLOCKS, "mirror": NOISE_BLOCKS}, 0)
     if config.maps == "fitted":
         spec["maps"] = ({"window": 1}, 0)
     return {stage: _stream(seed, stage, indices, fields, n_bytes) for stage, (fields, n_bytes) in spec.items()}

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from synthtraj.chain import (
+    NOISE_BLOCKS,
     NOISE_FAST,
     NOISE_SMOOTH,
     NOISE_STANDING,
@@ -81,6 +82,11 @@ def test_pick_stays_in_the_regime_and_near_the_speed(toy):
     np.testing.assert_array_equal(noise.pick(np.full(300, 0.3), u), noise.pick(np.full(300, 0.3), u))
 
 
+def _draws(n: int, rng) -> dict[str, np.ndarray]:
+    """Stage 8's draws for n samples: (n, NOISE_BLOCKS) uniforms per field."""
+    return {k: rng.random((n, NOISE_BLOCKS)) for k in ("window", "offset", "mirror")}
+
+
 def _lay(noise, speed, n: int = 400, seed: int = 1) -> np.ndarray:
     """The generator's stage on n smooth straight paths at `speed` (scalar or (n,)) m/step heading +y:
     (n, 60, 2) canonical."""
@@ -90,8 +96,7 @@ def _lay(noise, speed, n: int = 400, seed: int = 1) -> np.ndarray:
     futures = np.repeat(path[:, None, PAST_LEN:], 2, axis=1)
     kept = np.zeros((n, 2), bool)
     kept[:, 0] = True
-    d = {"window": rng.random((n, 1)), "mirror": rng.random((n, 1))}
-    past, fut = lay_noise(noise, path[:, :PAST_LEN], futures, kept, d)
+    past, fut = lay_noise(noise, path[:, :PAST_LEN], futures, kept, _draws(n, rng))
     np.testing.assert_array_equal(fut[:, 1], futures[:, 1])  # a future not kept comes back as it was
     np.testing.assert_allclose(past[:, -1], 0, atol=1e-9)  # the frame is re-taken from the noisy past
     np.testing.assert_allclose(past[:, -5, 0], 0, atol=1e-9)
@@ -113,6 +118,38 @@ def test_replay_lays_the_fitted_noise_on_smooth_motion(toy):
     out = _lay(noise, 0.005)  # a creeping smooth motion stands as the parked vehicles do, jumps and all
     step = np.hypot(*np.diff(out, axis=1).transpose(2, 0, 1))
     assert abs((step < 1e-6).mean() - STILL_SHARE) < 0.02
+
+
+def _nearest(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Euclidean distance (n,) from each row of a (n, d) to its nearest row of b (m, d)."""
+    d2 = (a**2).sum(1)[:, None] + (b**2).sum(1)[None] - 2 * a @ b.T
+    return np.sqrt(np.maximum(d2.min(axis=1), 0))
+
+
+def test_replay_keeps_each_regimes_noise_and_copies_no_window(toy):
+    """The block bootstrap gives each regime its planted scale (moving) and its still steps with rare jumps
+    (standing), and replays no stored window whole: each sequence mixes NOISE_BLOCKS windows' steps."""
+    _, noise = toy
+    rng = np.random.default_rng(5)
+    regime = np.searchsorted([NOISE_STANDING, NOISE_FAST], noise.speed, side="right")
+    for k, speed in ((0, 0.0), (1, SPEED["slow"]), (2, SPEED["fast"])):
+        res, standing = noise.replay(np.full(300, speed), _draws(300, rng))
+        assert res.shape == (300, WINDOW, 2) and (standing == (k == 0)).all()
+        np.testing.assert_allclose(res.mean(axis=1), 0, atol=1e-9)
+        step = np.diff(res, axis=1)  # (300, 59, 2)
+        real = np.diff(noise.residuals(np.flatnonzero(regime == k)), axis=1)  # every stored window's steps
+        if k:
+            np.testing.assert_allclose(step.reshape(-1, 2).std(axis=0), real.reshape(-1, 2).std(axis=0), rtol=0.1)
+            np.testing.assert_allclose(res.reshape(-1, 2).std(axis=0), SIGMA["slow" if k == 1 else "fast"],
+                                       rtol=0.15)
+        else:  # still steps with rare jumps, as planted
+            assert abs((np.hypot(*step.transpose(2, 0, 1)) < 1e-6).mean() - STILL_SHARE) < 0.02
+        flat = step.reshape(300, -1)
+        gap = np.minimum(_nearest(flat, real.reshape(len(real), -1)),
+                         _nearest(flat, (real * [1.0, -1.0]).reshape(len(real), -1)))  # or its mirror
+        copies = (gap < 1e-6).mean()
+        # moving: none; standing: only a sequence with at most one jump can be some window's (0.95^59 are still)
+        assert copies == 0 if k else copies < 0.1, (k, copies)
 
 
 def test_chain_file_keeps_the_noise_model_and_refuses_old_files(toy, tmp_path):
@@ -159,7 +196,7 @@ def test_a_standing_vehicle_pulls_away_smoothly(toy):
     futures = np.stack([path[:, PAST_LEN:], away[:, PAST_LEN:]], axis=1)
     rng = np.random.default_rng(4)
     past, fut = lay_noise(noise, path[:, :PAST_LEN], futures, np.ones((n, 2), bool),
-                          {"window": rng.random((n, 1)), "mirror": rng.random((n, 1))})
+                          _draws(n, rng))
     step = np.diff(fut[:, 1, j - PAST_LEN :], axis=1)  # from the point it leaves on
     np.testing.assert_allclose(step, np.diff(away[:, j:], axis=1), atol=1e-9)  # the frame is the road's
     own = np.concatenate([past, fut[:, 0]], axis=1)
