@@ -359,8 +359,12 @@ def convert(path: Path, output: Path, split: str | None, val_drives: str, protoc
 @click.option("--futures", default="each", show_default=True, type=click.Choice(["each", "own"]),
               help="Motion over the past + each future (a sample with F futures gives F trajectories), or + the "
                    "vehicle's own (first) future only, one trajectory per sample as in real data.")
+@click.option("--held-out", type=InputPath(),
+              help="Real shards the chain was not fitted on (e.g. convert --split val --val-drives 9,13,28 "
+                   "beside a chain fitted without them): the memorisation guard compares synthetic and these "
+                   "paths' distances to REAL's. Without it: REAL's halves (conservative).")
 def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | None, workers: str,
-            futures: str) -> None:
+            futures: str, held_out: Path | None) -> None:
     """Realism report of the SYNTHETIC shard directory against the REAL one.
 
     Per statistic (motion, maps, futures; definitions in synthtraj/compare.py and the README): median
@@ -370,13 +374,13 @@ def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | Non
     from synthtraj import compare as cmp
     from synthtraj.shards import write_json_atomic
 
-    check_outputs([real, synthetic], files={"--png": png, "--json": json_path})
+    check_outputs([real, synthetic, held_out], files={"--png": png, "--json": json_path})
     n_workers = _workers(workers)
     t0 = time.perf_counter()
     err = SafeStderr(sys.stderr)
     note = lambda line: click.echo(f"compare: {line} ({time.perf_counter() - t0:.0f} s)", file=err)
     report, real_m, syn_m = cmp.compare(real, synthetic, cmp.CompareConfig(futures=futures), workers=n_workers,
-                                        note=note)
+                                        held_out_dir=held_out, note=note)
     dt = time.perf_counter() - t0
     ref = report["reference"]
     zeroed = report["real"]["zeroed"]

@@ -77,8 +77,12 @@ overlapping windows and its map are near copies of each other, which a classifie
   `cell_sectors` (8 of 45 deg, the first centred on the direction of travel); groups: each ring, each label.
 
 *memorisation guard* (report key `memorisation`): the median distance from each synthetic 6 s path to its
-nearest path in the first real half (root mean square of the 60 point distances, canonical frame), beside the
-same for the paths of the second, held-out, real half; `memorised` is true when synthetic is the closer.
+nearest real path (root mean square of the 60 point distances, canonical frame), beside the same for real
+paths the generator never saw, per speed bin; `memorised` is true when synthetic's moving paths are the closer.
+With `--held-out DIR` (real samples the chain was not fitted on: `convert --split val --val-drives ...` beside
+a chain fitted without those drives) the index is REAL, the chain's training windows, and DIR the held-out
+set. Without it the index is the first real half and the held-out set the second; a chain fitted on all of
+REAL saw both, so this design is conservative (a faithful generator can come out closer).
 """
 
 from __future__ import annotations
@@ -625,16 +629,23 @@ def label_rings(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareCo
             "synthetic": shares(syn), "real_halves": [shares(real, first), shares(real, ~first)]}
 
 
-def memorisation(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig) -> dict:
+def memorisation(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig,
+                 held: Measures | None = None) -> dict:
     """Memorisation guard: the median distance of synthetic 6 s paths (canonical frame, the own future) to
-    their nearest path of the first real half, beside the same for the second (held-out) real half; over
+    their nearest path of an index set, beside the same for real paths that the generator never saw; over
     every path, the moving ones (mean speed at least `still`) and per speed bin. Distance: the root mean
-    square of the 60 point distances, m. "memorised" is true when synthetic's moving paths are the closer (standing
-    vehicles' paths are alike whatever made them)."""
+    square of the 60 point distances, m.
+
+    With `held` (real samples the chain was not fitted on, e.g. KITTI train's validation drives with a chain
+    fitted without them) the index is all of REAL (the chain's training windows) and `held` the held-out set:
+    the sound test. Without it the index is the first real half and the held-out set the second; the chain
+    usually saw both halves, so even a faithful generator may come out closer (a conservative test).
+    "memorised" is true when synthetic's moving paths are the closer (standing vehicles' paths are alike
+    whatever made them); "closer_bins" says it per speed bin."""
     from sklearn.neighbors import NearestNeighbors
 
     paths, own = real.values["path"], real.owner["path"]
-    index = paths[first[own]]
+    index = paths[first[own]] if held is None else paths
     nn = NearestNeighbors(n_neighbors=1).fit(index) if len(index) else None
 
     def nearest(m: Measures, keep: np.ndarray) -> dict:
@@ -647,17 +658,22 @@ def memorisation(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareC
         return {"n": len(d), "median": med(d), "median_moving": med(d[speed >= cfg.still]),
                 "bins": [med(d[b == k]) for k in range(len(cfg.speed_bins) + 1)]}
 
-    s, h = nearest(syn, np.ones(len(syn.values["path"]), bool)), nearest(real, ~first[own])
-    a, b = s["median_moving"], h["median_moving"]
-    return {"index": len(index), "bins": speed_bin_names(cfg), "synthetic": s, "held_out": h,
-            "memorised": None if a is None or b is None else bool(a < b)}
+    other = real if held is None else held
+    keep = ~first[own] if held is None else np.ones(len(other.values["path"]), bool)
+    s, h = nearest(syn, np.ones(len(syn.values["path"]), bool)), nearest(other, keep)
+    closer = lambda a, b: None if a is None or b is None else bool(a < b)
+    return {"index": len(index), "design": "real halves" if held is None else "held-out set",
+            "bins": speed_bin_names(cfg), "synthetic": s, "held_out": h,
+            "memorised": closer(s["median_moving"], h["median_moving"]),
+            "closer_bins": [closer(a, b) for a, b in zip(s["bins"], h["bins"])]}
 
 
 def report(real: Measures, syn: Measures, cfg: CompareConfig, real_path: str = "", syn_path: str = "",
-           workers: int = 1, note: Callable[[str], None] | None = None) -> dict:
+           workers: int = 1, held: Measures | None = None, held_path: str = "",
+           note: Callable[[str], None] | None = None) -> dict:
     """The full report (JSON-ready): inputs, the reference split, one entry per statistic and, for sets of
-    samples, the two-sample tests (classifiers on `workers` processes), label rings and memorisation guard;
-    `note` gets a line per stage."""
+    samples, the two-sample tests (classifiers on `workers` processes), label rings and memorisation guard
+    (against the held-out real set `held` where given); `note` gets a line per stage."""
     first, how, drives = halves(real, cfg.seed)
     ha, hb = real.subset(first), real.subset(~first)
     stats = []
@@ -679,39 +695,47 @@ def report(real: Measures, syn: Measures, cfg: CompareConfig, real_path: str = "
         "version": REPORT_VERSION,
         "real": {"path": real_path, "samples": real.n, "zeroed": real.zeroed},
         "synthetic": {"path": syn_path, "samples": syn.n, "zeroed": syn.zeroed},
+    } | ({} if held is None else {"held_out": {"path": held_path, "samples": held.n, "zeroed": held.zeroed}}) | {
         "reference": {"split": how, "samples": [ha.n, hb.n], "drives": drives},
         "config": asdict(cfg),
         "statistics": stats,
-    } | (_path_reports(real, syn, first, cfg, workers, note) if "path" in real.values and "path" in syn.values
+    } | (_path_reports(real, syn, first, cfg, workers, held, note) if "path" in real.values and "path" in syn.values
          else {})
 
 
 def _path_reports(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig, jobs: int,
-                  note: Callable[[str], None] | None = None) -> dict:
+                  held: Measures | None = None, note: Callable[[str], None] | None = None) -> dict:
     """The two-sample tests, the label shares by ring and the memorisation guard (sets of samples only)."""
     note = note or (lambda line: None)
     tests = two_sample_tests(real, syn, first, cfg, jobs, note)
     note("memorisation guard")
     return {"two_sample": tests, "label_rings": label_rings(real, syn, first, cfg),
-            "memorisation": memorisation(real, syn, first, cfg)}
+            "memorisation": memorisation(real, syn, first, cfg, held if held is not None and "path" in held.values
+                                         else None)}
 
 
 def compare(real_dir: str | os.PathLike, synthetic_dir: str | os.PathLike, cfg: CompareConfig | None = None,
-            workers: int | None = 1, note: Callable[[str], None] | None = None
-            ) -> tuple[dict, Measures, Measures]:
-    """Measure both shard directories (on `workers` processes, None: every core) and build the report;
-    `note` gets a line as each stage starts (measuring each set, each two-sample test, the guard).
+            workers: int | None = 1, held_out_dir: str | os.PathLike | None = None,
+            note: Callable[[str], None] | None = None) -> tuple[dict, Measures, Measures]:
+    """Measure both shard directories (on `workers` processes, None: every core) and build the report; with
+    `held_out_dir` (real samples the chain never saw) the memorisation guard compares against those; `note`
+    gets a line as each stage starts (measuring each set, each two-sample test, the guard).
     Returns (report, real measures, synthetic measures); the measures feed `render_png`."""
     cfg = cfg or CompareConfig()
     note = note or (lambda line: None)
-    check_set(real_dir)
-    check_set(synthetic_dir)  # both checked before minutes of measuring
+    dirs = [real_dir, synthetic_dir] + ([] if held_out_dir is None else [held_out_dir])
+    for d in dirs:
+        check_set(d)  # all checked before minutes of measuring
     note(f"measuring {real_dir}")
     real = measure_dir(real_dir, cfg, workers)
     note(f"measuring {synthetic_dir}")
     syn = measure_dir(synthetic_dir, cfg, workers)
+    if held_out_dir is not None:
+        note(f"measuring {held_out_dir}")
+    held = None if held_out_dir is None else measure_dir(held_out_dir, cfg, workers)
     jobs = workers or os.cpu_count() or 1
-    return report(real, syn, cfg, str(real_dir), str(synthetic_dir), jobs, note), real, syn
+    rep = report(real, syn, cfg, str(real_dir), str(synthetic_dir), jobs, held, str(held_out_dir or ""), note)
+    return rep, real, syn
 
 
 # ------------------------------------------------------------------------------------------------ showing
@@ -800,15 +824,18 @@ def rings_table(rings: dict) -> str:
 
 
 def guard_line(guard: dict) -> str:
-    """One line: the memorisation guard's two medians and its verdict."""
+    """The memorisation guard's medians (moving paths, all paths, per speed bin) and its verdict."""
     s, h = guard["synthetic"], guard["held_out"]
     verdict = {None: "n/a", True: "MEMORISED: synthetic paths lie closer to real ones than held-out real do",
                False: "ok, synthetic is not closer than held-out real"}[guard["memorised"]]
-    return (f"memorisation guard, median distance to the nearest of {guard['index']} paths of the first real "
-            "half "
-            f"(RMS over 60 points, m), moving paths: synthetic {fmt(s['median_moving'], 'm')}, held-out real "
-            f"{fmt(h['median_moving'], 'm')} (all paths: {fmt(s['median'], 'm')}, {fmt(h['median'], 'm')}): "
-            + verdict)
+    halves = guard.get("design", "real halves") == "real halves"
+    index, other = (("the first real half", "the second half") if halves else ("REAL", "the held-out set"))
+    bins = ", ".join(f"{b} {fmt(a, 'm')} / {fmt(c, 'm')}" for b, a, c in zip(guard["bins"], s["bins"], h["bins"]))
+    note = " (conservative: the chain may have seen both halves; --held-out gives the sound test)" if halves else ""
+    return (f"memorisation guard{note}: median distance to the nearest of {guard['index']} paths of {index} "
+            f"(RMS over 60 points, m), synthetic / {other}: moving paths {fmt(s['median_moving'], 'm')} / "
+            f"{fmt(h['median_moving'], 'm')}, all paths {fmt(s['median'], 'm')} / {fmt(h['median'], 'm')}; "
+            f"by speed: {bins}: " + verdict)
 
 
 REAL_BGR, SYN_BGR = (180, 90, 30), (20, 140, 250)  # blue, orange (cv2 colour order)
