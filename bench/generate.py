@@ -22,10 +22,8 @@ Prints, measured in one run on this machine:
   4. the integrity cost: CPU microseconds per sample of the zstd content checksum each chunk carries
      (compressing the same chunks with and without it) and of the MCAP chunk CRC32 that is not written
      (zlib.crc32 of the same chunks), next to the pipeline's CPU per sample;
-  5. the hand decoder (synthtraj.codec._decode_fast) against the protobuf runtime (_decode_upb): CPU
-     microseconds per sample to parse the same messages, next to the whole read + decode per sample;
-  6. peak RSS of the generating processes for growing n (flat = memory does not grow with n);
-  7. the cost of the value checks (issue #38), CPU per sample, each arm alternated round by round: writing a
+  5. peak RSS of the generating processes for growing n (flat = memory does not grow with n);
+  6. the cost of the value checks (issue #38), CPU per sample, each arm alternated round by round: writing a
      shard with `codec.check_sample` on and off (and the data section CRC32 the writer adds), against the
      pipeline's CPU per sample; reading: the up-front `shards.verify_dirs` pass of predictor.train/evaluate
      (bytes and values of every sample) against one epoch of `predictor.data.ShardDataset` items in the
@@ -243,23 +241,6 @@ def integrity_cost(path: Path, rounds: int = 3) -> tuple[float, float]:
     return (spent[True] - spent[False]) * per, spent["crc"] * per
 
 
-def parse_cost(path: Path, n: int = 2000, rounds: int = 3) -> tuple[float, float]:
-    """CPU microseconds per sample to parse the first n messages of a set with the hand decoder and with the
-    protobuf runtime (the fallback it spares), the best of `rounds` each, alternated."""
-    from synthtraj import codec
-
-    reader = ShardReader(path)
-    msgs = [codec.encode(reader[i]) for i in range(min(n, len(reader)))]
-    best = {codec._decode_fast: float("inf"), codec._decode_upb: float("inf")}
-    for _ in range(rounds):
-        for parse, so_far in best.items():
-            t = time.process_time()
-            for m in msgs:
-                parse(m)
-            best[parse] = min(so_far, (time.process_time() - t) * 1e6 / len(msgs))
-    return best[codec._decode_fast], best[codec._decode_upb]
-
-
 def _chunk_records(path: Path) -> list[bytes]:
     """The uncompressed records of every chunk of one shard (via its chunk index)."""
     import struct
@@ -392,7 +373,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=os.cpu_count())
     ap.add_argument("--cpu-n", type=int, default=2000, help="samples for the one-process CPU comparison")
     ap.add_argument("--rss", default="2000,8000,32000", help="n values for the memory check ('' skips)")
-    ap.add_argument("--checks-only", action="store_true", help="only section 7, the value checks' cost")
+    ap.add_argument("--checks-only", action="store_true", help="only section 6, the value checks' cost")
     args = ap.parse_args()
     print(f"cores: {os.cpu_count()}, affinity: {sorted(os.sched_getaffinity(0))}, workers: {args.workers}, "
           f"n: {args.n}, branching 5, max futures 5, load average before: {os.getloadavg()[0]:.2f}")
@@ -429,9 +410,6 @@ def main() -> None:
         zck, crc = integrity_cost(out / "shards")
         print(f"integrity      {zck:8.1f} us CPU/sample zstd content checksum (written), {crc:.1f} us CPU/sample "
               f"a chunk CRC32 would add (not written); pipeline {full:.0f} us CPU/sample")
-        fast, upb = parse_cost(out / "shards")
-        print(f"parse          {fast:8.1f} us CPU/sample hand decoder, {upb:.1f} us the protobuf runtime "
-              f"({upb - fast:.1f} us, {(upb - fast) * cpu_rate / 1e4:.0f} % of read + decode spared)")
         print_check_costs(args.n, out, full)
         if args.rss:
             for n in (int(v) for v in args.rss.split(",")):

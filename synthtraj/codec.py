@@ -1,8 +1,7 @@
 """The Sample message: its protobuf schema (built in code, no protoc step) and the codec.
 
 `encode_parts` writes the wire format directly (the same bytes as the protobuf runtime's deterministic output,
-which `_encode_upb` is kept as the reference for); `decode` parses that layout with views of the buffer
-(`_decode_fast`, about half the CPU of the protobuf runtime's parse) and leaves any other layout to the runtime.
+which `_encode_upb` is kept as the reference for); `decode` parses through the protobuf runtime.
 """
 
 from __future__ import annotations
@@ -194,91 +193,8 @@ def _tag_entry(k: bytes, v: bytes) -> bytes:
     return b"\x4a" + _varint(len(entry)) + entry
 
 
-def _read_varint(buf: bytes | memoryview, pos: int) -> tuple[int, int]:
-    """(value, next position) of the varint at pos; ValueError when truncated or longer than 10 bytes."""
-    value, shift = 0, 0
-    while True:
-        b = buf[pos]
-        pos += 1
-        value |= (b & 0x7F) << shift
-        if b < 0x80:
-            return value, pos
-        shift += 7
-        if shift > 63:
-            raise ValueError("varint too long")
-
-
-def _decode_fast(data: bytes | memoryview) -> tuple | None:
-    """Parse the layout `encode` writes (fields in order, packed trajectories); None for any other layout,
-    which the protobuf runtime then parses. Returns (index, source, h, w, map view, past view, future views,
-    tags, map_bits). Kept because it measures its keep: 16-29 against 22-46 us a sample to parse, 7-12 %
-    of reading + decoding (`python bench/generate.py`, "parse" line; AMD EPYC, three runs)."""
-    pos, end = 0, len(data)
-    index, source, h, w, m, past, futures, tags, bits = 0, "", 0, 0, b"", None, [], {}, 0
-    last = 0
-    while pos < end:
-        key = data[pos]  # every key of this schema is one byte
-        if key > 0x7F:
-            return None
-        pos += 1
-        field, wire = key >> 3, key & 7
-        if field < last or (field == last and field not in (8, 9)):
-            return None  # out of order or repeated: let the runtime apply protobuf's merge rules
-        last = field
-        if wire == 0 and field in (1, 3, 4, 10):
-            v, pos = _read_varint(data, pos)
-            if field == 1:
-                index = v
-            elif field == 3:
-                h = v
-            elif field == 4:
-                w = v
-            else:
-                bits = v
-        elif wire == 5 and field == 5:
-            pos += 4
-        elif wire == 2 and field in (2, 6, 7, 8, 9):
-            n, pos = _read_varint(data, pos)
-            stop = pos + n
-            if stop > end:
-                raise ValueError("length beyond the message")
-            if field == 2:
-                source = str(data[pos:stop], "utf-8")
-            elif field == 6:
-                m = data[pos:stop] if isinstance(data, memoryview) else memoryview(data)[pos:stop]
-            elif field in (7, 8):
-                if n == 0:
-                    return None
-                if data[pos] != 0x0A:
-                    return None
-                k, p = _read_varint(data, pos + 1)
-                if p + k != stop or k % 4:
-                    return None
-                view = np.frombuffer(data, dtype="<f4", count=k // 4, offset=p)
-                if field == 7:
-                    past = view
-                else:
-                    futures.append(view)
-            else:
-                if data[pos] != 0x0A:
-                    return None
-                k, p = _read_varint(data, pos + 1)
-                if p + k > stop or data[p + k] != 0x12:
-                    return None
-                key_s = str(data[p : p + k], "utf-8")
-                k2, p2 = _read_varint(data, p + k + 1)
-                if p2 + k2 != stop:
-                    return None
-                tags[key_s] = str(data[p2:stop], "utf-8")
-            pos = stop
-        else:
-            return None
-    if pos != end:
-        raise ValueError("field beyond the message")
-    return index, source, h, w, m, past, futures, tags, bits
-
-
 def _decode_upb(data: bytes) -> tuple:
+    """The fields `_fields` returns, through the protobuf runtime (DecodeError when malformed)."""
     msg = SampleProto.FromString(data)
     past = np.array(msg.past.xy, dtype=np.float32) if msg.HasField("past") else None
     futures = [np.array(f.xy, dtype=np.float32) for f in msg.futures]
@@ -286,18 +202,12 @@ def _decode_upb(data: bytes) -> tuple:
 
 
 def _fields(data: bytes | memoryview, where: str) -> tuple:
-    """(index, source, h, w, map bytes, past, futures, tags, map_bits) of one message; ShardError naming
-    `where` if it is malformed."""
+    """(index, source, h, w, map bytes, past, futures, tags, map_bits) of one message, parsed by the protobuf
+    runtime; ShardError naming `where` if it is malformed."""
     try:
-        fields = _decode_fast(data)
-    except (ValueError, IndexError, UnicodeDecodeError):
-        fields = None  # malformed for the fast path: the runtime decides (and names the problem)
-    if fields is None:
-        try:
-            fields = _decode_upb(bytes(data))
-        except DecodeError as e:
-            raise ShardError(f"{where}: corrupt sample message ({e})") from None
-    return fields
+        return _decode_upb(bytes(data))
+    except DecodeError as e:
+        raise ShardError(f"{where}: corrupt sample message ({e})") from None
 
 
 def _check_sizes(past: np.ndarray | None, futures: list, where: str) -> None:

@@ -37,17 +37,6 @@ def test_stationary_bench_runs_on_kitti(kitti_root):
     assert len(rows) == 5 and "| chain, --min-speed 0 (21744 offsets) |" in rows[0]
 
 
-def test_generate_bench_parse_cost_times_both_parsers(tmp_path, monkeypatch):
-    """The "parse" line of bench/generate.py: both parsers run on the same messages and give finite times."""
-    from synthtraj.chain import default_chain
-    from synthtraj.engines import generate_dataset
-
-    bench = load_bench("generate.py", monkeypatch)
-    generate_dataset(tmp_path / "s", 20, bench.CONFIG, default_chain(), seed=1, workers=1)
-    fast, upb = bench.parse_cost(tmp_path / "s", n=20, rounds=1)
-    assert 0 < fast < 1e5 and 0 < upb < 1e5
-
-
 def test_generate_bench_interleaved_ratio_writes_the_runs_own_samples(tmp_path, monkeypatch):
     """The "interleaved" line of bench/generate.py: the floor timed between the pipeline's batches leaves the
     shard as the pipeline alone writes it (the same samples, in order), and the ratio is a finite positive."""

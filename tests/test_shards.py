@@ -179,8 +179,9 @@ def test_fuzz_truncation_and_bit_flips(tmp_path):
     assert silent_unverified < len(flips)
 
 
-def test_fast_encode_decode_match_protobuf_runtime():
-    """The hand-written wire format equals the protobuf runtime's deterministic bytes, and both parsers agree."""
+def test_fast_encode_matches_protobuf_runtime_and_decodes_back():
+    """The hand-written wire format equals the protobuf runtime's deterministic bytes and decodes (from bytes
+    or a view of them) to the sample written."""
     from synthtraj.codec import _decode_upb, _encode_upb, decode, encode
 
     for i in range(12):
