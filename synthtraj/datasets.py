@@ -304,6 +304,113 @@ def _check_name(name: str) -> str:
     return name
 
 
+Unit = tuple[Track, "av2.Scenario | None", range]  # a track, its AV2 scenario (None: a table), window starts
+CropTags = Callable[[Track, "av2.Scenario | None", np.ndarray, float], tuple[np.ndarray, dict[str, str]]]
+
+
+def _plan_kitti(path: str | Path, split: str | None, protocol: str | None, name: str | None, filters: Filters,
+                hz: float | None, no_map: bool, val_drives: tuple[int, ...], time_unit: str, xy_unit: str
+                ) -> ConvertPlan:
+    """The plan of a KITTI split: every window, written by samples.convert_kitti."""
+    _units_apply("kitti", time_unit, xy_unit)
+    if filters != Filters() or hz is not None or no_map or name not in (None, "kitti"):
+        raise SynthtrajError(
+            "--classes, --min-speed, --focal-only, --hz, --no-map and --name apply to "
+            "--format tracks or av2; convert --format kitti writes every window of a split"
+        )
+    split, protocol = split or "test", protocol or "mantra"
+    return ConvertPlan(
+        kitti.count_windows(path, split, val_drives),
+        {},
+        lambda: iter(()),
+        (path, split, protocol, val_drives),
+        f"convert {split}",
+    )
+
+
+def _check_real_options(fmt: str, split: str | None, protocol: str | None, filters: Filters, crossings: str,
+                        val_drives: tuple[int, ...]) -> str:
+    """SynthtrajError for options a tracks table or AV2 does not take; returns the protocol (default
+    clean)."""
+    if val_drives:
+        raise SynthtrajError("--val-drives applies to --format kitti")
+    _not_kitti(fmt, split, filters)
+    protocol = protocol or "clean"
+    if protocol not in kitti.PROTOCOLS:
+        raise SynthtrajError(f"--protocol must be one of {', '.join(kitti.PROTOCOLS)}, got {protocol!r}")
+    if crossings not in av2.CROSSINGS:
+        raise SynthtrajError(f"--crossings must be road or label, got {crossings!r}")
+    return protocol
+
+
+def _table_units(ds: Dataset, found: list[Track], no_map: bool
+                 ) -> tuple[list[Unit], CropTags, str, list[Path]]:
+    """(units, crop and tags of a window, map kind, map files read) of a tracks table's filtered tracks; the
+    scenes' maps are loaded here (DataError now, not while writing)."""
+    found = [t for t in found if kitti.window_count(len(t.xy))]
+    maps_dir = ds.files[0].parent / "maps"
+    maps: dict[str, WorldMap] = {}
+    files: list[Path] = []
+    if not no_map:
+        for scene in dict.fromkeys(t.video for t in found):
+            maps[scene] = tracks.load_map(maps_dir, scene)
+            files += list(tracks.map_files(maps_dir, scene))
+
+    def crop_tags(t: Track, _scen: None, origin: np.ndarray, angle: float
+                  ) -> tuple[np.ndarray, dict[str, str]]:
+        crop = np.zeros((MAP_SIZE, MAP_SIZE), np.uint8) if no_map else maps[t.video].crop(origin, angle)
+        return crop, {"scene": t.video, "track": t.track, "cls": t.cls, **({"map": "none"} if no_map else {})}
+
+    units = [(t, None, range(kitti.window_count(len(t.xy)))) for t in found]
+    map_kind = "none (background only)" if no_map else "label PNG + JSON sidecar per scene"
+    return units, crop_tags, map_kind, files
+
+
+def _av2_units(ds: Dataset, pick: Callable[[], list[Track]], focal_only: bool, crossings: str, no_map: bool
+               ) -> tuple[list[Unit], CropTags, str]:
+    """(units, crop and tags of a window, map kind) of AV2 scenarios: the focal track's one window around the
+    present (focal_only) or every window of the tracks `pick()` gives."""
+    if no_map:
+        raise SynthtrajError("--no-map applies to --format tracks; AV2 scenarios carry their maps")
+    av2_maps = {s.id: av2.load_map(s.map_path) for s in ds.scenarios}
+    if focal_only:
+        units = [(Track(s.id, s.focal, next((t.cls for t in s.tracks if t.track == s.focal), ""), s.focal_xy),
+                  s, range(1)) for s in ds.scenarios if s.focal_xy is not None]
+    else:
+        by_id = {s.id: s for s in ds.scenarios}
+        units = [(t, by_id[t.video], range(kitti.window_count(len(t.xy)))) for t in pick()]
+
+    def crop_tags(t: Track, scen: av2.Scenario, origin: np.ndarray, angle: float
+                  ) -> tuple[np.ndarray, dict[str, str]]:
+        focal = "true" if base_id(t.track) == scen.focal else "false"
+        return av2_maps[scen.id].raster(origin, angle, crossings), {
+            "scenario": scen.id, "track": t.track, "cls": t.cls, "city": scen.city, "focal": focal}
+
+    map_kind = (f"drivable areas as road, pedestrian crossings as {'road' if crossings == 'road' else 3}; "
+                "no sidewalk layer")
+    return units, crop_tags, map_kind
+
+
+def _convert_metadata(ds: Dataset, source: str, protocol: str, map_kind: str, classes: str, min_speed: float,
+                      filters: Filters, files: list[Path], time_unit: str, xy_unit: str) -> dict:
+    """The shard metadata of a converted tracks table or AV2 set (provenance, sha256 of every file read)."""
+    return {
+        "source": source,
+        "format": ds.format,
+        "protocol": protocol,
+        "map": map_kind,
+        "filters": {
+            "classes": classes,
+            "min_speed": min_speed,
+            "still_time": filters.still_time,
+            "focal_only": filters.focal_only,
+        },
+        **_units(time_unit, xy_unit),
+        "sources_sha256": sha256_files(files, ds.root),
+        "synthtraj_version": __version__,
+    }
+
+
 def plan_convert(
     path: str | Path,
     fmt: str = "auto",
@@ -323,74 +430,23 @@ def plan_convert(
     filters.validate()
     fmt = detect(path) if fmt == "auto" else fmt
     if fmt == "kitti":
-        _units_apply(fmt, time_unit, xy_unit)
-        if filters != Filters() or hz is not None or no_map or name not in (None, "kitti"):
-            raise SynthtrajError(
-                "--classes, --min-speed, --focal-only, --hz, --no-map and --name apply to "
-                "--format tracks or av2; convert --format kitti writes every window of a split"
-            )
-        split, protocol = split or "test", protocol or "mantra"
-        return ConvertPlan(
-            kitti.count_windows(path, split, val_drives),
-            {},
-            lambda: iter(()),
-            (path, split, protocol, val_drives),
-            f"convert {split}",
-        )
-    if val_drives:
-        raise SynthtrajError("--val-drives applies to --format kitti")
-    _not_kitti(fmt, split, filters)
-    protocol = protocol or "clean"
-    if protocol not in kitti.PROTOCOLS:
-        raise SynthtrajError(f"--protocol must be one of {', '.join(kitti.PROTOCOLS)}, got {protocol!r}")
-    if crossings not in av2.CROSSINGS:
-        raise SynthtrajError(f"--crossings must be road or label, got {crossings!r}")
+        return _plan_kitti(path, split, protocol, name, filters, hz, no_map, val_drives, time_unit, xy_unit)
+    protocol = _check_real_options(fmt, split, protocol, filters, crossings, val_drives)
     ds = read(path, fmt, hz, time_unit, xy_unit)
     classes = filters.classes or "all"
     if not ds.has_class and classes != "all":
         raise DataError(f"{ds.files[0]}: --classes {classes} needs a class column (or object_type)")
     cset, min_speed = class_set(fmt, classes), filters.min_speed or 0.0
+
+    def pick() -> list[Track]:
+        return _filter(ds.tracks, fmt, cset, min_speed, filters.still_time)
+
     files = list(ds.files)
     if fmt == "tracks":
-        found = [
-            t
-            for t in _filter(ds.tracks, fmt, cset, min_speed, filters.still_time)
-            if kitti.window_count(len(t.xy))
-        ]
-        maps_dir = ds.files[0].parent / "maps"
-        maps: dict[str, WorldMap] = {}
-        if not no_map:
-            for scene in dict.fromkeys(t.video for t in found):
-                maps[scene] = tracks.load_map(maps_dir, scene)
-                files += list(tracks.map_files(maps_dir, scene))
-        units = [(t, None, range(kitti.window_count(len(t.xy)))) for t in found]
-        map_kind = "none (background only)" if no_map else "label PNG + JSON sidecar per scene"
+        units, crop_tags, map_kind, map_files = _table_units(ds, pick(), no_map)
+        files += map_files
     else:
-        if no_map:
-            raise SynthtrajError("--no-map applies to --format tracks; AV2 scenarios carry their maps")
-        av2_maps = {s.id: av2.load_map(s.map_path) for s in ds.scenarios}
-        if filters.focal_only:
-            units = [
-                (
-                    Track(
-                        s.id, s.focal, next((t.cls for t in s.tracks if t.track == s.focal), ""), s.focal_xy
-                    ),
-                    s,
-                    range(1),
-                )
-                for s in ds.scenarios
-                if s.focal_xy is not None
-            ]  # its 20 + 40 points around the present: one window
-        else:
-            by_id = {s.id: s for s in ds.scenarios}
-            units = [
-                (t, by_id[t.video], range(kitti.window_count(len(t.xy))))
-                for t in _filter(ds.tracks, fmt, cset, min_speed, filters.still_time)
-            ]
-        map_kind = (
-            f"drivable areas as road, pedestrian crossings as {'road' if crossings == 'road' else 3}; "
-            "no sidewalk layer"
-        )
+        units, crop_tags, map_kind = _av2_units(ds, pick, filters.focal_only, crossings, no_map)
     count = sum(len(starts) for _, _, starts in units)
     if count == 0:
         raise DataError(
@@ -403,45 +459,11 @@ def plan_convert(
         for t, scen, starts in units:
             for start in starts:
                 win = kitti.make_window(t, start, None, protocol)
-                origin, angle = _frame(win, t)
-                if scen is not None:
-                    crop = av2_maps[scen.id].raster(origin, angle, crossings)
-                    tags = {
-                        "scenario": scen.id,
-                        "track": t.track,
-                        "cls": t.cls,
-                        "city": scen.city,
-                        "focal": "true" if base_id(t.track) == scen.focal else "false",
-                    }
-                else:
-                    crop = (
-                        np.zeros((MAP_SIZE, MAP_SIZE), np.uint8)
-                        if no_map
-                        else maps[t.video].crop(origin, angle)
-                    )
-                    tags = {
-                        "scene": t.video,
-                        "track": t.track,
-                        "cls": t.cls,
-                        **({"map": "none"} if no_map else {}),
-                    }
+                crop, tags = crop_tags(t, scen, *_frame(win, t))
                 yield win, crop, {**tags, "protocol": protocol}
 
-    metadata = {
-        "source": source,
-        "format": fmt,
-        "protocol": protocol,
-        "map": map_kind,
-        "filters": {
-            "classes": classes,
-            "min_speed": min_speed,
-            "still_time": filters.still_time,
-            "focal_only": filters.focal_only,
-        },
-        **_units(time_unit, xy_unit),
-        "sources_sha256": sha256_files(files, ds.root),
-        "synthtraj_version": __version__,
-    }
+    metadata = _convert_metadata(ds, source, protocol, map_kind, classes, min_speed, filters, files,
+                                 time_unit, xy_unit)
     notes = ["av2 maps have no sidewalk layer: label 2 never appears"] if fmt == "av2" else []
     if fmt == "tracks" and no_map:
         notes.append("--no-map: every map is background only (tag map=none)")
