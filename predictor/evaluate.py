@@ -108,6 +108,35 @@ def tag_groups(ds: ShardDataset, tag: str) -> dict[str, np.ndarray]:
     return {v: np.flatnonzero(values == v) for v in sorted(set(values.tolist()))}
 
 
+def _check_args(checkpoint: Path | None, baseline: str | None, shards, train_shards, outputs: dict) -> None:
+    """PredictorError for a bad combination of --checkpoint, --baseline and --train-shards, or an output
+    (outputs: {option: path or None}) inside an input."""
+    if (checkpoint is None) == (baseline is None):
+        raise PredictorError("give exactly one of --checkpoint or --baseline")
+    if baseline not in (None, "cv") and not train_shards:
+        raise PredictorError(f"--baseline {baseline} needs --train-shards (the split it is fitted on)")
+    if train_shards and baseline in (None, "cv"):
+        fitted = ", ".join(b for b in BASELINES if b != "cv")
+        raise PredictorError(f"--train-shards is only for --baseline {fitted}")
+    inputs = {"--shards": shards, "--train-shards": train_shards, "--checkpoint": [checkpoint] if checkpoint else []}
+    for option, out in outputs.items():
+        if out is not None:
+            refuse_inside(out, option, inputs)
+
+
+def _write_outputs(record: dict, rows: dict, ds: ShardDataset, pred: np.ndarray, cfg: ModelConfig,
+                   json_path: Path | None, markdown: Path | None, png: Path | None, png_count: int) -> None:
+    """--json (the record), --markdown (the table) and --png (pictures of predictions over maps)."""
+    if json_path:
+        write_text_atomic(json_path, json.dumps(record, indent=2) + "\n")
+    if markdown:
+        protocols = ", ".join(sorted(set(record["protocol"])))
+        write_text_atomic(markdown, f"Protocol {protocols}, {len(ds)} samples, metres.\n\n{format_markdown(rows)}\n")
+    if png:
+        paths = write_pngs(png, ds, pred, png_count, cfg)
+        click.echo(f"wrote {len(paths)} pictures to {png}/")
+
+
 # ------------------------------------------------------------------------------------------------- CLI
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--checkpoint", type=InputPath(), help="A checkpoint written by predictor.train.")
@@ -137,16 +166,8 @@ def tag_groups(ds: ShardDataset, tag: str) -> dict[str, np.ndarray]:
 def main(checkpoint, baseline, shards, train_shards, seed, batch_size, limit, json_path, markdown, png,
          png_count, by_tag, device, precision, workers, threads) -> None:
     """ADE/FDE at 1-4 s of a checkpoint or baseline on test shards (MANTRA's best-of-K protocol)."""
-    if (checkpoint is None) == (baseline is None):
-        raise PredictorError("give exactly one of --checkpoint or --baseline")
-    if baseline not in (None, "cv") and not train_shards:
-        raise PredictorError(f"--baseline {baseline} needs --train-shards (the split it is fitted on)")
-    if train_shards and baseline in (None, "cv"):
-        raise PredictorError(f"--train-shards is only for --baseline {', '.join(b for b in BASELINES if b != 'cv')}")
-    inputs = {"--shards": shards, "--train-shards": train_shards, "--checkpoint": [checkpoint] if checkpoint else []}
-    for option, out in (("--json", json_path), ("--markdown", markdown), ("--png", png)):
-        if out is not None:
-            refuse_inside(out, option, inputs)
+    _check_args(checkpoint, baseline, shards, train_shards, {"--json": json_path, "--markdown": markdown,
+                                                              "--png": png})
     set_threads(threads)
     workers = cap_to_cpus(workers, "--workers")
     dev = pick_device(device)
@@ -177,14 +198,7 @@ def main(checkpoint, baseline, shards, train_shards, seed, batch_size, limit, js
               "shards": [str(s) for s in shards], "protocol": protocols, "k": int(pred.shape[1]), **metrics}
     if by_tag:
         record["by_tag"] = {by_tag: per_value}
-    if json_path:
-        write_text_atomic(json_path, json.dumps(record, indent=2) + "\n")
-    if markdown:
-        write_text_atomic(markdown, f"Protocol {', '.join(sorted(set(protocols)))}, {len(ds)} samples, "
-                                    f"metres.\n\n{format_markdown(rows)}\n")
-    if png:
-        paths = write_pngs(png, ds, pred, png_count, cfg)
-        click.echo(f"wrote {len(paths)} pictures to {png}/")
+    _write_outputs(record, rows, ds, pred, cfg, json_path, markdown, png, png_count)
 
 
 if __name__ == "__main__":

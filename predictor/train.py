@@ -15,6 +15,7 @@ continues from it, mid-epoch ones included, with the same batches, flips and dro
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import math
 import os
@@ -380,9 +381,10 @@ def _datasets(cfg: TrainConfig, model_cfg: ModelConfig, talk: bool):
     return train_ds, val_ds, eval_ds
 
 
-def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, device: torch.device, log) -> dict:
-    out, main_rank = Path(cfg.out), rank == 0
-    last, best = out / "last.pt", out / "best.pt"
+def _start(cfg: TrainConfig, model_cfg: ModelConfig, device: torch.device, last: Path
+           ) -> tuple[Predictor, torch.optim.Optimizer, _State, dict | None]:
+    """(model, optimiser, run position, checkpoint resumed or None) of a run: seeded, restored from last.pt
+    on --resume, or the weights of --init."""
     ckpt = _open_run(cfg, model_cfg, last)
     check_shard_sets({"--shards": cfg.shards, "--val-shards": cfg.val_shards, "--eval-shards": cfg.eval_shards})
     torch.manual_seed(cfg.seed)
@@ -392,6 +394,58 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
     st = _State() if ckpt is None else _restore(cfg, ckpt, model, opt, last)
     if ckpt is None and cfg.init:  # fine-tuning: the weights (and anchors) of another run, a fresh optimiser
         model.load_state_dict(_load_same_model(cfg.init, model_cfg, f"--init {cfg.init}")["model"])
+    return model, opt, st, ckpt
+
+
+def _announce(cfg: TrainConfig, model_cfg: ModelConfig, model: Predictor, sets: tuple, world: int,
+              device: torch.device, bf16: bool, resumed: _State | None, log) -> None:
+    """Write config.toml into the run folder and log the run's first line: data, model, processes, device."""
+    train_ds, val_ds, eval_ds = sets
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / "config.toml", to_toml({"train": table(cfg), "model": table(model_cfg)}))
+    n_params = sum(p.numel() for p in model.parameters())
+    log(f"train {len(train_ds)} samples ({int(train_ds.real.sum())} real) from {', '.join(cfg.shards) or '-'}"
+        f"{' + on-the-fly synthetic' if cfg.synthetic != 'none' else ''}; "
+        f"val {len(val_ds) if val_ds else 0}; eval {len(eval_ds) if eval_ds else 0}; model "
+        f"{n_params / 1e6:.2f}M params, width {model_cfg.width}; {world} process(es) x batch {cfg.batch_size}; "
+        f"{device}, {'bf16 autocast' if bf16 else 'fp32'}, {torch.get_num_threads()} threads"
+        f"{f'; resumed at epoch {resumed.epoch + 1}, step {resumed.step}' if resumed is not None else ''}")
+
+
+def _checkpoint_state(cfg: TrainConfig, model_cfg: ModelConfig, model: Predictor, opt, st: _State,
+                      validated: bool, epoch: int, batch: int | None = None, **extra) -> dict:
+    """What last.pt / best.pt hold after `batch` batches of `epoch` (None: the whole epoch)."""
+    return {"model": model.state_dict(), "optimizer": opt.state_dict(), "config": model_cfg.to_dict(),
+            "train_config": asdict(cfg), "epoch": epoch, "batch": batch, "step": st.step,
+            "best_metric": st.best_metric, "metric": "val_fde_4s" if validated else None,
+            "rng": torch.get_rng_state(), **extra}
+
+
+def _close_epoch(record: dict, epoch: int, st: _State, model: Predictor, sets: tuple, device, bf16: bool,
+                 state, out: Path, log) -> None:
+    """Rank 0 after an epoch: validation and test metrics into `record`, last.pt (best.pt when validation
+    improved), then the metrics.jsonl line, logged."""
+    _, val_ds, eval_ds = sets
+    metric = _evaluate(record, "val", model, val_ds, device, bf16)
+    _evaluate(record, "eval", model, eval_ds, device, bf16)
+    improved = metric < st.best_metric
+    st.best_metric = min(st.best_metric, metric)
+    record["best_metric"] = st.best_metric if math.isfinite(st.best_metric) else None
+    save_checkpoint(state(epoch), out / "last.pt")  # the checkpoint first: metrics.jsonl never lists an epoch
+    if improved:                                    # without it
+        save_checkpoint(state(epoch), out / "best.pt")
+    _write_metrics(out / "metrics.jsonl", record)
+    shown = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in record.items()}
+    log(json.dumps(shown, allow_nan=False))
+
+
+def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, device: torch.device, log) -> dict:
+    """The run on this process (rank of world): start or resume, the epochs, the checkpoints; the last
+    epoch's record."""
+    out, main_rank = Path(cfg.out), rank == 0
+    last, best = out / "last.pt", out / "best.pt"
+    model, opt, st, ckpt = _start(cfg, model_cfg, device, last)
     train_ds, val_ds, eval_ds = _datasets(cfg, model_cfg, main_rank)
     sampler, loader = build_loader(cfg, model_cfg, train_ds, rank, world)
     if cfg.synthetic == "on-the-fly":
@@ -400,23 +454,10 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
         _fit_prior(cfg, model_cfg, model, main_rank)
     net = DistributedDataParallel(model) if world > 1 else model
     bf16 = use_bf16(cfg.precision, device)
+    sets = (train_ds, val_ds, eval_ds)
     if main_rank:
-        out.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(out / "config.toml", to_toml({"train": table(cfg), "model": table(model_cfg)}))
-        n_params = sum(p.numel() for p in model.parameters())
-        log(f"train {len(train_ds)} samples ({int(train_ds.real.sum())} real) from {', '.join(cfg.shards) or '-'}"
-            f"{' + on-the-fly synthetic' if cfg.synthetic != 'none' else ''}; "
-            f"val {len(val_ds) if val_ds else 0}; eval {len(eval_ds) if eval_ds else 0}; model "
-            f"{n_params / 1e6:.2f}M params, width {model_cfg.width}; {world} process(es) x batch {cfg.batch_size}; "
-            f"{device}, {'bf16 autocast' if bf16 else 'fp32'}, {torch.get_num_threads()} threads"
-            f"{f'; resumed at epoch {st.epoch + 1}, step {st.step}' if ckpt is not None else ''}")
-
-    def state(epoch: int, batch: int | None = None, **extra) -> dict:
-        return {"model": model.state_dict(), "optimizer": opt.state_dict(), "config": model_cfg.to_dict(),
-                "train_config": asdict(cfg), "epoch": epoch, "batch": batch, "step": st.step,
-                "best_metric": st.best_metric, "metric": "val_fde_4s" if val_ds is not None else None,
-                "rng": torch.get_rng_state(), **extra}
-
+        _announce(cfg, model_cfg, model, sets, world, device, bf16, st if ckpt is not None else None, log)
+    state = functools.partial(_checkpoint_state, cfg, model_cfg, model, opt, st, val_ds is not None)
     record: dict = {}
     total_steps = run_steps(cfg, len(loader))
     step_fn = _make_step(cfg, net, model, opt, loss_fn(cfg.loss, cfg.leftover, cfg.weighting), device,
@@ -426,17 +467,7 @@ def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, devi
     for epoch in range(st.epoch, cfg.epochs):
         record = _epoch(cfg, epoch, st, run)
         if main_rank:
-            metric = _evaluate(record, "val", model, val_ds, device, bf16)
-            _evaluate(record, "eval", model, eval_ds, device, bf16)
-            improved = metric < st.best_metric
-            st.best_metric = min(st.best_metric, metric)
-            record["best_metric"] = st.best_metric if math.isfinite(st.best_metric) else None
-            save_checkpoint(state(epoch), last)  # the checkpoint first: metrics.jsonl never lists an epoch
-            if improved:                          # without it
-                save_checkpoint(state(epoch), best)
-            _write_metrics(out / "metrics.jsonl", record)
-            shown = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in record.items()}
-            log(json.dumps(shown, allow_nan=False))
+            _close_epoch(record, epoch, st, model, sets, device, bf16, state, out, log)
         if world > 1:
             dist.barrier()
         if cfg.max_steps is not None and st.step >= cfg.max_steps:
