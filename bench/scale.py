@@ -128,6 +128,80 @@ def ray_child(out: Path, n: int, shard_size: int, seed: int) -> None:
     print(json.dumps({"rate": rate, "init": t_init}))
 
 
+def generate_rounds(args: argparse.Namespace, root: Path, has_ray: bool) -> dict:
+    """Each round measures, back to back: the busy-loop control, the local engine with 1 and 2 workers, and
+    Ray in a child process (its driver never forks a pool). Other load only slows a round, so the best round
+    of each counts, and each round's ratios compare figures taken minutes apart at most. Returns the rates per
+    round ({"r1", "r2", "ray", "c1", "c2", "init"}: lists), whether all bytes agreed ("same") and the
+    1-worker manifest ("m1")."""
+    res: dict = {k: [] for k in ("r1", "r2", "ray", "c1", "c2", "init")} | {"same": True}
+    for k in range(args.rounds):
+        res["c1"].append(ceiling(1))
+        res["c2"].append(ceiling(2))
+        # round k runs seed k everywhere; 2 workers first, so that no bank is inherited through fork
+        res["r2"].append(timed_generate(root / f"local2-{k}", args.n, args.shard_size, seed=k, workers=2)[0])
+        r, res["m1"] = timed_generate(root / f"local1-{k}", args.n, args.shard_size, seed=k, workers=1)
+        res["r1"].append(r)
+        res["same"] &= digest(root / f"local1-{k}") == digest(root / f"local2-{k}")
+        if has_ray:
+            out = subprocess.run([sys.executable, __file__, "--ray-child", str(root / f"ray-{k}"), "--n",
+                                  str(args.n), "--shard-size", str(args.shard_size), "--seed", str(k)],
+                                 check=True, capture_output=True, text=True).stdout
+            got = json.loads(out.strip().splitlines()[-1])
+            res["ray"].append(got["rate"])
+            res["init"].append(got["init"])
+            res["same"] &= digest(root / f"ray-{k}") == digest(root / f"local1-{k}")
+    return res
+
+
+def _show(rates: list[float]) -> str:
+    return f"(rounds: {', '.join(f'{x:.0f}' for x in rates)})"
+
+
+def _ratios(a: list[float], b: list[float]) -> str:
+    return ", ".join(f"{y / x:.2f}" for x, y in zip(a, b))
+
+
+def print_generate(args: argparse.Namespace, res: dict, has_ray: bool) -> tuple[float, float]:
+    """The generate table of `generate_rounds`' figures; returns (best 1-worker rate, bytes per sample)."""
+    r1s, r2s, rrs, c1s, c2s, inits = (res[k] for k in ("r1", "r2", "ray", "c1", "c2", "init"))
+    r1, r2 = max(r1s), max(r2s)
+    per_sample = res["m1"]["bytes"] / res["m1"]["count"]
+    print(f"\ngenerate {args.n} samples, shards of {args.shard_size}, best of {args.rounds}   samples/s")
+    print(f"  local engine, 1 worker                     {r1:9.1f}   {_show(r1s)}")
+    print(f"  local engine, 2 workers                    {r2:9.1f}   {r2 / r1:.2f}x one worker (target >= 1.8; "
+          f"per round {_ratios(r1s, r2s)})   {_show(r2s)}")
+    print(f"  control: busy loop, 2 vs 1 processes      {max(c2s) / max(c1s):9.2f}x   (what this machine gave "
+          f"2 processes; per round {_ratios(c1s, c2s)})")
+    if has_ray:
+        rr = max(rrs)
+        print(f"  ray engine, local Ray with 2 CPUs          {rr:9.1f}   {rr / r2:.2f}x local 2 workers (target "
+              f">= 0.8; per round {_ratios(r2s, rrs)})   {_show(rrs)}   (ray.init {min(inits):.1f}-"
+              f"{max(inits):.1f} s and a 2-shard warm-up of another seed not counted)")
+    else:
+        print("  ray engine: Ray is not installed (pip install 'synthtraj[ray]')")
+    print(f"  same bytes from every run and engine: {res['same']}")
+    print(f"  shards: {per_sample:.0f} bytes/sample; samples per CPU-second (local): 1 worker "
+          f"{max(CPU['local1']):.0f}, 2 workers {max(CPU['local2']):.0f}")
+    return r1, per_sample
+
+
+def print_stream(args: argparse.Namespace, cores: int) -> None:
+    """The on-the-fly stream's rate against one training step's consumption."""
+    s, s_cpu = stream_rate(args.stream_n, args.batch_size)
+    batch = collate([it for _, it in zip(range(args.batch_size),
+                                         SyntheticStream(args.batch_size, args.batch_size, ModelConfig()))])
+    bf16 = cpu_has_amx()
+    torch.set_num_threads(cores)
+    t = train_rate(batch, args.train_seconds, bf16)
+    print("\non-the-fly stream vs training                samples/s")
+    print(f"  stream, DataLoader with 1 worker           {s:9.1f}   ({args.stream_n} samples, worker start "
+          f"and trajectory bank included; {s_cpu:.0f} per CPU-second)")
+    print(f"  training step, paper model (width 256),    {t:9.1f}   (batch {args.batch_size}, "
+          f"{'bf16 autocast' if bf16 else 'fp32'}, {cores} threads)")
+    print(f"  stream / training                          {s / t:9.1f}x (target >= 10)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=6000, help="samples per generate measurement")
@@ -147,66 +221,9 @@ def main() -> None:
     print(f"{cores} cores, torch {torch.__version__}, load average {os.getloadavg()[0]:.2f} at the start")
     root = Path(tempfile.mkdtemp(prefix="synthtraj-scale-"))
     try:
-        # Each round measures, back to back: the busy-loop control, the local engine with 1 and 2 workers, and
-        # Ray in a child process (its driver never forks a pool). Other load only slows a round, so the
-        # best round of each counts, and each round's ratios compare figures taken minutes apart at most.
         has_ray = importlib.util.find_spec("ray") is not None
-        r1s, r2s, rrs, c1s, c2s, inits = [], [], [], [], [], []
-        same = True
-        for k in range(args.rounds):
-            c1s.append(ceiling(1))
-            c2s.append(ceiling(2))
-            # round k runs seed k everywhere; 2 workers first, so that no bank is inherited through fork
-            r2s.append(timed_generate(root / f"local2-{k}", args.n, args.shard_size, seed=k, workers=2)[0])
-            r, m1 = timed_generate(root / f"local1-{k}", args.n, args.shard_size, seed=k, workers=1)
-            r1s.append(r)
-            same &= digest(root / f"local1-{k}") == digest(root / f"local2-{k}")
-            if has_ray:
-                out = subprocess.run([sys.executable, __file__, "--ray-child", str(root / f"ray-{k}"), "--n",
-                                      str(args.n), "--shard-size", str(args.shard_size), "--seed", str(k)], check=True,
-                                     capture_output=True, text=True).stdout
-                got = json.loads(out.strip().splitlines()[-1])
-                rrs.append(got["rate"])
-                inits.append(got["init"])
-                same &= digest(root / f"ray-{k}") == digest(root / f"local1-{k}")
-        r1, r2 = max(r1s), max(r2s)
-        per_sample = m1["bytes"] / m1["count"]
-
-        def show(rates: list[float]) -> str:
-            return f"(rounds: {', '.join(f'{x:.0f}' for x in rates)})"
-
-        def ratios(a: list[float], b: list[float]) -> str:
-            return ", ".join(f"{y / x:.2f}" for x, y in zip(a, b))
-
-        print(f"\ngenerate {args.n} samples, shards of {args.shard_size}, best of {args.rounds}   samples/s")
-        print(f"  local engine, 1 worker                     {r1:9.1f}   {show(r1s)}")
-        print(f"  local engine, 2 workers                    {r2:9.1f}   {r2 / r1:.2f}x one worker (target >= 1.8; "
-              f"per round {ratios(r1s, r2s)})   {show(r2s)}")
-        print(f"  control: busy loop, 2 vs 1 processes      {max(c2s) / max(c1s):9.2f}x   (what this machine gave 2 "
-              f"processes; per round {ratios(c1s, c2s)})")
-        if has_ray:
-            rr = max(rrs)
-            print(f"  ray engine, local Ray with 2 CPUs          {rr:9.1f}   {rr / r2:.2f}x local 2 workers (target "
-                  f">= 0.8; per round {ratios(r2s, rrs)})   {show(rrs)}   (ray.init {min(inits):.1f}-"
-                  f"{max(inits):.1f} s and a 2-shard warm-up of another seed not counted)")
-        else:
-            print("  ray engine: Ray is not installed (pip install 'synthtraj[ray]')")
-        print(f"  same bytes from every run and engine: {same}")
-        print(f"  shards: {per_sample:.0f} bytes/sample; samples per CPU-second (local): 1 worker "
-              f"{max(CPU['local1']):.0f}, 2 workers {max(CPU['local2']):.0f}")
-
-        s, s_cpu = stream_rate(args.stream_n, args.batch_size)
-        batch = collate([it for _, it in zip(range(args.batch_size),
-                                             SyntheticStream(args.batch_size, args.batch_size, ModelConfig()))])
-        bf16 = cpu_has_amx()
-        torch.set_num_threads(cores)
-        t = train_rate(batch, args.train_seconds, bf16)
-        print("\non-the-fly stream vs training                samples/s")
-        print(f"  stream, DataLoader with 1 worker           {s:9.1f}   ({args.stream_n} samples, worker start "
-              f"and trajectory bank included; {s_cpu:.0f} per CPU-second)")
-        print(f"  training step, paper model (width 256),    {t:9.1f}   (batch {args.batch_size}, "
-              f"{'bf16 autocast' if bf16 else 'fp32'}, {cores} threads)")
-        print(f"  stream / training                          {s / t:9.1f}x (target >= 10)")
+        r1, per_sample = print_generate(args, generate_rounds(args, root, has_ray), has_ray)
+        print_stream(args, cores)
         print(f"\nper core: {r1:.0f} samples/s generated into shards (1 worker, wall clock), "
               f"{per_sample:.0f} bytes/sample; "
               f"load average {os.getloadavg()[0]:.2f} at the end (other processes on these cores lower every "

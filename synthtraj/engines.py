@@ -313,6 +313,46 @@ def _finished(d: Path, n_shards: int) -> dict[int, dict]:
     return kept
 
 
+def _start_tasks(args: tuple, todo: list[int], workers: int,
+                 engine: Callable[[tuple, list[int]], Iterator[dict]] | None) -> tuple[Iterator[dict], object]:
+    """(manifest entries as shards finish, the process pool or None): the shards `todo` written by `engine`
+    (Ray), in this process (one worker) or by a pool of `workers` processes, each set up from `args`."""
+    if engine is not None:
+        return engine(args, todo), None
+    if workers == 1:
+        _init_worker(*args)
+        return map(_write_one, todo), None
+    methods = multiprocessing.get_all_start_methods()
+    ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+    pool = ctx.Pool(workers, initializer=_init_pool_worker, initargs=args)
+    return pool.imap_unordered(_write_one, todo), pool
+
+
+def _collect(d: Path, results: Iterator[dict], pool, entries: dict[int, dict],
+             on_shard: Callable[[dict], None] | None) -> None:
+    """Journal each finished shard's entry into `entries` (by shard number); on any failure, stop the tasks
+    and the pool, and drop the plan if nothing finished. The temps of killed writers go in any case."""
+    from synthtraj.outdir import append_journal, finish_plan, remove_temps
+
+    try:
+        for e in results:
+            append_journal(d, e)
+            entries[int(e["file"][6:12])] = e
+            if on_shard:
+                on_shard(e)
+    except BaseException:
+        if not entries:  # nothing finished (e.g. Ray never connected): leave no plan behind
+            finish_plan(d)
+        raise
+    finally:
+        if hasattr(results, "close"):  # an engine's generator: cancels its unfinished tasks
+            results.close()
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+        remove_temps(d)  # no writer runs now: the temps of killed (and retried) writers go
+
+
 def generate_dataset(out: str | os.PathLike, n: int, config, chain, seed: int = 0, shard_size: int = 1000,
                      workers: int | None = None, resume: bool = False, overwrite: bool = False,
                      on_shard: Callable[[dict], None] | None = None,
@@ -323,14 +363,7 @@ def generate_dataset(out: str | os.PathLike, n: int, config, chain, seed: int = 
     locked for the run: a second run on it fails at once. `on_shard(entry)` per shard done.
     `engine(args, shards)`, if given, runs `write_shard_task(args, k)` for each shard k elsewhere (Ray) and
     yields the manifest entries as they finish, instead of the local pool."""
-    from synthtraj.outdir import (
-        OutputLock,
-        append_journal,
-        finish_plan,
-        prepare_output,
-        remove_temps,
-        write_plan,
-    )
+    from synthtraj.outdir import OutputLock, append_journal, finish_plan, prepare_output, write_plan
     from synthtraj.samples import check_chain
     from synthtraj.shards import MANIFEST, SCHEMA_VERSION, make_manifest, write_json_atomic
 
@@ -351,33 +384,7 @@ def generate_dataset(out: str | os.PathLike, n: int, config, chain, seed: int = 
         todo = [k for k in range(n_shards) if k not in entries]
         workers = min(workers or os.cpu_count() or 1, max(len(todo), 1))
         args = (config, chain, seed, str(d), metadata, n, shard_size)
-        if engine is not None:
-            results, pool = engine(args, todo), None
-        elif workers == 1:
-            _init_worker(*args)
-            results, pool = map(_write_one, todo), None
-        else:
-            methods = multiprocessing.get_all_start_methods()
-            ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-            pool = ctx.Pool(workers, initializer=_init_pool_worker, initargs=args)
-            results = pool.imap_unordered(_write_one, todo)
-        try:
-            for e in results:
-                append_journal(d, e)
-                entries[int(e["file"][6:12])] = e
-                if on_shard:
-                    on_shard(e)
-        except BaseException:
-            if not entries:  # nothing finished (e.g. Ray never connected): leave no plan behind
-                finish_plan(d)
-            raise
-        finally:
-            if hasattr(results, "close"):  # an engine's generator: cancels its unfinished tasks
-                results.close()
-            if pool is not None:
-                pool.terminate()
-                pool.join()
-            remove_temps(d)  # no writer runs now: the temps of killed (and retried) writers go
+        _collect(d, *_start_tasks(args, todo, workers, engine), entries, on_shard)
         manifest = make_manifest([entries[k] for k in range(n_shards)], metadata, shard_size)
         write_json_atomic(d / MANIFEST, manifest)
         finish_plan(d)

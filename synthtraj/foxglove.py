@@ -61,11 +61,39 @@ def pick(n_total: int, n: int) -> list[int]:
     return sorted({round(k * (n_total - 1) / max(n - 1, 1)) for k in range(min(n, n_total))})
 
 
+def _sample_messages(s, t: int, schemas: tuple) -> list[tuple[str, object]]:
+    """(topic, message) of sample `s` shown at second t: the /map grid (RGBA cells in the canonical frame),
+    the /image drawing and the /trajectories lines."""
+    (Color, _, Grid, Line, Field, Point3, Pose, RawImage, Entity, SceneUpdate, Vector2, Vector3) = schemas
+    from google.protobuf.timestamp_pb2 import Timestamp
+
+    rgba = np.concatenate([LABEL_BGR[:, ::-1], np.full((len(LABEL_BGR), 1), 255, np.uint8)], 1)  # BGR -> RGBA
+    fields = [Field.PackedElementField(name=c, offset=k, type=Field.PackedElementField.UINT8)
+              for k, c in enumerate(("red", "green", "blue", "alpha"))]
+    half = MAP_SIZE * MAP_RES / 2
+    stamp = Timestamp(seconds=t)
+    grid = Grid.Grid(timestamp=stamp, frame_id=FRAME, column_count=s.map.shape[1],
+                     cell_size=Vector2.Vector2(x=MAP_RES, y=MAP_RES), row_stride=4 * s.map.shape[1],
+                     cell_stride=4, fields=fields, data=rgba[np.minimum(s.map, 2)].tobytes(),
+                     pose=Pose.Pose(position=Vector3.Vector3(x=-half, y=-half, z=0.0)))
+    grid.pose.orientation.w = 1.0
+    img = np.ascontiguousarray(with_legend(render_sample(s, MAP_SIZE))[:, :, ::-1])  # BGR -> RGB
+    image = RawImage.RawImage(timestamp=stamp, frame_id=FRAME, width=img.shape[1], height=img.shape[0],
+                              encoding="rgb8", step=3 * img.shape[1], data=img.tobytes())
+    entity = Entity.SceneEntity(timestamp=stamp, frame_id=FRAME, id="sample", metadata=[])
+    entity.metadata.add(key="index", value=str(s.index))
+    for xy, colour in [(s.past, PAST_RGBA)] + [(fut, FUTURE_RGBA) for fut in s.futures]:
+        line = entity.lines.add(type=Line.LinePrimitive.LINE_STRIP, thickness=0.3,
+                                color=Color.Color(r=colour[0], g=colour[1], b=colour[2], a=colour[3]))
+        line.pose.orientation.w = 1.0
+        line.points.extend(Point3.Point3(x=float(x), y=float(y), z=-0.05) for x, y in xy)
+    return [("/map", grid), ("/image", image), ("/trajectories", SceneUpdate.SceneUpdate(entities=[entity]))]
+
+
 def export(shards: str | os.PathLike, out: str | os.PathLike, n: int = 100) -> int:
     """Write the Foxglove view of `n` samples of `shards` (evenly spaced) to `out` atomically; returns the
     number of samples written."""
-    (Color, Transform, Grid, Line, Field, Point3, Pose, RawImage, Entity, SceneUpdate, Vector2,
-     Vector3) = _schemas()
+    schemas = _schemas()
     from google.protobuf.timestamp_pb2 import Timestamp
     from mcap.writer import IndexType, Writer
     from mcap_protobuf.writer import register_schema
@@ -77,10 +105,6 @@ def export(shards: str | os.PathLike, out: str | os.PathLike, n: int = 100) -> i
     picks = pick(len(reader), n)
     if not picks:
         raise SynthtrajError(f"{shards}: no samples to show")
-    rgba = np.concatenate([LABEL_BGR[:, ::-1], np.full((len(LABEL_BGR), 1), 255, np.uint8)], 1)  # BGR -> RGBA
-    fields = [Field.PackedElementField(name=c, offset=k, type=Field.PackedElementField.UINT8)
-              for k, c in enumerate(("red", "green", "blue", "alpha"))]
-    half = MAP_SIZE * MAP_RES / 2
     with atomic_write(out) as f:
         # chunk and message indexes only: no empty attachment/metadata index groups for `mcap doctor` to flag
         w = Writer(f, index_types=IndexType.CHUNK | IndexType.MESSAGE)
@@ -95,32 +119,13 @@ def export(shards: str | os.PathLike, out: str | os.PathLike, n: int = 100) -> i
             w.add_message(channels[topic], log_time=ns, data=message.SerializeToString(), publish_time=ns,
                           sequence=t)
 
-        tf = Transform.FrameTransform(timestamp=Timestamp(seconds=0), parent_frame_id=TOP,
-                                      child_frame_id=FRAME)
+        tf = schemas[1].FrameTransform(timestamp=Timestamp(seconds=0), parent_frame_id=TOP,
+                                       child_frame_id=FRAME)
         tf.rotation.y = 1.0  # 180 degrees about y: canonical (x, y, z) -> top_view (-x, y, -z)
         write("/tf", tf, 0)
         for t, i in enumerate(picks):
-            s = reader[i]
-            stamp = Timestamp(seconds=t)
-            grid = Grid.Grid(timestamp=stamp, frame_id=FRAME, column_count=s.map.shape[1],
-                             cell_size=Vector2.Vector2(x=MAP_RES, y=MAP_RES), row_stride=4 * s.map.shape[1],
-                             cell_stride=4, fields=fields, data=rgba[np.minimum(s.map, 2)].tobytes(),
-                             pose=Pose.Pose(position=Vector3.Vector3(x=-half, y=-half, z=0.0)))
-            grid.pose.orientation.w = 1.0
-            write("/map", grid, t)
-            img = np.ascontiguousarray(with_legend(render_sample(s, MAP_SIZE))[:, :, ::-1])  # BGR -> RGB
-            write("/image", RawImage.RawImage(timestamp=stamp, frame_id=FRAME, width=img.shape[1],
-                                              height=img.shape[0], encoding="rgb8", step=3 * img.shape[1],
-                                              data=img.tobytes()), t)
-            lines = [(s.past, PAST_RGBA)] + [(fut, FUTURE_RGBA) for fut in s.futures]
-            entity = Entity.SceneEntity(timestamp=stamp, frame_id=FRAME, id="sample", metadata=[])
-            entity.metadata.add(key="index", value=str(s.index))
-            for xy, colour in lines:
-                line = entity.lines.add(type=Line.LinePrimitive.LINE_STRIP, thickness=0.3,
-                                        color=Color.Color(r=colour[0], g=colour[1], b=colour[2], a=colour[3]))
-                line.pose.orientation.w = 1.0
-                line.points.extend(Point3.Point3(x=float(x), y=float(y), z=-0.05) for x, y in xy)
-            write("/trajectories", SceneUpdate.SceneUpdate(entities=[entity]), t)
+            for topic, message in _sample_messages(reader[i], t, schemas):
+                write(topic, message, t)
         w.finish()
     reader.close()
     return len(picks)

@@ -297,62 +297,14 @@ class _OpenShard:
         self._zstd = zstandard.ZstdDecompressor()  # one context per open shard, reused for every chunk
 
     def chunk_messages(self, k: int, keep: bool = True) -> list[memoryview]:
-        """Raw message payloads of chunk k (indices chunks[k].start .. end), cached (unless not `keep`).
-
-        Reads the chunk record the summary's chunk index points at, decompresses it with this shard's zstd
-        context and walks its records (MCAP layout: opcode u8, length u64, body), keeping views of the
-        message payloads: no per-record objects, no copies."""
+        """Raw message payloads of chunk k (indices chunks[k].start .. end), cached (unless not `keep`):
+        `_chunk_records` then `_chunk_payloads`; ShardError naming the file when it is malformed."""
         out = self.cache.get((self.path, k))
         if out is not None:
             self.cache.move_to_end((self.path, k))
             return out
-        c = self.chunks[k]
         try:
-            self.file.seek(c.chunk_start_offset)
-            head = self.file.read(9)
-            if len(head) != 9 or head[0] != Opcode.CHUNK:
-                raise ShardError(f"{self.path}: chunk index points at no chunk (offset {c.chunk_start_offset})")
-            (length,) = struct.unpack_from("<Q", head, 1)
-            if length + 9 != c.chunk_length:
-                raise ShardError(f"{self.path}: chunk {k} is {length + 9} bytes, its index says {c.chunk_length}")
-            body = self.file.read(length)
-            if len(body) != length:
-                raise ShardError(f"{self.path}: chunk {k} is truncated")
-            start, _, size, _, n = struct.unpack_from("<QQQII", body, 0)
-            compression = body[32 : 32 + n]
-            (n_data,) = struct.unpack_from("<Q", body, 32 + n)
-            if start != c.message_start_time or 40 + n + n_data != length:
-                raise ShardError(f"{self.path}: chunk {k} header disagrees with its index")
-            data = memoryview(body)[40 + n :]
-            if compression == b"zstd":
-                raw = self._zstd.decompress(data, max_output_size=size)
-            elif compression == b"":
-                raw = bytes(data)
-            else:
-                raise ShardError(f"{self.path}: chunk {k} uses unsupported compression {compression!r}")
-            if len(raw) != size:
-                raise ShardError(f"{self.path}: chunk {k} holds {len(raw)} bytes, its header says {size}")
-            view = memoryview(raw)
-            out = []
-            expect = c.message_start_time
-            pos = 0
-            while pos < size:
-                opcode = raw[pos]
-                (n,) = struct.unpack_from("<Q", raw, pos + 1)
-                stop = pos + 9 + n
-                if stop > size:
-                    raise ShardError(f"{self.path}: chunk {k}: record beyond the chunk at byte {pos}")
-                if opcode == Opcode.MESSAGE:
-                    channel, _, log_time, _ = struct.unpack_from("<HIQQ", raw, pos + 9)
-                    if channel == self.channel_id:
-                        if log_time != expect:
-                            raise ShardError(f"{self.path}: message order broken at index {log_time}")
-                        out.append(view[pos + 31 : stop])
-                        expect += 1
-                pos = stop
-            if expect != c.message_end_time + 1:
-                raise ShardError(f"{self.path}: chunk {k} holds {len(out)} messages, its index says "
-                                 f"{c.message_end_time + 1 - c.message_start_time}")
+            out = self._chunk_payloads(k, self._chunk_records(k))
         except ShardError:
             raise
         except _READ_ERRORS as e:
@@ -362,6 +314,63 @@ class _OpenShard:
         self.cache[(self.path, k)] = out
         if len(self.cache) > CACHE_CHUNKS:
             self.cache.popitem(last=False)
+        return out
+
+    def _chunk_records(self, k: int) -> bytes:
+        """The uncompressed records of chunk k: reads the chunk record the summary's chunk index points at
+        (checked against the index) and decompresses it with this shard's zstd context."""
+        c = self.chunks[k]
+        self.file.seek(c.chunk_start_offset)
+        head = self.file.read(9)
+        if len(head) != 9 or head[0] != Opcode.CHUNK:
+            raise ShardError(f"{self.path}: chunk index points at no chunk (offset {c.chunk_start_offset})")
+        (length,) = struct.unpack_from("<Q", head, 1)
+        if length + 9 != c.chunk_length:
+            raise ShardError(f"{self.path}: chunk {k} is {length + 9} bytes, its index says {c.chunk_length}")
+        body = self.file.read(length)
+        if len(body) != length:
+            raise ShardError(f"{self.path}: chunk {k} is truncated")
+        start, _, size, _, n = struct.unpack_from("<QQQII", body, 0)
+        compression = body[32 : 32 + n]
+        (n_data,) = struct.unpack_from("<Q", body, 32 + n)
+        if start != c.message_start_time or 40 + n + n_data != length:
+            raise ShardError(f"{self.path}: chunk {k} header disagrees with its index")
+        data = memoryview(body)[40 + n :]
+        if compression == b"zstd":
+            raw = self._zstd.decompress(data, max_output_size=size)
+        elif compression == b"":
+            raw = bytes(data)
+        else:
+            raise ShardError(f"{self.path}: chunk {k} uses unsupported compression {compression!r}")
+        if len(raw) != size:
+            raise ShardError(f"{self.path}: chunk {k} holds {len(raw)} bytes, its header says {size}")
+        return raw
+
+    def _chunk_payloads(self, k: int, raw: bytes) -> list[memoryview]:
+        """Views of the sample payloads among chunk k's records (MCAP layout: opcode u8, length u64, body): no
+        per-record objects, no copies; their log times must run on from the chunk index's start, one by one."""
+        c = self.chunks[k]
+        view = memoryview(raw)
+        out = []
+        expect = c.message_start_time
+        pos, size = 0, len(raw)
+        while pos < size:
+            opcode = raw[pos]
+            (n,) = struct.unpack_from("<Q", raw, pos + 1)
+            stop = pos + 9 + n
+            if stop > size:
+                raise ShardError(f"{self.path}: chunk {k}: record beyond the chunk at byte {pos}")
+            if opcode == Opcode.MESSAGE:
+                channel, _, log_time, _ = struct.unpack_from("<HIQQ", raw, pos + 9)
+                if channel == self.channel_id:
+                    if log_time != expect:
+                        raise ShardError(f"{self.path}: message order broken at index {log_time}")
+                    out.append(view[pos + 31 : stop])
+                    expect += 1
+            pos = stop
+        if expect != c.message_end_time + 1:
+            raise ShardError(f"{self.path}: chunk {k} holds {len(out)} messages, its index says "
+                             f"{c.message_end_time + 1 - c.message_start_time}")
         return out
 
     def check_values(self) -> int:

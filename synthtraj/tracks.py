@@ -239,6 +239,52 @@ def _check_speed(path: Path, raw: dict, rows: np.ndarray, t: np.ndarray, xy: np.
     )
 
 
+def _track_order(path: Path, t: np.ndarray, scene: np.ndarray, track: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(order, same): the rows (n,) by track (in order of first appearance), file order within a track, and
+    whether each row of that order but the first belongs to the previous one's track (n - 1,); DataError at
+    a duplicated or non-monotonic (track, t)."""
+    keys = np.char.add(np.char.add(scene, "\x1f"), track)
+    _, first, inv = np.unique(keys, return_index=True, return_inverse=True)
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(len(first))
+    tid = rank[inv.ravel()]  # track number in order of first appearance
+    order = np.lexsort((np.arange(len(t)), tid))  # rows by track, file order within a track
+    same = tid[order][1:] == tid[order][:-1]
+    dt = np.diff(t[order])
+    bad = np.flatnonzero(same & (dt <= 0))
+    if len(bad):
+        row = order[bad[0] + 1]
+        what = "duplicated" if dt[bad[0]] == 0 else "non-monotonic"
+        raise DataError(
+            f"{path}: row {row + 1}: {what} (track, t): track {track[row]!r} of scene "
+            f"{scene[row]!r} at t = {t[row]:g} s follows t = {t[order[bad[0]]]:g} s"
+        )
+    return order, same
+
+
+def _pieces(path: Path, raw: dict[str, np.ndarray], t: np.ndarray, xy: np.ndarray, order: np.ndarray,
+            same: np.ndarray, names: tuple[np.ndarray, np.ndarray, np.ndarray], config: TableConfig) -> list:
+    """(scene, name, cls, t (P,) s, xy (P, 2) m) of every piece of every track between gaps longer than
+    max_gap (config, or 1.5 median steps); names: the (scene, track, class) columns. Speeds checked."""
+    scene, track, cls = names
+    starts = np.flatnonzero(np.concatenate([[True], ~same]))
+    ends = np.append(starts[1:], len(t))
+    pieces = []
+    for a, b in zip(starts, ends):
+        rows = order[a:b]
+        tt, pts = t[rows], xy[rows]
+        steps = np.diff(tt)
+        default_gap = min(1.5 * float(np.median(steps)), MAX_STEP) if len(steps) else 1.5 / FPS
+        max_gap = config.max_gap or default_gap
+        _check_speed(path, raw, rows, tt, pts, max_gap, config)
+        cut = np.flatnonzero(steps > max_gap) + 1
+        for k, (ta, pa) in enumerate(zip(np.split(tt, cut), np.split(pts, cut))):
+            name = str(track[rows[0]]) if k == 0 else f"{track[rows[0]]}#{k}"
+            pieces.append((str(scene[rows[0]]), name, str(cls[rows[0]]), ta, pa))
+    return pieces
+
+
 def table_tracks(
     path: Path,
     raw: dict[str, np.ndarray],
@@ -261,38 +307,11 @@ def table_tracks(
     scene = cols["scene"].astype(str) if "scene" in cols else np.full(n, default_scene or path.stem)
     track = cols["track_id"].astype(str)
     cls = cols["class"].astype(str) if "class" in cols else np.full(n, "")
-    keys = np.char.add(np.char.add(scene, "\x1f"), track)
-    _, first, inv = np.unique(keys, return_index=True, return_inverse=True)
-    rank = np.empty(len(first), np.int64)
-    rank[np.argsort(first, kind="stable")] = np.arange(len(first))
-    tid = rank[inv.ravel()]  # track number in order of first appearance
-    order = np.lexsort((np.arange(n), tid))  # rows by track, file order within a track
-    same = tid[order][1:] == tid[order][:-1]
+    order, same = _track_order(path, t, scene, track)
     dt = np.diff(t[order])
-    bad = np.flatnonzero(same & (dt <= 0))
-    if len(bad):
-        row = order[bad[0] + 1]
-        what = "duplicated" if dt[bad[0]] == 0 else "non-monotonic"
-        raise DataError(
-            f"{path}: row {row + 1}: {what} (track, t): track {track[row]!r} of scene "
-            f"{scene[row]!r} at t = {t[row]:g} s follows t = {t[order[bad[0]]]:g} s"
-        )
     if same.any() and not MIN_STEP <= np.median(dt[same]) <= MAX_STEP:
         raise DataError(_unit_hint(path, time_name, float(np.median(dt[same])), config))
-    starts = np.flatnonzero(np.concatenate([[True], ~same]))
-    ends = np.append(starts[1:], n)
-    pieces = []  # (scene, name, cls, t (P,), xy (P, 2)) of every piece between gaps
-    for a, b in zip(starts, ends):
-        rows = order[a:b]
-        tt, pts = t[rows], xy[rows]
-        steps = np.diff(tt)
-        default_gap = min(1.5 * float(np.median(steps)), MAX_STEP) if len(steps) else 1.5 / FPS
-        max_gap = config.max_gap or default_gap
-        _check_speed(path, raw, rows, tt, pts, max_gap, config)
-        cut = np.flatnonzero(steps > max_gap) + 1
-        for k, (ta, pa) in enumerate(zip(np.split(tt, cut), np.split(pts, cut))):
-            name = str(track[rows[0]]) if k == 0 else f"{track[rows[0]]}#{k}"
-            pieces.append((str(scene[rows[0]]), name, str(cls[rows[0]]), ta, pa))
+    pieces = _pieces(path, raw, t, xy, order, same, (scene, track, cls), config)
     points = sum(grid_size(p[3]) for p in pieces)
     if points > MAX_POINTS:
         raise DataError(
