@@ -124,6 +124,15 @@ def _check_args(checkpoint: Path | None, baseline: str | None, shards, train_sha
             refuse_inside(out, option, inputs)
 
 
+def _baseline_predictions(baseline: str, ds: ShardDataset, train_shards, cfg: ModelConfig, seed: int
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """(predictions (N, K, 40, 2), first futures (N, 40, 2)) of a baseline fitted on train_shards (cv: none)
+    over ds."""
+    past, future = trajectories(ds)
+    train = trajectories(ShardDataset(list(train_shards), cfg)) if train_shards else (None, None)
+    return fit_baseline(baseline, *train, k=cfg.k, seed=seed).predict(past), future
+
+
 def _write_outputs(record: dict, rows: dict, ds: ShardDataset, pred: np.ndarray, cfg: ModelConfig,
                    json_path: Path | None, markdown: Path | None, png: Path | None, png_count: int) -> None:
     """--json (the record), --markdown (the table) and --png (pictures of predictions over maps)."""
@@ -178,9 +187,7 @@ def main(checkpoint, baseline, shards, train_shards, seed, batch_size, limit, js
     protocols = ds.protocols()
     groups = tag_groups(ds, by_tag) if by_tag else {}  # checked before the work
     if baseline:
-        past, future = trajectories(ds)
-        train = trajectories(ShardDataset(list(train_shards), cfg)) if train_shards else (None, None)
-        pred = fit_baseline(baseline, *train, k=cfg.k, seed=seed).predict(past)
+        pred, future = _baseline_predictions(baseline, ds, train_shards, cfg, seed)
         name = NAMES[baseline]
     else:
         pred, future = predict(model, ds, batch_size, dev, use_bf16(precision, dev), workers,
