@@ -61,8 +61,9 @@ def main() -> None:
     print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     for w in args.widths:
         n, wall, cpu = measure(args.shards, w, args.seconds, args.batch_size)
-        print(f"width {w}: {n} samples in {wall:.1f} s wall / {cpu:.1f} s CPU: {n / wall:.1f} samples/s wall, "
-              f"{n / cpu:.1f} per CPU second; load average {os.getloadavg()[0]:.2f}")
+        print(f"width {w}: {n} samples in {wall:.1f} s wall / {cpu:.1f} s CPU: "
+              f"{n / wall:.1f} samples/s wall, {n / cpu:.1f} per CPU second; load average "
+              f"{os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

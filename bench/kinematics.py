@@ -52,7 +52,8 @@ def _cell(e: dict, ref: bool = False) -> str:
     return f"{compare.fmt_summary(e['synthetic'], u)} · {compare.fmt(e['w1'], u)}"
 
 
-def table(ref_name: str, real: np.ndarray, drives: list[str], chains: dict[str, MarkovChain], seed: int) -> str:
+def table(ref_name: str, real: np.ndarray, drives: list[str], chains: dict[str, MarkovChain],
+          seed: int) -> str:
     """Markdown table: the real windows, the real-vs-real reference, then each chain's trajectories."""
     cfg = compare.CompareConfig()
     ref = compare.measure_tracks(real, drives, cfg)

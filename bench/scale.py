@@ -72,7 +72,8 @@ def _spin(_: int) -> int:
 
 def ceiling(processes: int, tasks: int = 8) -> float:
     """Tasks/s of a pure-Python busy loop on `processes` forked processes: what this machine gives this
-    session now. On a shared machine 2 processes may get no more than 1 (the kernel shares CPU per session)."""
+    session now. On a shared machine 2 processes may get no more than 1 (the kernel shares CPU per
+    session)."""
     t0 = time.perf_counter()
     with multiprocessing.get_context("fork").Pool(processes) as pool:
         pool.map(_spin, range(tasks), chunksize=1)
@@ -80,7 +81,8 @@ def ceiling(processes: int, tasks: int = 8) -> float:
 
 
 def timed_generate(out: Path, n: int, shard_size: int, seed: int = 0, **kwargs) -> tuple[float, dict]:
-    """samples/s of one generate run (a new seed builds its trajectory bank in every worker, as a run does)."""
+    """samples/s of one generate run (a new seed builds its trajectory bank in every worker, as a run
+    does)."""
     c0, t0 = cpu_seconds(), time.perf_counter()
     manifest = engines.generate(out, n, GeneratorConfig(), default_chain(), seed=seed, shard_size=shard_size,
                                 **kwargs)
@@ -122,7 +124,8 @@ def ray_child(out: Path, n: int, shard_size: int, seed: int) -> None:
     t0 = time.perf_counter()
     ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
     t_init = time.perf_counter() - t0
-    timed_generate(out.with_name(out.name + "-warm"), 2 * shard_size, shard_size, seed=seed + 1000, engine="ray")
+    timed_generate(out.with_name(out.name + "-warm"), 2 * shard_size, shard_size, seed=seed + 1000,
+                   engine="ray")
     rate, _ = timed_generate(out, n, shard_size, seed=seed, engine="ray")
     ray.shutdown()
     print(json.dumps({"rate": rate, "init": t_init}))
@@ -169,14 +172,14 @@ def print_generate(args: argparse.Namespace, res: dict, has_ray: bool) -> tuple[
     per_sample = res["m1"]["bytes"] / res["m1"]["count"]
     print(f"\ngenerate {args.n} samples, shards of {args.shard_size}, best of {args.rounds}   samples/s")
     print(f"  local engine, 1 worker                     {r1:9.1f}   {_show(r1s)}")
-    print(f"  local engine, 2 workers                    {r2:9.1f}   {r2 / r1:.2f}x one worker (target >= 1.8; "
-          f"per round {_ratios(r1s, r2s)})   {_show(r2s)}")
-    print(f"  control: busy loop, 2 vs 1 processes      {max(c2s) / max(c1s):9.2f}x   (what this machine gave "
-          f"2 processes; per round {_ratios(c1s, c2s)})")
+    print(f"  local engine, 2 workers                    {r2:9.1f}   {r2 / r1:.2f}x one worker "
+          f"(target >= 1.8; per round {_ratios(r1s, r2s)})   {_show(r2s)}")
+    print(f"  control: busy loop, 2 vs 1 processes      {max(c2s) / max(c1s):9.2f}x   "
+          f"(what this machine gave 2 processes; per round {_ratios(c1s, c2s)})")
     if has_ray:
         rr = max(rrs)
-        print(f"  ray engine, local Ray with 2 CPUs          {rr:9.1f}   {rr / r2:.2f}x local 2 workers (target "
-              f">= 0.8; per round {_ratios(r2s, rrs)})   {_show(rrs)}   (ray.init {min(inits):.1f}-"
+        print(f"  ray engine, local Ray with 2 CPUs          {rr:9.1f}   {rr / r2:.2f}x local 2 workers "
+              f"(target >= 0.8; per round {_ratios(r2s, rrs)})   {_show(rrs)}   (ray.init {min(inits):.1f}-"
               f"{max(inits):.1f} s and a 2-shard warm-up of another seed not counted)")
     else:
         print("  ray engine: Ray is not installed (pip install 'synthtraj[ray]')")

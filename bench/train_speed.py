@@ -154,8 +154,8 @@ def main() -> None:
     for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
         small = matmul_rate(b * cfg.k, w, 3 * w, dtype)
         rates[name] = matmul_rate(4096, 1024, 1024, dtype)
-        print(f"matmul {name}: {rates[name]:7.0f} GFLOP/s at 4096x1024 @ 1024x1024, {small:7.0f} at the decoder's "
-              f"GEMM ({b * cfg.k}x{w} @ {w}x{3 * w})")
+        print(f"matmul {name}: {rates[name]:7.0f} GFLOP/s at 4096x1024 @ 1024x1024, "
+              f"{small:7.0f} at the decoder's GEMM ({b * cfg.k}x{w} @ {w}x{3 * w})")
     fwd = count_flops(cfg)
     per_sample = 3 * fwd
     print(f"model: width {w}, {sum(p.numel() for p in Predictor(cfg).parameters()) / 1e6:.2f}M params, "
@@ -179,7 +179,8 @@ def main() -> None:
     for name, ts in times.items():
         med, best = b / np.median(ts), b / np.min(ts)
         lim = limits["bf16" if "bf16" in name or "(c1)" in name else "fp32"]
-        print(f"  {name:<42}{med:9.1f}{best:9.1f}{'':13}{med / naive:6.2f}{'':14}{100 * med / lim:5.1f}% of {lim:.0f}")
+        print(f"  {name:<42}{med:9.1f}{best:9.1f}{'':13}{med / naive:6.2f}{'':14}{100 * med / lim:5.1f}% of "
+              f"{lim:.0f}")
     if args.shards:
         ds = ShardDataset(args.shards, cfg)
         full = loader_rate(ds, cfg, b, amx, steps=30, workers=args.workers)
@@ -192,8 +193,10 @@ def main() -> None:
         t0 = time.perf_counter()
         m = evaluate_model(model, ds, batch_size=256, bf16=amx, workers=args.workers)
         dt = time.perf_counter() - t0
-        print(f"\nevaluation of {m['n']} samples ({args.eval_shards}): {dt:.1f} s ({m['n'] / dt:.0f} samples/s)")
-    print(f"load average at the end {os.getloadavg()[0]:.2f} (other processes on these cores lower every figure)")
+        print(f"\nevaluation of {m['n']} samples ({args.eval_shards}): "
+              f"{dt:.1f} s ({m['n'] / dt:.0f} samples/s)")
+    print(f"load average at the end {os.getloadavg()[0]:.2f} "
+          "(other processes on these cores lower every figure)")
 
 
 if __name__ == "__main__":

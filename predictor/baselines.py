@@ -89,8 +89,8 @@ class MLPBaseline(nn.Module):
     def __init__(self, past_len: int = 20, future_len: int = 40, k: int = 5, hidden: int = 256):
         super().__init__()
         self.k, self.future_len = k, future_len
-        self.net = nn.Sequential(nn.Linear(2 * past_len, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, k * future_len * 2))
+        self.net = nn.Sequential(nn.Linear(2 * past_len, hidden), nn.ReLU(), nn.Linear(hidden, hidden),
+                                 nn.ReLU(), nn.Linear(hidden, k * future_len * 2))
 
     def forward(self, past: torch.Tensor) -> torch.Tensor:
         """past (B, P, 2) metres -> (B, K, T, 2) metres."""

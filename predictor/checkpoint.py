@@ -96,7 +96,8 @@ def load_checkpoint(path: str | os.PathLike, device: torch.device | str = "cpu")
         raise PredictorError(f"{path}: not a predictor checkpoint (needs keys {', '.join(CHECKPOINT_KEYS)})")
     bad = _non_finite({"model": ckpt["model"], "optimizer": ckpt["optimizer"]})
     if bad is not None:
-        raise PredictorError(f"{path}: non-finite values (NaN or inf) in {bad}; the run that wrote it diverged")
+        raise PredictorError(f"{path}: non-finite values (NaN or inf) in {bad}; "
+                             "the run that wrote it diverged")
     try:
         cfg = ModelConfig.from_dict(ckpt["config"])
         model = Predictor(cfg)

@@ -62,9 +62,9 @@ def cut_crops(labels: np.ndarray, cfg: ModelConfig) -> np.ndarray:
 class ShardDataset(Dataset):
     """Samples of one or more shard directories, in order; item i is a dict of numpy arrays:
 
-    crops (3, S, S + 1) uint8 (see `cut_crops`), past (20, 2) float32 m, futures (5, 40, 2) float32 m (zero padded),
-    mask (5,) bool (real futures), real bool (a real sample: any source but "synthetic", e.g. kitti, av2),
-    index int (position in this dataset). Each directory is one source (all synthetic or all of one real
+    crops (3, S, S + 1) uint8 (see `cut_crops`), past (20, 2) float32 m, futures (5, 40, 2) float32 m (zero
+    padded), mask (5,) bool (real futures), real bool (a real sample: any source but "synthetic", e.g. kitti,
+    av2), index int (position in this dataset). Each directory is one source (all synthetic or all of one real
     set); `limit` keeps the first samples of each.
     Safe with DataLoader workers: each process opens its own shard files (ShardReader is fork-aware).
     Every shard is checked against its manifest's sha256 on first open; `verify=False` skips that check
@@ -118,8 +118,8 @@ class ShardDataset(Dataset):
 
 def make_item(s, cfg: ModelConfig, index: int) -> dict:
     """A synthtraj Sample as a training item (the format of `ShardDataset`'s items, for any sample source):
-    crops (3, S, S + 1) uint8, past (20, 2) float32 m, futures (5, 40, 2) float32 m zero padded, mask (5,) bool,
-    real bool, index int."""
+    crops (3, S, S + 1) uint8, past (20, 2) float32 m, futures (5, 40, 2) float32 m zero padded, mask (5,)
+    bool, real bool, index int."""
     n = min(len(s.futures), MAX_FUTURES)
     futures = np.zeros((MAX_FUTURES, s.futures.shape[1], 2), np.float32)
     futures[:n] = s.futures[:MAX_FUTURES]
@@ -155,7 +155,8 @@ class BalancedBatchSampler(Sampler[list[int]]):
         self.real_idx = np.flatnonzero(real)
         self.syn_idx = np.flatnonzero(~np.asarray(real, bool))
         if len(self.real_idx) == 0 or len(self.syn_idx) == 0:
-            raise ShardError("--mix balanced needs both real (kitti, av2, ...) and synthetic shard directories")
+            raise ShardError("--mix balanced needs both real "
+                             "(kitti, av2, ...) and synthetic shard directories")
         if batch_size < 2:
             raise ShardError(f"--mix balanced needs --batch-size >= 2, got {batch_size}")
         if not 0 < real_share < 1:
@@ -164,7 +165,8 @@ class BalancedBatchSampler(Sampler[list[int]]):
         self.n_real, self.n_syn = n_real, batch_size - n_real
         self.batch_size, self.share = batch_size, real_share
         self.seed, self.rank, self.world, self.epoch = seed, rank, world, 0
-        self.total = max(math.ceil(len(self.real_idx) / self.n_real), math.ceil(len(self.syn_idx) / self.n_syn))
+        self.total = max(math.ceil(len(self.real_idx) / self.n_real),
+                         math.ceil(len(self.syn_idx) / self.n_syn))
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -189,7 +191,8 @@ class BalancedBatchSampler(Sampler[list[int]]):
 
 def mirror(past: torch.Tensor, crops: torch.Tensor, futures: torch.Tensor, flip: torch.Tensor):
     """Left-right mirror the samples where `flip` (B,) bool is set: x -> -x for past (B, 20, 2) and futures
-    (B, F, 40, 2), metres; crops (B, 3, S, S + 1) flipped column-wise, the left and right crops swapping places.
+    (B, F, 40, 2), metres; crops (B, 3, S, S + 1) flipped column-wise, the left and right crops swapping
+    places.
 
     x -> -x maps map column c to 360 - c. Box [a, a + S) of the mirrored map is columns a + S .. a + 1 of the
     original, reversed: the first S columns of the flipped S + 1 wide crop of the mirror box (the left and

@@ -75,14 +75,15 @@ LEGEND = (*SAMPLE_LEGEND, PREDICTIONS, CROPS)
 
 def draw_sample(labels: np.ndarray, past: np.ndarray, futures: np.ndarray, pred: np.ndarray,
                 cfg: ModelConfig | None = None, title: str = "", view: View = VIEW) -> np.ndarray:
-    """Fig. 6-style picture, BGR uint8, in synthtraj.drawing's top view (forward up, +x left) and colours: map,
-    the model's crop boxes, ground truths (F, 40, 2), K predictions (K, 40, 2), past (20, 2) metres, the title
-    (sample id), a scale bar and the legend."""
+    """Fig. 6-style picture, BGR uint8, in synthtraj.drawing's top view (forward up, +x left) and colours:
+    map, the model's crop boxes, ground truths (F, 40, 2), K predictions (K, 40, 2), past (20, 2) metres, the
+    title (sample id), a scale bar and the legend."""
     panel = sample_panel(labels, past, futures, view, title, pred, crop_boxes(cfg or ModelConfig()))
     return with_legend(panel, LEGEND)
 
 
-def write_pngs(directory: Path, ds: ShardDataset, pred: np.ndarray, count: int, cfg: ModelConfig) -> list[Path]:
+def write_pngs(directory: Path, ds: ShardDataset, pred: np.ndarray, count: int,
+               cfg: ModelConfig) -> list[Path]:
     """Draw `count` samples spread over ds into directory/sample_XXXXX.png (each written atomically)."""
     directory.mkdir(parents=True, exist_ok=True)
     out = []
@@ -118,7 +119,8 @@ def _check_args(checkpoint: Path | None, baseline: str | None, shards, train_sha
     if train_shards and baseline in (None, "cv"):
         fitted = ", ".join(b for b in BASELINES if b != "cv")
         raise PredictorError(f"--train-shards is only for --baseline {fitted}")
-    inputs = {"--shards": shards, "--train-shards": train_shards, "--checkpoint": [checkpoint] if checkpoint else []}
+    inputs = {"--shards": shards, "--train-shards": train_shards,
+              "--checkpoint": [checkpoint] if checkpoint else []}
     for option, out in outputs.items():
         if out is not None:
             refuse_inside(out, option, inputs)
@@ -140,7 +142,8 @@ def _write_outputs(record: dict, rows: dict, ds: ShardDataset, pred: np.ndarray,
         write_text_atomic(json_path, json.dumps(record, indent=2) + "\n")
     if markdown:
         protocols = ", ".join(sorted(set(record["protocol"])))
-        write_text_atomic(markdown, f"Protocol {protocols}, {len(ds)} samples, metres.\n\n{format_markdown(rows)}\n")
+        write_text_atomic(markdown, f"Protocol {protocols}, {len(ds)} samples, "
+                                    f"metres.\n\n{format_markdown(rows)}\n")
     if png:
         paths = write_pngs(png, ds, pred, png_count, cfg)
         click.echo(f"wrote {len(paths)} pictures to {png}/")
@@ -149,9 +152,11 @@ def _write_outputs(record: dict, rows: dict, ds: ShardDataset, pred: np.ndarray,
 # ------------------------------------------------------------------------------------------------- CLI
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--checkpoint", type=InputPath(), help="A checkpoint written by predictor.train.")
-@click.option("--baseline", type=click.Choice(BASELINES), help="Evaluate a baseline instead: constant velocity, "
-              "least squares, a constant-velocity Kalman filter (noise fitted on --train-shards), an MLP to K "
-              "futures (trained on --train-shards with the best-of-K loss) or one to a single future (mlp1).")
+@click.option("--baseline", type=click.Choice(BASELINES),
+              help="Evaluate a baseline instead: constant velocity, "
+              "least squares, a constant-velocity Kalman filter (noise fitted on --train-shards), "
+              "an MLP to K futures (trained on --train-shards with the best-of-K loss) or one to a single "
+              "future (mlp1).")
 @click.option("--shards", "shards", multiple=True, required=True, type=InputPath(),
               help="Test shard directory (repeatable), e.g. kitti-test/.")
 @click.option("--train-shards", multiple=True, type=InputPath(),
@@ -165,13 +170,15 @@ def _write_outputs(record: dict, rows: dict, ds: ShardDataset, pred: np.ndarray,
 @click.option("--png", type=OutputDir(), help="Draw predictions over maps into this folder.")
 @click.option("--png-count", default=8, show_default=True, type=click.IntRange(1, MAX_PNGS),
               help=f"Pictures for --png (1..{MAX_PNGS}).")
-@click.option("--by-tag", metavar="TAG", help="Also the metrics per value of this sample tag, e.g. zeroed (KITTI "
+@click.option("--by-tag", metavar="TAG",
+              help="Also the metrics per value of this sample tag, e.g. zeroed (KITTI "
               "windows MANTRA zeroed: zero past, zero future) or drive.")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:1 ...")
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True,
               help="auto: bf16 autocast on CPUs with AMX and on CUDA, else fp32.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(0, MAX_WORKERS))
-@click.option("--threads", type=click.IntRange(1, MAX_THREADS), help="Torch CPU threads (default: all cores).")
+@click.option("--threads", type=click.IntRange(1, MAX_THREADS),
+              help="Torch CPU threads (default: all cores).")
 def main(checkpoint, baseline, shards, train_shards, seed, batch_size, limit, json_path, markdown, png,
          png_count, by_tag, device, precision, workers, threads) -> None:
     """ADE/FDE at 1-4 s of a checkpoint or baseline on test shards (MANTRA's best-of-K protocol)."""

@@ -16,11 +16,12 @@ the report gives every row's mean and min–max over the seeds found in results/
 
 Every run of a family trains for the same number of optimiser steps (the budget; rows marked 2x get twice as
 many), on the KITTI train split converted once, synthetic data generated once per generator setting, and is
-evaluated once at its end on the 2907 KITTI test windows (`mantra` protocol): the model of the last step, never
-one picked on the test set. Everything lands under --work (data, run folders with a checkpoint every epoch and
-every `checkpoint_every` steps); a family that is run again skips finished runs and resumes an interrupted one
-from its last checkpoint, mid-epoch included. Raw numbers go to results/<family>-<budget>[-seedN].json with
-protocol, budget, seed, hardware, load average, wall time and git commit.
+evaluated once at its end on the 2907 KITTI test windows (`mantra` protocol): the model of the last step,
+never one picked on the test set. Everything lands under --work (data, run folders with a checkpoint every
+epoch and every `checkpoint_every` steps); a family that is run again skips finished runs and resumes an
+interrupted one from its last checkpoint, mid-epoch included. Raw numbers go to
+results/<family>-<budget>[-seedN].json with protocol, budget, seed, hardware, load average, wall time and git
+commit.
 """
 
 from __future__ import annotations
@@ -73,8 +74,9 @@ PAPER = {
         "ours real": PAPER_REAL,
         "ours mixed": PAPER_MIXED},
         "match": {"Kalman": "Kalman", "linear": "Linear", "MLP (K=1)": "MLP", "synthetic": "ours synthetic",
-                  "real": "ours real", "mixed": "ours mixed", "synthetic, then real (fine-tuned)": "ours mixed",
-                  "paper recipe (real)": "ours real", "paper recipe (mixed)": "ours mixed"}},
+                  "real": "ours real", "mixed": "ours mixed",
+                  "synthetic, then real (fine-tuned)": "ours mixed", "paper recipe (real)": "ours real",
+                  "paper recipe (mixed)": "ours mixed"}},
     "losses": {"table": "Table 3", "rows": {
         "MSE": _m(0.35, 0.68, 1.16, 1.81, 0.59, 1.42, 2.75, 4.68),
         "Variety Loss": _m(0.34, 0.54, 0.80, 1.19, 0.53, 0.94, 1.70, 3.03),
@@ -88,8 +90,8 @@ PAPER = {
         "Single chain states": _m(0.37, 0.55, 0.81, 1.18, 0.54, 0.97, 1.68, 2.91),
         "No attention": _m(0.42, 0.80, 1.31, 2.02, 0.70, 1.61, 3.03, 5.15)},
         "match": {"full model": "Ours", "no lidar noise": "No LiDAR noise", "no shift": "No trajectory shift",
-                  "no unreachable roads": "No unreachable roads", "single chain states (N=1)": "Single chain states",
-                  "no attention": "No attention"}},
+                  "no unreachable roads": "No unreachable roads",
+                  "single chain states (N=1)": "Single chain states", "no attention": "No attention"}},
     # Fig. 4 is a plot: its text gives only C = 40 (the model of Table 2) as the best and "FDE under 3 m for
     # every C"; the other points are not in the text.
     "clusters": {"table": "Fig. 4", "rows": {"C=40 (Tables 2-4)": PAPER_MIXED},
@@ -101,10 +103,10 @@ PAPER = {
 }
 
 
-RECIPE = 6  # the training recipe's version (model head, loss rule, augmentation, schedule): in run folder names,
-# so runs of an older recipe are never mistaken for finished runs of this one. 2: anchors, leftover none,
-# mirror, cosine schedule. 3: the mirror is exact (column c -> 360 - c; 2 put the map 0.5 m off the track).
-# 4: the anchors are fitted on the futures and their mirror images (predictor.train --mirror-anchors).
+RECIPE = 6  # the training recipe's version (model head, loss rule, augmentation, schedule): in run folder
+# names, so runs of an older recipe are never mistaken for finished runs of this one. 2: anchors, leftover
+# none, mirror, cosine schedule. 3: the mirror is exact (column c -> 360 - c; 2 put the map 0.5 m off the
+# track). 4: the anchors are fitted on the futures and their mirror images (predictor.train --mirror-anchors).
 # 5: the loss is averaged per sample first (--weighting sample; 4 and before: over all pairs, the paper's).
 # 6: the K futures are residuals over a past-only MLP's, fitted when training starts (--prior mlp, no anchors;
 #    5 and before: over the last step's constant velocity plus K anchors, --prior velocity).
@@ -122,8 +124,10 @@ class Budget:
     lr: float = default_of(TrainConfig, "lr")
     workers: int = default_of(TrainConfig, "workers")  # DataLoader worker processes
     precision: str = default_of(TrainConfig, "precision")
-    threads: int | None = default_of(TrainConfig, "threads")  # torch CPU threads (1: far faster on a busy CPU)
-    checkpoint_every: int = 250  # last.pt every N steps as well as every epoch (an interrupted run loses little)
+    # torch CPU threads (1: far faster on a busy CPU)
+    threads: int | None = default_of(TrainConfig, "threads")
+    # last.pt every N steps as well as every epoch (an interrupted run loses little)
+    checkpoint_every: int = 250
 
 
 BUDGETS = {
@@ -146,7 +150,8 @@ class Run:
     chain_order: int = default_of(ChainConfig, "order")
     chain_clusters: int = default_of(ChainConfig, "clusters")  # the embedded chain's
     attention: bool = default_of(ModelConfig, "attention")
-    anchors: bool = True  # K k-means anchors where the prior takes them (velocity, linear; False: paper's head)
+    # K k-means anchors where the prior takes them (velocity, linear; False: paper's head)
+    anchors: bool = True
     leftover: str = default_of(TrainConfig, "leftover")
     velocity_prior: bool = default_of(ModelConfig, "velocity_prior")
     prior: str = default_of(ModelConfig, "prior")
@@ -178,7 +183,8 @@ class Run:
         return "_".join(parts).replace("=", "-")
 
     def pretraining(self) -> Run:
-        """The synthetic-only run a `pretrain` row starts from (main's "synthetic" row for default settings)."""
+        """The synthetic-only run a `pretrain` row starts from (main's "synthetic" row for default
+        settings)."""
         return replace(self, name=f"{self.name} (pre-training)", real=False, synthetic=True, pretrain=False,
                        steps_scale=1, real_share=0.5)
 
@@ -187,8 +193,9 @@ class Run:
         return (self.chain_order, self.chain_clusters) == (2, CLUSTERS)
 
     def data_key(self) -> str:
-        """Name of the synthetic dataset this run needs (runs with equal keys share it). It carries synthtraj's
-        version, so a new generator never reuses an older version's set or the runs trained on it."""
+        """Name of the synthetic dataset this run needs (runs with equal keys share it). It carries
+        synthtraj's version, so a new generator never reuses an older version's set or the runs trained on
+        it."""
         parts = [f"{k}={'-'.join(f'{x:g}' for x in v) if isinstance(v, tuple) else v}" for k, v in self.generator]
         if not self.embedded_chain():
             parts.append(f"chain-C{self.chain_clusters}-N{self.chain_order}")
@@ -223,9 +230,9 @@ FAMILIES: dict[str, list[Run]] = {
         replace(MIXED, name="full model"),
     ],
     "clusters": [replace(MIXED, name=f"C={c}", chain_clusters=c) for c in (20, 40, 60, 80)],
-    # What kind of extra futures helps: none, every kept extra future on a fork where that leaves the path (the
-    # default since 0.9.0), the chain's continuations only (0.5.0-0.8.0's default), half of them on forks, every
-    # one on a fork with the near-path forks dropped (0.4.0's forks)
+    # What kind of extra futures helps: none, every kept extra future on a fork where that leaves the path
+    # (the default since 0.9.0), the chain's continuations only (0.5.0-0.8.0's default), half of them on
+    # forks, every one on a fork with the near-path forks dropped (0.4.0's forks)
     "futures": [
         replace(MIXED, name="one future (--max-futures 1)", generator=(("max_futures", 1),)),
         replace(MIXED, name="forks where they leave the path (default since 0.9.0)"),
@@ -269,7 +276,8 @@ FAMILIES: dict[str, list[Run]] = {
 
 def hardware() -> dict:
     """What the numbers were measured on. `cpu_id` (Linux: CPU family, model, AVX-512 or not) tells apart CPUs
-    that share a model name: two "AMD EPYC" generations trained the same code and seed to FDEs 0.2-0.3 m apart."""
+    that share a model name: two "AMD EPYC" generations trained the same code and seed to FDEs 0.2-0.3 m
+    apart."""
     cpu, info = platform.processor() or platform.machine(), {}
     try:
         with open("/proc/cpuinfo") as f:
@@ -351,7 +359,8 @@ def run_folder(run: Run, budget: Budget, work: Path, seed: int) -> Path:
 
 def run_one(run: Run, family: str, budget: Budget, kitti: Path, work: Path, seed: int,
             test: ShardDataset, log=click.echo) -> dict:
-    """Train one row (resuming its folder, mid-epoch included) and evaluate its last model on the test split."""
+    """Train one row (resuming its folder, mid-epoch included) and evaluate its last model on the test
+    split."""
     folder = run_folder(run, budget, work, seed)
     done = folder / "result.json"
     if done.exists():  # this run, or the same settings under another family's name, is finished
@@ -362,21 +371,24 @@ def run_one(run: Run, family: str, budget: Budget, kitti: Path, work: Path, seed
         init = str(run_folder(run.pretraining(), budget, work, seed) / "last.pt")
     shards = ([str(kitti_shards(kitti, work, "train", run.train_protocol))] if run.real else []) + (
         [str(synthetic_shards(run, budget, kitti, work, seed))] if run.synthetic else [])
-    model_cfg = ModelConfig(width=budget.width, attention=run.attention, anchors=run.anchors and run.prior != "mlp",
-                            velocity_prior=run.velocity_prior, prior=run.prior)
+    model_cfg = ModelConfig(width=budget.width, attention=run.attention,
+                            anchors=run.anchors and run.prior != "mlp", velocity_prior=run.velocity_prior,
+                            prior=run.prior)
     probe = ShardDataset(shards, model_cfg)
     steps = budget.steps * run.steps_scale
     steps_per_epoch = max(1, len(probe) // budget.batch_size)
     epochs = -(-steps // steps_per_epoch)
     last = folder / "last.pt"
     cfg = TrainConfig(shards=shards, out=str(folder), epochs=epochs, loss=run.loss,
-                      mix="balanced" if run.real and run.synthetic else "none", real_share=run.real_share, init=init,
-                      batch_size=budget.batch_size, lr=run.lr or budget.lr, schedule=run.schedule, seed=seed, max_steps=steps,
-                      single_future=run.single_future, mirror=run.mirror, leftover=run.leftover,
-                      weighting=run.weighting, workers=budget.workers, precision=budget.precision,
-                      threads=budget.threads, checkpoint_every=budget.checkpoint_every, resume=last.exists())
+                      mix="balanced" if run.real and run.synthetic else "none", real_share=run.real_share,
+                      init=init, batch_size=budget.batch_size, lr=run.lr or budget.lr, schedule=run.schedule,
+                      seed=seed, max_steps=steps, single_future=run.single_future, mirror=run.mirror,
+                      leftover=run.leftover, weighting=run.weighting, workers=budget.workers,
+                      precision=budget.precision, threads=budget.threads,
+                      checkpoint_every=budget.checkpoint_every, resume=last.exists())
     log(f"[{family}] {run.name}: {len(probe)} training samples, {steps} steps of {budget.batch_size}")
-    if not (last.exists() and load_checkpoint(last)[1].get("step", 0) >= steps):  # else: killed after training
+    # else: killed after training
+    if not (last.exists() and load_checkpoint(last)[1].get("step", 0) >= steps):
         train(cfg, model_cfg, log=log)
     train_s = _train_seconds(folder)
     model, ckpt = load_checkpoint(last)
@@ -422,7 +434,8 @@ def baselines(kitti: Path, work: Path, test: ShardDataset, seed: int = 0, log=cl
         model = fit_baseline(name, *train_xy, seed=seed)
         row = {"name": NAMES[name], "family": "main", "baseline": True,
                "metrics": evaluate_arrays(model.predict(past), future), "protocol": "mantra",
-               "fit_seconds": round(time.perf_counter() - t0, 1), "hardware": hardware(), "commit": git_commit()}
+               "fit_seconds": round(time.perf_counter() - t0, 1), "hardware": hardware(),
+               "commit": git_commit()}
         if seeded:
             row |= {"seed": seed, "seeded": True}
         if name == "kalman":
@@ -458,7 +471,8 @@ def _write_results(out: Path, family: str, budget: Budget, results: list[dict], 
         order = {name: i for i, name in enumerate(
             [NAMES[b] for b in BASELINE_ROWS] + [r.name for r in FAMILIES[family]])}
         results = sorted(kept + results, key=lambda r: order.get(r["name"], len(order)))
-    write_text_atomic(path, json.dumps({"family": family, "budget": budget.name, "seed": seed, "rows": results},
+    write_text_atomic(path,
+                      json.dumps({"family": family, "budget": budget.name, "seed": seed, "rows": results},
                                        indent=2) + "\n")
 
 
@@ -521,7 +535,8 @@ def _budget_text(r: dict) -> str:
 
 
 def family_table(data: dict) -> str:
-    """One family's results (one seed) as a markdown table in the paper's layout, the paper's rows below ours."""
+    """One family's results (one seed) as a markdown table in the paper's layout, the paper's rows below
+    ours."""
     head = "| method | " + " | ".join(f"{c[:3].upper()} {c[4:]}" for c in COLS) + " | budget, wall time |"
     lines = [head, "|---" * (len(COLS) + 2) + "|"]
     for r in data["rows"]:
@@ -546,14 +561,17 @@ def _results_files(out: Path) -> list[tuple[Path, dict]]:
     def order(item):
         d = item[1]
         return (fam.index(d["family"]) if d["family"] in fam else len(fam),
-                bud.index(d.get("budget")) if d.get("budget") in bud else len(bud), d.get("seed", 0), item[0].name)
+                bud.index(d.get("budget")) if d.get("budget") in bud else len(bud), d.get("seed", 0),
+                item[0].name)
     return sorted(found, key=order)
 
 
 # The row each family's others are measured against, seed by seed (the README's "which differences exceed the
-# spread"): real-only for the data families, the full/default setting for the ablations and generator variants.
-REFERENCE = {"main": "real", "mixing": "real", "map": "real", "losses": "multimodality", "ablations": "full model",
-             "clusters": "C=40", "futures": "forks where they leave the path (default since 0.9.0)",
+# spread"): real-only for the data families, the full/default setting for the ablations and generator
+# variants.
+REFERENCE = {"main": "real", "mixing": "real", "map": "real", "losses": "multimodality",
+             "ablations": "full model", "clusters": "C=40",
+             "futures": "forks where they leave the path (default since 0.9.0)",
              "maps": "fitted maps (default)", "motion": "default"}
 
 
@@ -589,7 +607,8 @@ def seed_table(out: Path, family: str = "main", budget: str = "cpu") -> str:
     if not any(len(v) > 1 for v in runs.values()):
         return ""
     paper = PAPER.get(family, {})
-    cite = f"paper ({paper['table']}): FDE / ADE 4s" if "table" in paper else "paper"  # generator variants: none
+    # generator variants: none
+    cite = f"paper ({paper['table']}): FDE / ADE 4s" if "table" in paper else "paper"
     base = REFERENCE.get(family, "")
     head = (f"| method | seeds | FDE 4s mean (min–max) | ADE 4s mean (min–max) | FDE 4s − {base or 'reference'}, "
             f"per seed | ranges apart | {cite} |")
@@ -656,7 +675,8 @@ def report(out: Path, readme: Path | None = None) -> str:
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("family", type=click.Choice([*FAMILIES, "report"]))
 @click.option("--budget", type=click.Choice(list(BUDGETS)), default="cpu", show_default=True,
-              help="cpu: width 128, 1500 steps (15-30 min a run on one core of a 2-core Xeon or EPYC, two runs "
+              help="cpu: width 128, 1500 steps (15-30 min a run on one core of a 2-core Xeon or EPYC, two "
+                   "runs "
               "at once); long: width 128, 4x the steps (~100 min), for a 2-core machine; full: paper-size, "
               "for a GPU.")
 @click.option("-o", "--out", type=OutputDir(), default=Path("results"), show_default=True,
@@ -665,12 +685,16 @@ def report(out: Path, readme: Path | None = None) -> str:
               help="Data and run folders (large; not for git).")
 @click.option("--kitti", type=InputPath(), envvar="SYNTHTRAJ_KITTI",
               help="MANTRA-format KITTI folder [env SYNTHTRAJ_KITTI].")
-@click.option("--seed", "seeds", multiple=True, type=seed_type(SEED32_MAX), help="Seed of the runs and their synthetic data "
+@click.option("--seed", "seeds", multiple=True, type=seed_type(SEED32_MAX),
+              help="Seed of the runs and their synthetic data "
               f"(0..{SEED32_MAX}; repeatable: the family is run for each in turn) [default: 0].")
 @click.option("--only", multiple=True, help="Run only the rows with this name (repeatable).")
-@click.option("--steps", type=click.IntRange(1, MAX_STEPS), help="Override the budget's optimiser steps per run.")
-@click.option("--synthetic", type=click.IntRange(1, MAX_SAMPLES), help="Override the budget's synthetic samples.")
-@click.option("--threads", type=click.IntRange(1, MAX_THREADS), help="Torch CPU threads (default: all cores).")
+@click.option("--steps", type=click.IntRange(1, MAX_STEPS),
+              help="Override the budget's optimiser steps per run.")
+@click.option("--synthetic", type=click.IntRange(1, MAX_SAMPLES),
+              help="Override the budget's synthetic samples.")
+@click.option("--threads", type=click.IntRange(1, MAX_THREADS),
+              help="Torch CPU threads (default: all cores).")
 @click.option("--readme", type=OutputFile(), default=Path("README.md"), show_default=True,
               help="README whose headline table (between <!-- results:main --> markers) is refreshed.")
 def main(family, budget, out, work, kitti, seeds, only, steps, synthetic, threads, readme) -> None:

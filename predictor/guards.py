@@ -24,9 +24,9 @@ def cap_to_cpus(value: int, option: str) -> int:
 
 
 def check_shard_sets(sets: dict[str, Iterable[str]]) -> int:
-    """`verify_dirs` of every shard set, named by its option (e.g. {"--shards": [...], "--val-shards": [...]}),
-    before the first step: manifest, each shard's size, sha256, summary, and every sample's values. Returns the
-    samples checked; ShardError (one line naming the option, file and sample) otherwise."""
+    """`verify_dirs` of every shard set, named by its option (e.g. {"--shards": [...], "--val-shards":
+    [...]}), before the first step: manifest, each shard's size, sha256, summary, and every sample's values.
+    Returns the samples checked; ShardError (one line naming the option, file and sample) otherwise."""
     return sum(verify_dirs(list(dirs), option) for option, dirs in sets.items() if dirs)
 
 

@@ -30,7 +30,8 @@ WEIGHTS = ("pair", "sample")
 
 def reduce_terms(cost: torch.Tensor, weight: torch.Tensor, weighting: str = "pair") -> torch.Tensor:
     """Weighted mean of the loss terms cost (B, ...) with 0/1 weights of the same shape (every sample has at
-    least one term): over all terms (`pair`) or per sample, then over samples (`sample`). Scalar, the cost's unit."""
+    least one term): over all terms (`pair`) or per sample, then over samples (`sample`). Scalar, the cost's
+    unit."""
     if weighting == "pair":
         return (cost * weight).sum() / weight.sum()
     return ((cost * weight).flatten(1).sum(1) / weight.flatten(1).sum(1)).mean()

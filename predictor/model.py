@@ -15,8 +15,8 @@ starts and then frozen, in place of the velocity prior and the anchors: an untra
 baseline, and the map network learns what the map adds. "linear": residuals over a least-squares affine map of
 the 20 past points (plus the anchors around it).
 
-The three crops (left, straight, right, in front of the vehicle) are cut by `predictor.data.cut_crops` from the
-geometry in `ModelConfig`; the model receives them as uint8 labels and one-hots them itself.
+The three crops (left, straight, right, in front of the vehicle) are cut by `predictor.data.cut_crops` from
+the geometry in `ModelConfig`; the model receives them as uint8 labels and one-hots them itself.
 """
 
 from __future__ import annotations
@@ -212,7 +212,8 @@ class Predictor(nn.Module):
         y = self.decoder(z)  # (B·K, 40, W)
         with torch.autocast(device_type=y.device.type, enabled=False):
             offsets = self.out(y.float()).reshape(b, cfg.k, cfg.future_len, 2)  # metres per step, float32
-            if cfg.velocity_prior and cfg.prior == "velocity":  # start from constant velocity: the net learns the change
+            # start from constant velocity: the net learns the change
+            if cfg.velocity_prior and cfg.prior == "velocity":
                 offsets = offsets + prior_velocity(past.float(), self.slope)[:, None, None, :]
             positions = offsets.cumsum(dim=2)  # (B, K, 40, 2)
             if cfg.prior == "linear":  # start from the least-squares linear predictor instead
@@ -249,10 +250,11 @@ def fit_linear_prior(past: np.ndarray, futures: np.ndarray, mirror: bool = True)
     return LinearRegressor().fit(past, futures).weights.astype(np.float32)
 
 
-def fit_mlp_prior(model: Predictor, past: np.ndarray, futures: np.ndarray, seed: int = 0, mirror: bool = True) -> None:
+def fit_mlp_prior(model: Predictor, past: np.ndarray, futures: np.ndarray, seed: int = 0,
+                  mirror: bool = True) -> None:
     """Fit `model.mlp` (a "mlp" prior model's past-only MLP, `MLPBaseline`: best-of-K on the first future, 20
-    epochs of batches of 256) on past (N, P, 2) / futures (N, T, 2), metres, and their left-right mirror images
-    (`mirror`), then freeze it: the map network learns residuals over its K futures."""
+    epochs of batches of 256) on past (N, P, 2) / futures (N, T, 2), metres, and their left-right mirror
+    images (`mirror`), then freeze it: the map network learns residuals over its K futures."""
     if mirror:
         past, futures = with_mirror(past, futures)
     model.mlp.requires_grad_(True)
@@ -275,7 +277,8 @@ def base_path(past: np.ndarray, steps: int, velocity_prior: bool,
 
 
 def fit_anchors(past: np.ndarray, futures: np.ndarray, cfg: ModelConfig, seed: int = 0,
-                max_samples: int = 20000, mirror: bool = False, linear: np.ndarray | None = None) -> np.ndarray:
+                max_samples: int = 20000, mirror: bool = False,
+                linear: np.ndarray | None = None) -> np.ndarray:
     """The K anchors: k-means centres of the futures' deviations from `base_path` -> (K, 40, 2) metres.
 
     past (N, 20, 2), futures (N, 40, 2), metres. Windows whose past is all zero (MANTRA's zeroed KITTI

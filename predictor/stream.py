@@ -4,8 +4,9 @@ Epoch e of a stream seeded S draws samples 0..per_epoch-1 of the generator run `
 own trajectory bank), so epoch 0 holds exactly the samples `synthtraj generate --seed S` writes, and every
 later epoch is a fresh run: the training set is as large as the epochs make it. Items are built by
 `predictor.data.make_item`, as ShardDataset's (crops, past, futures, mask, real, index), and the stream mixes
-with real shard directories: `mix="balanced"` gives every batch half real, half synthetic (BalancedBatchSampler,
-the same batches as `--mix balanced` over shards), `mix="none"` shuffles shard and generated items together.
+with real shard directories: `mix="balanced"` gives every batch half real, half synthetic
+(BalancedBatchSampler, the same batches as `--mix balanced` over shards), `mix="none"` shuffles shard and
+generated items together.
 
 Which items a process generates depends only on (seed, epoch, rank, worker): the epoch's batches are fixed by
 (seed, epoch), rank r takes batches r, r + world, ..., and DataLoader worker w of W takes every W-th of those.
@@ -39,12 +40,12 @@ def run_seed(seed: int, epoch: int) -> int:
 
 
 class GeneratedSamples(Dataset):
-    """Samples 0..n-1 of generator run `seed`, generated on access; item i is `make_item`'s format (the same as
-    a ShardDataset item). `prefetch(indices)` builds a batch of samples in one vectorised call (2-3x cheaper
-    per sample); the next accesses take them from there."""
+    """Samples 0..n-1 of generator run `seed`, generated on access; item i is `make_item`'s format (the same
+    as a ShardDataset item). `prefetch(indices)` builds a batch of samples in one vectorised call (2-3x
+    cheaper per sample); the next accesses take them from there."""
 
-    def __init__(self, n: int, cfg: ModelConfig | None = None, seed: int = 0, config: GeneratorConfig | None = None,
-                 chain: MarkovChain | None = None):
+    def __init__(self, n: int, cfg: ModelConfig | None = None, seed: int = 0,
+                 config: GeneratorConfig | None = None, chain: MarkovChain | None = None):
         self.n, self.seed = n, seed
         self.real = np.zeros(n, bool)  # (n,) bool, as ShardDataset.real: none is a KITTI sample
         self.cfg = cfg or ModelConfig()
@@ -82,13 +83,15 @@ class SyntheticStream(IterableDataset):
 
     def __init__(self, per_epoch: int, batch_size: int, cfg: ModelConfig | None = None, seed: int = 0,
                  shards: ShardDataset | None = None, mix: str = "none", rank: int = 0, world: int = 1,
-                 config: GeneratorConfig | None = None, chain: MarkovChain | None = None, real_share: float = 0.5):
+                 config: GeneratorConfig | None = None, chain: MarkovChain | None = None,
+                 real_share: float = 0.5):
         if per_epoch < 1:
             raise PredictorError(f"--synthetic-per-epoch must be >= 1, got {per_epoch}")
         if batch_size < 1:
             raise PredictorError(f"--batch-size must be >= 1, got {batch_size}")
         if not 0 <= seed < EPOCH_STRIDE:
-            raise PredictorError(f"--seed must be in 0..{EPOCH_STRIDE - 1} with --synthetic on-the-fly, got {seed}")
+            raise PredictorError(f"--seed must be in 0..{EPOCH_STRIDE - 1} with --synthetic on-the-fly, "
+                                 f"got {seed}")
         if mix not in ("none", "balanced"):
             raise PredictorError(f"--mix must be none or balanced, got {mix!r}")
         self.per_epoch, self.batch_size, self.seed, self.mix = per_epoch, batch_size, seed, mix

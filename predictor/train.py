@@ -138,8 +138,8 @@ TRAIN_FLAGS = ("shards", "val_shards", "eval_shards", "out", "epochs", "max_step
 
 
 def _write_metrics(path: Path, record: dict) -> None:
-    """Rewrite metrics.jsonl atomically with `record` as its last line; lines of this and later epochs (left by
-    a run that stopped before their checkpoint) are dropped, so every line has its checkpoint."""
+    """Rewrite metrics.jsonl atomically with `record` as its last line; lines of this and later epochs (left
+    by a run that stopped before their checkpoint) are dropped, so every line has its checkpoint."""
     lines = []
     if path.exists():
         for line in path.read_text().splitlines():
@@ -218,11 +218,13 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, log=print) -> dict:
 
 
 def _check_paths(cfg: TrainConfig) -> None:
-    """PredictorError when the output folder is (inside) a shard set it reads, or --init is a file it writes."""
+    """PredictorError when the output folder is (inside) a shard set it reads, or --init is a file it
+    writes."""
     refuse_inside(cfg.out, "-o/--out", {"--shards": cfg.shards, "--val-shards": cfg.val_shards,
                                         "--eval-shards": cfg.eval_shards})
     if cfg.init and Path(cfg.init).resolve() in {(Path(cfg.out) / n).resolve() for n in ("last.pt", "best.pt")}:
-        raise PredictorError(f"--init {cfg.init}: a file this run writes (-o {cfg.out}); copy it elsewhere first")
+        raise PredictorError(f"--init {cfg.init}: a file this run writes (-o {cfg.out}); "
+                             "copy it elsewhere first")
 
 
 def _diverged(step: int, what: str, pred: torch.Tensor, index: torch.Tensor, ds) -> PredictorError:
@@ -232,8 +234,8 @@ def _diverged(step: int, what: str, pred: torch.Tensor, index: torch.Tensor, ds)
     picked = index[bad] if bad.any() else index
     names = [ds.name(int(i)) if hasattr(ds, "name") else f"item {int(i)}" for i in picked[:5]]
     more = f" and {len(picked) - 5} more" if len(picked) > 5 else ""
-    return PredictorError(f"step {step}: the {what} is not finite (NaN or inf); batch samples {', '.join(names)}"
-                          f"{more}; stopped, the last checkpoint is kept")
+    return PredictorError(f"step {step}: the {what} is not finite (NaN or inf); "
+                          f"batch samples {', '.join(names)}{more}; stopped, the last checkpoint is kept")
 
 
 class SkipBatches(Sampler[list[int]]):
@@ -263,7 +265,8 @@ def run_steps(cfg: TrainConfig, epoch_batches: int) -> int | float:
     return min(cfg.epochs * epoch_batches, cfg.max_steps or math.inf)
 
 
-def build_loader(cfg: TrainConfig, model_cfg: ModelConfig, train_ds: ShardDataset | None, rank: int, world: int):
+def build_loader(cfg: TrainConfig, model_cfg: ModelConfig, train_ds: ShardDataset | None, rank: int,
+                 world: int):
     """The training (sampler, loader) for cfg: balanced or shuffled batches over the shard directories, or
     the on-the-fly stream. sampler has `set_epoch` and `skip` (batches of the epoch not loaded);
     len(loader) is the batches of a whole epoch."""
@@ -408,9 +411,10 @@ def _announce(cfg: TrainConfig, model_cfg: ModelConfig, model: Predictor, sets: 
     log(f"train {len(train_ds)} samples ({int(train_ds.real.sum())} real) from {', '.join(cfg.shards) or '-'}"
         f"{' + on-the-fly synthetic' if cfg.synthetic != 'none' else ''}; "
         f"val {len(val_ds) if val_ds else 0}; eval {len(eval_ds) if eval_ds else 0}; model "
-        f"{n_params / 1e6:.2f}M params, width {model_cfg.width}; {world} process(es) x batch {cfg.batch_size}; "
-        f"{device}, {'bf16 autocast' if bf16 else 'fp32'}, {torch.get_num_threads()} threads"
-        f"{f'; resumed at epoch {resumed.epoch + 1}, step {resumed.step}' if resumed is not None else ''}")
+        f"{n_params / 1e6:.2f}M params, width {model_cfg.width}; "
+        f"{world} process(es) x batch {cfg.batch_size}; {device}, {'bf16 autocast' if bf16 else 'fp32'}, "
+        f"{torch.get_num_threads()} "
+        f"threads{f'; resumed at epoch {resumed.epoch + 1}, step {resumed.step}' if resumed is not None else ''}")
 
 
 def _checkpoint_state(cfg: TrainConfig, model_cfg: ModelConfig, model: Predictor, opt, st: _State,
@@ -440,7 +444,8 @@ def _close_epoch(record: dict, epoch: int, st: _State, model: Predictor, sets: t
     log(json.dumps(shown, allow_nan=False))
 
 
-def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, device: torch.device, log) -> dict:
+def _train(cfg: TrainConfig, model_cfg: ModelConfig, rank: int, world: int, device: torch.device,
+           log) -> dict:
     """The run on this process (rank of world): start or resume, the epochs, the checkpoints; the last
     epoch's record."""
     out, main_rank = Path(cfg.out), rank == 0

@@ -172,9 +172,10 @@ def join_tol(speed: np.ndarray) -> np.ndarray:
     return 0.005 + 0.01 * speed
 
 
-def motion(bank: TrajectoryBank, start: np.ndarray, length: int, heading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Speeds (n, length) m/step and headings (n, length) radians of bank windows from starts (n, 2), turned so
-    that the step before each start points along `heading` (n,)."""
+def motion(bank: TrajectoryBank, start: np.ndarray, length: int,
+           heading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Speeds (n, length) m/step and headings (n, length) radians of bank windows from starts (n, 2), turned
+    so that the step before each start points along `heading` (n,)."""
     b, s = start[:, 0:1], start[:, 1:2] + np.arange(length)[None, :]
     rot = heading - bank.heading[start[:, 0], start[:, 1] - 1]
     return bank.speed[b, s], bank.heading[b, s] + rot[:, None]

@@ -62,7 +62,8 @@ def _dataset_options(f):
                      type=click.FloatRange(min=0, min_open=True),
                      help="Stationary filter: span in seconds a still stretch must last."),
         click.option("--focal-only", is_flag=True, help="av2: only each scenario's focal track."),
-        click.option("--time-unit", default="s", show_default=True, type=click.Choice(["s", "ms", "us", "ns"]),
+        click.option("--time-unit", default="s", show_default=True,
+                     type=click.Choice(["s", "ms", "us", "ns"]),
                      help="tracks: unit of a numeric t column (a Parquet timestamp/duration column carries "
                           "its own)."),
         click.option("--xy-unit", default="m", show_default=True, type=click.Choice(["m", "cm", "mm"]),
@@ -125,16 +126,18 @@ def fit_chain(ctx: click.Context, path: Path, output: Path, split: str | None, c
 @cli.command("inspect")
 @click.argument("path", type=InputPath())
 @click.option("--png", type=OutputFile(),
-              help="Chain files: draw the clusters in (rho m, theta deg), coloured by cluster, into this PNG. "
-                   "Shard directories: a grid of samples like the paper's Fig. 1 (purple road, pink sidewalk, "
-                   "red past, green futures; the vehicle drives up).")
+              help="Chain files: draw the clusters in (rho m, theta deg), coloured by cluster, "
+                   "into this PNG. Shard directories: a grid of samples like the paper's Fig. 1 "
+                   "(purple road, pink sidewalk, red past, green futures; the vehicle drives up).")
 @click.option("--n", "n_png", type=click.IntRange(1, 100000),
-              help="Shard directories: samples in the --png grid (default 12, at most 100) or the --foxglove view "
-                   "(default 100), evenly spaced over the set.")
+              help="Shard directories: samples in the --png grid "
+                   "(default 12, at most 100) or the --foxglove view (default 100), "
+                   "evenly spaced over the set.")
 @click.option("--foxglove", type=OutputFile(),
-              help="Shard directories: write a companion MCAP for Foxglove (foxglove.Grid map in Fig. 1 colours, "
-                   "foxglove.RawImage, past and futures as foxglove.SceneUpdate line strips), one sample per "
-                   "second of log time. Needs pip install 'synthtraj[foxglove]'.")
+              help="Shard directories: write a companion MCAP for Foxglove "
+                   "(foxglove.Grid map in Fig. 1 colours, foxglove.RawImage, past and futures as "
+                   "foxglove.SceneUpdate line strips), one sample per second of log time. Needs pip install "
+                   "'synthtraj[foxglove]'.")
 @click.option("--check", is_flag=True,
               help="Shard directories: validate every shard against the manifest (size, sha256, schema, "
                    "counts, every sample decodes); exit 2 naming what is wrong.")
@@ -162,7 +165,8 @@ def inspect(path: Path, png: Path | None, n_png: int | None, foxglove: Path | No
         click.echo(f"wrote {png}")
 
 
-def _inspect_shards(path: Path, png: Path | None, n_png: int | None, check: bool, foxglove: Path | None) -> None:
+def _inspect_shards(path: Path, png: Path | None, n_png: int | None, check: bool,
+                    foxglove: Path | None) -> None:
     """The shard-directory branch of `inspect`: summary, optional full check, grid PNG, Foxglove view."""
     import json
 
@@ -323,13 +327,15 @@ def generate(ctx: click.Context, output: Path | None, resume: bool, overwrite: b
 @click.option("--classes", help="tracks/av2: classes to convert (default all; vehicles or a comma list).")
 @click.option("--name", help="Dataset name recorded in every sample's source (default: kitti, av2, or the "
                              "table's file/folder name); any name but 'synthetic' counts as real.")
-@click.option("--no-map", is_flag=True, help="tracks: background-only maps (tag map=none), for data without maps.")
+@click.option("--no-map", is_flag=True, help="tracks: background-only maps (tag map=none), "
+                                             "for data without maps.")
 @click.option("--crossings", default="road", show_default=True, type=click.Choice(["road", "label"]),
               help="av2: draw pedestrian crossings as road (1) or as label 3.")
 @_dataset_options
-def convert(path: Path, output: Path, split: str | None, val_drives: str, protocol: str | None, shard_size: int,
-            overwrite: bool, classes: str | None, name: str | None, no_map: bool, crossings: str, fmt: str, hz: float | None,
-            min_speed: float | None, still_time: float, focal_only: bool, time_unit: str, xy_unit: str) -> None:
+def convert(path: Path, output: Path, split: str | None, val_drives: str, protocol: str | None,
+            shard_size: int, overwrite: bool, classes: str | None, name: str | None, no_map: bool,
+            crossings: str, fmt: str, hz: float | None, min_speed: float | None, still_time: float,
+            focal_only: bool, time_unit: str, xy_unit: str) -> None:
     """Write the real windows of PATH (KITTI, a track table or AV2 scenarios) into shards, one future each."""
     from synthtraj.datasets import Filters, plan_convert
 

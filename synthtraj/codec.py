@@ -20,18 +20,21 @@ from synthtraj.sample import Sample
 SCHEMA_VERSION = 2  # what writers write; bump when the message layout changes
 READ_VERSIONS = (1, 2)  # what readers read; 1: the map one byte a pixel, always; 2 adds map_bits (field 10)
 SCHEMA_NAME = "synthtraj.Sample"
-# map_bits 2: four labels a byte, the first pixel in the highest two bits (the order of np.packbits). Maps hold
-# labels 0..2, so a quarter of the bytes, which zstd then stores in about 0.7 of the space (data/README.md).
+# map_bits 2: four labels a byte, the first pixel in the highest two bits (the order of np.packbits). Maps
+# hold labels 0..2, so a quarter of the bytes, which zstd then stores in about 0.7 of the space
+# (data/README.md).
 _PACK = np.uint32(1 | 1 << 10 | 1 << 20 | 1 << 30)  # byte k of a word lands in bits 24 + 2(3 - k), no carries
-LABELS = 4  # map labels a shard may hold: 0 background, 1 road, 2 sidewalk, 3 crossing (av2 --crossings label)
-XY_LIMIT = 1e4  # metres: the largest |x| or |y| of a trajectory point in the canonical frame (the map spans 90 m
-# either way; 10 km from the present is no vehicle 6 s away)
+# map labels a shard may hold: 0 background, 1 road, 2 sidewalk, 3 crossing (av2 --crossings label)
+LABELS = 4
+XY_LIMIT = 1e4  # metres: the largest |x| or |y| of a trajectory point in the canonical frame (the map spans
+# 90 m either way; 10 km from the present is no vehicle 6 s away)
 MAX_FUTURES = 5
 
 def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     """The protobuf schema, built in code (no protoc step)."""
     f = descriptor_pb2.FieldDescriptorProto
-    fdp = descriptor_pb2.FileDescriptorProto(name="synthtraj/sample.proto", package="synthtraj", syntax="proto3")
+    fdp = descriptor_pb2.FileDescriptorProto(name="synthtraj/sample.proto", package="synthtraj",
+                                             syntax="proto3")
     traj = fdp.message_type.add(name="Trajectory")  # points as x0, y0, x1, y1, ... (metres, canonical frame)
     traj.field.add(name="xy", number=1, type=f.TYPE_FLOAT, label=f.LABEL_REPEATED)
     msg = fdp.message_type.add(name="Sample")
@@ -97,8 +100,8 @@ def pack_map(m: np.ndarray) -> tuple[np.ndarray, int]:
 
 @functools.cache
 def _unpack_table(labels: int) -> np.ndarray:
-    """The `labels` 2-bit labels (4 or 8) of every byte (4) or little-endian 16-bit word (8), as one word each:
-    unpacking is then one gather (8 labels a lookup: 16200 lookups a map, the table 512 KiB)."""
+    """The `labels` 2-bit labels (4 or 8) of every byte (4) or little-endian 16-bit word (8), as one word
+    each: unpacking is then one gather (8 labels a lookup: 16200 lookups a map, the table 512 KiB)."""
     v = np.arange(1 << (2 * labels), dtype=np.uint32)
     k = np.arange(labels, dtype=np.uint32)
     shift = 8 * (k // 4) + 2 * (3 - k % 4)  # label k: byte k // 4 (little-endian), highest bits first

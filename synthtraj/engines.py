@@ -7,10 +7,11 @@ engines write the same bytes for the same seed. Each finished shard's manifest e
 bytes written) goes into the run's journal as it lands; `--resume` keeps a shard only if its file still has
 exactly those bytes, so a resumed run is byte-identical to an uninterrupted one.
 
-Tasks write their shard atomically (files.atomic_write) straight into the output directory, which must be a path every node sees
-(NFS, a mounted bucket); the driver only collects the manifest entries and writes the manifest. A task whose
-worker dies (killed, out of memory, node lost) is resubmitted up to `max_retries` times. Ray is imported
-lazily: `pip install synthtraj` stays light and only `--engine ray` needs `synthtraj[ray]`.
+Tasks write their shard atomically (files.atomic_write) straight into the output directory, which must be a
+path every node sees (NFS, a mounted bucket); the driver only collects the manifest entries and writes the
+manifest. A task whose worker dies (killed, out of memory, node lost) is resubmitted up to `max_retries`
+times. Ray is imported lazily: `pip install synthtraj` stays light and only `--engine ray` needs
+`synthtraj[ray]`.
 """
 
 from __future__ import annotations
@@ -125,8 +126,8 @@ class RayEngine:
             raise SynthtrajError(f"shard {shard}: Ray task failed ({type(cause).__name__}: {cause})") from None
         except ray.exceptions.RayError as e:  # the worker or its node died more often than max_retries
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise SynthtrajError(f"shard {shard}: its Ray worker died on all {self.max_retries + 1} attempt(s) "
-                                 f"({first})") from None
+            raise SynthtrajError(f"shard {shard}: its Ray worker died on all {self.max_retries + 1} "
+                                 f"attempt(s) ({first})") from None
 
 
 def parse_address(value: str | None) -> str | None:
@@ -177,7 +178,7 @@ def generate(out: str | os.PathLike, n: int, config, chain, seed: int = 0, shard
         ray_engine.close()
 
 
-# ------------------------------------------------------------------------------------------------- shard tasks
+# ------------------------------------------------------------------------------------------------ shard tasks
 _WORKER: dict = {}
 
 

@@ -18,7 +18,8 @@ class ShardError(SynthtrajError):
 
 
 class DataError(SynthtrajError):
-    """A track table, AV2 scenario or map that is missing, unreadable or malformed (names file and column/row)."""
+    """A track table, AV2 scenario or map that is missing, unreadable or malformed (names file and
+    column/row)."""
 
 
 def os_error_message(e: OSError, path: object = None) -> str:
@@ -32,7 +33,8 @@ def os_error_message(e: OSError, path: object = None) -> str:
 
 
 def name_os_error(e: OSError, path: object) -> OSError:
-    """`e` with `path` as its file name when it carries none (a failed write on an open file), for re-raising."""
+    """`e` with `path` as its file name when it carries none (a failed write on an open file), for
+    re-raising."""
     if e.filename is None:
         e.filename = str(path)
     return e

@@ -1,8 +1,9 @@
 """Atomic file writes: the one way synthtraj, the predictor and bench/ put a file in place.
 
-`atomic_write(path)` writes to a temp name in the same folder that is unique per writer (`.NAME.PID.RANDOM.tmp`),
-fsyncs it, renames it over `path` and fsyncs the folder, so a reader sees the old file or the whole new one,
-never a part, and two writers never share a temp file. Any failure (an exception, Ctrl-C) removes the temp.
+`atomic_write(path)` writes to a temp name in the same folder that is unique per writer
+(`.NAME.PID.RANDOM.tmp`), fsyncs it, renames it over `path` and fsyncs the folder, so a reader sees the old
+file or the whole new one, never a part, and two writers never share a temp file. Any failure (an exception,
+Ctrl-C) removes the temp.
 """
 
 from __future__ import annotations

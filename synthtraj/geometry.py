@@ -24,7 +24,8 @@ def wrap_degrees(angle: np.ndarray) -> np.ndarray:
 
 
 def heading(xy: np.ndarray) -> np.ndarray:
-    """Heading of each step. (..., T, 2) metres -> (..., T-1) radians, ccw from +x (0 for a zero-length step)."""
+    """Heading of each step. (..., T, 2) metres -> (..., T-1) radians, ccw from +x (0 for a zero-length
+    step)."""
     d = np.diff(np.asarray(xy, dtype=np.float64), axis=-2)
     return np.arctan2(d[..., 1], d[..., 0])
 
@@ -32,8 +33,8 @@ def heading(xy: np.ndarray) -> np.ndarray:
 def to_offsets(xy: np.ndarray) -> np.ndarray:
     """Polar offsets of steps 1..T-2. (..., T, 2) metres -> (..., T-2, 2) [rho m, theta deg].
 
-    rho_i is the length of step i (from point i to i+1); theta_i is the change of heading from step i-1 to step
-    i, wrapped to (-180, 180]. Step 0 has no previous heading, so it only fixes the start heading.
+    rho_i is the length of step i (from point i to i+1); theta_i is the change of heading from step i-1 to
+    step i, wrapped to (-180, 180]. Step 0 has no previous heading, so it only fixes the start heading.
     """
     xy = np.asarray(xy, dtype=np.float64)
     d = np.diff(xy, axis=-2)  # (..., T-1, 2)
@@ -71,7 +72,8 @@ def normals(xy: np.ndarray, still: float) -> np.ndarray:
     differences: (..., T, 2), 0 where the local step is shorter than `still` m (a standing vehicle has no
     sideways direction)."""
     xy = np.asarray(xy, dtype=np.float64)
-    d = np.empty_like(xy)  # np.gradient along T, written out (4x faster on small trajectories, the same values)
+    # np.gradient along T, written out (4x faster on small trajectories, the same values)
+    d = np.empty_like(xy)
     d[..., 1:-1, :] = (xy[..., 2:, :] - xy[..., :-2, :]) / 2.0
     d[..., 0, :] = xy[..., 1, :] - xy[..., 0, :]
     d[..., -1, :] = xy[..., -1, :] - xy[..., -2, :]
@@ -112,11 +114,13 @@ def from_canonical(points: np.ndarray, origin: np.ndarray, angle: float) -> np.n
 
 def crop_map(world_map: np.ndarray, origin: np.ndarray, angle: float) -> np.ndarray:
     """Canonical map crop. (H, W) uint8 world map, world point (x, y) at pixel (row 2y, col 2x) ->
-    (360, 360) uint8 with canonical point (x, y) at (row 180 + 2y, col 180 + 2x); nearest neighbour, border 0."""
+    (360, 360) uint8 with canonical point (x, y) at (row 180 + 2y, col 180 + 2x); nearest neighbour, border
+    0."""
     scale = 1.0 / MAP_RES
     r = rotation(angle)
     centre = MAP_SIZE / 2
-    # dst_pixel = R @ src_pixel + t, with src_pixel = scale * world, dst_pixel = centre + scale * R (world - o)
+    # dst_pixel = R @ src_pixel + t, with src_pixel = scale * world, dst_pixel = centre + scale * R (world -
+    # o)
     t = centre - scale * (r @ np.asarray(origin, dtype=np.float64))
     m = np.hstack([r, t[:, None]])
     return cv2.warpAffine(

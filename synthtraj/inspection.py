@@ -111,7 +111,8 @@ def inspect_dir(path: str | os.PathLike, max_samples: int = 5000) -> dict:
         "future_length_m": stats(fut_len),
         "future_end_bearing_deg": stats(turn),
         "future_endpoint_spread_m": stats(spread),
-        "map_share": {"background": round(float(labels[0] / total), 4), "road": round(float(labels[1] / total), 4),
+        "map_share": {"background": round(float(labels[0] / total), 4),
+                      "road": round(float(labels[1] / total), 4),
                       "sidewalk": round(float(labels[2] / total), 4)},
         "metadata": m["metadata"],
     }

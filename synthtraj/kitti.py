@@ -194,7 +194,8 @@ def window_count(length: int) -> int:
 
 
 def load_map(root: str | Path, drive: int) -> np.ndarray:
-    """World label map of a drive, (H, W) uint8 with building (3) and vegetation (4) turned into background."""
+    """World label map of a drive, (H, W) uint8 with building (3) and vegetation (4) turned into
+    background."""
     path = map_path(root, drive)
     if not path.is_file():
         raise KittiError(f"{path}: map file missing")

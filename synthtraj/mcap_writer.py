@@ -3,11 +3,11 @@ caller's buffers, and are copied once, when the chunk is joined for compression.
 
 The file layout is the one `mcap.writer.Writer` writes with chunking, statistics, chunk and metadata indexes
 and summary offsets (header, chunks each followed by their message index, metadata, data end, summary with
-schemas, channels, statistics, chunk indexes, metadata indexes and summary offsets, footer), so any MCAP reader
-reads it. The non-message records are written with the `mcap` package's record classes. Chunks are zstd level 1
-(ZSTD_LEVEL) with parameters for a ~128 KiB input and a smaller hash table and longer matches (ZSTD_TUNING): on
-these packed maps that writes faster than level 3 (the `mcap` writer's default) and ~5 % smaller, and
-decompresses as fast (bench/generate.py).
+schemas, channels, statistics, chunk indexes, metadata indexes and summary offsets, footer), so any MCAP
+reader reads it. The non-message records are written with the `mcap` package's record classes. Chunks are zstd
+level 1 (ZSTD_LEVEL) with parameters for a ~128 KiB input and a smaller hash table and longer matches
+(ZSTD_TUNING): on these packed maps that writes faster than level 3 (the `mcap` writer's default) and ~5 %
+smaller, and decompresses as fast (bench/generate.py).
 Each chunk's zstd frame carries a content checksum (xxhash64 of the chunk's records), which every zstd
 decoder, and so every MCAP reader, checks when it decompresses the chunk: a changed byte in a chunk fails to
 decompress instead of decoding silently wrong. The MCAP chunk CRC (CRC32 of the same records) is left at 0
@@ -45,10 +45,10 @@ from mcap.records import (
 MAGIC = b"\x89MCAP0\r\n"
 _MESSAGE = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 _MESSAGE_INDEX = struct.Struct("<BQHI")  # opcode, record length, channel id, entries length
-ZSTD_LEVEL = 1  # one 2000-sample shard: 107 us CPU per sample to write and 3727 B, against 123 us and 3841 B at
-# level 3 (both untuned); decompression the same (20.5 against 20.9 us per sample)
-ZSTD_TUNING = {"hash_log": 11, "min_match": 7}  # level 1's hash table (13) and match length (6) changed: the same
-# shard 101 against 108 us and 3643 against 3727 B; KITTI's converted maps within 1 % (bench/generate.py)
+ZSTD_LEVEL = 1  # one 2000-sample shard: 107 us CPU per sample to write and 3727 B, against 123 us and 3841 B
+# at level 3 (both untuned); decompression the same (20.5 against 20.9 us per sample)
+ZSTD_TUNING = {"hash_log": 11, "min_match": 7}  # level 1's hash table (13) and match length (6) changed: the
+# same shard 101 against 108 us and 3643 against 3727 B; KITTI's converted maps within 1 % (bench/generate.py)
 
 
 def zstd_params(message_size: int = 1 << 17, checksum: bool = True) -> zstandard.ZstdCompressionParameters:
@@ -162,7 +162,8 @@ class McapWriter:
         summary, offsets = RecordBuilder(), []
         for opcode, records in [(Opcode.SCHEMA, [self.schema]), (Opcode.CHANNEL, [self.channel]),
                                 (Opcode.STATISTICS, [stats]), (Opcode.CHUNK_INDEX, self._chunk_indexes),
-                                (Opcode.ATTACHMENT_INDEX, []), (Opcode.METADATA_INDEX, self._metadata_indexes)]:
+                                (Opcode.ATTACHMENT_INDEX, []),
+                                (Opcode.METADATA_INDEX, self._metadata_indexes)]:
             group = summary.count
             for r in records:
                 r.write(summary)

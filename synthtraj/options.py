@@ -1,7 +1,7 @@
 """Click option types shared by the synthtraj and predictor commands: every value is checked while the command
-line is parsed, so a bad one ends as `error: Invalid value for '--flag': …` (exit 2) before anything runs or is
-written. Floats must be finite, integers stay inside a documented range, output paths must be writable places
-that are not device nodes, folders or the empty string."""
+line is parsed, so a bad one ends as `error: Invalid value for '--flag': …` (exit 2) before anything runs or
+is written. Floats must be finite, integers stay inside a documented range, output paths must be writable
+places that are not device nodes, folders or the empty string."""
 
 from __future__ import annotations
 

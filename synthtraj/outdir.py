@@ -5,8 +5,8 @@
 - `prepare_output`: checks the folder and the options first, and deletes only after every check passed.
 - The plan (`.plan.json`, written before the first shard) records what the run is a function of; each finished
   shard's manifest entry (with the sha256 of the bytes the run wrote) is appended to the journal
-  (`.done.jsonl`) as it lands. `--resume` keeps exactly the shards whose journal entry matches the file on disk,
-  and rewrites the others. Both files are validated before use; a corrupt one is an error naming it.
+  (`.done.jsonl`) as it lands. `--resume` keeps exactly the shards whose journal entry matches the file on
+  disk, and rewrites the others. Both files are validated before use; a corrupt one is an error naming it.
 """
 
 from __future__ import annotations
@@ -141,7 +141,8 @@ def read_plan(directory: Path) -> dict | None:
         raise ShardError(f"{path}: corrupt plan ({e}); use --overwrite") from None
     if not (isinstance(plan, dict) and isinstance(plan.get("metadata"), dict) and _is_int(plan.get("shards"))
             and plan["shards"] >= 1):
-        raise ShardError(f"{path}: not a synthtraj plan (needs metadata {{...}} and shards >= 1); use --overwrite")
+        raise ShardError(f"{path}: not a synthtraj plan (needs metadata {{...}} and shards >= 1); "
+                         "use --overwrite")
     return plan
 
 

@@ -17,6 +17,6 @@ class Sample:
     past: np.ndarray  # (20, 2) float32 metres, past[-1] == (0, 0), past[-5] on the negative y axis
     futures: np.ndarray  # (F, 40, 2) float32 metres, F in 1..5
     # kitti: video, track, cls, start, protocol, zeroed; synthetic: branches, unreachable, lanes;
-    # convert --format tracks: scene, track, cls, start, zeroed (map: none with --no-map); av2: scenario, track,
-    # cls, city, focal, start, zeroed
+    # convert --format tracks: scene, track, cls, start, zeroed (map: none with --no-map); av2: scenario,
+    # track, cls, city, focal, start, zeroed
     tags: dict[str, str] = field(default_factory=dict)

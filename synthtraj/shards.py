@@ -53,7 +53,8 @@ TOPIC = "/sample"
 FORMAT = "synthtraj-shards"
 CHUNK_SIZE = 1 << 20  # bytes of uncompressed records per chunk
 _OPEN_LIMIT = 64  # shards a reader keeps open per process
-CACHE_CHUNKS = 8  # decoded chunks a reader keeps (~1 MiB each): a shuffle inside a few chunks decodes each once
+# decoded chunks a reader keeps (~1 MiB each): a shuffle inside a few chunks decodes each once
+CACHE_CHUNKS = 8
 
 
 def shard_name(i: int) -> str:
@@ -218,14 +219,16 @@ def load_manifest(directory: str | os.PathLike) -> dict:
     except (OSError, ValueError) as e:
         raise ShardError(f"{path}: corrupt manifest ({e})") from None
     if not isinstance(m, dict) or m.get("format") != FORMAT:
-        raise ShardError(f"{path}: not a synthtraj manifest (format {m.get('format') if isinstance(m, dict) else m!r})")
+        raise ShardError(f"{path}: not a synthtraj manifest (format "
+                         f"{m.get('format') if isinstance(m, dict) else m!r})")
     if m.get("schema_version") not in READ_VERSIONS:
         raise ShardError(f"{path}: schema version {m.get('schema_version')}; this synthtraj reads "
                          f"versions {', '.join(map(str, READ_VERSIONS))}")
     shards = m.get("shards")
     if not (isinstance(shards, list) and isinstance(m.get("metadata"), dict) and _is_count(m.get("count"))
             and _is_count(m.get("bytes"))):
-        raise ShardError(f"{path}: corrupt manifest (needs shards [...], metadata {{...}}, integer count and bytes)")
+        raise ShardError(f"{path}: corrupt manifest (needs shards [...], metadata {{...}}, integer count and "
+                         "bytes)")
     first = 0
     for e in shards:
         if not (isinstance(e, dict) and valid_entry(e)) or e["first_index"] != first:
@@ -260,7 +263,8 @@ class _OpenShard:
     """One open shard file: mcap reader and chunk start times. Decoded chunks go into `cache`, an LRU of
     (path, chunk) -> payloads shared by a reader's open shards (CACHE_CHUNKS entries)."""
 
-    def __init__(self, path: Path, entry: dict, verify: bool, cache: collections.OrderedDict | None = None) -> None:
+    def __init__(self, path: Path, entry: dict, verify: bool,
+                 cache: collections.OrderedDict | None = None) -> None:
         self.path = path
         check_size(path, entry)
         if verify and sha256_file(path) != entry["sha256"]:
@@ -348,7 +352,8 @@ class _OpenShard:
 
     def _chunk_payloads(self, k: int, raw: bytes) -> list[memoryview]:
         """Views of the sample payloads among chunk k's records (MCAP layout: opcode u8, length u64, body): no
-        per-record objects, no copies; their log times must run on from the chunk index's start, one by one."""
+        per-record objects, no copies; their log times must run on from the chunk index's start, one by
+        one."""
         c = self.chunks[k]
         view = memoryview(raw)
         out = []

@@ -1,10 +1,11 @@
-"""Every bad input of every command ends as one line `error: …` naming the flag or file, exit code 2, no traceback,
-and leaves the file system as it was (names, sizes and mtimes of every file under the test folders).
+"""Every bad input of every command ends as one line `error: …` naming the flag or file, exit code 2, no
+traceback, and leaves the file system as it was (names, sizes and mtimes of every file under the test
+folders).
 
-Commands: synthtraj fit-chain, generate, convert, inspect, compare; predictor train, evaluate, experiments. Categories:
-option values (ranges, finite floats, seeds, documented maxima, impossible combinations), input files (missing,
-malformed, edited chain files), output paths (empty, a file, a folder, a special file, a missing folder, a
-folder that cannot be written), and a full disk (RLIMIT_FSIZE in a subprocess).
+Commands: synthtraj fit-chain, generate, convert, inspect, compare; predictor train, evaluate, experiments.
+Categories: option values (ranges, finite floats, seeds, documented maxima, impossible combinations), input
+files (missing, malformed, edited chain files), output paths (empty, a file, a folder, a special file, a
+missing folder, a folder that cannot be written), and a full disk (RLIMIT_FSIZE in a subprocess).
 
 A folder that cannot be written is chmod 0o555; as root (where permissions do not stop writes) the same
 PermissionError is raised by a shim around the file-system calls for paths inside that folder.
@@ -74,7 +75,8 @@ def world(tmp_path_factory) -> World:
     test = make_shards(base / "test", 9, "kitti", seed=5, n_futures=1)
     (base / "empty").mkdir()
     run_dir = base / "run"
-    r = CliRunner().invoke(train.main, ["--shards", str(shards), "-o", str(run_dir), *FAST_TRAIN, "--epochs", "1",
+    r = CliRunner().invoke(train.main,
+                           ["--shards", str(shards), "-o", str(run_dir), *FAST_TRAIN, "--epochs", "1",
                                         "--max-steps", "1"])
     assert r.exit_code == 0, r.output
     results = base / "results"
@@ -321,8 +323,8 @@ def snapshot(*roots: Path) -> dict[str, tuple]:
     return snap
 
 
-_REAL = {"open": builtins.open, "io_open": io.open, "os_open": os.open, "mkdir": os.mkdir, "replace": os.replace,
-         "rename": os.rename, "mkstemp": tempfile.mkstemp}
+_REAL = {"open": builtins.open, "io_open": io.open, "os_open": os.open, "mkdir": os.mkdir,
+         "replace": os.replace, "rename": os.rename, "mkstemp": tempfile.mkstemp}
 
 
 @contextlib.contextmanager
@@ -439,7 +441,8 @@ def _train(*extra, shards=None, out=None):
 
 
 def _eval(*extra):
-    return lambda w, t: ["--checkpoint", w.ckpt, "--shards", w.test, "--precision", "fp32", "--threads", "1", *extra]
+    return lambda w, t: ["--checkpoint", w.ckpt, "--shards", w.test, "--precision", "fp32", "--threads", "1",
+                         *extra]
 
 
 def _report(folder):
@@ -476,7 +479,8 @@ for k in ("bad_json", "top_list"):
     add(f"fit-chain KITTI_DIR {k}", "synthtraj",
         lambda w, t, k=k: ["fit-chain", w.extra[f"kitti:{k}"], "-o", t / "c.npz"], ("kitti_dataset.json",))
 # fit-chain: outputs
-add("fit-chain -o empty", "synthtraj", lambda w, t: ["fit-chain", w.kitti, "-o", ""], ("-o/--output", "empty"))
+add("fit-chain -o empty", "synthtraj", lambda w, t: ["fit-chain", w.kitti, "-o", ""],
+    ("-o/--output", "empty"))
 def _fit_o(out):
     return lambda w, t: ["fit-chain", w.kitti, "-o", out(w, t), "--clusters", "3"]
 
@@ -484,49 +488,55 @@ def _fit_o(out):
 add("fit-chain -o missing folder", "synthtraj", _fit_o(lambda w, t: t / "nope" / "c.npz"),
     ("-o/--output", "nope", "does not exist"))
 add("fit-chain -o folder", "synthtraj", _fit_o(lambda w, t: w.empty), ("-o/--output", "folder"))
-add("fit-chain -o special file", "synthtraj", _fit_o(lambda w, t: w.fifo), ("-o/--output", "not a regular file"))
+add("fit-chain -o special file", "synthtraj", _fit_o(lambda w, t: w.fifo),
+    ("-o/--output", "not a regular file"))
 add("fit-chain -o under a file", "synthtraj", _fit_o(lambda w, t: w.file / "c.npz"), ("-o/--output",))
-add("fit-chain -o read-only folder", "synthtraj", _fit_o(lambda w, t: w.ro / "c.npz"), ("ro", "Permission denied"),
-    ro=True)
+add("fit-chain -o read-only folder", "synthtraj", _fit_o(lambda w, t: w.ro / "c.npz"),
+    ("ro", "Permission denied"), ro=True)
 
 # inspect
-add("inspect missing file", "synthtraj", lambda w, t: ["inspect", t / "none.npz"], ("none.npz", "no such chain file"))
+add("inspect missing file", "synthtraj", lambda w, t: ["inspect", t / "none.npz"],
+    ("none.npz", "no such chain file"))
 add("inspect missing folder --check", "synthtraj", lambda w, t: ["inspect", t / "MISSING", "--check"],
     ("MISSING", "no such shard directory"))
-add("inspect missing folder", "synthtraj", lambda w, t: ["inspect", t / "MISSING"], ("MISSING", "shard directory"))
+add("inspect missing folder", "synthtraj", lambda w, t: ["inspect", t / "MISSING"],
+    ("MISSING", "shard directory"))
 add("inspect empty string", "synthtraj", lambda w, t: ["inspect", ""], ("PATH", "empty"))
 add("inspect chain --check", "synthtraj", lambda w, t: ["inspect", w.chain, "--check"], ("--check",))
 for v in ("0", "101", "x", "-1"):
     add(f"inspect --n {v}", "synthtraj", lambda w, t, v=v: ["inspect", w.shards, "--n", v], ("--n",))
-add("inspect --png --n 101", "synthtraj", lambda w, t: ["inspect", w.shards, "--png", t / "g.png", "--n", "101"],
-    ("--n", "at most 100"))
+add("inspect --png --n 101", "synthtraj", lambda w,
+    t: ["inspect", w.shards, "--png", t / "g.png", "--n", "101"], ("--n", "at most 100"))
 for name, target in {"chain": lambda w: w.chain, "shards": lambda w: w.shards}.items():
     add(f"inspect {name} --png empty", "synthtraj", lambda w, t, g=target: ["inspect", g(w), "--png", ""],
         ("--png", "empty"))
-    add(f"inspect {name} --png folder", "synthtraj", lambda w, t, g=target: ["inspect", g(w), "--png", w.empty],
-        ("--png", "folder"))
-    add(f"inspect {name} --png special", "synthtraj", lambda w, t, g=target: ["inspect", g(w), "--png", w.fifo],
-        ("--png", "not a regular file"))
+    add(f"inspect {name} --png folder", "synthtraj", lambda w, t,
+        g=target: ["inspect", g(w), "--png", w.empty], ("--png", "folder"))
+    add(f"inspect {name} --png special", "synthtraj", lambda w, t,
+        g=target: ["inspect", g(w), "--png", w.fifo], ("--png", "not a regular file"))
     add(f"inspect {name} --png missing folder", "synthtraj",
         lambda w, t, g=target: ["inspect", g(w), "--png", t / "no" / "x.png"], ("--png", "does not exist"))
     add(f"inspect {name} --png under a file", "synthtraj",
         lambda w, t, g=target: ["inspect", g(w), "--png", w.file / "x.png"], ("--png",))
     add(f"inspect {name} --png read-only", "synthtraj",
-        lambda w, t, g=target: ["inspect", g(w), "--png", w.ro / "x.png"], ("ro", "Permission denied"), ro=True)
+        lambda w, t, g=target: ["inspect", g(w), "--png", w.ro / "x.png"], ("ro", "Permission denied"),
+        ro=True)
 for key in ("link_outside", "truncated"):
     add(f"inspect --check shards {key}", "synthtraj",
-        lambda w, t, k=key: ["inspect", w.extra[f"shards:{k}"], "--check"], lambda w, t, k=key: (w.extra[f"shards:{k}"],))
+        lambda w, t, k=key: ["inspect", w.extra[f"shards:{k}"], "--check"], lambda w, t,
+        k=key: (w.extra[f"shards:{k}"],))
 add("inspect shards no manifest", "synthtraj", lambda w, t: ["inspect", w.extra["shards:no_manifest"]],
     ("manifest.json",))
 
 # chain files: inspect and generate --chain both refuse every edited file
-CHAIN_EDITS = ["no_sha", "wrong_sha", "meta_not_json", "meta_list", "no_config", "clusters_float", "clusters_huge",
-               "clusters_string", "clusters_zero", "order_9", "order_bool", "rho_nan", "extra_field",
-               "member_start_non_monotone", "member_start_beyond", "member_start_short", "member_start_float",
-               "members_nan", "members_int", "members_1d", "centroids_inf", "centroids_shape", "unigram_negative",
-               "states_out_of_range", "states_unsorted", "states_too_many", "trans_row_out_of_range",
-               "trans_negative_count", "trans_shape", "no_states", "version_7", "no_version", "truncated", "garbage", "noise_nan", "noise_smooth_short", "noise_starts_beyond",
-               "noise_window_even", "no_noise", "version_4"]
+CHAIN_EDITS = ["no_sha", "wrong_sha", "meta_not_json", "meta_list", "no_config", "clusters_float",
+               "clusters_huge", "clusters_string", "clusters_zero", "order_9", "order_bool", "rho_nan",
+               "extra_field", "member_start_non_monotone", "member_start_beyond", "member_start_short",
+               "member_start_float", "members_nan", "members_int", "members_1d", "centroids_inf",
+               "centroids_shape", "unigram_negative", "states_out_of_range", "states_unsorted",
+               "states_too_many", "trans_row_out_of_range", "trans_negative_count", "trans_shape",
+               "no_states", "version_7", "no_version", "truncated", "garbage", "noise_nan",
+               "noise_smooth_short", "noise_starts_beyond", "noise_window_even", "no_noise", "version_4"]
 for name in CHAIN_EDITS:
     add(f"inspect chain {name}", "synthtraj", lambda w, t, n=name: ["inspect", w.extra[f"chain:{n}"]],
         lambda w, t, n=name: (w.extra[f"chain:{n}"],))
@@ -538,9 +548,9 @@ add("generate with a chain of no noise windows", "synthtraj", lambda w, t: ["gen
     "--chain", w.extra["chain:short"]], ("no tracker-noise windows",))
 
 # generate: options
-GEN_BAD = {"--n": ["0", "-5", "2.5", "x"], "--branching": ["0", "21", "100000", "-1"], "--max-futures": ["0", "6"],
-           "--seed": ["-1", str(2**63), str(2**64), "x"], "--shard-size": ["0", "-1", "x"],
-           "--workers": ["0", "-1", "many", "257", "1.5"],
+GEN_BAD = {"--n": ["0", "-5", "2.5", "x"], "--branching": ["0", "21", "100000", "-1"],
+           "--max-futures": ["0", "6"], "--seed": ["-1", str(2**63), str(2**64), "x"],
+           "--shard-size": ["0", "-1", "x"], "--workers": ["0", "-1", "many", "257", "1.5"],
            "--maps": ["kitti", "", "x"],
            "--lane-width": ["0", "-1", "inf", "nan", "1e300", "31", "-inf"],
            "--sidewalk-max": ["-1", "inf", "nan", "11", "1e300"],
@@ -548,47 +558,55 @@ GEN_BAD = {"--n": ["0", "-5", "2.5", "x"], "--branching": ["0", "21", "100000", 
 for flag, values in GEN_BAD.items():
     for v in values:
         add(f"generate {flag} {v!r}", "synthtraj", _gen(flag, v), (flag,))
-add("generate --resume --overwrite", "synthtraj", _gen("--resume", "--overwrite"), ("--resume", "--overwrite"))
-add("generate address without ray", "synthtraj", lambda w, t: _gen("--config", _toml(t, "run", address="auto"))(w, t),
-    ("address", "--engine ray"))
+add("generate --resume --overwrite", "synthtraj", _gen("--resume", "--overwrite"),
+    ("--resume", "--overwrite"))
+add("generate address without ray", "synthtraj", lambda w,
+    t: _gen("--config", _toml(t, "run", address="auto"))(w, t), ("address", "--engine ray"))
 # generate and train: settings files (the config-only settings are checked there, naming file or setting)
-GEN_CONFIG_BAD = {"lane_probs": [[0.5, 0.4], [1.5, -0.5]], "fork_share": [-0.1, 1.5], "lateral_accel": [0.0, 21.0],
-                  "max_unreachable": [0, 101], "bank_size": [15, 16385, 2.5, "x"],
-                  "hole_road": [1.5], "bogus": [1]}
+GEN_CONFIG_BAD = {"lane_probs": [[0.5, 0.4], [1.5, -0.5]], "fork_share": [-0.1, 1.5],
+                  "lateral_accel": [0.0, 21.0], "max_unreachable": [0, 101],
+                  "bank_size": [15, 16385, 2.5, "x"], "hole_road": [1.5], "bogus": [1]}
 for key, values in GEN_CONFIG_BAD.items():
     for v in values:
         add(f"generate --config {key} = {v!r}", "synthtraj",
             lambda w, t, k=key, v=v: _gen("--config", _toml(t, "generator", **{k: v}))(w, t), (key,))
 add("generate --config missing", "synthtraj", _gen("--config", "none.toml"), ("--config", "none.toml"))
-add("generate --config not TOML", "synthtraj", lambda w, t: _gen("--config", w.file)(w, t), ("--config", "not TOML"))
+add("generate --config not TOML", "synthtraj", lambda w, t: _gen("--config", w.file)(w, t),
+    ("--config", "not TOML"))
 add("generate --chain missing", "synthtraj", _gen("--chain", "none.npz"), ("none.npz",))
 add("generate --chain empty", "synthtraj", _gen("--chain", ""), ("--chain", "empty"))
-add("generate --chain folder", "synthtraj", lambda w, t: ["generate", "-o", t / "out", *GEN, "--chain", w.empty],
-    lambda w, t: (w.empty,))
+add("generate --chain folder", "synthtraj", lambda w,
+    t: ["generate", "-o", t / "out", *GEN, "--chain", w.empty], lambda w, t: (w.empty,))
 add("generate -o empty", "synthtraj", lambda w, t: ["generate", "-o", "", *GEN], ("-o/--output", "empty"))
 add("generate -o file", "synthtraj", _gen(out=lambda w, t: w.file), ("-o/--output", "is a file"))
 add("generate -o special", "synthtraj", _gen(out=lambda w, t: w.fifo), ("-o/--output", "not a folder"))
 add("generate -o under a file", "synthtraj", _gen(out=lambda w, t: w.file / "sub"), ("-o/--output",))
 add("generate -o not empty", "synthtraj", _gen(out=lambda w, t: w.ro), ("-o/--output", "not empty"))
 add("generate -o read-only", "synthtraj", _gen(out=lambda w, t: w.ro / "new"), ("ro", "new"), ro=True)
-add("generate -o read-only --overwrite", "synthtraj", _gen("--overwrite", out=lambda w, t: w.ro), ("ro",), ro=True)
+add("generate -o read-only --overwrite", "synthtraj", _gen("--overwrite", out=lambda w, t: w.ro), ("ro",),
+    ro=True)
 add("generate --n missing value", "synthtraj", lambda w, t: ["generate", "-o", t / "out", "--n"], ("--n",))
 
 # convert
 for flag, values in {"--split": ["val", "all", ""], "--protocol": ["x", ""], "--shard-size": ["0", "-1", "x"]}.items():
     for v in values:
-        add(f"convert {flag} {v!r}", "synthtraj", lambda w, t, f=flag, v=v: ["convert", w.kitti, "-o", t / "k", f, v],
-            (flag,))
+        add(f"convert {flag} {v!r}", "synthtraj", lambda w, t, f=flag,
+            v=v: ["convert", w.kitti, "-o", t / "k", f, v], (flag,))
 for key in ("bad_json", "top_list", "no_maps", "bad_map"):
     add(f"convert KITTI_DIR {key}", "synthtraj",
-        lambda w, t, k=key: ["convert", w.extra[f"kitti:{k}"], "-o", t / "k"], lambda w, t, k=key: (w.extra[f"kitti:{k}"],))
-add("convert KITTI_DIR missing", "synthtraj", lambda w, t: ["convert", t / "nowhere", "-o", t / "k"], ("nowhere",))
+        lambda w, t, k=key: ["convert", w.extra[f"kitti:{k}"], "-o", t / "k"], lambda w, t,
+        k=key: (w.extra[f"kitti:{k}"],))
+add("convert KITTI_DIR missing", "synthtraj", lambda w, t: ["convert", t / "nowhere", "-o", t / "k"],
+    ("nowhere",))
 add("convert PATH empty string", "synthtraj", lambda w, t: ["convert", "", "-o", t / "k"], ("PATH",))
 add("convert -o empty", "synthtraj", lambda w, t: ["convert", w.kitti, "-o", ""], ("-o/--output", "empty"))
-add("convert -o file", "synthtraj", lambda w, t: ["convert", w.kitti, "-o", w.file], ("-o/--output", "is a file"))
+add("convert -o file", "synthtraj", lambda w, t: ["convert", w.kitti, "-o", w.file],
+    ("-o/--output", "is a file"))
 add("convert -o special", "synthtraj", lambda w, t: ["convert", w.kitti, "-o", w.fifo], ("-o/--output",))
-add("convert -o not empty", "synthtraj", lambda w, t: ["convert", w.kitti, "-o", w.ro], ("-o/--output", "not empty"))
-add("convert -o read-only", "synthtraj", lambda w, t: ["convert", w.kitti, "-o", w.ro / "k"], ("ro",), ro=True)
+add("convert -o not empty", "synthtraj", lambda w, t: ["convert", w.kitti, "-o", w.ro],
+    ("-o/--output", "not empty"))
+add("convert -o read-only", "synthtraj", lambda w, t: ["convert", w.kitti, "-o", w.ro / "k"], ("ro",),
+    ro=True)
 add("synthtraj unknown command", "synthtraj", lambda w, t: ["bogus"], ("bogus",))
 
 # compare
@@ -621,13 +639,14 @@ for opt in ("--png", "--json"):
 
 # predictor train
 TRAIN_BAD = {"--epochs": ["0", "-1", "x", str(10**9)], "--batch-size": ["0", "-1", "x", str(10**6)],
-             "--lr": ["0", "-1", "inf", "nan", "1e9", "x", "-inf"], "--seed": ["-1", str(2**32), str(2**64), "x"],
-             "--max-steps": ["0", "-1", str(10**12)], "--width": ["3", str(10**6)],
-             "--workers": ["-1", "1000"], "--threads": ["0", str(10**6)], "--loss": ["huber"], "--mix": ["x"],
-             "--preset": ["bogus"]}
+             "--lr": ["0", "-1", "inf", "nan", "1e9", "x", "-inf"],
+             "--seed": ["-1", str(2**32), str(2**64), "x"], "--max-steps": ["0", "-1", str(10**12)],
+             "--width": ["3", str(10**6)], "--workers": ["-1", "1000"], "--threads": ["0", str(10**6)],
+             "--loss": ["huber"], "--mix": ["x"], "--preset": ["bogus"]}
 TRAIN_CONFIG_BAD = {"train": {"limit": [0, -1], "synthetic": ["x"], "precision": ["fp8"], "eval_limit": [0],
                               "synthetic_per_epoch": [0, 10**12], "schedule": ["linear"], "leftover": ["x"],
-                              "grad_clip": [-1.0], "real_share": [0.0, 1.0, 1.5], "epochs": ["2"], "bogus": [1]},
+                              "grad_clip": [-1.0], "real_share": [0.0, 1.0, 1.5], "epochs": ["2"],
+                              "bogus": [1]},
                     "model": {"dropout": [-0.1, 1.0], "prior": ["x"], "k": [0]}}
 for flag, values in TRAIN_BAD.items():
     for v in values:
@@ -638,11 +657,13 @@ add("train no --shards", "train", lambda w, t: ["-o", t / "run", *FAST_TRAIN], (
 add("train --shards missing", "train", _train(shards=lambda w: w.base / "missing"), ("missing",))
 add("train --shards empty folder", "train", _train(shards=lambda w: w.empty), ("manifest.json",))
 add("train --shards empty string", "train", _train(shards=lambda w: ""), ("--shards", "empty"))
-add("train --shards no manifest", "train", _train(shards=lambda w: w.extra["shards:no_manifest"]), ("manifest.json",))
+add("train --shards no manifest", "train", _train(shards=lambda w: w.extra["shards:no_manifest"]),
+    ("manifest.json",))
 add("train --shards link outside", "train", _train(shards=lambda w: w.extra["shards:link_outside"]),
     lambda w, t: (w.extra["shards:link_outside"],))
 add("train --eval-shards empty", "train", _train("--eval-shards", "", ), ("--eval-shards",))
-add("train --eval-shards missing", "train", lambda w, t: [*_train()(w, t), "--eval-shards", w.base / "gone"], ("gone",))
+add("train --eval-shards missing", "train", lambda w, t: [*_train()(w, t), "--eval-shards", w.base / "gone"],
+    ("gone",))
 add("train --mix balanced one source", "train", _train("--mix", "balanced"), ("both real",))
 for table, bad in TRAIN_CONFIG_BAD.items():
     for key, values in bad.items():
@@ -664,14 +685,17 @@ add("train too few samples for the anchors", "train", lambda w, t: _train(
     "--batch-size", "2", "--config", _toml(t, "train", limit=2), "--config", _toml(t, "model", prior="velocity",
                                                                                     anchors=True, name="m"))(w, t),
     ("--shards", "anchors = false"))
-add("train -o empty", "train", lambda w, t: ["--shards", w.shards, "-o", "", *FAST_TRAIN], ("-o/--out", "empty"))
-add("train -o file", "train", lambda w, t: ["--shards", w.shards, "-o", w.file, *FAST_TRAIN], ("-o/--out", "file"))
-add("train -o special", "train", lambda w, t: ["--shards", w.shards, "-o", w.fifo, *FAST_TRAIN], ("-o/--out",))
+add("train -o empty", "train", lambda w, t: ["--shards", w.shards, "-o", "", *FAST_TRAIN],
+    ("-o/--out", "empty"))
+add("train -o file", "train", lambda w, t: ["--shards", w.shards, "-o", w.file, *FAST_TRAIN],
+    ("-o/--out", "file"))
+add("train -o special", "train", lambda w, t: ["--shards", w.shards, "-o", w.fifo, *FAST_TRAIN],
+    ("-o/--out",))
 add("train -o under a file", "train", lambda w, t: ["--shards", w.shards, "-o", w.file / "r", *FAST_TRAIN],
     ("-o/--out",))
 add("train -o read-only", "train", _train(out=lambda w, t: w.ro), ("ro", "Permission denied"), ro=True)
-add("train -o read-only new folder", "train", _train(out=lambda w, t: w.ro / "r"), ("ro", "Permission denied"),
-    ro=True)
+add("train -o read-only new folder", "train", _train(out=lambda w, t: w.ro / "r"),
+    ("ro", "Permission denied"), ro=True)
 
 # predictor evaluate
 EVAL_BAD = {"--batch-size": ["0", "x", str(10**6)], "--limit": ["0"], "--png-count": ["0", str(10**6)],
@@ -681,24 +705,29 @@ for flag, values in EVAL_BAD.items():
         add(f"evaluate {flag} {v!r}", "evaluate", _eval(flag, v), (flag,))
 for dev in ("mps", "meta", "cuda:7"):
     add(f"evaluate --device {dev}", "evaluate", _eval("--device", dev), ("--device",))
-add("evaluate neither checkpoint nor baseline", "evaluate", lambda w, t: ["--shards", w.test], ("--checkpoint",))
-add("evaluate both checkpoint and baseline", "evaluate", _eval("--baseline", "cv"), ("--checkpoint", "--baseline"))
-add("evaluate linear without train shards", "evaluate", lambda w, t: ["--baseline", "linear", "--shards", w.test],
-    ("--train-shards",))
+add("evaluate neither checkpoint nor baseline", "evaluate", lambda w, t: ["--shards", w.test],
+    ("--checkpoint",))
+add("evaluate both checkpoint and baseline", "evaluate", _eval("--baseline", "cv"),
+    ("--checkpoint", "--baseline"))
+add("evaluate linear without train shards", "evaluate", lambda w,
+    t: ["--baseline", "linear", "--shards", w.test], ("--train-shards",))
 add("evaluate train shards with cv", "evaluate",
     lambda w, t: ["--baseline", "cv", "--shards", w.test, "--train-shards", w.shards], ("--train-shards",))
 add("evaluate --by-tag no sample carries", "evaluate",
-    lambda w, t: [*_eval("--by-tag", "zeroed")(w, t), "--json", t / "m.json"], ("--by-tag zeroed", "no sample"))
-add("evaluate --baseline x", "evaluate", lambda w, t: ["--baseline", "x", "--shards", w.test], ("--baseline",))
-add("evaluate --checkpoint missing", "evaluate", lambda w, t: ["--checkpoint", t / "none.pt", "--shards", w.test],
-    ("none.pt",))
+    lambda w, t: [*_eval("--by-tag", "zeroed")(w, t), "--json", t / "m.json"],
+    ("--by-tag zeroed", "no sample"))
+add("evaluate --baseline x", "evaluate", lambda w, t: ["--baseline", "x", "--shards", w.test],
+    ("--baseline",))
+add("evaluate --checkpoint missing", "evaluate", lambda w,
+    t: ["--checkpoint", t / "none.pt", "--shards", w.test], ("none.pt",))
 add("evaluate --checkpoint empty", "evaluate", lambda w, t: ["--checkpoint", "", "--shards", w.test],
     ("--checkpoint", "empty"))
-add("evaluate --checkpoint a chain file", "evaluate", lambda w, t: ["--checkpoint", w.chain, "--shards", w.test],
-    lambda w, t: (w.chain,))
+add("evaluate --checkpoint a chain file", "evaluate", lambda w,
+    t: ["--checkpoint", w.chain, "--shards", w.test], lambda w, t: (w.chain,))
 add("evaluate --checkpoint folder", "evaluate", lambda w, t: ["--checkpoint", w.empty, "--shards", w.test],
     lambda w, t: (w.empty,))
-add("evaluate --shards missing", "evaluate", lambda w, t: ["--baseline", "cv", "--shards", t / "gone"], ("gone",))
+add("evaluate --shards missing", "evaluate", lambda w, t: ["--baseline", "cv", "--shards", t / "gone"],
+    ("gone",))
 add("evaluate --shards empty folder", "evaluate", lambda w, t: ["--baseline", "cv", "--shards", w.empty],
     ("manifest.json",))
 add("evaluate --shards truncated", "evaluate",
@@ -706,33 +735,36 @@ add("evaluate --shards truncated", "evaluate",
     lambda w, t: (w.extra["shards:truncated"],))
 for opt in ("--json", "--markdown"):
     add(f"evaluate {opt} empty", "evaluate", _eval(opt, ""), (opt, "empty"))
-    add(f"evaluate {opt} folder", "evaluate", lambda w, t, o=opt: [*_eval()(w, t), o, w.empty], (opt, "folder"))
+    add(f"evaluate {opt} folder", "evaluate", lambda w, t, o=opt: [*_eval()(w, t), o, w.empty],
+        (opt, "folder"))
     add(f"evaluate {opt} special", "evaluate", lambda w, t, o=opt: [*_eval()(w, t), o, w.fifo],
         (opt, "not a regular file"))
-    add(f"evaluate {opt} missing folder", "evaluate", lambda w, t, o=opt: [*_eval()(w, t), o, t / "no" / "m.json"],
-        (opt, "does not exist"))
+    add(f"evaluate {opt} missing folder", "evaluate", lambda w, t,
+        o=opt: [*_eval()(w, t), o, t / "no" / "m.json"], (opt, "does not exist"))
     add(f"evaluate {opt} read-only", "evaluate", lambda w, t, o=opt: [*_eval()(w, t), o, w.ro / "m.json"],
         ("ro", "Permission denied"), ro=True)
 add("evaluate --png file", "evaluate", lambda w, t: [*_eval()(w, t), "--png", w.file], ("--png", "file"))
 add("evaluate --png empty", "evaluate", _eval("--png", ""), ("--png", "empty"))
 add("evaluate --png special", "evaluate", lambda w, t: [*_eval()(w, t), "--png", w.fifo], ("--png",))
-add("evaluate --png read-only", "evaluate", lambda w, t: [*_eval()(w, t), "--png", w.ro], ("ro", "Permission denied"),
-    ro=True)
+add("evaluate --png read-only", "evaluate", lambda w, t: [*_eval()(w, t), "--png", w.ro],
+    ("ro", "Permission denied"), ro=True)
 add("evaluate --png read-only new folder", "evaluate", lambda w, t: [*_eval()(w, t), "--png", w.ro / "p"],
     ("ro", "Permission denied"), ro=True)
 
 # predictor experiments
 for name in ("not_json", "list", "no_rows", "rows_object", "family_number", "seed_string", "row_string",
              "row_no_name", "row_no_metrics", "metric_string", "metric_nan", "no_n", "no_fde", "no_budget",
-             "budget_string", "no_steps", "train_seconds_string", "protocol_number", "hardware_list", "binary"):
+             "budget_string", "no_steps", "train_seconds_string", "protocol_number", "hardware_list",
+             "binary"):
     add(f"experiments report {name}", "experiments", _report(lambda w, t, n=name: w.extra[f"results:{n}"]),
         lambda w, t, n=name: (w.extra[f"results:{n}"] / "main-cpu.json",))
-add("experiments report README.md is a folder", "experiments", _report(lambda w, t: w.extra["results:readme_dir"]),
-    ("README.md", "not a regular file"))
+add("experiments report README.md is a folder", "experiments",
+    _report(lambda w, t: w.extra["results:readme_dir"]), ("README.md", "not a regular file"))
 add("experiments report -o missing", "experiments", _report(lambda w, t: t / "none"), ("none",))
 add("experiments report -o file", "experiments", _report(lambda w, t: w.file), ("-o/--out", "file"))
 add("experiments report -o empty", "experiments", _report(lambda w, t: ""), ("-o/--out", "empty"))
-add("experiments report -o read-only", "experiments", _report(lambda w, t: w.ro), ("ro", "Permission denied"), ro=True)
+add("experiments report -o read-only", "experiments", _report(lambda w, t: w.ro), ("ro", "Permission denied"),
+    ro=True)
 add("experiments report --readme folder", "experiments",
     lambda w, t: ["report", "-o", w.results, "--readme", w.empty], ("--readme", "folder"))
 add("experiments report --readme special", "experiments",
@@ -740,12 +772,14 @@ add("experiments report --readme special", "experiments",
 add("experiments unknown family", "experiments", lambda w, t: ["bogus"], ("FAMILY",))
 for flag, v in (("--budget", "x"), ("--seed", "-1"), ("--seed", str(2**32)), ("--steps", "0"),
                 ("--synthetic", "0"), ("--threads", "0"), ("--steps", str(10**12))):
-    add(f"experiments {flag} {v}", "experiments", lambda w, t, f=flag, v=v: ["main", f, v, "-o", t / "r"], (flag,))
-add("experiments main without --kitti", "experiments", lambda w, t: ["main", "-o", t / "r", "--work", t / "w"],
-    ("--kitti",))
+    add(f"experiments {flag} {v}", "experiments", lambda w, t, f=flag, v=v: ["main", f, v, "-o", t / "r"],
+        (flag,))
+add("experiments main without --kitti", "experiments", lambda w,
+    t: ["main", "-o", t / "r", "--work", t / "w"], ("--kitti",))
 add("experiments --kitti empty folder", "experiments",
     lambda w, t: ["main", "--kitti", w.empty, "-o", t / "r", "--work", t / "w"], ("--kitti",))
-add("experiments --work file", "experiments", lambda w, t: ["main", "--work", w.file, "-o", t / "r"], ("--work",))
+add("experiments --work file", "experiments", lambda w, t: ["main", "--work", w.file, "-o", t / "r"],
+    ("--work",))
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
@@ -770,7 +804,8 @@ def _limited(limit: int):
 
 
 DISK_FULL = {
-    "fit-chain": (lambda w, t: ["-m", "synthtraj.cli", "fit-chain", w.kitti, "-o", t / "c.npz", "--clusters", "3"],
+    "fit-chain": (lambda w,
+                  t: ["-m", "synthtraj.cli", "fit-chain", w.kitti, "-o", t / "c.npz", "--clusters", "3"],
                   2_000),
     "generate": (lambda w, t: ["-m", "synthtraj.cli", "generate", "-o", t / "out", *GEN], 5_000),
     "convert": (lambda w, t: ["-m", "synthtraj.cli", "convert", w.kitti, "-o", t / "out"], 5_000),
@@ -786,8 +821,9 @@ def test_disk_full(command: str, world: World, tmp_path: Path) -> None:
     args, limit = DISK_FULL[command]
     env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONDONTWRITEBYTECODE": "1", "OMP_NUM_THREADS": "1"}
     before = snapshot(world.base, tmp_path)
-    p = subprocess.run([sys.executable, *[str(a) for a in args(world, tmp_path)]], check=False, capture_output=True,
-                       text=True, timeout=600, env=env, preexec_fn=_limited(limit), cwd=tmp_path)
+    p = subprocess.run([sys.executable, *[str(a) for a in args(world, tmp_path)]], check=False,
+                       capture_output=True, text=True, timeout=600, env=env, preexec_fn=_limited(limit),
+                       cwd=tmp_path)
     assert p.returncode == 2, (p.returncode, p.stdout[-2000:], p.stderr[-2000:])
     assert "Traceback" not in p.stderr, p.stderr
     errors = [ln for ln in (p.stdout + p.stderr).splitlines() if ln.startswith("error: ")]
@@ -827,7 +863,8 @@ def test_metrics_line_only_after_its_checkpoint(world: World, tmp_path: Path, mo
     import torch
 
     assert torch.load(out / "last.pt", weights_only=True)["epoch"] == 0
-    assert sorted(p.name for p in out.iterdir()) == ["config.toml", "last.pt", "metrics.jsonl"]  # no temp, no best
+    # no temp, no best
+    assert sorted(p.name for p in out.iterdir()) == ["config.toml", "last.pt", "metrics.jsonl"]
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")

@@ -36,7 +36,8 @@ from synthtraj.shards import MANIFEST, ShardReader, ShardWriter
 _TMP = Path(tempfile.mkdtemp(prefix="bad-shards-"))
 (_TMP / "fp32.toml").write_text('[train]\nprecision = "fp32"\n')
 (_TMP / "ckpt2.toml").write_text('[train]\nprecision = "fp32"\ncheckpoint_every = 2\n')
-FAST = ["--width", "8", "--batch-size", "4", "--workers", "0", "--config", str(_TMP / "fp32.toml"), "--threads", "1"]
+FAST = ["--width", "8", "--batch-size", "4", "--workers", "0", "--config", str(_TMP / "fp32.toml"),
+        "--threads", "1"]
 
 
 def run(main, args) -> tuple[int, str]:
@@ -114,7 +115,7 @@ def test_writer_refuses_a_bad_sample_naming_it(tmp_path, case):
     assert sorted(p.name for p in d.iterdir()) == ["shard-000000.mcap"]  # no half shard, no manifest
 
 
-# ------------------------------------------------------------------------------------------------- inspect --check
+# -------------------------------------------------------------------------------------------- inspect --check
 @pytest.mark.parametrize("case", sorted(BAD))
 def test_inspect_check_verifies_values_and_map_shape(tmp_path, monkeypatch, case):
     d = bad_shards(tmp_path / "ds", case, monkeypatch=monkeypatch)
@@ -126,7 +127,7 @@ def test_inspect_check_verifies_values_and_map_shape(tmp_path, monkeypatch, case
     assert check_dir(make_shards(tmp_path / "fine", 9)) == []
 
 
-# ------------------------------------------------------------------------------------------------- train/evaluate
+# --------------------------------------------------------------------------------------------- train/evaluate
 @pytest.mark.parametrize("option", ["--shards", "--val-shards", "--eval-shards"])
 def test_train_checks_every_shard_set_before_the_first_step(tmp_path, monkeypatch, good, option):
     bad = bad_shards(tmp_path / "bad", "nan past", source="kitti", monkeypatch=monkeypatch)
@@ -146,7 +147,8 @@ def test_evaluate_checks_its_shard_sets_before_predicting(tmp_path, monkeypatch,
               "100 x 100")
     one_error(*run(evaluate.main, ["--baseline", "linear", "--train-shards", bad, "--shards", good["test"]]),
               "--train-shards", "sample 4")
-    code, output = run(evaluate.main, ["--checkpoint", ckpt, "--shards", good["test"], "--threads", "1", "--workers", "0"])
+    code, output = run(evaluate.main,
+                       ["--checkpoint", ckpt, "--shards", good["test"], "--threads", "1", "--workers", "0"])
     assert code == 0, output
 
 
@@ -200,11 +202,12 @@ def test_outputs_never_land_on_their_inputs(tmp_path, good, ckpt):
     one_error(*run(train.main, ["--shards", good["syn"], "--val-shards", d, "-o", d / "run", *FAST]),
               "-o/--out", "inside the input folder")
     one_error(*run(evaluate.main, ["--checkpoint", ckpt, "--shards", d, "--png", d]), "--png", "is the input")
-    one_error(*run(evaluate.main, ["--checkpoint", ckpt, "--shards", d, "--json", ckpt]), "--json", "is the input")
+    one_error(*run(evaluate.main, ["--checkpoint", ckpt, "--shards", d, "--json", ckpt]), "--json",
+              "is the input")
     assert snapshot(d) == before and load_checkpoint(ckpt)
 
 
-# ------------------------------------------------------------------------------------------------- checkpoints
+# ------------------------------------------------------------------------------------------------ checkpoints
 def test_checkpoint_bit_flips_are_refused_on_load(tmp_path):
     model = Predictor(ModelConfig(width=8))
     path = tmp_path / "last.pt"
@@ -317,7 +320,8 @@ def test_plain_mcap_reader_with_crcs_catches_bit_flips_anywhere(tmp_path):
     # indexes, metadata, up to the data end, each flipped once: the data section CRC catches every one
     with open(path, "rb") as f:
         chunks = make_reader(f).get_summary().chunk_indexes
-    data_end = struct.unpack_from("<Q", data, len(data) - 8 - 20)[0] - 13  # footer: summary start; data end: 13 B
+    # footer: summary start; data end: 13 B
+    data_end = struct.unpack_from("<Q", data, len(data) - 8 - 20)[0] - 13
     payload = np.zeros(data_end, bool)
     for c in chunks:
         payload[c.chunk_start_offset + c.chunk_length - c.compressed_size : c.chunk_start_offset + c.chunk_length] = 1

@@ -277,8 +277,8 @@ def test_chain_bit_flip_sweep(small_chain, tmp_path):
 
 
 def test_chain_zip_header_damage(small_chain, tmp_path):
-    """Every member's zip headers: the "encrypted" flag (RuntimeError in zipfile), an unknown compression method
-    (NotImplementedError) and a flipped deflate byte (zlib.error) are each one ChainError line."""
+    """Every member's zip headers: the "encrypted" flag (RuntimeError in zipfile), an unknown compression
+    method (NotImplementedError) and a flipped deflate byte (zlib.error) are each one ChainError line."""
     import zipfile
 
     data = small_chain.read_bytes()

@@ -156,8 +156,9 @@ def test_removed_map_flags_are_gone():
 
 
 def test_bank_size_is_the_generators_and_recorded(tmp_path):
-    """bank_size = N in --config writes the samples of GeneratorConfig(bank_size=N), records N in the shards' config (so a
-    resume with another size is refused), and changes the motion: the samples splice from other walks."""
+    """bank_size = N in --config writes the samples of GeneratorConfig(bank_size=N), records N in the shards'
+    config (so a resume with another size is refused), and changes the motion: the samples splice from other
+    walks."""
     import json
 
     from synthtraj.chain import default_chain

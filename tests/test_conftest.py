@@ -22,7 +22,8 @@ def run_probe(tmp_path: Path, kitti: str | None) -> subprocess.CompletedProcess:
     if kitti is not None:
         env["SYNTHTRAJ_KITTI"] = kitti
     cmd = [sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider", str(tmp_path)]
-    return subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120, check=False)
+    return subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120,
+                          check=False)
 
 
 def test_unset_skips_and_names_the_variable(tmp_path):

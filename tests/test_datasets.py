@@ -375,7 +375,8 @@ def same_chain(a: MarkovChain, b: MarkovChain) -> None:
     for ta, tb in zip(a.tables, b.tables, strict=True):
         np.testing.assert_array_equal(ta.states, tb.states)
         np.testing.assert_array_equal(ta.counts, tb.counts)
-    assert a.with_maps(None).sha256 == b.with_maps(None).sha256  # the same chain; maps only from a KITTI folder
+    # the same chain; maps only from a KITTI folder
+    assert a.with_maps(None).sha256 == b.with_maps(None).sha256
 
 
 @pytest.mark.kitti
@@ -392,7 +393,8 @@ def test_kitti_export_fits_the_same_chain(kitti_root, tmp_path, parquet):
     assert res.exit_code == 0, res.output
     same_chain(MarkovChain.load(ref), MarkovChain.load(out))
     assert MarkovChain.load(out).meta["provenance"]["format"] == "tracks"
-    assert MarkovChain.load(ref).maps is not None and MarkovChain.load(out).maps is None  # a table has no maps
+    # a table has no maps
+    assert MarkovChain.load(ref).maps is not None and MarkovChain.load(out).maps is None
 
 
 @pytest.mark.kitti

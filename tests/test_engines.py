@@ -1,5 +1,6 @@
 """Engines: Ray writes the same bytes as the local pool, survives a worker killed mid-shard, and an
-interrupted run resumes with either engine; without Ray, `--engine ray` is one line saying how to install it."""
+interrupted run resumes with either engine; without Ray, `--engine ray` is one line saying how to install
+it."""
 
 from __future__ import annotations
 
@@ -156,8 +157,8 @@ def test_ray_worker_killed_mid_shard_is_retried(ray_session, reference, tmp_path
                          shard_size=SHARD, engine=engine)
     assert not (tmp_path / "no-retry" / MANIFEST).exists()
     assert not [p for p in (tmp_path / "no-retry").iterdir() if p.name.endswith(".tmp")]  # its temp went too
-    generate_dataset(tmp_path / "no-retry", N, GeneratorConfig(), default_chain(), seed=SEED, shard_size=SHARD,
-                     workers=1, resume=True)
+    generate_dataset(tmp_path / "no-retry", N, GeneratorConfig(), default_chain(), seed=SEED,
+                     shard_size=SHARD, workers=1, resume=True)
     assert files(tmp_path / "no-retry") == reference
 
 

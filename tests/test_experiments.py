@@ -42,8 +42,9 @@ def test_main_family_runs_resumes_and_reports(tmp_path, tiny_data):
     out, work = tiny_data["out"], tiny_data["work"]
     rows = experiments.run_family("main", TINY, tmp_path, work, out, seed=0)
     names = [r["name"] for r in rows]
-    assert names == ["constant velocity", "linear", "Kalman", "MLP", "MLP (K=1)", "real", "synthetic", "mixed",
-                     "synthetic, then real (fine-tuned)", "paper recipe (real)", "paper recipe (mixed)"]
+    assert names == ["constant velocity", "linear", "Kalman", "MLP", "MLP (K=1)", "real", "synthetic",
+                     "mixed", "synthetic, then real (fine-tuned)", "paper recipe (real)",
+                     "paper recipe (mixed)"]
     saved = json.loads((out / "main-tiny.json").read_text())
     assert [r["name"] for r in saved["rows"]] == names
     for r in saved["rows"]:
@@ -56,7 +57,8 @@ def test_main_family_runs_resumes_and_reports(tmp_path, tiny_data):
     paper = trained[-1]["run"]  # the paper's recipe: its head, no velocity prior, no mirror, constant lr
     assert (paper["anchors"], paper["leftover"], paper["velocity_prior"], paper["mirror"], paper["schedule"]) == (
         False, "nearest", False, False, "constant")
-    assert saved["rows"][3]["seeded"] and saved["rows"][3]["metrics"]["n"] == 9  # the MLP, trained with seed 0
+    # the MLP, trained with seed 0
+    assert saved["rows"][3]["seeded"] and saved["rows"][3]["metrics"]["n"] == 9
 
     # A second call reuses the finished runs (same numbers, no retraining).
     mtime = (experiments.run_folder(experiments.MIXED, TINY, work, 0) / "last.pt").stat().st_mtime
@@ -118,7 +120,8 @@ def test_real_share_and_pretraining_rows(tmp_path, tiny_data):
     synthetic-only run first (one run folder, shared with main's row) and starts from its last model."""
     out, work = tiny_data["out"], tiny_data["work"]
     rows = experiments.run_family("mixing", TINY, tmp_path, work, out, seed=0,
-                                  only=("mixed, 3/4 real per batch", "synthetic pre-training, real fine-tuning"))
+                                  only=("mixed, 3/4 real per batch",
+                                        "synthetic pre-training, real fine-tuning"))
     by = {r["name"]: r for r in rows}
     share = experiments.run_folder(experiments.FAMILIES["mixing"][3], TINY, work, 0) / "last.pt"
     assert torch.load(share, weights_only=True)["train_config"]["real_share"] == 0.75
@@ -132,7 +135,8 @@ def test_real_share_and_pretraining_rows(tmp_path, tiny_data):
     ft_ckpt = torch.load(experiments.run_folder(experiments.FAMILIES["mixing"][4], TINY, work, 0) / "last.pt",
                          weights_only=True)
     assert ft_ckpt["train_config"]["init"] == str(pre / "last.pt")
-    assert torch.equal(ft_ckpt["model"]["anchors"], torch.load(pre / "last.pt", weights_only=True)["model"]["anchors"])
+    assert torch.equal(ft_ckpt["model"]["anchors"],
+                       torch.load(pre / "last.pt", weights_only=True)["model"]["anchors"])
     mtime = (pre / "last.pt").stat().st_mtime
     row = experiments.run_family("main", TINY, tmp_path, work, out, seed=0, only=("synthetic",))[-1]
     assert row["name"] == "synthetic" and (pre / "last.pt").stat().st_mtime == mtime  # reused, not retrained

@@ -1,5 +1,6 @@
 """Integrity end to end: bit flips caught by any MCAP reader, readers verify by default, --resume keeps only
-shards with the bytes the run wrote, one run per output folder, the state files validated, the chunk shuffle."""
+shards with the bytes the run wrote, one run per output folder, the state files validated, the chunk
+shuffle."""
 
 from __future__ import annotations
 
@@ -114,14 +115,16 @@ def _cli(*args: str) -> list[str]:
 
 def test_concurrent_runs_on_one_folder(tmp_path):
     out, ref = tmp_path / "out", tmp_path / "ref"
-    gen = ["generate", "--n", "120", "--shard-size", "10", "--seed", "2", "--workers", "1", "--branching", "2"]
+    gen = ["generate", "--n", "120", "--shard-size", "10", "--seed", "2", "--workers", "1", "--branching",
+           "2"]
     first = subprocess.Popen(_cli(*gen, "-o", str(out)), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 60
     while not (out / LOCK).exists() and time.time() < deadline:
         time.sleep(0.01)
     first.send_signal(signal.SIGSTOP)  # keep it mid-run (holding the lock) while the others try
     for extra in (["--resume"], ["--overwrite"], ["--seed", "3", "--resume"]):
-        second = subprocess.run(_cli(*gen, "-o", str(out), *extra), capture_output=True, text=True, check=False)
+        second = subprocess.run(_cli(*gen, "-o", str(out), *extra), capture_output=True, text=True,
+                                check=False)
         lines = second.stderr.strip().splitlines()
         assert second.returncode == 2 and len(lines) == 1 and "another synthtraj run" in lines[0], second.stderr
     first.send_signal(signal.SIGCONT)
@@ -164,13 +167,14 @@ def test_corrupt_plan_is_one_line(tmp_path, text):
     out.mkdir()
     (out / PLAN).write_text(text)
     before = listing(out)
-    res = subprocess.run(_cli("generate", "-o", str(out), "--n", "4", "--resume"), capture_output=True, text=True,
-                         check=False)
+    res = subprocess.run(_cli("generate", "-o", str(out), "--n", "4", "--resume"), capture_output=True,
+                         text=True, check=False)
     assert res.returncode == 2 and res.stderr.count("\n") == 1 and ".plan.json" in res.stderr, res.stderr
     assert listing(out) == before
 
 
-@pytest.mark.parametrize("n, shard_size, match", [(10**12, 1000, "shard files"), (10**30, 1000, "9223372036854775808")])
+@pytest.mark.parametrize("n, shard_size, match",
+                         [(10**12, 1000, "shard files"), (10**30, 1000, "9223372036854775808")])
 def test_impossible_sizes_refused_at_once(tmp_path, n, shard_size, match):
     with pytest.raises(SynthtrajError, match=match):
         generate_dataset(tmp_path / "o", n, SMALL, default_chain(), shard_size=shard_size)
@@ -191,8 +195,8 @@ def test_foxglove_view_and_doctor(tmp_path):
         r = make_reader(f, decoder_factories=[DecoderFactory()], validate_crcs=True)
         summary = r.get_summary()
         names = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-        assert names == {"/tf": "foxglove.FrameTransform", "/map": "foxglove.Grid", "/image": "foxglove.RawImage",
-                         "/trajectories": "foxglove.SceneUpdate"}
+        assert names == {"/tf": "foxglove.FrameTransform", "/map": "foxglove.Grid",
+                         "/image": "foxglove.RawImage", "/trajectories": "foxglove.SceneUpdate"}
         got = list(r.iter_decoded_messages())
     picks = [0, 4, 7, 11]  # evenly spaced over 12
     times = sorted({m.log_time for _, _, m, _ in got})
@@ -202,7 +206,8 @@ def test_foxglove_view_and_doctor(tmp_path):
         if channel.topic == "/map":
             rgba = np.frombuffer(msg.data, np.uint8).reshape(360, 360, 4)
             assert msg.column_count == 360 and msg.cell_size.x == 0.5 and msg.pose.position.x == -90
-            np.testing.assert_array_equal(rgba[s.map == 1][:, :3], np.broadcast_to([128, 0, 128], (int((s.map == 1).sum()), 3)))
+            np.testing.assert_array_equal(rgba[s.map == 1][:, :3],
+                                          np.broadcast_to([128, 0, 128], (int((s.map == 1).sum()), 3)))
         elif channel.topic == "/trajectories":
             lines = msg.entities[0].lines
             assert len(lines) == 1 + len(s.futures)

@@ -27,7 +27,8 @@ from synthtraj.shards import ShardWriter
 
 _TMP = Path(tempfile.mkdtemp(prefix="predictor-cli-"))
 (_TMP / "fp32.toml").write_text('[train]\nprecision = "fp32"\n')
-FAST = ["--width", "8", "--batch-size", "4", "--workers", "0", "--config", _TMP / "fp32.toml", "--threads", "1"]
+FAST = ["--width", "8", "--batch-size", "4", "--workers", "0", "--config", _TMP / "fp32.toml", "--threads",
+        "1"]
 _COUNT = itertools.count()
 
 
@@ -44,7 +45,8 @@ def conf(**settings) -> list:
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("shards")
-    return {"syn": make_shards(root / "syn", 12), "real": make_shards(root / "real", 10, "kitti", n_futures=1),
+    return {"syn": make_shards(root / "syn", 12),
+            "real": make_shards(root / "real", 10, "kitti", n_futures=1),
             "test": make_shards(root / "test", 9, "kitti", seed=5, n_futures=1)}
 
 
@@ -58,7 +60,8 @@ def train_args(shards, out, *extra) -> list:
 
 def test_train_then_evaluate(shards, tmp_path):
     out = tmp_path / "run"
-    r = run(train.main, train_args(shards, out, "--epochs", "2", *conf(limit=8), "--val-shards", shards["real"]))
+    r = run(train.main,
+            train_args(shards, out, "--epochs", "2", *conf(limit=8), "--val-shards", shards["real"]))
     assert r.exit_code == 0, r.output
     lines = [json.loads(s) for s in (out / "metrics.jsonl").read_text().splitlines()]
     assert [x["epoch"] for x in lines] == [0, 1] and lines[1]["step"] == 4  # 8 samples / batch 4, 2 epochs
@@ -108,19 +111,22 @@ def test_linear_prior_is_fitted_when_training_starts_and_kept_in_the_checkpoint(
     np.testing.assert_allclose(state["model"]["anchors"].numpy(),
                                fit_anchors(past, fut, cfg, mirror=True, linear=want), rtol=1e-4, atol=1e-4)
     assert state["config"]["prior"] == "linear"
-    r = run(evaluate.main, ["--checkpoint", out / "last.pt", "--shards", shards["test"], "--precision", "fp32"])
+    r = run(evaluate.main,
+            ["--checkpoint", out / "last.pt", "--shards", shards["test"], "--precision", "fp32"])
     assert r.exit_code == 0, r.output
     off = tmp_path / "off"
     assert run(train.main, ["--shards", shards["syn"], "-o", off, *FAST, "--epochs", "1", "--max-steps",
                             "1"]).exit_code == 0
-    assert "linear" not in torch.load(off / "last.pt", weights_only=True)["model"]  # the default: no such buffer
+    # the default: no such buffer
+    assert "linear" not in torch.load(off / "last.pt", weights_only=True)["model"]
     mlp = tmp_path / "mlp"  # prior mlp (the default): the fitted MLP in the checkpoint, no anchors
     r = run(train.main, ["--shards", shards["syn"], "-o", mlp, *FAST, "--epochs", "1", "--max-steps", "1"])
     assert r.exit_code == 0, r.output
     state = torch.load(mlp / "last.pt", weights_only=True)
     assert state["config"]["prior"] == "mlp" and state["config"]["anchors"] is False
     assert any(k.startswith("mlp.") for k in state["model"])
-    r = run(evaluate.main, ["--checkpoint", mlp / "last.pt", "--shards", shards["test"], "--precision", "fp32"])
+    r = run(evaluate.main,
+            ["--checkpoint", mlp / "last.pt", "--shards", shards["test"], "--precision", "fp32"])
     assert r.exit_code == 0, r.output
 
 
@@ -137,7 +143,8 @@ def test_mid_epoch_resume_equals_an_uninterrupted_run(shards, tmp_path, monkeypa
     """Killed right after a mid-epoch checkpoint (epoch 0 at step 4, or epoch 1 at step 8), a resumed run
     ends with the weights of one never stopped: the same batches, mirror flips, dropout and learning rates."""
     def cfg(name: str, resume: bool = False) -> train.TrainConfig:
-        # 12 synthetic + 10 real, balanced batches of 4: 6 steps an epoch; last.pt at steps 2, 4, 6 (epoch end)
+        # 12 synthetic + 10 real, balanced batches of 4: 6 steps an epoch; last.pt at steps 2, 4, 6 (epoch
+        # end)
         return train.TrainConfig(shards=[str(shards["syn"]), str(shards["real"])], mix="balanced", epochs=2,
                                  batch_size=4, workers=0, precision="fp32", threads=1, checkpoint_every=2,
                                  out=str(tmp_path / name), resume=resume)
@@ -171,7 +178,8 @@ def test_baselines(shards, tmp_path):
     assert r.exit_code == 0, r.output
     cv = json.loads((tmp_path / "cv.json").read_text())
     assert cv["fde_4s"] == pytest.approx(0.0, abs=1e-4)  # the toy test futures keep their speed exactly
-    r = run(evaluate.main, ["--baseline", "linear", "--train-shards", shards["real"], "--shards", shards["test"]])
+    r = run(evaluate.main,
+            ["--baseline", "linear", "--train-shards", shards["real"], "--shards", shards["test"]])
     assert r.exit_code == 0, r.output
     assert "linear" in r.output
     r = run(evaluate.main, ["--baseline", "linear", "--shards", shards["test"]])
@@ -179,8 +187,9 @@ def test_baselines(shards, tmp_path):
 
 
 def test_evaluate_by_tag(tmp_path):
-    """--by-tag: one row per tag value, each the metrics of its samples alone (here MANTRA-like zeroed windows,
-    where constant velocity misses by the whole 4 s of motion, and moving ones, where it is exact)."""
+    """--by-tag: one row per tag value, each the metrics of its samples alone (here MANTRA-like zeroed
+    windows, where constant velocity misses by the whole 4 s of motion, and moving ones, where it is
+    exact)."""
     rng = np.random.default_rng(3)
     (tmp_path / "t").mkdir()
     with ShardWriter(tmp_path / "t", shard_size=4, metadata={"protocol": "mantra"}) as w:
@@ -216,8 +225,8 @@ def test_resume_continues_and_checks_the_config(shards, tmp_path):
 
 
 def test_same_seed_same_weights_and_balanced_mix(shards, tmp_path):
-    args = ["--shards", shards["syn"], "--shards", shards["real"], "--mix", "balanced", *FAST, "--epochs", "1",
-            "--max-steps", "2"]
+    args = ["--shards", shards["syn"], "--shards", shards["real"], "--mix", "balanced", *FAST, "--epochs",
+            "1", "--max-steps", "2"]
     for name in ("a", "b"):
         r = run(train.main, [*args, "-o", tmp_path / name])
         assert r.exit_code == 0, r.output
@@ -229,11 +238,13 @@ def test_same_seed_same_weights_and_balanced_mix(shards, tmp_path):
 
 
 def test_init_fine_tunes_from_a_checkpoint(shards, tmp_path):
-    """--init starts a fresh run (step 0, new optimiser) from another run's weights and anchors: with a learning
-    rate too small to move them, the fine-tuned weights are the pre-trained ones; another width is refused."""
+    """--init starts a fresh run (step 0, new optimiser) from another run's weights and anchors: with a
+    learning rate too small to move them, the fine-tuned weights are the pre-trained ones; another width is
+    refused."""
     pre = tmp_path / "pre"
     assert run(train.main, ["--shards", shards["syn"], "-o", pre, *FAST, "--max-steps", "2"]).exit_code == 0
-    ft_args = ["--shards", shards["real"], *FAST, "--max-steps", "1", "--lr", "1e-12", "--init", pre / "last.pt"]
+    ft_args = ["--shards", shards["real"], *FAST, "--max-steps", "1", "--lr", "1e-12", "--init",
+               pre / "last.pt"]
     r = run(train.main, [*ft_args, "-o", tmp_path / "ft"])
     assert r.exit_code == 0, r.output
     a = torch.load(pre / "last.pt", weights_only=True)
@@ -253,7 +264,8 @@ def test_init_fine_tunes_from_a_checkpoint(shards, tmp_path):
 
 def test_real_share_reaches_the_sampler(shards, tmp_path, monkeypatch):
     shares = []
-    monkeypatch.setattr(train, "BalancedBatchSampler", lambda *a: shares.append(a[-1]) or BalancedBatchSampler(*a))
+    monkeypatch.setattr(train, "BalancedBatchSampler",
+                        lambda *a: shares.append(a[-1]) or BalancedBatchSampler(*a))
     r = run(train.main, ["--shards", shards["syn"], "--shards", shards["real"], "--mix", "balanced", *FAST,
                          "--max-steps", "1", *conf(real_share=0.75), "-o", tmp_path / "rs"])
     assert r.exit_code == 0, r.output
@@ -272,7 +284,8 @@ def test_dropout_and_clip_settings_reach_the_run(shards, tmp_path):
     assert r.exit_code == 0, r.output
     ckpt = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
     assert ckpt["config"]["dropout"] == 0.0 and ckpt["train_config"]["grad_clip"] == 0.0
-    for name, bad in [("dropout", 1.5), ("dropout", float("nan")), ("grad_clip", -1.0), ("grad_clip", float("inf"))]:
+    for name, bad in [("dropout", 1.5), ("dropout", float("nan")), ("grad_clip", -1.0),
+                      ("grad_clip", float("inf"))]:
         r = run(train.main, train_args(shards, tmp_path / "bad", *conf(**{name: bad})))
         assert r.exit_code == 2 and name in r.output, r.output
         assert not (tmp_path / "bad" / "last.pt").exists()
@@ -308,7 +321,8 @@ def test_train_talks(shards, tmp_path):
 
 
 def test_threads_follow_the_cpu_affinity(monkeypatch):
-    """Without --threads, torch gets the CPUs this process may run on (taskset, cpusets), not the machine's."""
+    """Without --threads, torch gets the CPUs this process may run on (taskset, cpusets), not the
+    machine's."""
     from predictor import cli
 
     before = torch.get_num_threads()
@@ -349,7 +363,8 @@ def test_bad_input_is_one_line_exit_2(shards, tmp_path):
         (train.main, ["--shards", manifest_dir, "-o", tmp_path / "x"], "schema version"),
         (train.main, ["--shards", shards["syn"], "--epochs", "0", "-o", tmp_path / "x"], "--epochs"),
         (train.main, ["--shards", shards["syn"], "--loss", "huber", "-o", tmp_path / "x"], "--loss"),
-        (train.main, ["--shards", shards["syn"], *conf(leftover="synthetic"), "-o", tmp_path / "x"], "leftover"),
+        (train.main, ["--shards", shards["syn"], *conf(leftover="synthetic"), "-o", tmp_path / "x"],
+         "leftover"),
         (train.main, ["-o", tmp_path / "x"], "--shards"),
         (train.main, ["--shards", shards["syn"], "--eval-shards", empty, "-o", tmp_path / "x"], "manifest"),
         (evaluate.main, ["--checkpoint", garbage, "--shards", shards["test"]], "garbage.pt"),
@@ -370,8 +385,8 @@ def test_bad_input_is_one_line_exit_2(shards, tmp_path):
 def test_two_processes_end_with_identical_weights(shards, tmp_path):
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m",
-           "predictor.train", "--shards", str(shards["syn"]), "-o", str(out), *map(str, FAST), "--epochs", "3",
-           *map(str, conf(dump_rank_weights=True))]
+           "predictor.train", "--shards", str(shards["syn"]), "-o", str(out), *map(str, FAST), "--epochs",
+           "3", *map(str, conf(dump_rank_weights=True))]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     p = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=180, env=env)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]

@@ -67,7 +67,8 @@ def test_crops_are_left_straight_right_in_front():
     assert crops[1, 200 - r0, 180 - sc0] == 1  # straight sees the point ahead
     assert crops[0, 200 - r0, 130 - lc0] == 2  # left sees the left point
     assert (crops[2] == 2).sum() == 0  # right does not
-    assert crops[..., :cfg.crop].sum() == 1 + 1 + 2  # straight and left both see (200,180); nothing from behind
+    # straight and left both see (200,180); nothing from behind
+    assert crops[..., :cfg.crop].sum() == 1 + 1 + 2
     assert lc0 < sc0 < rc0
 
 
@@ -137,7 +138,8 @@ def test_balanced_sampler_real_share_sets_the_real_count_of_every_batch():
         assert {int(real[b].sum()) for b in batches} == {n_real}, share
         assert all(len(b) == 8 for b in batches)
     assert list(BalancedBatchSampler(real, 7, seed=2)) == list(BalancedBatchSampler(real, 7, seed=2, real_share=0.5))
-    assert {int(real[b].sum()) for b in BalancedBatchSampler(real, 7, seed=2)} == {3}  # batch_size // 2, as before
+    # batch_size // 2, as before
+    assert {int(real[b].sum()) for b in BalancedBatchSampler(real, 7, seed=2)} == {3}
     for bad in (0.0, 1.0, -0.5, float("nan")):
         with pytest.raises(ShardError, match="--real-share"):
             BalancedBatchSampler(real, 8, real_share=bad)
@@ -173,7 +175,8 @@ def test_mirror_equals_cropping_the_mirrored_map():
 
 @pytest.mark.parametrize("x", [3.0, -3.0, 12.5, -20.0, 25.0])
 def test_mirror_keeps_map_and_trajectory_in_line_in_every_crop(x):
-    """A road column and a trajectory at x metres are both at -x after mirroring, in each crop that sees them."""
+    """A road column and a trajectory at x metres are both at -x after mirroring, in each crop that sees
+    them."""
     cfg = ModelConfig()
     labels = np.zeros((360, 360), np.uint8)
     col = 180 + round(2 * x)  # the pixel whose centre is x (canonical frame: column 180 + 2x)

@@ -17,7 +17,8 @@ from predictor.model import (
     fit_mlp_prior,
 )
 
-SMALL = ModelConfig(width=32, crop=32, crop_shift=16, cnn_channels=(4, 8, 8, 8), prior="velocity", anchors=True)
+SMALL = ModelConfig(width=32, crop=32, crop_shift=16, cnn_channels=(4, 8, 8, 8), prior="velocity",
+                    anchors=True)
 
 
 def inputs(b: int, cfg: ModelConfig, seed: int = 0):
@@ -62,7 +63,8 @@ def test_velocity_prior_starts_at_constant_velocity():
 
 
 def test_deleted_velocity_points_loads_at_two_only():
-    """velocity_points (deleted): checkpoints that hold 2, the one value the code runs, load; others are refused."""
+    """velocity_points (deleted): checkpoints that hold 2, the one value the code runs, load; others are
+    refused."""
     assert slope_weights(2).tolist() == [-1.0, 1.0]
     d = SMALL.to_dict()
     assert ModelConfig.from_dict({**d, "velocity_points": 2}) == SMALL
@@ -163,7 +165,8 @@ def test_mirrored_anchors_are_left_right_symmetric():
     p = np.zeros((600, 20, 2), np.float32)
     p[:, :, 1] = np.arange(-19, 1, dtype=np.float32)  # 10 m/s straight ahead, the present at the origin
     t = np.arange(1, 41, dtype=np.float32)[None, :, None]
-    kinds = np.array([[0, -0.2], [0, 0], [0, 0.2], [0.3, 0], [0.3, -0.1]], np.float32)  # per step, m: right only
+    # per step, m: right only
+    kinds = np.array([[0, -0.2], [0, 0], [0, 0.2], [0.3, 0], [0.3, -0.1]], np.float32)
     f = base_path(p, 40, True) + kinds[np.arange(600) % 5][:, None] * t + rng.normal(0, 0.05, (600, 40, 2))
     f = f.astype(np.float32)
     as_is = fit_anchors(p, f, SMALL)
@@ -172,7 +175,8 @@ def test_mirrored_anchors_are_left_right_symmetric():
     ends = both[:, -1]  # (5, 2)
     assert ends[:, 0].min() < -5 < 5 < ends[:, 0].max()
     mirrored = ends * np.array([-1, 1], np.float32)
-    assert np.abs(mirrored[:, None] - ends[None]).sum(-1).min(1).max() < 0.5  # each anchor's mirror is one too
+    # each anchor's mirror is one too
+    assert np.abs(mirrored[:, None] - ends[None]).sum(-1).min(1).max() < 0.5
 
 
 def _turning_windows(n: int = 600, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -199,8 +203,8 @@ def test_linear_prior_is_the_least_squares_map_mirrored_and_what_an_untrained_mo
     np.testing.assert_allclose(w, LinearRegressor().fit(past, fut).weights, rtol=1e-4, atol=1e-5)
     wm = fit_linear_prior(past, fut, mirror=True)
     m = np.array([-1, 1], np.float32)
-    np.testing.assert_allclose(base_path(past * m, 40, True, linear=wm), base_path(past, 40, True, linear=wm) * m,
-                               atol=1e-3)
+    np.testing.assert_allclose(base_path(past * m, 40, True, linear=wm),
+                               base_path(past, 40, True, linear=wm) * m, atol=1e-3)
     lin_err = np.linalg.norm(base_path(past, 40, True, linear=w) - fut, axis=-1)[:, -1].mean()
     cv_err = np.linalg.norm(base_path(past, 40, True) - fut, axis=-1)[:, -1].mean()
     assert lin_err < 0.5 * cv_err

@@ -203,9 +203,9 @@ def test_fast_encode_matches_protobuf_runtime_and_decodes_back():
 
 
 def test_maps_pack_four_labels_a_byte_and_version_1_messages_still_read():
-    """Schema 2 packs maps of labels 0..3 into 2 bits a pixel (a quarter of the bytes); a map with a label >= 4
-    (or a pixel count not a multiple of 4) stays one byte a pixel; a version 1 message (no map_bits, one byte a
-    pixel) decodes to the same sample; a map_bits this synthtraj does not know is a ShardError."""
+    """Schema 2 packs maps of labels 0..3 into 2 bits a pixel (a quarter of the bytes); a map with a label >=
+    4 (or a pixel count not a multiple of 4) stays one byte a pixel; a version 1 message (no map_bits, one
+    byte a pixel) decodes to the same sample; a map_bits this synthtraj does not know is a ShardError."""
     from synthtraj.codec import SampleProto, decode, encode, pack_map, unpack_map
 
     s = make_sample(4)

@@ -121,7 +121,8 @@ def test_train_with_on_the_fly_stream(tmp_path, monkeypatch):
 
     def conf(name: str, per_epoch: int) -> list:
         path = tmp_path / f"{name}.toml"
-        path.write_text(f'[train]\nprecision = "fp32"\nsynthetic = "on-the-fly"\nsynthetic_per_epoch = {per_epoch}\n')
+        path.write_text(f'[train]\nprecision = "fp32"\nsynthetic = "on-the-fly"\nsynthetic_per_epoch = '
+                        f'{per_epoch}\n')
         return ["--config", path]
 
     fast = ["--width", "8", "--batch-size", "4", "--threads", "1"]
@@ -135,8 +136,8 @@ def test_train_with_on_the_fly_stream(tmp_path, monkeypatch):
 
     real = make_shards(tmp_path / "kitti", 6, source="kitti", n_futures=1)
     mixed = tmp_path / "mixed"
-    args = ["--shards", real, "--mix", "balanced", "-o", mixed, *conf("c8", 8), "--epochs", "1", "--workers", "0",
-            *fast]
+    args = ["--shards", real, "--mix", "balanced", "-o", mixed, *conf("c8", 8), "--epochs", "1", "--workers",
+            "0", *fast]
     r = CliRunner().invoke(train.main, [str(a) for a in args])
     assert r.exit_code == 0, r.output
     assert json.loads((mixed / "metrics.jsonl").read_text())["train_samples"] == 16  # 4 batches of 2 + 2
