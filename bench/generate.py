@@ -11,8 +11,8 @@ Prints, measured in one run on this machine:
      beside),
      alternated round by round (medians, and the range of the rounds' ratios; target <= 2), and interleaved
      block by block (the floor of each 100-sample batch timed just before the pipeline makes that batch, and
-     taken out of the pipeline's time: both see the same moment of this machine's drifting speed), the projected
-     2-core rate 2 / (CPU s/sample), and what a process computes once (chain bank, noise texture);
+     taken out of the pipeline's time: both see the same moment of this machine's drifting speed), the
+     projected 2-core rate 2 / (CPU s/sample), and what a process computes once (chain bank, noise texture);
   2. end to end: generate_dataset with --workers processes (what `synthtraj generate --n N --branching 5`
      runs), wall-clock samples/s and the floor's wall-clock rate over the same processes: measured under
      whatever else loads the machine; bytes/sample of the shards;
@@ -72,7 +72,8 @@ def planned(chain, seed: int, lo: int, hi: int) -> tuple[list, list[bytes]]:
 
 
 def floor_pass(plans: list, stored: list[bytes], cctx: zstandard.ZstdCompressor) -> None:
-    """The raster floor of these samples: draw and pack each map, and zstd-compress the map the shard stores."""
+    """The raster floor of these samples: draw and pack each map, and zstd-compress the map the shard
+    stores."""
     for plan, kept in zip(plans, stored):
         pack_map(draw(plan))
         cctx.compress(kept)
@@ -99,8 +100,9 @@ def floor(n: int, workers: int, seed: int = 0, block: int = 1000) -> float:
 
 
 def timed_shard(out: Path, samples, chain, seed: int, n: int) -> float:
-    """CPU seconds to write `samples` (n of run `seed`) as out's shard 0, the pipeline's own write. The previous
-    round's shard is unlinked first, untimed: a run writes new files and never frees an old one in its rename."""
+    """CPU seconds to write `samples` (n of run `seed`) as out's shard 0, the pipeline's own write. The
+    previous round's shard is unlinked first, untimed: a run writes new files and never frees an old one in
+    its rename."""
     from synthtraj.engines import run_metadata
     from synthtraj.shards import shard_name, write_shard
 
@@ -110,8 +112,8 @@ def timed_shard(out: Path, samples, chain, seed: int, n: int) -> float:
     return time.process_time() - t
 
 
-def interleaved_ratio(chain, n: int, out: Path, plans: list, stored: list[bytes], cctx: zstandard.ZstdCompressor,
-                      seed: int = 1) -> float:
+def interleaved_ratio(chain, n: int, out: Path, plans: list, stored: list[bytes],
+                      cctx: zstandard.ZstdCompressor, seed: int = 1) -> float:
     """Pipeline / floor CPU of one shard of n samples with the floor of each batch of BATCH samples timed just
     before the pipeline makes that batch (and taken out of the shard's time): the two share every moment of
     this machine's drift, which alternating whole rounds does not."""
@@ -164,8 +166,8 @@ def cpu_per_sample(n: int, out: Path, seed: int = 1,
             floor_pass(plans, stored, cctx)
             spent.append((time.process_time() - t) / n * 1e6)
     at_ours = float(np.median([a / b for a, b in zip(full, ours_t)]))
-    return (float(np.median(full)), float(np.median(floor_t)), [a / b for a, b in zip(full, floor_t)], at_ours,
-            mixed, once)
+    return (float(np.median(full)), float(np.median(floor_t)), [a / b for a, b in zip(full, floor_t)],
+            at_ours, mixed, once)
 
 
 def read_cpu(path: Path, rounds: int = 3) -> float:
@@ -253,7 +255,8 @@ def _chunk_records(path: Path) -> list[bytes]:
             f.seek(c.chunk_start_offset + 9)
             body = f.read(c.chunk_length - 9)
             (n,) = struct.unpack_from("<I", body, 28)
-            out.append(zstandard.ZstdDecompressor().decompress(body[40 + n :], max_output_size=c.uncompressed_size))
+            out.append(zstandard.ZstdDecompressor().decompress(body[40 + n :],
+                                                               max_output_size=c.uncompressed_size))
     return out
 
 
@@ -294,8 +297,8 @@ def write_check_cost(n: int, out: Path, seed: int = 1, rounds: int = 5) -> dict[
         t = time.process_time()
         zlib.crc32(data)
         crc.append((time.process_time() - t) / n * 1e6)
-    return {"on": float(np.median(checked)), "off": float(np.median(unchecked)), "check": float(np.median(alone)),
-            "crc": float(np.median(crc)), "generate": generate}
+    return {"on": float(np.median(checked)), "off": float(np.median(unchecked)),
+            "check": float(np.median(alone)), "crc": float(np.median(crc)), "generate": generate}
 
 
 def read_check_cost(path: Path, rounds: int = 3) -> tuple[float, float, float, float]:
@@ -336,8 +339,9 @@ def print_check_costs(n: int, out: Path, pipeline: float | None) -> None:
     w = write_check_cost(min(n, 2000), out / "write")
     base = pipeline if pipeline is not None else w["generate"] + w["off"]
     cost = w["check"] + w["crc"]
-    print(f"checks, write  {w['check']:8.1f} us CPU/sample value check alone ({w['on'] - w['off']:.0f} us between "
-          f"write_shard on {w['on']:.0f} and off {w['off']:.0f}), {w['crc']:.1f} us data section CRC32: "
+    print(f"checks, write  {w['check']:8.1f} us CPU/sample value check alone "
+          f"({w['on'] - w['off']:.0f} us between write_shard on {w['on']:.0f} and off {w['off']:.0f}), "
+          f"{w['crc']:.1f} us data section CRC32: "
           f"{100 * cost / base:.1f} % of the pipeline's {base:.0f} us CPU/sample (target <= 5 %)")
     if not (out / "shards").is_dir():
         generate_dataset(out / "shards", n, CONFIG, default_chain(), seed=0, workers=1, overwrite=True)
@@ -390,8 +394,8 @@ def main() -> None:
               f"(draw + pack + zstd level 3 of the stored map), medians of {len(ratios)} alternating rounds: "
               f"{np.median(ratios):.2f} x floor (rounds {min(ratios):.2f}-{max(ratios):.2f}; target <= 2); "
               f"{at_ours:.2f} x the floor compressed at the writer's level instead")
-        print(f"interleaved    {np.median(mixed):8.2f} x floor, the floor timed batch by batch inside the pipeline's "
-              f"run (rounds {min(mixed):.2f}-{max(mixed):.2f}; target <= 2)")
+        print(f"interleaved    {np.median(mixed):8.2f} x floor, the floor timed batch by batch inside the "
+              f"pipeline's run (rounds {min(mixed):.2f}-{max(mixed):.2f}; target <= 2)")
         costs = ", ".join(f"{k} {v:.0f} ms" for k, v in once.items())
         print(f"once a process {costs} (outside the figures above; "
               f"{sum(once.values()) * 1e3 / (args.n / args.workers):.0f} us/sample over --n on --workers)")
@@ -399,17 +403,19 @@ def main() -> None:
         e2e, manifest = end_to_end(args.n, args.workers, out / "shards")
         fl = floor(args.n, args.workers)
         bps = manifest["bytes"] / manifest["count"]
-        print(f"end to end     {e2e:8.0f} samples/s wall, {args.workers} workers ({args.n / e2e:.1f} s; measured "
-              f"under load {os.getloadavg()[0]:.1f}); floor {fl:.0f} samples/s wall: {fl / e2e:.2f} x")
+        print(f"end to end     {e2e:8.0f} samples/s wall, {args.workers} workers ({args.n / e2e:.1f} s; "
+              f"measured under load {os.getloadavg()[0]:.1f}); floor {fl:.0f} samples/s wall: "
+              f"{fl / e2e:.2f} x")
         print(f"storage        {bps:8.0f} bytes/sample (target <= 4096)")
         cpu_rate = read_cpu(out / "shards")
         seq, shuffled, rnd = read_speed(out / "shards")
         print(f"read + decode  {cpu_rate:8.0f} samples per CPU second, one core (target >= 10000); wall "
-              f"{seq:.0f} sequential, {shuffled:.0f} chunk-shuffled ({shuffled / seq:.2f} x sequential, target "
-              f">= 0.8), {rnd:.0f} random access")
+              f"{seq:.0f} sequential, {shuffled:.0f} chunk-shuffled ({shuffled / seq:.2f} x sequential, "
+              f"target >= 0.8), {rnd:.0f} random access")
         zck, crc = integrity_cost(out / "shards")
-        print(f"integrity      {zck:8.1f} us CPU/sample zstd content checksum (written), {crc:.1f} us CPU/sample "
-              f"a chunk CRC32 would add (not written); pipeline {full:.0f} us CPU/sample")
+        print(f"integrity      {zck:8.1f} us CPU/sample zstd content checksum (written), "
+              f"{crc:.1f} us CPU/sample a chunk CRC32 would add (not written); "
+              f"pipeline {full:.0f} us CPU/sample")
         print_check_costs(args.n, out, full)
         if args.rss:
             for n in (int(v) for v in args.rss.split(",")):

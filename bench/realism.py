@@ -97,8 +97,8 @@ def main() -> None:
                   + f" | ({time.perf_counter() - t:.0f} s)")
             shutil.rmtree(out, ignore_errors=True)
         if ref:
-            print("| real halves (reference) | " + " | ".join(f"{ref[k]:.3f}" if ref.get(k) is not None else "–"
-                                                          for k in ROWS) + " |")
+            cells = (f"{ref[k]:.3f}" if ref.get(k) is not None else "–" for k in ROWS)
+            print("| real halves (reference) | " + " | ".join(cells) + " |")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -103,7 +103,8 @@ class MLPBaseline(nn.Module):
         for m in self.net:  # initialised from the seed, not from whatever torch drew before
             if isinstance(m, nn.Linear):
                 m.reset_parameters()
-        x, y = torch.from_numpy(np.asarray(past, np.float32)), torch.from_numpy(np.asarray(future, np.float32))
+        x = torch.from_numpy(np.asarray(past, np.float32))
+        y = torch.from_numpy(np.asarray(future, np.float32))
         opt = torch.optim.Adam(self.parameters(), lr=lr)
         g = torch.Generator().manual_seed(seed)
         self.train()
@@ -138,7 +139,8 @@ def fit_baseline(name: str, past: np.ndarray | None = None, future: np.ndarray |
         return LinearRegressor().fit(past, future)
     if name == "kalman":
         return KalmanFilter().fit(past, future)
-    return MLPBaseline(past.shape[1], future.shape[1], 1 if name == "mlp1" else k).fit(past, future, seed=seed)
+    heads = 1 if name == "mlp1" else k
+    return MLPBaseline(past.shape[1], future.shape[1], heads).fit(past, future, seed=seed)
 
 
 class _ConstantVelocity:

@@ -68,7 +68,8 @@ def _non_finite(tree, prefix: str = "") -> str | None:
     """Name of the first floating-point tensor in a nested dict/list holding NaN or inf, else None."""
     if isinstance(tree, torch.Tensor):
         return prefix if tree.is_floating_point() and not torch.isfinite(tree).all() else None
-    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, (list, tuple)) else ()
+    items = (tree.items() if isinstance(tree, dict)
+             else enumerate(tree) if isinstance(tree, (list, tuple)) else ())
     for k, v in items:
         bad = _non_finite(v, f"{prefix}.{k}" if prefix else str(k))
         if bad is not None:
@@ -104,7 +105,8 @@ def load_checkpoint(path: str | os.PathLike, device: torch.device | str = "cpu")
         model.load_state_dict(ckpt["model"])
     except (ValueError, TypeError, RuntimeError) as e:
         first = str(e).strip().splitlines()[0]
-        raise PredictorError(f"{path}: weights do not match the checkpoint's model config ({first})") from None
+        raise PredictorError(f"{path}: weights do not match the checkpoint's model config "
+                             f"({first})") from None
     if not signed:
         print(f"note: {path}: a checkpoint without a checksum (written before checkpoints carried one): its "
               "bytes are not verified", file=sys.stderr)

@@ -23,7 +23,8 @@ def pick_device(name: str) -> torch.device:
     try:
         device = torch.device(name)
     except (RuntimeError, ValueError, TypeError) as e:
-        raise PredictorError(f"--device {name}: {str(e).splitlines()[0] if str(e) else 'not a device'}") from None
+        why = str(e).splitlines()[0] if str(e) else "not a device"
+        raise PredictorError(f"--device {name}: {why}") from None
     if device.type not in ("cpu", "cuda"):
         raise PredictorError(f"--device {name}: the predictor runs on auto, cpu or cuda[:N]")
     if device.type == "cuda" and not torch.cuda.is_available():

@@ -2,7 +2,8 @@
 
 python -m predictor.evaluate --checkpoint runs/NAME/best.pt --shards kitti-test/ [--json m.json] [--png figs/]
 python -m predictor.evaluate --baseline cv --shards kitti-test/
-python -m predictor.evaluate --baseline linear|kalman|mlp|mlp1 --train-shards kitti-train/ --shards kitti-test/
+python -m predictor.evaluate --baseline linear|kalman|mlp|mlp1 --train-shards kitti-train/ \\
+    --shards kitti-test/
 """
 
 from __future__ import annotations

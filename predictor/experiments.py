@@ -1,15 +1,21 @@
 """The paper's experiments on KITTI, one command per family; each generates its data, trains, evaluates.
 
-python -m predictor.experiments main      --budget cpu -o results/   # Table 2: real / synthetic / mixed, the paper
-                                                                     # recipe + CV, linear, Kalman, MLP baselines
-python -m predictor.experiments losses    --budget cpu -o results/   # Table 3: MSE / Variety / Multimodality, mixed
-python -m predictor.experiments ablations --budget cpu -o results/   # Table 4: no noise / shift / unreachable, N=1, no attention
+python -m predictor.experiments main      --budget cpu -o results/   # Table 2: real / synthetic / mixed,
+                                                                     # the paper recipe + CV, linear, Kalman,
+                                                                     # MLP baselines
+python -m predictor.experiments losses    --budget cpu -o results/   # Table 3: MSE / Variety /
+                                                                     # Multimodality, mixed
+python -m predictor.experiments ablations --budget cpu -o results/   # Table 4: no noise / shift /
+                                                                     # unreachable, N=1, no attention
 python -m predictor.experiments clusters  --budget cpu -o results/   # Fig. 4: C = 20, 40, 60, 80
-python -m predictor.experiments mixing    --budget cpu -o results/   # fair mixing: pair weight (the paper's), clean train, 2x steps,
-                                                                     # 3/4 real per batch, synthetic pre-training
+python -m predictor.experiments mixing    --budget cpu -o results/   # fair mixing: pair weight (the paper's),
+                                                                     # clean train, 2x steps, 3/4 real per
+                                                                     # batch, synthetic pre-training
 python -m predictor.experiments futures|maps|motion ...              # generator variants, mixed
-python -m predictor.experiments map       --budget cpu -o results/   # real / mixed with and without the map (past only)
-python -m predictor.experiments report -o results/                   # results/README.md (+ README headline) from the JSON
+python -m predictor.experiments map       --budget cpu -o results/   # real / mixed with and without the map
+                                                                     # (past only)
+python -m predictor.experiments report -o results/                   # results/README.md (+ README headline)
+                                                                     # from the JSON
 
 `--seed 0 --seed 1 --seed 2` runs a family for each seed in turn (its own synthetic set and training run);
 the report gives every row's mean and min–max over the seeds found in results/, the paper's number beside it.
@@ -96,10 +102,12 @@ PAPER = {
     # every C"; the other points are not in the text.
     "clusters": {"table": "Fig. 4", "rows": {"C=40 (Tables 2-4)": PAPER_MIXED},
                  "match": {"C=40": "C=40 (Tables 2-4)"},
-                 "note": "Fig. 4 gives C = 20, 60, 80 only as a plot (FDE@4s under 3 m for every C, best at 40)."},
+                 "note": "Fig. 4 gives C = 20, 60, 80 only as a plot (FDE@4s under 3 m for every C, "
+                         "best at 40)."},
     "mixing": {"table": "Table 2", "rows": {"ours real": PAPER_REAL, "ours mixed": PAPER_MIXED},
                "match": {"real": "ours real", "mixed": "ours mixed"},
-               "note": "The paper does not measure these; its mixed (2.27) and real (2.95) rows for reference."},
+               "note": "The paper does not measure these; its mixed (2.27) and real (2.95) rows for "
+                       "reference."},
 }
 
 
@@ -173,7 +181,8 @@ class Run:
         parts += ["noanchors"] * (not self.anchors) + [f"left-{self.leftover}"] * (self.leftover != "none")
         parts += ["novel"] * (not self.velocity_prior) + ["nomirror"] * (not self.mirror)
         parts += [f"prior-{self.prior}"] * (self.prior != "mlp")
-        parts += [f"lr-{self.schedule}"] * (self.schedule != "cosine") + ["wpair"] * (self.weighting != "sample")
+        parts += [f"lr-{self.schedule}"] * (self.schedule != "cosine")
+        parts += ["wpair"] * (self.weighting != "sample")
         if self.real:
             parts += [f"train-{self.train_protocol}"] * (self.train_protocol != "mantra")
         parts += [f"rs{self.real_share:g}"] * (self.real_share != 0.5)
@@ -196,7 +205,8 @@ class Run:
         """Name of the synthetic dataset this run needs (runs with equal keys share it). It carries
         synthtraj's version, so a new generator never reuses an older version's set or the runs trained on
         it."""
-        parts = [f"{k}={'-'.join(f'{x:g}' for x in v) if isinstance(v, tuple) else v}" for k, v in self.generator]
+        parts = [f"{k}={'-'.join(f'{x:g}' for x in v) if isinstance(v, tuple) else v}"
+                 for k, v in self.generator]
         if not self.embedded_chain():
             parts.append(f"chain-C{self.chain_clusters}-N{self.chain_order}")
         return "syn-" + ("-".join(parts) if parts else "default") + f"-v{synthtraj.__version__}"
@@ -495,7 +505,8 @@ def _row_problem(r) -> str | None:
     if not r.get("baseline"):
         b = r.get("budget")
         if not (isinstance(b, dict) and isinstance(b.get("name"), str) and _number(b.get("width"))
-                and _number(b.get("batch_size")) and _number(r.get("steps")) and _number(r.get("train_seconds"))):
+                and _number(b.get("batch_size")) and _number(r.get("steps"))
+                and _number(r.get("train_seconds"))):
             return f"row {r['name']!r}: needs budget (name, width, batch_size), steps and train_seconds"
         if not all(k in m for k in ("fde_4s", "ade_4s")):
             return f"row {r['name']!r}: metrics need fde_4s and ade_4s"
@@ -508,7 +519,8 @@ def load_results(path: Path) -> dict:
         data = json.loads(path.read_text())
     except (ValueError, UnicodeDecodeError) as e:
         raise PredictorError(f"{path}: not a results JSON ({e})") from None
-    if not (isinstance(data, dict) and isinstance(data.get("family"), str) and isinstance(data.get("budget"), str)
+    if not (isinstance(data, dict) and isinstance(data.get("family"), str)
+            and isinstance(data.get("budget"), str)
             and isinstance(data.get("seed", 0), int) and isinstance(data.get("rows"), list)):
         raise PredictorError(f"{path}: not a results JSON (needs family, budget, seed and a list of rows)")
     for r in data["rows"]:
@@ -610,8 +622,8 @@ def seed_table(out: Path, family: str = "main", budget: str = "cpu") -> str:
     # generator variants: none
     cite = f"paper ({paper['table']}): FDE / ADE 4s" if "table" in paper else "paper"
     base = REFERENCE.get(family, "")
-    head = (f"| method | seeds | FDE 4s mean (min–max) | ADE 4s mean (min–max) | FDE 4s − {base or 'reference'}, "
-            f"per seed | ranges apart | {cite} |")
+    head = (f"| method | seeds | FDE 4s mean (min–max) | ADE 4s mean (min–max) | "
+            f"FDE 4s − {base or 'reference'}, per seed | ranges apart | {cite} |")
     lines = [head, "|---|---|---|---|---|---|---|"]
     for name, rows in runs.items():
         rows = sorted(rows, key=lambda r: r["seed"])
@@ -654,8 +666,8 @@ def report(out: Path, readme: Path | None = None) -> str:
                         f"{hw.get('cores')} cores, GPU {hw.get('gpu')}, torch {hw.get('torch')}"
                         f"{f', load average {load[0]:.1f} at the end of a run' if load else ''}. From "
                         f"`{path.name}`.\n\n{family_table(data)}\n")
-    text = ("# Results\n\nGenerated by `python -m predictor.experiments report -o results/` from the JSON files "
-            "beside this page; do not edit by hand.\n\n" + "\n".join(summaries + sections))
+    text = ("# Results\n\nGenerated by `python -m predictor.experiments report -o results/` from the JSON "
+            "files beside this page; do not edit by hand.\n\n" + "\n".join(summaries + sections))
     write_text_atomic(out / "README.md", text)
     main = out / "main-cpu.json"
     if readme is not None and readme.exists() and main.exists():
@@ -665,7 +677,8 @@ def report(out: Path, readme: Path | None = None) -> str:
             table = family_table(load_results(main))
             seeds = seed_table(out, "main", "cpu")
             if seeds:
-                table += "\n\nOver seeds (the same budget, each seed its own synthetic set and training run):\n\n" + seeds
+                table += ("\n\nOver seeds (the same budget, each seed its own synthetic set and training "
+                          "run):\n\n" + seeds)
             body = body[: body.index(start) + len(start)] + "\n" + table + "\n" + body[body.index(end):]
             write_text_atomic(readme, body)
     return text

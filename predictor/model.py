@@ -1,11 +1,13 @@
 """The paper's multi-future predictor (Berlincioni et al., ICPR 2020), batched for speed.
 
 past (B, 20, 2) ──traj GRU 2×W──▶ past code (B, W)
-crops (B, 3, S, S) uint8 ──one-hot──▶ CNN (4 conv blocks, ELU, FC) per crop ──concat──▶ blend ──▶ context (B, W)
+crops (B, 3, S, S) uint8 ──one-hot──▶ CNN (4 conv blocks, ELU, FC) per crop ──concat──▶ blend
+    ──▶ context (B, W)
 controller GRU cell (W): h₀ = context, input = past code, run K times; σ(W·h_k) ⊙ context = attended code k
-decoder GRU 3×W (dropout 0.2) over 40 steps, the K codes batched as B·K sequences ──linear──▶ offsets ──cumsum──▶
-positions (B, K, 40, 2), metres, canonical frame. With `velocity_prior` (ours, default) the offsets are
-residuals over the last observed step, so an untrained model starts at the constant-velocity baseline.
+decoder GRU 3×W (dropout 0.2) over 40 steps, the K codes batched as B·K sequences ──linear──▶ offsets
+    ──cumsum──▶ positions (B, K, 40, 2), metres, canonical frame.
+With `velocity_prior` (ours, default) the offsets are residuals over the last observed step, so an untrained
+model starts at the constant-velocity baseline.
 With `anchors` (ours, default) future k is also offset by a fixed anchor trajectory (K, 40, 2), the k-th
 k-means centre of the training futures around that baseline (`fit_anchors`, set by `predictor.train`): the K
 heads start apart (slower, faster, left, right, ...) instead of as K copies of one guess.
@@ -157,7 +159,8 @@ class Decoder(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.steps, self.p = cfg.future_len, cfg.dropout
-        self.layers = nn.ModuleList(nn.GRU(cfg.width, cfg.width, batch_first=True) for _ in range(cfg.decoder_layers))
+        self.layers = nn.ModuleList(nn.GRU(cfg.width, cfg.width, batch_first=True)
+                                    for _ in range(cfg.decoder_layers))
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         """z (N, W) -> hidden sequence (N, 40, W)."""

@@ -11,7 +11,8 @@ generated items together.
 Which items a process generates depends only on (seed, epoch, rank, worker): the epoch's batches are fixed by
 (seed, epoch), rank r takes batches r, r + world, ..., and DataLoader worker w of W takes every W-th of those.
 
-    stream = SyntheticStream(per_epoch=16000, batch_size=64, shards=ShardDataset("kitti-train/"), mix="balanced")
+    stream = SyntheticStream(per_epoch=16000, batch_size=64, shards=ShardDataset("kitti-train/"),
+                             mix="balanced")
     loader = DataLoader(stream, batch_size=64, num_workers=4, collate_fn=collate, drop_last=True)
     for epoch in range(10):
         stream.set_epoch(epoch)  # workers are re-created each epoch (not persistent), so they see it

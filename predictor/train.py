@@ -222,7 +222,8 @@ def _check_paths(cfg: TrainConfig) -> None:
     writes."""
     refuse_inside(cfg.out, "-o/--out", {"--shards": cfg.shards, "--val-shards": cfg.val_shards,
                                         "--eval-shards": cfg.eval_shards})
-    if cfg.init and Path(cfg.init).resolve() in {(Path(cfg.out) / n).resolve() for n in ("last.pt", "best.pt")}:
+    ours = ("last.pt", "best.pt")
+    if cfg.init and Path(cfg.init).resolve() in {(Path(cfg.out) / n).resolve() for n in ours}:
         raise PredictorError(f"--init {cfg.init}: a file this run writes (-o {cfg.out}); "
                              "copy it elsewhere first")
 
@@ -389,7 +390,8 @@ def _start(cfg: TrainConfig, model_cfg: ModelConfig, device: torch.device, last:
     """(model, optimiser, run position, checkpoint resumed or None) of a run: seeded, restored from last.pt
     on --resume, or the weights of --init."""
     ckpt = _open_run(cfg, model_cfg, last)
-    check_shard_sets({"--shards": cfg.shards, "--val-shards": cfg.val_shards, "--eval-shards": cfg.eval_shards})
+    check_shard_sets({"--shards": cfg.shards, "--val-shards": cfg.val_shards,
+                      "--eval-shards": cfg.eval_shards})
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     model = Predictor(model_cfg).to(device)
@@ -413,8 +415,8 @@ def _announce(cfg: TrainConfig, model_cfg: ModelConfig, model: Predictor, sets: 
         f"val {len(val_ds) if val_ds else 0}; eval {len(eval_ds) if eval_ds else 0}; model "
         f"{n_params / 1e6:.2f}M params, width {model_cfg.width}; "
         f"{world} process(es) x batch {cfg.batch_size}; {device}, {'bf16 autocast' if bf16 else 'fp32'}, "
-        f"{torch.get_num_threads()} "
-        f"threads{f'; resumed at epoch {resumed.epoch + 1}, step {resumed.step}' if resumed is not None else ''}")
+        f"{torch.get_num_threads()} threads"
+        f"{f'; resumed at epoch {resumed.epoch + 1}, step {resumed.step}' if resumed is not None else ''}")
 
 
 def _checkpoint_state(cfg: TrainConfig, model_cfg: ModelConfig, model: Predictor, opt, st: _State,

@@ -149,8 +149,8 @@ def encode_parts(sample: Sample) -> tuple[list, int]:
     past = np.ascontiguousarray(sample.past, dtype="<f4")
     futures = np.ascontiguousarray(sample.futures, dtype="<f4")
     tags = _tag_entries(tuple(sorted(sample.tags.items())))
-    if m.ndim != 2 or m.size == 0 or past.size == 0 or futures.ndim < 2 or futures[0].size == 0 or tags is None \
-            or not sample.source:
+    if m.ndim != 2 or m.size == 0 or past.size == 0 or futures.ndim < 2 or futures[0].size == 0 \
+            or tags is None or not sample.source:
         data = _encode_upb(sample)
         return [data], len(data)
     index = int(sample.index)

@@ -123,7 +123,8 @@ class RayEngine:
             cause = e.cause if isinstance(e.cause, BaseException) else e
             if isinstance(cause, SynthtrajError):
                 raise SynthtrajError(str(cause)) from None
-            raise SynthtrajError(f"shard {shard}: Ray task failed ({type(cause).__name__}: {cause})") from None
+            raise SynthtrajError(f"shard {shard}: Ray task failed "
+                                 f"({type(cause).__name__}: {cause})") from None
         except ray.exceptions.RayError as e:  # the worker or its node died more often than max_retries
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise SynthtrajError(f"shard {shard}: its Ray worker died on all {self.max_retries + 1} "
@@ -315,7 +316,8 @@ def _finished(d: Path, n_shards: int) -> dict[int, dict]:
 
 
 def _start_tasks(args: tuple, todo: list[int], workers: int,
-                 engine: Callable[[tuple, list[int]], Iterator[dict]] | None) -> tuple[Iterator[dict], object]:
+                 engine: Callable[[tuple, list[int]], Iterator[dict]] | None
+                 ) -> tuple[Iterator[dict], object]:
     """(manifest entries as shards finish, the process pool or None): the shards `todo` written by `engine`
     (Ray), in this process (one worker) or by a pool of `workers` processes, each set up from `args`."""
     if engine is not None:

@@ -39,7 +39,8 @@ def check_dir(path: str | os.PathLike) -> list[str]:
             continue
         try:
             meta = _file_metadata(s)
-            if meta.get("schema_version") != str(manifest["schema_version"]) or meta.get("count") != str(e["count"]):
+            if (meta.get("schema_version") != str(manifest["schema_version"])
+                    or meta.get("count") != str(e["count"])):
                 problems.append(f"{f}: metadata record disagrees with the manifest")
             elif json.loads(meta.get("metadata", "null")) != manifest["metadata"]:
                 problems.append(f"{f}: generator metadata differs from the manifest's")

@@ -95,7 +95,8 @@ def prepare_output(directory: str | os.PathLike, resume: bool = False, overwrite
                          f"({', '.join(others[:3])})")
     links = [n for n in names if (d / n).is_symlink()]
     if links:
-        raise ShardError(f"{option} {d}: holds symbolic links ({', '.join(links[:3])}); synthtraj writes none")
+        raise ShardError(f"{option} {d}: holds symbolic links ({', '.join(links[:3])}); "
+                         "synthtraj writes none")
     if check is not None:
         check(d)
     if overwrite:

@@ -212,7 +212,8 @@ def load_manifest(directory: str | os.PathLike) -> dict:
     if not Path(directory).is_dir():
         raise ShardError(f"{directory}: no such shard directory")
     if not path.is_file():
-        hint = " (an interrupted `generate`: rerun it with --resume)" if (Path(directory) / PLAN).exists() else ""
+        interrupted = (Path(directory) / PLAN).exists()
+        hint = " (an interrupted `generate`: rerun it with --resume)" if interrupted else ""
         raise ShardError(f"{path}: missing, the directory is not a complete shard set{hint}")
     try:
         m = json.loads(path.read_text())
@@ -275,7 +276,8 @@ class _OpenShard:
             summary = self.reader.get_summary()
             if summary is None:
                 raise ShardError(f"{path}: no summary section (not a finished shard)")
-            schemas = [s for s in summary.schemas.values() if s.name == SCHEMA_NAME and s.encoding == "protobuf"]
+            schemas = [s for s in summary.schemas.values()
+                       if s.name == SCHEMA_NAME and s.encoding == "protobuf"]
             channels = [c for c in summary.channels.values() if c.topic == TOPIC]
             if len(schemas) != 1 or len(channels) != 1 or channels[0].schema_id != schemas[0].id:
                 raise ShardError(f"{path}: no {TOPIC} channel with the {SCHEMA_NAME} protobuf schema")

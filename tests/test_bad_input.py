@@ -588,7 +588,8 @@ add("generate -o read-only --overwrite", "synthtraj", _gen("--overwrite", out=la
 add("generate --n missing value", "synthtraj", lambda w, t: ["generate", "-o", t / "out", "--n"], ("--n",))
 
 # convert
-for flag, values in {"--split": ["val", "all", ""], "--protocol": ["x", ""], "--shard-size": ["0", "-1", "x"]}.items():
+for flag, values in {"--split": ["val", "all", ""], "--protocol": ["x", ""],
+                     "--shard-size": ["0", "-1", "x"]}.items():
     for v in values:
         add(f"convert {flag} {v!r}", "synthtraj", lambda w, t, f=flag,
             v=v: ["convert", w.kitti, "-o", t / "k", f, v], (flag,))
@@ -682,8 +683,8 @@ add("train --resume garbage last.pt", "train", _train("--resume", out=lambda w, 
     ("last.pt", "not a readable checkpoint"))
 add("train batch larger than the data", "train", _train("--batch-size", "64"), ("--batch-size",))
 add("train too few samples for the anchors", "train", lambda w, t: _train(
-    "--batch-size", "2", "--config", _toml(t, "train", limit=2), "--config", _toml(t, "model", prior="velocity",
-                                                                                    anchors=True, name="m"))(w, t),
+    "--batch-size", "2", "--config", _toml(t, "train", limit=2),
+    "--config", _toml(t, "model", prior="velocity", anchors=True, name="m"))(w, t),
     ("--shards", "anchors = false"))
 add("train -o empty", "train", lambda w, t: ["--shards", w.shards, "-o", "", *FAST_TRAIN],
     ("-o/--out", "empty"))

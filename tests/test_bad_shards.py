@@ -134,7 +134,8 @@ def test_train_checks_every_shard_set_before_the_first_step(tmp_path, monkeypatc
     steps = []
     real_loss = train.loss_fn
     monkeypatch.setattr(train, "loss_fn", lambda *a: steps.append(1) or real_loss(*a))
-    sets = {"--shards": good["syn"], "--val-shards": good["test"], "--eval-shards": good["test"]} | {option: bad}
+    sets = {"--shards": good["syn"], "--val-shards": good["test"], "--eval-shards": good["test"]}
+    sets |= {option: bad}
     args = [x for k, v in sets.items() for x in (k, v)]
     out = tmp_path / "run"
     one_error(*run(train.main, [*args, "-o", out, "--max-steps", "2", *FAST]), option, "sample 4", "NaN")
@@ -294,7 +295,8 @@ def test_plain_mcap_reader_with_crcs_catches_bit_flips_anywhere(tmp_path):
     data = path.read_bytes()
 
     def messages(blob: bytes) -> list[bytes]:
-        return [bytes(m.data) for _, _, m in NonSeekingReader(io.BytesIO(blob), validate_crcs=True).iter_messages()]
+        reader = NonSeekingReader(io.BytesIO(blob), validate_crcs=True)
+        return [bytes(m.data) for _, _, m in reader.iter_messages()]
 
     ref = messages(data)
     assert len(ref) == 40 and [s.index for s in ShardReader(d)] == list(range(40))
@@ -324,7 +326,8 @@ def test_plain_mcap_reader_with_crcs_catches_bit_flips_anywhere(tmp_path):
     data_end = struct.unpack_from("<Q", data, len(data) - 8 - 20)[0] - 13
     payload = np.zeros(data_end, bool)
     for c in chunks:
-        payload[c.chunk_start_offset + c.chunk_length - c.compressed_size : c.chunk_start_offset + c.chunk_length] = 1
+        end = c.chunk_start_offset + c.chunk_length
+        payload[end - c.compressed_size : end] = 1
     around = np.flatnonzero(~payload)
     assert 500 < len(around) < 0.01 * len(data)
     picked = rng.sample(around.tolist(), 100)

@@ -84,7 +84,8 @@ def _parked_and_moving(n: int = 24, seed: int = 0) -> list[np.ndarray]:
             out.append(rng.uniform(-50, 50, 2) + rng.normal(0, 0.03, (t, 2)))
         else:
             rho = np.clip(rng.uniform(0.3, 1.6) + np.cumsum(rng.normal(0, 0.01, t)), 0.2, 2)
-            out.append(_track(rho, rng.normal(0, 0.3, t - 1), rng.uniform(-50, 50, 2), rng.uniform(-np.pi, np.pi)))
+            out.append(_track(rho, rng.normal(0, 0.3, t - 1), rng.uniform(-50, 50, 2),
+                              rng.uniform(-np.pi, np.pi)))
     return out
 
 
@@ -95,7 +96,8 @@ def test_track_offsets_raw_is_to_offsets_and_still_steps_hold_heading():
     assert not still.any()
     # 20 m along +x at 1 m/step, a 3 s stop with 3 cm tracker jitter, then on along +x
     jitter = np.random.default_rng(0).normal(0, 0.03, (30, 2)) + [20.0, 0.0]
-    xy = np.concatenate([np.c_[np.arange(21.0), np.zeros(21)], jitter, np.c_[np.arange(21.0, 41), np.zeros(20)]])
+    xy = np.concatenate([np.c_[np.arange(21.0), np.zeros(21)], jitter,
+                         np.c_[np.arange(21.0, 41), np.zeros(20)]])
     off, still = track_offsets(xy)
     assert 20 <= still.sum() <= 32 and np.all(off[still, 1] == 0) and np.all(off[still, 0] < 0.1)
     assert abs(off[:, 1].sum()) < 1e-6 and np.abs(off[:, 1]).sum() < 20  # no spin, on along +x
@@ -212,7 +214,8 @@ def test_orders_sample_long_without_stalling(order):
 def test_back_off_for_state_never_left():
     # Cluster of 3 m steps appears only as the last offset: its state is never left, sampling must go on.
     rho = np.r_[np.ones(30), 3.0]
-    ch = MarkovChain.fit([_track(rho, np.zeros(30))], ChainConfig(clusters=2, order=2, max_jump=0))  # 1 -> 3 m: no glitch cut
+    # 1 -> 3 m: no glitch cut
+    ch = MarkovChain.fit([_track(rho, np.zeros(30))], ChainConfig(clusters=2, order=2, max_jump=0))
     assert ch.summary()["dead_end_states"] == 1
     off = to_offsets(ch.sample(200, 100, np.random.default_rng(0)))
     assert np.isfinite(off).all()
@@ -260,7 +263,8 @@ def _teleporting_tracks(n: int = 30) -> list[np.ndarray]:
 def test_glitch_offsets_flag_the_jump_only():
     xy = _teleporting_tracks(1)[0]
     g = glitch_offsets(xy, 1.0)
-    assert g.shape == (len(xy) - 2,) and np.flatnonzero(g).tolist() == [19]  # offset k is step k + 1 (20 -> 21)
+    # offset k is step k + 1 (20 -> 21)
+    assert g.shape == (len(xy) - 2,) and np.flatnonzero(g).tolist() == [19]
     assert not glitch_offsets(xy, 0.0).any()
     ramp = _track(np.linspace(0.0, 2.0, 60), np.zeros(59))  # 0 -> 20 m/s over 6 s: hard, but a car's
     assert not glitch_offsets(ramp, 1.0).any()
@@ -377,7 +381,8 @@ def test_window_speeds_are_the_mean_steps_of_real_windows():
     from synthtraj.chain import WINDOW, tracker_noise, window_speeds
 
     t = np.arange(70.0)
-    tracks = [np.stack([np.zeros(70), t], axis=1), np.zeros((65, 2)), np.stack([np.zeros(30), t[:30]], axis=1)]
+    tracks = [np.stack([np.zeros(70), t], axis=1), np.zeros((65, 2)),
+              np.stack([np.zeros(30), t[:30]], axis=1)]
     v = window_speeds(tracks, ChainConfig())
     assert len(v) == len(tracker_noise(tracks).starts) == (70 - WINDOW + 1) + (65 - WINDOW + 1)
     np.testing.assert_allclose(v[: 70 - WINDOW + 1], 1.0, rtol=1e-6)
@@ -394,7 +399,8 @@ def test_window_speeds_edited_are_refused(tmp_path):
     with np.load(path) as z:
         arrays = {k: z[k] for k in z.files}
     assert int(arrays["version"]) == 5
-    for name, bad in (("window_speeds", arrays["window_speeds"] - 1), ("window_speeds", arrays["window_speeds"][:, None])):
+    for name, bad in (("window_speeds", arrays["window_speeds"] - 1),
+                      ("window_speeds", arrays["window_speeds"][:, None])):
         edited = tmp_path / f"{name}.npz"
         np.savez(edited, **{**arrays, name: bad})
         with pytest.raises(ChainError, match=f"{name}.npz: corrupt chain file"):

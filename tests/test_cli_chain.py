@@ -162,7 +162,8 @@ def test_output_defaults_to_chain_npz_here(folder, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     res = run("fit-chain", folder, "--clusters", "5")
     assert res.exit_code == 0, res.output
-    assert res.output.strip().splitlines()[-1] == "wrote chain.npz" and MarkovChain.load("chain.npz").config.clusters == 5
+    assert res.output.strip().splitlines()[-1] == "wrote chain.npz"
+    assert MarkovChain.load("chain.npz").config.clusters == 5
 
 
 def test_config_file_and_preset_set_the_chain(folder, tmp_path):

@@ -1,4 +1,5 @@
-"""`synthtraj compare`: W1 0 against itself, known shifts, the halves reference, bad input, the JSON schema."""
+"""`synthtraj compare`: W1 0 against itself, known shifts, the halves reference, bad input, the JSON
+schema."""
 
 from __future__ import annotations
 
@@ -31,7 +32,8 @@ def road_map(half_px: int, hole: tuple[int, int] | None = None) -> np.ndarray:
 def tracks(n: int, seed: int = 0, points: int = 60) -> np.ndarray:
     """(n, points, 2) metres: moving trajectories (4..12 m/s) with a gently varying turn."""
     rng = np.random.default_rng(seed)
-    rho = rng.uniform(0.4, 1.2, (n, 1)) * (1 + 0.2 * np.sin(np.arange(points - 1) / 5 + rng.uniform(0, 6, (n, 1))))
+    rho = rng.uniform(0.4, 1.2, (n, 1)) * (1 + 0.2 * np.sin(np.arange(points - 1) / 5
+                                                          + rng.uniform(0, 6, (n, 1))))
     theta = rng.normal(0, 1.0, (n, 1)) + rng.normal(0, 0.3, (n, points - 1))
     return from_offsets(np.stack([rho, theta], -1), np.zeros((n, 2)), np.full(n, np.pi / 2))
 
@@ -81,7 +83,8 @@ def test_set_against_itself_is_zero():
     m = cmp.measure_samples(s, CFG)
     rep = cmp.report(m, m, CFG)
     for e in rep["statistics"]:
-        if e["name"] in ("endpoint_spread", "other_road", "fast_speed_change"):  # one future each, 4-12 m/s: n/a
+        # one future each, 4-12 m/s: n/a
+        if e["name"] in ("endpoint_spread", "other_road", "fast_speed_change"):
             assert (e.get("w1"), e.get("difference")) == (None, None) and e["real"] is None
         elif e["kind"] == "distribution":
             assert e["w1"] == 0.0, e["name"]
@@ -91,8 +94,9 @@ def test_set_against_itself_is_zero():
 
 
 def test_fast_speed_change_measures_whether_fast_vehicles_keep_their_speed():
-    """Pasts whose last second is >= 15 m/s: future's last-second speed minus the past's; slower pasts give none.
-    A set that brakes by 0.5 m/s² is 2 m/s below one that keeps its speed (4 s between the two seconds)."""
+    """Pasts whose last second is >= 15 m/s: future's last-second speed minus the past's; slower pasts give
+    none. A set that brakes by 0.5 m/s² is 2 m/s below one that keeps its speed (4 s between the two
+    seconds)."""
     t = np.arange(60) / 10.0  # s
     def straight(v0: float, a: float) -> np.ndarray:  # (60, 2) along +y, speed v0 + a t
         return np.stack([np.zeros(60), v0 * t + 0.5 * a * t ** 2], -1)
@@ -108,8 +112,8 @@ def test_fast_speed_change_measures_whether_fast_vehicles_keep_their_speed():
 
 def test_speed_persistence_tells_lasting_speed_changes_from_ones_that_undo_themselves():
     """speed_persistence: the correlation of one second's speed change with the next. Vehicles that each keep
-    accelerating (or braking) at their own rate give 1; speeds that swing up and down every other second give -1;
-    chords slower than `moving` give no pair."""
+    accelerating (or braking) at their own rate give 1; speeds that swing up and down every other second give
+    -1; chords slower than `moving` give no pair."""
     t = np.arange(60) / 10.0  # s
     def straight(v0: float, a: float) -> np.ndarray:  # (60, 2) along +y, speed v0 + a t
         return np.stack([np.zeros(60), v0 * t + 0.5 * a * t ** 2], -1)
@@ -117,7 +121,8 @@ def test_speed_persistence_tells_lasting_speed_changes_from_ones_that_undo_thems
     m = cmp.measure_samples(make_samples(steady), CFG)
     assert m.values["speed_persistence"].shape == (21 * 3, 2)
     assert cmp.share("speed_persistence", m.values["speed_persistence"]) == pytest.approx(1.0, abs=1e-4)
-    swing = np.cumsum(np.tile([[0.0, 1.0]] * 10 + [[0.0, 1.4]] * 10, (3, 1))[:59], axis=0)  # 10 / 14 m/s by second
+    # 10 / 14 m/s by second
+    swing = np.cumsum(np.tile([[0.0, 1.0]] * 10 + [[0.0, 1.4]] * 10, (3, 1))[:59], axis=0)
     swing = np.stack([np.concatenate([[[0.0, 0.0]], swing]) * k for k in np.linspace(0.8, 1.2, 9)])
     m = cmp.measure_samples(make_samples(swing), CFG)
     assert cmp.share("speed_persistence", m.values["speed_persistence"]) == pytest.approx(-1.0, abs=1e-3)
@@ -131,7 +136,8 @@ def test_scaled_speed_shifts_by_the_mean():
     rep = cmp.report(a, b, CFG)
     expect = 0.5 * a.values["speed"].mean()  # W1(X, 1.5 X) = 0.5 E[X] for X >= 0
     assert stat(rep, "speed")["w1"] == pytest.approx(expect, rel=1e-6)  # float32 samples
-    assert stat(rep, "acceleration")["w1"] == pytest.approx(0.5 * np.abs(a.values["acceleration"]).mean(), rel=1e-4)
+    expect_acc = 0.5 * np.abs(a.values["acceleration"]).mean()
+    assert stat(rep, "acceleration")["w1"] == pytest.approx(expect_acc, rel=1e-4)
     assert stat(rep, "yaw_rate")["w1"] == pytest.approx(0.0, abs=1e-2)  # scaling keeps headings (float32)
 
 
@@ -173,7 +179,8 @@ def test_other_road_and_spread():
     t = np.arange(-19, 41, dtype=np.float64)
     xy = np.stack([np.zeros((3, 60)), np.broadcast_to(t, (3, 60))], -1)  # straight along +y at 10 m/s
     own = xy[0, 20:]  # (40, 2)
-    faster = own * np.array([1.0, 1.3])  # the same road, driven faster: beyond the own end, on its prolongation
+    # the same road, driven faster: beyond the own end, on its prolongation
+    faster = own * np.array([1.0, 1.3])
     side = own + np.linspace(0, 1, 40)[:, None] * np.array([20.0, 0.0])  # drifts 20 m sideways
     lane = own + np.array([3.0, 0.0])  # one lane over: the same road
     meas = cmp.measure_samples(make_samples(xy, extra=np.stack([faster, side, lane])), CFG)
@@ -230,7 +237,8 @@ def test_cli_json_png_and_schema(tmp_path):
             assert {"real", "synthetic", "w1", "reference_w1"} <= set(e)
             assert e["synthetic"] is None or set(e["synthetic"]) == {"n", "median", "p5", "p95"}
         else:
-            assert {"real", "synthetic", "difference", "reference_difference", "n_real", "n_synthetic"} <= set(e)
+            keys = {"real", "synthetic", "difference", "reference_difference", "n_real", "n_synthetic"}
+            assert keys <= set(e)
     assert stat(rep, "other_road")["synthetic"] == 1.0 and stat(rep, "other_road")["real"] is None
     assert (tmp_path / "r.png").read_bytes()[:4] == b"\x89PNG"
     assert not list(tmp_path.glob("*.tmp"))

@@ -55,8 +55,8 @@ def test_main_family_runs_resumes_and_reports(tmp_path, tiny_data):
     assert all(len(r["load_avg"]) == 3 for r in trained)
     assert trained[0]["train_samples"] == 10 and trained[2]["train_samples"] == 22  # real; real + synthetic
     paper = trained[-1]["run"]  # the paper's recipe: its head, no velocity prior, no mirror, constant lr
-    assert (paper["anchors"], paper["leftover"], paper["velocity_prior"], paper["mirror"], paper["schedule"]) == (
-        False, "nearest", False, False, "constant")
+    keys = ("anchors", "leftover", "velocity_prior", "mirror", "schedule")
+    assert tuple(paper[k] for k in keys) == (False, "nearest", False, False, "constant")
     # the MLP, trained with seed 0
     assert saved["rows"][3]["seeded"] and saved["rows"][3]["metrics"]["n"] == 9
 
@@ -143,7 +143,8 @@ def test_real_share_and_pretraining_rows(tmp_path, tiny_data):
 
 
 def test_report_loads_the_committed_results_and_cites_every_table(tmp_path):
-    for path in (RESULTS / "history" / "v0.3").glob("*.json"):  # results written by earlier versions still load
+    # results written by earlier versions still load
+    for path in (RESULTS / "history" / "v0.3").glob("*.json"):
         shutil.copy(path, tmp_path / path.name)
     text = experiments.report(tmp_path)
     assert "## main (cpu budget), over seeds" in text
@@ -158,10 +159,11 @@ def test_report_names_the_cpu_generation_only_where_every_row_has_it(tmp_path):
            "budget": {"name": "cpu", "width": 128, "batch_size": 32},
            "hardware": {"cpu": "AMD EPYC", "cores": 2, "cpu_id": "family 26 model 2, avx512"}}
     mixed = row | {"name": "mixed"}
-    (tmp_path / "main-cpu.json").write_text(json.dumps({"family": "main", "budget": "cpu", "rows": [row, mixed]}))
+    main_json = tmp_path / "main-cpu.json"
+    main_json.write_text(json.dumps({"family": "main", "budget": "cpu", "rows": [row, mixed]}))
     assert "Hardware: AMD EPYC (family 26 model 2, avx512), 2 cores" in experiments.report(tmp_path)
     older = mixed | {"hardware": {"cpu": "AMD EPYC", "cores": 2}}  # a row written before rows named it
-    (tmp_path / "main-cpu.json").write_text(json.dumps({"family": "main", "budget": "cpu", "rows": [row, older]}))
+    main_json.write_text(json.dumps({"family": "main", "budget": "cpu", "rows": [row, older]}))
     text = experiments.report(tmp_path)
     assert "Hardware: AMD EPYC, 2 cores" in text and "different machines" not in text
 
@@ -179,7 +181,8 @@ def test_report_tables_come_from_the_json(tmp_path):
     assert "| paper: ours mixed |" in text and "2.27" in text
     assert (tmp_path / "README.md").read_text() == text
     top = readme.read_text()
-    assert "old" not in top and "| ours: mixed | 1.00" in top and top.endswith("<!-- /results:main -->\nend\n")
+    assert "old" not in top and "| ours: mixed | 1.00" in top
+    assert top.endswith("<!-- /results:main -->\nend\n")
     assert "over seeds" not in text  # one seed: no summary
     other = row | {"seed": 1, "metrics": metrics | {"fde_4s": 6.0, "ade_4s": 2.0}}
     (tmp_path / "main-cpu-seed1.json").write_text(json.dumps({"family": "main", "budget": "cpu", "seed": 1,
@@ -188,7 +191,8 @@ def test_report_tables_come_from_the_json(tmp_path):
     assert "| ours: mixed | 0, 1 | 5.00 (4.00–6.00) | 3.00 (2.00–4.00) |" in text
     assert "| ours: mixed | 0, 1 | 5.00 (4.00–6.00)" in readme.read_text()
     # beside real-only over the same seeds: the paired differences, and whether the ranges are apart
-    real = [row | {"name": "real", "seed": s, "metrics": metrics | {"fde_4s": f}} for s, f in ((0, 4.5), (1, 6.5))]
+    real = [row | {"name": "real", "seed": s, "metrics": metrics | {"fde_4s": f}}
+            for s, f in ((0, 4.5), (1, 6.5))]
     for seed, r in enumerate(real):
         path = tmp_path / ("main-cpu.json" if seed == 0 else "main-cpu-seed1.json")
         data = json.loads(path.read_text())
@@ -197,9 +201,10 @@ def test_report_tables_come_from_the_json(tmp_path):
     assert "| FDE 4s − real, per seed | ranges apart |" in text
     assert "| ours: mixed | 0, 1 | 5.00 (4.00–6.00) | 3.00 (2.00–4.00) | −0.50 / −0.50 | no |" in text
     assert "| ours: real | 0, 1 | 5.50 (4.50–6.50) | 4.00 (4.00–4.00) | – | – |" in text
-    assert experiments.paired([{"seed": s, "metrics": {"fde_4s": f}} for s, f in ((0, 2.4), (1, 2.5))],
-                              [{"seed": s, "metrics": {"fde_4s": f}} for s, f in ((0, 2.7), (1, 2.9), (2, 2.8))]
-                              ) == ("−0.30 / −0.40", "yes")
+    def rows(*fdes):
+        return [{"seed": s, "metrics": {"fde_4s": f}} for s, f in enumerate(fdes)]
+
+    assert experiments.paired(rows(2.4, 2.5), rows(2.7, 2.9, 2.8)) == ("−0.30 / −0.40", "yes")
 
 
 def test_synthetic_sets_are_keyed_by_generator_version():

@@ -59,7 +59,8 @@ def test_bit_flips_in_chunks_detected_by_plain_mcap_reader(tmp_path):
         b = bytearray(data)
         b[pos] ^= 1 << int(rng.integers(8))
         try:
-            out = [m.data for _, _, m in make_reader(io.BytesIO(bytes(b)), validate_crcs=True).iter_messages()]
+            reader = make_reader(io.BytesIO(bytes(b)), validate_crcs=True)
+            out = [m.data for _, _, m in reader.iter_messages()]
         except Exception:  # noqa: BLE001 (any error of the plain reader counts as detected)
             detected += 1
             continue
@@ -126,7 +127,8 @@ def test_concurrent_runs_on_one_folder(tmp_path):
         second = subprocess.run(_cli(*gen, "-o", str(out), *extra), capture_output=True, text=True,
                                 check=False)
         lines = second.stderr.strip().splitlines()
-        assert second.returncode == 2 and len(lines) == 1 and "another synthtraj run" in lines[0], second.stderr
+        assert second.returncode == 2 and len(lines) == 1, second.stderr
+        assert "another synthtraj run" in lines[0], second.stderr
     first.send_signal(signal.SIGCONT)
     assert first.wait(timeout=300) == 0, first.stderr.read()
     subprocess.run(_cli(*gen, "-o", str(ref)), check=True, capture_output=True)

@@ -60,13 +60,15 @@ def test_holes_fall_on_borders_and_cells_grow_with_distance():
     m[:, 150:210] = ROAD
     m[:, 146:150] = SIDEWALK
     pixels_only = m.copy()
-    lidar_noise(pixels_only, np.random.default_rng(0), Holes(sidewalk=0.5, road=0.02, cell2=0, cell4=0, cell8=0))
+    lidar_noise(pixels_only, np.random.default_rng(0),
+                Holes(sidewalk=0.5, road=0.02, cell2=0, cell4=0, cell8=0))
     lost = (m > 0) & (pixels_only == 0)
     assert abs(lost[:, 146:150].mean() - 0.5) < 0.02 and abs(lost[:, 150:210].mean() - 0.02) < 0.005
     assert set(np.unique(pixels_only)) == {0, 1, 2} and (pixels_only[m == 0] == 0).all()
     assert ((pixels_only == m) | (pixels_only == 0)).all()  # labels are dropped, never changed
     full = np.ones((360, 360), np.uint8)
-    lidar_noise(full, np.random.default_rng(1), Holes(sidewalk=0, road=0, cell2=0.2, cell4=0, cell8=0, growth=1.0))
+    lidar_noise(full, np.random.default_rng(1),
+                Holes(sidewalk=0, road=0, cell2=0.2, cell4=0, cell8=0, growth=1.0))
     cells = full.reshape(180, 2, 180, 2).transpose(0, 2, 1, 3).reshape(-1, 4)
     assert (cells.min(axis=1) == cells.max(axis=1)).all()  # whole 1 m cells
     near, far = 1 - full[150:210, 150:210].mean(), 1 - full[:20].mean()
@@ -82,8 +84,9 @@ def test_holes_fall_on_borders_and_cells_grow_with_distance():
 
 
 def test_cell_masks_drop_whole_cells():
-    """Each cell size drops whole aligned cells: 2 px blocks with every size on, 8 px blocks with 4 m cells only,
-    and a probability near the given one (at the centre the growth term is -0.5: p * 0.5 ... p * 1.2)."""
+    """Each cell size drops whole aligned cells: 2 px blocks with every size on, 8 px blocks with 4 m cells
+    only, and a probability near the given one (at the centre the growth term is -0.5: p * 0.5 ...
+    p * 1.2)."""
     masks = cell_masks(np.random.default_rng(3), Holes(), 4, 376)
     assert (masks.reshape(4, 188, 2, 188, 2) == masks[:, ::2, None, ::2, None]).all()
     only8 = cell_masks(np.random.default_rng(3), Holes(cell2=0, cell4=0, cell8=0.5), 40, 376)

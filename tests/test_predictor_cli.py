@@ -296,7 +296,8 @@ def test_print_config_then_config_redoes_the_run(shards, tmp_path):
     config, and the run folder's config.toml is that file."""
     args = ["--shards", shards["syn"], *FAST, "--max-steps", "1", "--lr", "0.002", "--preset", "paper"]
     printed = run(train.main, [*args, "-o", tmp_path / "a", "--print-config"])
-    assert printed.exit_code == 0 and 'leftover = "nearest"' in printed.output and "lr = 0.002" in printed.output
+    assert printed.exit_code == 0, printed.output
+    assert 'leftover = "nearest"' in printed.output and "lr = 0.002" in printed.output
     assert 'prior = "velocity"' in printed.output and "velocity_prior = false" in printed.output
     toml = tmp_path / "run.toml"
     toml.write_text(printed.output)

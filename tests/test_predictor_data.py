@@ -137,7 +137,8 @@ def test_balanced_sampler_real_share_sets_the_real_count_of_every_batch():
         batches = list(BalancedBatchSampler(real, batch_size=8, seed=1, real_share=share))
         assert {int(real[b].sum()) for b in batches} == {n_real}, share
         assert all(len(b) == 8 for b in batches)
-    assert list(BalancedBatchSampler(real, 7, seed=2)) == list(BalancedBatchSampler(real, 7, seed=2, real_share=0.5))
+    assert (list(BalancedBatchSampler(real, 7, seed=2))
+            == list(BalancedBatchSampler(real, 7, seed=2, real_share=0.5)))
     # batch_size // 2, as before
     assert {int(real[b].sum()) for b in BalancedBatchSampler(real, 7, seed=2)} == {3}
     for bad in (0.0, 1.0, -0.5, float("nan")):
@@ -170,7 +171,8 @@ def test_mirror_equals_cropping_the_mirrored_map():
     assert torch.equal(c[0, ..., :s], torch.from_numpy(cut_crops(mirrored, cfg))[..., :s])
     assert torch.equal(c[1], crops[1])
     assert torch.equal(p[0, :, 0], -past[0, :, 0]) and torch.equal(p[0, :, 1], past[0, :, 1])
-    assert torch.equal(f[0, ..., 0], -fut[0, ..., 0]) and torch.equal(p[1], past[1]) and torch.equal(f[1], fut[1])
+    assert torch.equal(f[0, ..., 0], -fut[0, ..., 0])
+    assert torch.equal(p[1], past[1]) and torch.equal(f[1], fut[1])
 
 
 @pytest.mark.parametrize("x", [3.0, -3.0, 12.5, -20.0, 25.0])

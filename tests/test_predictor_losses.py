@@ -149,8 +149,10 @@ def test_per_sample_weighting_gives_every_sample_the_same_weight():
         assert loss_fn(name, "none", "sample")(pred, fut, mask).item() == pytest.approx(sample)
     one = mask & (torch.arange(5) == 0)  # one future each: the two weightings agree
     m = loss_fn("multimodality", "none")
-    assert m(pred, fut, one).item() == pytest.approx(loss_fn("multimodality", "none", "sample")(pred, fut, one).item())
-    mse_pair, mse_sample = loss_fn("mse")(pred, fut, mask), loss_fn("mse", weighting="sample")(pred, fut, mask)
+    by_sample = loss_fn("multimodality", "none", "sample")
+    assert m(pred, fut, one).item() == pytest.approx(by_sample(pred, fut, one).item())
+    mse_pair = loss_fn("mse")(pred, fut, mask)
+    mse_sample = loss_fn("mse", weighting="sample")(pred, fut, mask)
     assert mse_pair.item() != pytest.approx(mse_sample.item())
     with pytest.raises(ValueError, match="weighting"):
         loss_fn("mse", weighting="future")

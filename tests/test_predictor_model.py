@@ -70,7 +70,8 @@ def test_deleted_velocity_points_loads_at_two_only():
     assert ModelConfig.from_dict({**d, "velocity_points": 2}) == SMALL
     with pytest.raises(ValueError, match="velocity_points"):
         ModelConfig.from_dict({**d, "velocity_points": 3})
-    assert ModelConfig.from_dict({k: v for k, v in d.items() if k not in ("prior", "anchors")}).prior == "velocity"
+    older = {k: v for k, v in d.items() if k not in ("prior", "anchors")}
+    assert ModelConfig.from_dict(older).prior == "velocity"
 
 
 def test_anchors_offset_each_future_and_are_fitted_around_the_baseline():

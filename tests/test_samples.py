@@ -91,7 +91,8 @@ def test_right_hand_shift_like_kitti(chain):
 
 
 def test_augmentation_switches(chain):
-    plain = replace(SMALL, lidar_noise=False, unreachable=False, max_futures=1, maps="paper")  # the plan, drawn
+    # the plan, drawn
+    plain = replace(SMALL, lidar_noise=False, unreachable=False, max_futures=1, maps="paper")
     for i in range(15):
         s, plan = build_sample(plain, chain, 0, i)
         np.testing.assert_array_equal(s.map, draw(plan))
@@ -195,7 +196,8 @@ def _off_own_path(future: np.ndarray, own: np.ndarray) -> float:
 
 def _extra_futures(cfg, chain, n: int = 120):
     """(extra future, own future, noise-free map) of the first n samples of run 0."""
-    return [(f, s.futures[0], draw(plan)) for s, plan in build_samples(cfg, chain, 0, range(n)) for f in s.futures[1:]]
+    return [(f, s.futures[0], draw(plan)) for s, plan in build_samples(cfg, chain, 0, range(n))
+            for f in s.futures[1:]]
 
 
 def _on_road(f: np.ndarray, m: np.ndarray) -> tuple[int, int]:
@@ -207,7 +209,8 @@ def _on_road(f: np.ndarray, m: np.ndarray) -> tuple[int, int]:
 
 def test_default_futures_leave_on_another_road(chain):
     """Since 0.9.0 the default turns every kept extra future onto a fork where that leaves the path (#10:
-    at least half of the extra futures on another road), and `synthtraj generate` has the config's defaults."""
+    at least half of the extra futures on another road), and `synthtraj generate` has the config's
+    defaults."""
     from synthtraj.cli import generate
 
     cfg = GeneratorConfig()
@@ -228,7 +231,8 @@ def test_default_futures_leave_on_another_road(chain):
     # fork_share 0 alone gives 0.8.0's continuations: without forks the turn limit is idle
     cont = [generate_sample(replace(SMALL, fork_share=0.0, **kw), chain, 0, i) for i in range(40)
             for kw in ({}, {"lateral_accel": 3.0})]
-    assert all(np.array_equal(a.futures, b.futures) and np.array_equal(a.map, b.map) for a, b in zip(cont[::2], cont[1::2]))
+    assert all(np.array_equal(a.futures, b.futures) and np.array_equal(a.map, b.map)
+               for a, b in zip(cont[::2], cont[1::2]))
     assert sum(len(s.futures) for s in cont) > len(cont)
 
 
@@ -252,15 +256,16 @@ def test_continuations_are_other_speeds_of_the_chain(chain):
 
 
 def test_forks_keep_the_continuations_count(chain):
-    """With forks (fork_share 1) the tries kept are the ones continuations would keep, each on its fork where that
-    leaves the path, else the continuation itself: futures per sample as without forks (so the speeds over
-    every future stay), the past and own future paired, most extra futures on another road, every future on
-    a road of the noise-free map."""
+    """With forks (fork_share 1) the tries kept are the ones continuations would keep, each on its fork where
+    that leaves the path, else the continuation itself: futures per sample as without forks (so the speeds
+    over every future stay), the past and own future paired, most extra futures on another road, every future
+    on a road of the noise-free map."""
     base = replace(SMALL, fork_share=0.0)
     fb = replace(SMALL, fork_share=1.0)
     a = [s for s, _ in build_samples(base, chain, 0, range(200))]
     b = [s for s, _ in build_samples(fb, chain, 0, range(200))]
-    assert all(np.array_equal(x.past, y.past) and np.array_equal(x.futures[0], y.futures[0]) for x, y in zip(a, b))
+    assert all(np.array_equal(x.past, y.past) and np.array_equal(x.futures[0], y.futures[0])
+               for x, y in zip(a, b))
     assert base.to_dict()["fork_fallback"] is True  # recorded as before the setting was deleted
     same = np.mean([len(x.futures) == len(y.futures) for x, y in zip(a, b)])
     assert same > 0.97 and sum(len(s.futures) for s in b) > 250
@@ -269,10 +274,13 @@ def test_forks_keep_the_continuations_count(chain):
     assert off.mean() > 0.5
     by_slot = {(i, tuple(np.round(f[-1], 3))) for i, s in enumerate(a) for f in s.futures[1:]}
     # near the own path, by this test's straight prolongation of it (the generator measures against the
-    # vehicle's road, which may bend: a 20 % margin); of moving vehicles (a standing one's path points anywhere)
-    stayed = [(i, f) for i, s in enumerate(b) for f in s.futures[1:] if np.linalg.norm(s.futures[0, -1] - s.past[0]) > 1
+    # vehicle's road, which may bend: a 20 % margin); of moving vehicles (a standing one's path points
+    # anywhere)
+    stayed = [(i, f) for i, s in enumerate(b) for f in s.futures[1:]
+              if np.linalg.norm(s.futures[0, -1] - s.past[0]) > 1
               and _off_own_path(f, s.futures[0]) <= 0.8 * SMALL.lane_width]
-    assert stayed and all((i, tuple(np.round(f[-1], 3))) in by_slot for i, f in stayed)  # continuations, as without forks
+    # continuations, as without forks
+    assert stayed and all((i, tuple(np.round(f[-1], 3))) in by_slot for i, f in stayed)
     on, total = np.sum([_on_road(f, m) for f, _, m in extra], axis=0)
     assert on / total > 0.97
 
@@ -369,7 +377,8 @@ def test_smooth_motion_makes_speed_changes_last(chain):
     assert same[0] is trend and same[1] is heading  # window 1: unchanged
     samples = [s for s, _ in build_samples(SMALL, chain, 4, range(500))]
     tracks = np.stack([np.concatenate([s.past, s.futures[0]]) for s in samples])
-    assert share("speed_persistence", measure_tracks(tracks, [""] * len(tracks)).values["speed_persistence"]) > 0.5
+    persistence = measure_tracks(tracks, [""] * len(tracks)).values["speed_persistence"]
+    assert share("speed_persistence", persistence) > 0.5
 
 
 def _speeds(samples) -> np.ndarray:

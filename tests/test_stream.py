@@ -37,7 +37,8 @@ def test_generated_items_are_the_shard_items_of_the_same_run(tmp_path):
     for i in (2, 5, 1):
         assert same_item(generated[i], shards[i]), i  # built together
     assert not generated.ready
-    assert generated[0]["crops"].shape == (3, CFG.crop, CFG.crop + 1) and generated[0]["futures"].shape == (5, 40, 2)
+    assert generated[0]["crops"].shape == (3, CFG.crop, CFG.crop + 1)
+    assert generated[0]["futures"].shape == (5, 40, 2)
 
 
 def indices(stream: SyntheticStream) -> list[int]:
