@@ -148,7 +148,22 @@ def main() -> None:
     amx = cpu_has_amx()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} cores, "
           f"AMX bf16: {amx}, load average {os.getloadavg()[0]:.2f}")
+    limits = arithmetic_limits(cfg, b)
+    naive = print_steps(cfg, b, args.threads, args.rounds, limits)
+    if args.shards:
+        ds = ShardDataset(args.shards, cfg)
+        full = loader_rate(ds, cfg, b, amx, steps=30, workers=args.workers)
+        print(f"  (d) full loop over {args.shards} ({args.workers} worker, {'bf16' if amx else 'fp32'})"
+              f"  {full:9.1f}   {full / naive:7.2f}")
+    if args.eval_shards:
+        print_evaluation(args.eval_shards, cfg, amx, args.workers)
+    print(f"load average at the end {os.getloadavg()[0]:.2f} "
+          "(other processes on these cores lower every figure)")
 
+
+def arithmetic_limits(cfg: ModelConfig, b: int) -> dict[str, float]:
+    """Print the machine's matmul rates and the model's FLOPs; the training samples/s each dtype's rate
+    allows."""
     w = cfg.width
     rates = {}  # the machine's matmul rate (large GEMM): the arithmetic limit
     for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
@@ -160,10 +175,13 @@ def main() -> None:
     per_sample = 3 * fwd
     print(f"model: width {w}, {sum(p.numel() for p in Predictor(cfg).parameters()) / 1e6:.2f}M params, "
           f"{fwd / 1e9:.3f} GFLOP forward, {per_sample / 1e9:.2f} GFLOP per training sample (3x forward)")
-    limits = {k: v * 1e9 / per_sample for k, v in rates.items()}
+    return {k: v * 1e9 / per_sample for k, v in rates.items()}
 
+
+def print_steps(cfg: ModelConfig, b: int, t: int, rounds: int, limits: dict[str, float]) -> float:
+    """Time the training-step variants side by side on one in-memory batch and print the table; the naive
+    decoder's median samples/s."""
     batch = random_batch(b, cfg)
-    t = args.threads
     variants = {}
     for name, cls, bf16, threads in (("(a) naive MANTRA-style decoder, fp32", NaivePredictor, False, t),
                                      ("(b) predictor.model, fp32", Predictor, False, t),
@@ -171,32 +189,28 @@ def main() -> None:
                                      ("(c1) the same, 1 thread", Predictor, True, 1)):
         torch.manual_seed(0)
         variants[name] = (make_step(cls(cfg), batch, bf16), threads)
-    times = side_by_side(variants, args.rounds)
+    times = side_by_side(variants, rounds)
     torch.set_num_threads(t)
     naive = b / np.median(times["(a) naive MANTRA-style decoder, fp32"])
-    print(f"\ntraining step, batch {b}, in-memory data, {args.rounds} rounds round-robin")
+    print(f"\ntraining step, batch {b}, in-memory data, {rounds} rounds round-robin")
     print(f"{'':44}{'median':>9}{'best':>9}  samples/s   x naive (median)   % of matmul limit (median)")
     for name, ts in times.items():
         med, best = b / np.median(ts), b / np.min(ts)
         lim = limits["bf16" if "bf16" in name or "(c1)" in name else "fp32"]
         print(f"  {name:<42}{med:9.1f}{best:9.1f}{'':13}{med / naive:6.2f}{'':14}{100 * med / lim:5.1f}% of "
               f"{lim:.0f}")
-    if args.shards:
-        ds = ShardDataset(args.shards, cfg)
-        full = loader_rate(ds, cfg, b, amx, steps=30, workers=args.workers)
-        print(f"  (d) full loop over {args.shards} ({args.workers} worker, {'bf16' if amx else 'fp32'})"
-              f"  {full:9.1f}   {full / naive:7.2f}")
-    if args.eval_shards:
-        ds = ShardDataset(args.eval_shards, cfg)
-        torch.manual_seed(0)
-        model = Predictor(cfg)
-        t0 = time.perf_counter()
-        m = evaluate_model(model, ds, batch_size=256, bf16=amx, workers=args.workers)
-        dt = time.perf_counter() - t0
-        print(f"\nevaluation of {m['n']} samples ({args.eval_shards}): "
-              f"{dt:.1f} s ({m['n'] / dt:.0f} samples/s)")
-    print(f"load average at the end {os.getloadavg()[0]:.2f} "
-          "(other processes on these cores lower every figure)")
+    return naive
+
+
+def print_evaluation(shards: str, cfg: ModelConfig, amx: bool, workers: int) -> None:
+    """Time an untrained model's evaluation over the test shards."""
+    ds = ShardDataset(shards, cfg)
+    torch.manual_seed(0)
+    model = Predictor(cfg)
+    t0 = time.perf_counter()
+    m = evaluate_model(model, ds, batch_size=256, bf16=amx, workers=workers)
+    dt = time.perf_counter() - t0
+    print(f"\nevaluation of {m['n']} samples ({shards}): {dt:.1f} s ({m['n'] / dt:.0f} samples/s)")
 
 
 if __name__ == "__main__":

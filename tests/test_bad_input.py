@@ -108,13 +108,8 @@ def world(tmp_path_factory) -> World:
     return w
 
 
-def _chain_variants(base: Path) -> dict[str, Path]:
-    """Edited copies of the embedded chain file: each must be refused, one line naming the file."""
-    with np.load(DEFAULT_CHAIN_PATH) as z:
-        good = {k: z[k] for k in z.files}
-    meta = json.loads(str(good["meta"]))
-    folder = base / "chains"
-    folder.mkdir()
+def _meta_edits(meta: dict) -> dict[str, dict]:
+    """Edits of the chain file's JSON meta: `config_X` sets a config field, None drops a key."""
 
     def meta_with(**kw):
         m = json.loads(json.dumps(meta))
@@ -127,6 +122,25 @@ def _chain_variants(base: Path) -> dict[str, Path]:
                 m[k] = v
         return np.array(json.dumps(m))
 
+    return {
+        "no_sha": {"meta": meta_with(sha256=None)},
+        "wrong_sha": {"meta": meta_with(sha256="0" * 64)},
+        "meta_not_json": {"meta": np.array("{not json")},
+        "meta_list": {"meta": np.array("[1, 2]")},
+        "no_config": {"meta": meta_with(config=None)},
+        "clusters_float": {"meta": meta_with(config_clusters=1e9)},
+        "clusters_huge": {"meta": meta_with(config_clusters=10**9)},
+        "clusters_string": {"meta": meta_with(config_clusters="40")},
+        "clusters_zero": {"meta": meta_with(config_clusters=0)},
+        "order_9": {"meta": meta_with(config_order=9)},
+        "order_bool": {"meta": meta_with(config_order=True)},
+        "rho_nan": {"meta": meta_with(config_rho_min=float("nan"))},
+        "extra_field": {"meta": meta_with(config_bogus=1)},
+    }
+
+
+def _array_edits(good: dict) -> dict[str, dict]:
+    """Edits of the chain file's arrays (None drops the array)."""
     ms = good["member_start"].copy()
     non_monotone = ms.copy()
     non_monotone[5], non_monotone[6] = non_monotone[6], non_monotone[5]
@@ -142,20 +156,7 @@ def _chain_variants(base: Path) -> dict[str, Path]:
     bad_trans[0, 0] = 10**6
     neg_counts = good["trans2"].copy()
     neg_counts[0, 2] = -5
-    edits = {
-        "no_sha": {"meta": meta_with(sha256=None)},
-        "wrong_sha": {"meta": meta_with(sha256="0" * 64)},
-        "meta_not_json": {"meta": np.array("{not json")},
-        "meta_list": {"meta": np.array("[1, 2]")},
-        "no_config": {"meta": meta_with(config=None)},
-        "clusters_float": {"meta": meta_with(config_clusters=1e9)},
-        "clusters_huge": {"meta": meta_with(config_clusters=10**9)},
-        "clusters_string": {"meta": meta_with(config_clusters="40")},
-        "clusters_zero": {"meta": meta_with(config_clusters=0)},
-        "order_9": {"meta": meta_with(config_order=9)},
-        "order_bool": {"meta": meta_with(config_order=True)},
-        "rho_nan": {"meta": meta_with(config_rho_min=float("nan"))},
-        "extra_field": {"meta": meta_with(config_bogus=1)},
+    return {
         "member_start_non_monotone": {"member_start": non_monotone},
         "member_start_beyond": {"member_start": beyond},
         "member_start_short": {"member_start": ms[:-1]},
@@ -182,8 +183,16 @@ def _chain_variants(base: Path) -> dict[str, Path]:
         "no_noise": {"noise_points": None},
         "version_4": {"version": np.int64(4)},  # a file before the tracker-noise model: refit
     }
+
+
+def _chain_variants(base: Path) -> dict[str, Path]:
+    """Edited copies of the embedded chain file: each must be refused, one line naming the file."""
+    with np.load(DEFAULT_CHAIN_PATH) as z:
+        good = {k: z[k] for k in z.files}
+    folder = base / "chains"
+    folder.mkdir()
     out = {}
-    for name, change in edits.items():
+    for name, change in (_meta_edits(json.loads(str(good["meta"]))) | _array_edits(good)).items():
         arrays = {k: v for k, v in ({**good, **change}).items() if v is not None}
         path = folder / f"{name}.npz"
         np.savez(path, **arrays)
