@@ -5,8 +5,8 @@ KITTI stands in for any dataset with parked cars (under MANTRA's protocol 3912 o
 have a still past). Chains are fitted on the train vehicle tracks (`--clusters`, default the embedded
 chain's C = 80; N = 2, seed 0) and sampled as 6 s trajectories (60 points); the real reference is every train
 vehicle window, and the moving ones (windows whose past MANTRA does not zero). Columns: mean speed, share of
-trajectories slower than 0.5 m/s on average ("parked"), W1 (Wasserstein-1, synthtraj.compare) of speed,
-acceleration and yaw rate against the moving windows, and stop-and-go. A second table: past speeds of
+trajectories slower than 0.5 m/s on average ("parked"), W1 (Wasserstein-1, synthtraj.compare) of
+speed, acceleration and yaw rate against the moving windows, and stop-and-go. A second table: past speeds of
 generated samples (`--generate N`, default 2000; generate's default options) from chains fitted without and
 with the default filter, against the windows.
 

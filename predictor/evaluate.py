@@ -76,9 +76,9 @@ LEGEND = (*SAMPLE_LEGEND, PREDICTIONS, CROPS)
 
 def draw_sample(labels: np.ndarray, past: np.ndarray, futures: np.ndarray, pred: np.ndarray,
                 cfg: ModelConfig | None = None, title: str = "", view: View = VIEW) -> np.ndarray:
-    """Fig. 6-style picture, BGR uint8, in synthtraj.drawing's top view (forward up, +x left) and colours:
-    map, the model's crop boxes, ground truths (F, 40, 2), K predictions (K, 40, 2), past (20, 2) metres, the
-    title (sample id), a scale bar and the legend."""
+    """Fig. 6-style picture, BGR uint8, in synthtraj.drawing's top view (forward up, +x left) and
+    colours: map, the model's crop boxes, ground truths (F, 40, 2), K predictions (K, 40, 2), past (20, 2)
+    metres, the title (sample id), a scale bar and the legend."""
     panel = sample_panel(labels, past, futures, view, title, pred, crop_boxes(cfg or ModelConfig()))
     return with_legend(panel, LEGEND)
 

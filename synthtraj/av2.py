@@ -1,10 +1,10 @@
 """Argoverse 2 motion-forecasting adapter: `scenario_<id>.parquet` + `log_map_archive_<id>.json` per scenario.
 
 Tracks: the parquet columns track_id, timestep, position_x, position_y (metres, city frame), object_type,
-object_category, observed, focal_track_id and city, at 10 Hz (read through `synthtraj.tracks`, so a gap in
-a track's timesteps splits it). Windows are 20 past + 40 future points like KITTI's, every start of every
-track (stride 1); `focal_only` keeps one window per scenario, the focal track's, whose present is its last
-observed timestep (AV2's own prediction subject and time).
+object_category, observed, focal_track_id and city, at 10 Hz (read through `synthtraj.tracks`, so a
+gap in a track's timesteps splits it). Windows are 20 past + 40 future points like KITTI's, every start of
+every track (stride 1); `focal_only` keeps one window per scenario, the focal track's, whose present is its
+last observed timestep (AV2's own prediction subject and time).
 
 Map: the drivable areas (`drivable_areas[*].area_boundary` polygons) are rasterised straight into each
 window's canonical frame as road (1); pedestrian crossings (the quadrilateral `edge1` + reversed `edge2`) as

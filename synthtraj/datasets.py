@@ -1,7 +1,8 @@
 """Real datasets behind one interface: format detection, filters, provenance, and the public API.
 
 Formats: `kitti` (the MANTRA folder, `synthtraj.kitti`, unchanged), `tracks` (a CSV/Parquet table,
-`synthtraj.tracks`) and `av2` (Argoverse 2 scenarios, `synthtraj.av2`); `auto` tells them from the path.
+`synthtraj.tracks`) and `av2` (Argoverse 2 scenarios, `synthtraj.av2`); `auto` tells them from
+the path.
 `fit_tracks` gives the tracks a chain is fitted on with their provenance; `plan_convert` the real windows
 that `convert` writes. `fit_chain` and `write_samples` are the same for tracks held in memory.
 

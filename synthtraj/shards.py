@@ -10,7 +10,8 @@ resumed run matches an uninterrupted one; each shard's sha256 is taken from the 
 Every zstd frame carries a content checksum, which any MCAP reader checks as it decompresses a chunk. By
 default the reader also checks each shard's size and sha256 against the manifest the first time a process
 opens it (`verify=False` skips the sha256), and raises ShardError naming the file on any mismatch or decode
-failure. The message codec is synthtraj.codec; the output folder rules (lock, plan) synthtraj.outdir.
+failure. The message codec is synthtraj.codec; the output folder rules (lock, plan)
+synthtraj.outdir.
 """
 
 from __future__ import annotations

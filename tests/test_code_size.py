@@ -13,9 +13,17 @@ MAX_LINES = 60
 # Files other branches edit now (session 28), exempt from the size rule until they merge; the list shrinks as
 # they are split. Of them only chain.py (MarkovChain.fit) and samples.py (extra_futures) are over today.
 SIZE_EXEMPT = {
-    "synthtraj/samples.py", "synthtraj/maps.py", "synthtraj/mapfit.py", "synthtraj/chain.py",
-    "synthtraj/compare.py", "synthtraj/c2st.py", "synthtraj/cli.py",
-    "tests/test_noise.py", "tests/test_maps_fitted.py", "tests/test_c2st.py", "tests/test_guard.py",
+    "synthtraj/samples.py",
+    "synthtraj/maps.py",
+    "synthtraj/mapfit.py",
+    "synthtraj/chain.py",
+    "synthtraj/compare.py",
+    "synthtraj/c2st.py",
+    "synthtraj/cli.py",
+    "tests/test_noise.py",
+    "tests/test_maps_fitted.py",
+    "tests/test_c2st.py",
+    "tests/test_guard.py",
 }
 # Function-level imports that close a loop today: mapfit.fit_path_maps asks datasets.detect for the format
 # (datasets -> chain -> mapfit -> datasets). To go when mapfit.py is free to edit.

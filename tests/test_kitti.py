@@ -1,4 +1,5 @@
-"""KITTI adapter (synthtraj.kitti): small synthetic MANTRA-format folders, and the real data when present."""
+"""KITTI adapter (synthtraj.kitti): small synthetic MANTRA-format folders, and the real data when
+present."""
 
 from __future__ import annotations
 
