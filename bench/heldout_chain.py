@@ -2,8 +2,9 @@
 
 python bench/heldout_chain.py $SYNTHTRAJ_KITTI -o heldout-chain.npz [--val-drives 9,13,28]
 
-Fits the default recipe (ChainConfig defaults, vehicles, map statistics) on KITTI train with --val-drives left
-out, as `synthtraj fit-chain` does on all of train. Then the held-out drives are real data the chain never saw:
+Fits the default recipe (ChainConfig defaults, vehicles, map statistics) on KITTI train with --val-drives
+left out, as `synthtraj fit-chain` does on all of train. Then the held-out drives are real data the chain
+never saw:
 
     synthtraj convert $SYNTHTRAJ_KITTI -o fit/ --split train --val-drives 9,13,28 --protocol clean
     synthtraj convert $SYNTHTRAJ_KITTI -o val/ --split val --val-drives 9,13,28 --protocol clean
