@@ -48,14 +48,14 @@ from pathlib import Path
 import numpy as np
 import zstandard
 
-from synthtraj.bank import make_bank
-from synthtraj.chain import default_chain
-from synthtraj.codec import pack_map
-from synthtraj.engines import generate_dataset
-from synthtraj.maps import draw
-from synthtraj.mcap_writer import zstd_params
-from synthtraj.samples import GeneratorConfig, build_samples
-from synthtraj.shards import ShardReader
+from synthtraj.generator.bank import make_bank
+from synthtraj.generator.chain import default_chain
+from synthtraj.generator.engines import generate_dataset
+from synthtraj.generator.maps import draw
+from synthtraj.generator.samples import GeneratorConfig, build_samples
+from synthtraj.store.codec import pack_map
+from synthtraj.store.mcap_writer import zstd_params
+from synthtraj.store.shards import ShardReader
 
 CONFIG = GeneratorConfig(branching=5)
 
@@ -103,8 +103,8 @@ def timed_shard(out: Path, samples, chain, seed: int, n: int) -> float:
     """CPU seconds to write `samples` (n of run `seed`) as out's shard 0, the pipeline's own write. The
     previous round's shard is unlinked first, untimed: a run writes new files and never frees an old one in
     its rename."""
-    from synthtraj.engines import run_metadata
-    from synthtraj.shards import shard_name, write_shard
+    from synthtraj.generator.engines import run_metadata
+    from synthtraj.store.shards import shard_name, write_shard
 
     (out / shard_name(0)).unlink(missing_ok=True)
     t = time.process_time()
@@ -117,7 +117,7 @@ def interleaved_ratio(chain, n: int, out: Path, plans: list, stored: list[bytes]
     """Pipeline / floor CPU of one shard of n samples with the floor of each batch of BATCH samples timed just
     before the pipeline makes that batch (and taken out of the shard's time): the two share every moment of
     this machine's drift, which alternating whole rounds does not."""
-    from synthtraj.samples import BATCH, generate_samples
+    from synthtraj.generator.samples import BATCH, generate_samples
 
     spent = 0.0
 
@@ -142,8 +142,8 @@ def cpu_per_sample(n: int, out: Path, seed: int = 1,
     returned (this machine's speed drifts by tens of percent within a minute), then each round's
     interleaved ratio (`interleaved_ratio`). What a process computes once (the chain bank, the noise texture)
     is timed apart, in ms."""
-    from synthtraj.maps import noise_texture
-    from synthtraj.samples import generate_samples
+    from synthtraj.generator.maps import noise_texture
+    from synthtraj.generator.samples import generate_samples
 
     chain = default_chain()
     once = {}
@@ -222,7 +222,7 @@ def integrity_cost(path: Path, rounds: int = 3) -> tuple[float, float]:
 
     from mcap.reader import make_reader
 
-    from synthtraj.shards import shard_name
+    from synthtraj.store.shards import shard_name
 
     chunks = _chunk_records(path / shard_name(0))
     with open(path / shard_name(0), "rb") as f:
@@ -267,10 +267,10 @@ def write_check_cost(n: int, out: Path, seed: int = 1, rounds: int = 5) -> dict[
     the samples ("generate", once)."""
     import zlib
 
-    from synthtraj import shards
-    from synthtraj.engines import run_metadata
-    from synthtraj.samples import generate_samples
-    from synthtraj.shards import shard_name, write_shard
+    from synthtraj.generator.engines import run_metadata
+    from synthtraj.generator.samples import generate_samples
+    from synthtraj.store import shards
+    from synthtraj.store.shards import shard_name, write_shard
 
     chain = default_chain()
     make_bank(chain, seed, CONFIG.bank_size, CONFIG.bank_steps)
@@ -305,8 +305,8 @@ def read_check_cost(path: Path, rounds: int = 3) -> tuple[float, float, float, f
     """CPU microseconds per sample of (the up-front verify_dirs pass, one epoch of ShardDataset items in a
     random order, the same epoch in order, decode of every message), each the best of `rounds`, alternated."""
     from predictor.data import ShardDataset
-    from synthtraj import codec
-    from synthtraj.shards import verify_dirs
+    from synthtraj.store import codec
+    from synthtraj.store.shards import verify_dirs
 
     n = len(ShardReader(path))
     order = np.random.default_rng(0).permutation(n).tolist()

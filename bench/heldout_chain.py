@@ -17,9 +17,9 @@ from __future__ import annotations
 import argparse
 import time
 
-from synthtraj import kitti
-from synthtraj.chain import ChainConfig, MarkovChain
-from synthtraj.mapfit import fit_kitti
+from synthtraj.generator.chain import ChainConfig, MarkovChain
+from synthtraj.generator.mapfit import fit_kitti
+from synthtraj.sources import kitti
 
 
 def main() -> None:

@@ -13,8 +13,8 @@ import argparse
 
 import numpy as np
 
-from synthtraj.drawing import grid, render_sample, write_png
-from synthtraj.shards import ShardReader
+from synthtraj.reports.drawing import grid, render_sample, write_png
+from synthtraj.store.shards import ShardReader
 
 
 def picks(path: str, n: int) -> list:

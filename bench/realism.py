@@ -23,10 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from synthtraj import compare, kitti
-from synthtraj.chain import MarkovChain, default_chain
-from synthtraj.engines import generate_dataset
-from synthtraj.samples import CONTINUATIONS, GeneratorConfig
+from synthtraj.generator.chain import MarkovChain, default_chain
+from synthtraj.generator.engines import generate_dataset
+from synthtraj.generator.samples import CONTINUATIONS, GeneratorConfig
+from synthtraj.reports import compare
+from synthtraj.sources import kitti
 
 ROWS = ["speed", "acceleration", "yaw_rate", "net_turn", "turn_persistence", "stop_and_go", "slow_past",
         "road_share", "road_width", "hole_share_0_30", "hole_share_30_60", "hole_share_60_90", "other_road"]

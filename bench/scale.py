@@ -40,9 +40,9 @@ from predictor.cli import cpu_has_amx
 from predictor.data import collate
 from predictor.model import ModelConfig, Predictor
 from predictor.stream import SyntheticStream
-from synthtraj import engines
-from synthtraj.chain import default_chain
-from synthtraj.samples import GeneratorConfig
+from synthtraj.generator import engines
+from synthtraj.generator.chain import default_chain
+from synthtraj.generator.samples import GeneratorConfig
 
 
 def digest(d: Path) -> str:

@@ -5,7 +5,7 @@ KITTI stands in for any dataset with parked cars (under MANTRA's protocol 3912 o
 have a still past). Chains are fitted on the train vehicle tracks (`--clusters`, default the embedded
 chain's C = 80; N = 2, seed 0) and sampled as 6 s trajectories (60 points); the real reference is every train
 vehicle window, and the moving ones (windows whose past MANTRA does not zero). Columns: mean speed, share of
-trajectories slower than 0.5 m/s on average ("parked"), W1 (Wasserstein-1, synthtraj.compare) of
+trajectories slower than 0.5 m/s on average ("parked"), W1 (Wasserstein-1, synthtraj.reports.compare) of
 speed, acceleration and yaw rate against the moving windows, and stop-and-go. A second table: past speeds of
 generated samples (`--generate N`, default 2000; generate's default options) from chains fitted without and
 with the default filter, against the windows.
@@ -21,11 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from synthtraj import compare, kitti
 from synthtraj.datasets import FIT_MIN_SPEED, fit_chain
+from synthtraj.generator.samples import GeneratorConfig, generate_samples
 from synthtraj.geometry import FUTURE_LEN, PAST_LEN
 from synthtraj.options import CLUSTERS
-from synthtraj.samples import GeneratorConfig, generate_samples
+from synthtraj.reports import compare
+from synthtraj.sources import kitti
 
 SPEEDS = (0.0, 0.5, 1.0, 2.0, 3.0)  # m/s
 WINDOW = PAST_LEN + FUTURE_LEN  # 60 points = 6 s

@@ -22,7 +22,7 @@ import torch
 
 from predictor.errors import PredictorError
 from predictor.model import ModelConfig, Predictor
-from synthtraj.files import atomic_write
+from synthtraj.store.files import atomic_write
 
 CHECKPOINT_KEYS = ("model", "optimizer", "config", "epoch", "best_metric")
 _TAG = b"predictor-sha256:"

@@ -23,7 +23,7 @@ from torch.utils.data import Dataset, Sampler
 
 from predictor.model import ModelConfig
 from synthtraj.errors import ShardError
-from synthtraj.shards import ShardReader
+from synthtraj.store.shards import ShardReader
 
 MAX_FUTURES = 5
 CENTRE = 180  # pixel of the present in the 360 × 360 map

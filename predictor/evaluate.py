@@ -26,8 +26,6 @@ from predictor.errors import PredictorError
 from predictor.guards import cap_to_cpus, check_shard_sets, refuse_inside
 from predictor.metrics import MetricAccumulator, evaluate_arrays, format_markdown, format_table
 from predictor.model import ModelConfig, Predictor
-from synthtraj.drawing import CROPS, PREDICTIONS, SAMPLE_LEGEND, View, sample_panel, sample_title, with_legend
-from synthtraj.files import write_atomic
 from synthtraj.options import (
     MAX_THREADS,
     MAX_WORKERS,
@@ -37,6 +35,16 @@ from synthtraj.options import (
     OutputFile,
     seed_type,
 )
+from synthtraj.reports.drawing import (
+    CROPS,
+    PREDICTIONS,
+    SAMPLE_LEGEND,
+    View,
+    sample_panel,
+    sample_title,
+    with_legend,
+)
+from synthtraj.store.files import write_atomic
 
 MAX_BATCH = 65536
 MAX_PNGS = 1000
@@ -76,7 +84,7 @@ LEGEND = (*SAMPLE_LEGEND, PREDICTIONS, CROPS)
 
 def draw_sample(labels: np.ndarray, past: np.ndarray, futures: np.ndarray, pred: np.ndarray,
                 cfg: ModelConfig | None = None, title: str = "", view: View = VIEW) -> np.ndarray:
-    """Fig. 6-style picture, BGR uint8, in synthtraj.drawing's top view (forward up, +x left) and
+    """Fig. 6-style picture, BGR uint8, in synthtraj.reports.drawing's top view (forward up, +x left) and
     colours: map, the model's crop boxes, ground truths (F, 40, 2), K predictions (K, 40, 2), past (20, 2)
     metres, the title (sample id), a scale bar and the legend."""
     panel = sample_panel(labels, past, futures, view, title, pred, crop_boxes(cfg or ModelConfig()))

@@ -55,9 +55,9 @@ from predictor.metrics import evaluate_arrays
 from predictor.model import ModelConfig
 from predictor.train import MAX_SAMPLES, MAX_STEPS, TrainConfig, train
 from predictor.train import PAPER as PAPER_TRAINING
-from synthtraj.chain import ChainConfig
+from synthtraj.generator.chain import ChainConfig
+from synthtraj.generator.samples import CONTINUATIONS
 from synthtraj.options import CLUSTERS, MAX_THREADS, SEED32_MAX, InputPath, OutputDir, OutputFile, seed_type
-from synthtraj.samples import CONTINUATIONS
 from synthtraj.settings import default_of
 
 
@@ -316,8 +316,8 @@ def git_commit() -> str | None:
 # ------------------------------------------------------------------------------------------------ data
 def kitti_shards(kitti: Path, work: Path, split: str, protocol: str = "mantra") -> Path:
     """The KITTI split converted once under work/ (kitti-<split>, or kitti-<split>-clean)."""
-    from synthtraj.inspection import check_dir
-    from synthtraj.samples import convert_kitti
+    from synthtraj.generator.samples import convert_kitti
+    from synthtraj.reports.inspection import check_dir
 
     out = work / (f"kitti-{split}" + (f"-{protocol}" if protocol != "mantra" else ""))
     if not (out / "manifest.json").exists() or check_dir(out):
@@ -328,8 +328,8 @@ def kitti_shards(kitti: Path, work: Path, split: str, protocol: str = "mantra") 
 def chain_for(run: Run, kitti: Path, work: Path):
     """The embedded chain for its own settings (C = 80, N = 2); others are fitted on the KITTI train split and
     cached (a cached file from before chain version 4, without window speeds, is refitted)."""
-    from synthtraj import kitti as kitti_mod
-    from synthtraj.chain import MarkovChain, default_chain
+    from synthtraj.generator.chain import MarkovChain, default_chain
+    from synthtraj.sources import kitti as kitti_mod
 
     if run.embedded_chain():
         return default_chain()
@@ -349,8 +349,8 @@ def chain_for(run: Run, kitti: Path, work: Path):
 
 def synthetic_shards(run: Run, budget: Budget, kitti: Path, work: Path, seed: int) -> Path:
     """The run's synthetic dataset, generated once (resumed if interrupted)."""
-    from synthtraj.engines import generate_dataset
-    from synthtraj.samples import GeneratorConfig
+    from synthtraj.generator.engines import generate_dataset
+    from synthtraj.generator.samples import GeneratorConfig
 
     out = work / f"{run.data_key()}-n{budget.synthetic}-s{seed}"
     if not (out / "manifest.json").exists():

@@ -9,7 +9,7 @@ import sys
 from collections.abc import Iterable
 
 from synthtraj.safety import available_cpus, cap_workers, check_outputs
-from synthtraj.shards import verify_dirs
+from synthtraj.store.shards import verify_dirs
 
 __all__ = ["available_cpus", "cap_to_cpus", "check_shard_sets", "refuse_inside"]
 

@@ -29,8 +29,8 @@ from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_in
 from predictor.data import BalancedBatchSampler, ShardDataset, collate, make_item
 from predictor.errors import PredictorError
 from predictor.model import ModelConfig
-from synthtraj.chain import MarkovChain, default_chain
-from synthtraj.samples import GeneratorConfig, build_samples, generate_sample
+from synthtraj.generator.chain import MarkovChain, default_chain
+from synthtraj.generator.samples import GeneratorConfig, build_samples, generate_sample
 
 EPOCH_STRIDE = 1 << 32  # generator run of epoch e: seed + e * EPOCH_STRIDE (seeds below it never collide)
 

@@ -38,11 +38,11 @@ from predictor.evaluate import evaluate_model, write_text_atomic
 from predictor.guards import cap_to_cpus, check_shard_sets, refuse_inside
 from predictor.losses import LEFTOVER, WEIGHTS, Loss, loss_fn
 from predictor.model import ModelConfig, Predictor, fit_anchors, fit_linear_prior, fit_mlp_prior
-from synthtraj.files import atomic_write
 from synthtraj.limits import MAX_THREADS, MAX_WORKERS, SEED32_MAX
 from synthtraj.options import InputPath, OutputDir
-from synthtraj.outdir import OutputLock
 from synthtraj.settings import check, config_options, options, resolve, setting, table, to_toml
+from synthtraj.store.files import atomic_write
+from synthtraj.store.outdir import OutputLock
 
 MAX_EPOCHS = 100_000  # documented maxima of the training settings
 MAX_STEPS = 10**9

@@ -15,13 +15,13 @@ from pathlib import Path
 import click
 
 from synthtraj import __version__
-from synthtraj.chain import FIT_CHAIN_FLAGS, ChainConfig
 from synthtraj.clierrors import CliError, Group
-from synthtraj.engines import RUN_FLAGS, RunConfig
+from synthtraj.generator.chain import FIT_CHAIN_FLAGS, ChainConfig
+from synthtraj.generator.engines import RUN_FLAGS, RunConfig
+from synthtraj.generator.samples import GENERATE_FLAGS, GeneratorConfig
 from synthtraj.limits import MAX_WORKERS
 from synthtraj.options import InputPath, OutputDir, OutputFile
 from synthtraj.safety import SafeStderr, cap_workers, check_outputs
-from synthtraj.samples import GENERATE_FLAGS, GeneratorConfig
 from synthtraj.settings import config_options, options, resolve, table, to_toml
 
 
@@ -74,7 +74,7 @@ def _dataset_options(f):
     return f
 
 
-CHAIN_PRESETS = {"paper": {"chain": __import__("synthtraj.chain", fromlist=["PAPER"]).PAPER}}
+CHAIN_PRESETS = {"paper": {"chain": __import__("synthtraj.generator.chain", fromlist=["PAPER"]).PAPER}}
 
 
 @cli.command("fit-chain")
@@ -101,9 +101,9 @@ def fit_chain(ctx: click.Context, path: Path, output: Path, split: str | None, c
     scenarios (see README "Your own data"). Offsets are steps of rho metres and theta degrees of heading
     change at 10 Hz. --preset paper fits the seed paper's chain (C = 40 clusters of the raw offsets).
     """
-    from synthtraj.chain import MarkovChain
     from synthtraj.datasets import Filters, fit_tracks
-    from synthtraj.mapfit import fit_path_maps
+    from synthtraj.generator.chain import MarkovChain
+    from synthtraj.generator.mapfit import fit_path_maps
 
     config = resolve(ctx, {"chain": ChainConfig()}, {"chain": FIT_CHAIN_FLAGS}, CHAIN_PRESETS)["chain"]
     if ctx.params["print_config"]:
@@ -156,7 +156,7 @@ def inspect(path: Path, png: Path | None, n_png: int | None, foxglove: Path | No
         raise CliError(f"{path}: --check needs a shard directory, this is a file")
     if foxglove is not None:
         raise click.UsageError(f"--foxglove needs a shard directory, {path} is not one")
-    from synthtraj.chain import MarkovChain, cluster_image
+    from synthtraj.generator.chain import MarkovChain, cluster_image
 
     chain = MarkovChain.load(path)
     _print_summary(chain.summary())
@@ -170,10 +170,10 @@ def _inspect_shards(path: Path, png: Path | None, n_png: int | None, check: bool
     """The shard-directory branch of `inspect`: summary, optional full check, grid PNG, Foxglove view."""
     import json
 
-    from synthtraj import foxglove as fox
-    from synthtraj.drawing import render_grid
-    from synthtraj.inspection import check_dir, inspect_dir
-    from synthtraj.shards import ShardReader
+    from synthtraj.reports import foxglove as fox
+    from synthtraj.reports.drawing import render_grid
+    from synthtraj.reports.inspection import check_dir, inspect_dir
+    from synthtraj.store.shards import ShardReader
 
     if png is not None and (n_png or 12) > 100:
         raise click.UsageError(f"--n {n_png}: at most 100 samples in a --png grid")
@@ -255,7 +255,7 @@ class _Progress:
             click.echo("note: stderr could not be written; no progress was shown")
 
 
-GENERATE_PRESETS = {"paper": {"generator": __import__("synthtraj.samples", fromlist=["PAPER"]).PAPER}}
+GENERATE_PRESETS = {"paper": {"generator": __import__("synthtraj.generator.samples", fromlist=["PAPER"]).PAPER}}
 # the maps' preset and the paper's map parameters (two_lane_prob: --config), then its ablations
 _PAPER_MAP = ("maps", "lane_width", "sidewalk_max")
 
@@ -277,8 +277,8 @@ def generate(ctx: click.Context, output: Path | None, resume: bool, overwrite: b
     Every setting has a default (shown below; the rest in --print-config); --preset paper starts from the seed
     paper's recipe, --config FILE.toml from a file (a shard directory's manifest records its settings).
     """
-    from synthtraj import engines
-    from synthtraj.chain import MarkovChain, default_chain
+    from synthtraj.generator import engines
+    from synthtraj.generator.chain import MarkovChain, default_chain
 
     objs = resolve(ctx, {"run": RunConfig(), "generator": GeneratorConfig()},
                    {"run": RUN_FLAGS, "generator": GENERATE_FLAGS}, GENERATE_PRESETS)
@@ -298,7 +298,7 @@ def generate(ctx: click.Context, output: Path | None, resume: bool, overwrite: b
     n_workers = _workers(run.workers)
     chain = MarkovChain.load(Path(run.chain)) if run.chain is not None else default_chain()
     if config.maps == "fitted" and chain.maps is None:
-        from synthtraj.mapfit import NO_MAPS
+        from synthtraj.generator.mapfit import NO_MAPS
 
         click.echo(f"note: the chain has {NO_MAPS}", err=True)
     engines.check(run.engine, run.address)
@@ -373,12 +373,12 @@ def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | Non
             futures: str, held_out: Path | None) -> None:
     """Realism report of the SYNTHETIC shard directory against the REAL one.
 
-    Per statistic (motion, maps, futures; definitions in synthtraj/compare.py and the README): median
+    Per statistic (motion, maps, futures; definitions in synthtraj/reports/compare.py and the README): median
     [p5, p95] of both sets and their Wasserstein-1 distance, or for shares the two values and their difference;
     beside it the same distance between two halves of REAL (split by drive), what real data is to itself.
     """
-    from synthtraj import compare as cmp
-    from synthtraj.shards import write_json_atomic
+    from synthtraj.reports import compare as cmp
+    from synthtraj.store.shards import write_json_atomic
 
     check_outputs([real, synthetic, held_out], files={"--png": png, "--json": json_path})
     n_workers = _workers(workers)
@@ -408,7 +408,7 @@ def _write_png(path: Path, image) -> None:
     """Atomic PNG write (files.write_atomic)."""
     import cv2
 
-    from synthtraj.files import write_atomic
+    from synthtraj.store.files import write_atomic
 
     ok, buf = cv2.imencode(".png", image)
     if not ok:

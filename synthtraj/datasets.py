@@ -1,7 +1,7 @@
 """Real datasets behind one interface: format detection, filters, provenance, and the public API.
 
-Formats: `kitti` (the MANTRA folder, `synthtraj.kitti`, unchanged), `tracks` (a CSV/Parquet table,
-`synthtraj.tracks`) and `av2` (Argoverse 2 scenarios, `synthtraj.av2`); `auto` tells them from
+Formats: `kitti` (the MANTRA folder, `synthtraj.sources.kitti`, unchanged), `tracks` (a CSV/Parquet table,
+`synthtraj.sources.tracks`) and `av2` (Argoverse 2 scenarios, `synthtraj.sources.av2`); `auto` tells them from
 the path.
 `fit_tracks` gives the tracks a chain is fitted on with their provenance; `plan_convert` the real windows
 that `convert` writes. `fit_chain` and `write_samples` are the same for tracks held in memory.
@@ -21,11 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from synthtraj import __version__, av2, kitti, tracks
+from synthtraj import __version__
 from synthtraj.errors import DataError, KittiError, SynthtrajError
 from synthtraj.geometry import FPS, MAP_SIZE, PAST_LEN, canonical_transform
-from synthtraj.kitti import Track, Window
-from synthtraj.tracks import TableConfig, WorldMap
+from synthtraj.sources import av2, kitti, tracks
+from synthtraj.sources.kitti import Track, Window
+from synthtraj.sources.tracks import TableConfig, WorldMap
 
 FORMATS = ("auto", "kitti", "tracks", "av2")
 FIT_MIN_SPEED = 1.0  # m/s, the fit-chain default for tracks and av2 (measured: docs/experiments.md)
@@ -232,7 +233,7 @@ def fit_tracks(
 
 # ------------------------------------------------------------------------------------------------- convert
 def _sample(index: int, win: Window, crop: np.ndarray, source: str, tags: dict[str, str]):
-    from synthtraj.sample import Sample
+    from synthtraj.store.sample import Sample
 
     return Sample(
         index=index,
@@ -269,9 +270,9 @@ class ConvertPlan:
         on_shard: Callable[[dict], None] | None = None,
     ) -> dict:
         """Write the windows into shards under out; returns the manifest. Nothing is written on bad input."""
-        from synthtraj.outdir import OutputLock, prepare_output, remove_ours
-        from synthtraj.samples import convert_kitti
-        from synthtraj.shards import ShardWriter
+        from synthtraj.generator.samples import convert_kitti
+        from synthtraj.store.outdir import OutputLock, prepare_output, remove_ours
+        from synthtraj.store.shards import ShardWriter
 
         if self.kitti_args is not None:
             root, split, protocol, val_drives = self.kitti_args
@@ -484,7 +485,7 @@ def fit_chain(
 
     `min_speed` m/s > 0 cuts still stretches first (see the module doc); `config` are ChainConfig fields
     (clusters=80, order=2, seed=0, ...). Returns a MarkovChain (`.save(path)`, `.sample(...)`)."""
-    from synthtraj.chain import ChainConfig, MarkovChain
+    from synthtraj.generator.chain import ChainConfig, MarkovChain
 
     xys = [np.asarray(getattr(t, "xy", t), np.float64) for t in tracks]
     pieces = [p for xy in xys for p in still_split(xy, min_speed, still_time)] if min_speed > 0 else xys

@@ -38,8 +38,8 @@ from test_kitti import write_kitti_folder
 from test_predictor_data import make_shards
 
 from predictor import evaluate, experiments, train
-from synthtraj.chain import DEFAULT_CHAIN_PATH, ChainConfig, MarkovChain
 from synthtraj.cli import cli
+from synthtraj.generator.chain import DEFAULT_CHAIN_PATH, ChainConfig, MarkovChain
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST_TRAIN = ["--width", "8", "--batch-size", "4", "--workers", "0", "--threads", "1"]

@@ -26,12 +26,12 @@ from predictor.data import ShardDataset
 from predictor.errors import PredictorError
 from predictor.guards import available_cpus, cap_to_cpus
 from predictor.model import ModelConfig, Predictor
-from synthtraj import shards as shards_mod
 from synthtraj.cli import cli
 from synthtraj.errors import ShardError
-from synthtraj.inspection import check_dir
-from synthtraj.outdir import OutputLock
-from synthtraj.shards import MANIFEST, ShardReader, ShardWriter
+from synthtraj.reports.inspection import check_dir
+from synthtraj.store import shards as shards_mod
+from synthtraj.store.outdir import OutputLock
+from synthtraj.store.shards import MANIFEST, ShardReader, ShardWriter
 
 _TMP = Path(tempfile.mkdtemp(prefix="bad-shards-"))
 (_TMP / "fp32.toml").write_text('[train]\nprecision = "fp32"\n')

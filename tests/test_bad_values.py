@@ -23,10 +23,11 @@ from test_datasets import track_rows, wiggly, write_csv, write_scenario
 from test_kitti import write_kitti_folder
 from test_predictor_data import make_shards
 
-from synthtraj import safety, tracks
-from synthtraj.chain import ChainConfig, MarkovChain
+from synthtraj import safety
 from synthtraj.cli import cli
 from synthtraj.errors import ChainError, DataError
+from synthtraj.generator.chain import ChainConfig, MarkovChain
+from synthtraj.sources import tracks
 
 ROOT = Path(__file__).resolve().parents[1]
 FIT = ["--clusters", "4"]
@@ -231,7 +232,7 @@ def test_kitti_file_with_huge_coordinates(tmp_path, point, value, needles):
 
 
 def test_fit_chain_never_writes_a_chain_its_readers_refuse(tmp_path, monkeypatch):
-    import synthtraj.chain as chain_mod
+    import synthtraj.generator.chain as chain_mod
 
     xy = [wiggly(80, k) for k in range(4)]
     chain = MarkovChain.fit(xy, ChainConfig(clusters=4))

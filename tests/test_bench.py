@@ -42,10 +42,10 @@ def test_generate_bench_interleaved_ratio_writes_the_runs_own_samples(tmp_path, 
     shard as the pipeline alone writes it (the same samples, in order), and the ratio is a finite positive."""
     import zstandard
 
-    from synthtraj.chain import default_chain
-    from synthtraj.engines import run_metadata
-    from synthtraj.samples import generate_samples
-    from synthtraj.shards import shard_name, write_shard
+    from synthtraj.generator.chain import default_chain
+    from synthtraj.generator.engines import run_metadata
+    from synthtraj.generator.samples import generate_samples
+    from synthtraj.store.shards import shard_name, write_shard
 
     bench = load_bench("generate.py", monkeypatch)
     chain = default_chain()

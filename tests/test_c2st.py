@@ -1,14 +1,14 @@
-"""Two-sample tests (synthtraj/c2st.py) and compare's map statistics along the path and memorisation guard."""
+"""Two-sample tests (synthtraj/reports/c2st.py) and compare's map statistics along the path and memorisation guard."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from synthtraj import c2st
-from synthtraj import compare as cmp
 from synthtraj.geometry import from_offsets
-from synthtraj.sample import Sample
+from synthtraj.reports import c2st
+from synthtraj.reports import compare as cmp
+from synthtraj.store.sample import Sample
 
 CFG = cmp.CompareConfig()
 

@@ -1,4 +1,4 @@
-"""Markov chain: fit, sampling, file format, default chain (synthtraj.chain)."""
+"""Markov chain: fit, sampling, file format, default chain (synthtraj.generator.chain)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import zipfile
 import numpy as np
 import pytest
 
-from synthtraj.chain import (
+from synthtraj.errors import ChainError
+from synthtraj.generator.chain import (
     DEFAULT_CHAIN_PATH,
     ChainConfig,
     MarkovChain,
@@ -16,7 +17,6 @@ from synthtraj.chain import (
     glitch_offsets,
     track_offsets,
 )
-from synthtraj.errors import ChainError
 from synthtraj.geometry import from_offsets, to_offsets
 
 PAPER = {"smooth": 1, "still": 0.0, "regime": 0, "sqrt_rho": False}  # raw offsets clustered as the paper does
@@ -378,7 +378,7 @@ def test_window_speeds_are_the_mean_steps_of_real_windows():
     """window_speeds: one value per window of WINDOW points (those of the tracker-noise model), the mean of
     the chain's step lengths over it: a track at 1 m/step gives 1, a standing one 0; the fitted chain carries
     them and edited values are refused."""
-    from synthtraj.chain import WINDOW, tracker_noise, window_speeds
+    from synthtraj.generator.chain import WINDOW, tracker_noise, window_speeds
 
     t = np.arange(70.0)
     tracks = [np.stack([np.zeros(70), t], axis=1), np.zeros((65, 2)),
@@ -410,7 +410,7 @@ def test_window_speeds_edited_are_refused(tmp_path):
 def test_default_chain_carries_the_tracker_noise_of_kitti_train():
     """The embedded chain's noise model: every KITTI train window, about half of them standing; moving windows
     a few centimetres off their smoothed path, sideways less than along."""
-    from synthtraj.chain import NOISE_STANDING
+    from synthtraj.generator.chain import NOISE_STANDING
 
     noise = default_chain().noise
     assert len(noise.starts) > 8000 and default_chain().meta["noise_windows"] == len(noise.starts)

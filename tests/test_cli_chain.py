@@ -11,9 +11,9 @@ import pytest
 from click.testing import CliRunner
 from test_kitti import write_kitti_folder
 
-from synthtraj import kitti
-from synthtraj.chain import MarkovChain
 from synthtraj.cli import cli
+from synthtraj.generator.chain import MarkovChain
+from synthtraj.sources import kitti
 
 
 def _wiggly(n: int, seed: int) -> list[list[float]]:

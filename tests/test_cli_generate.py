@@ -13,7 +13,7 @@ import pytest
 from click.testing import CliRunner
 
 from synthtraj.cli import cli
-from synthtraj.shards import MANIFEST, shard_name
+from synthtraj.store.shards import MANIFEST, shard_name
 
 FAST = ["--shard-size", "20", "--workers", "1"]
 
@@ -161,9 +161,9 @@ def test_bank_size_is_the_generators_and_recorded(tmp_path):
     walks."""
     import json
 
-    from synthtraj.chain import default_chain
-    from synthtraj.samples import GeneratorConfig, generate_sample
-    from synthtraj.shards import ShardReader
+    from synthtraj.generator.chain import default_chain
+    from synthtraj.generator.samples import GeneratorConfig, generate_sample
+    from synthtraj.store.shards import ShardReader
 
     out, plain = tmp_path / "big", tmp_path / "plain"
     toml = tmp_path / "bank.toml"
@@ -185,7 +185,7 @@ def test_print_config_then_config_redoes_the_run(tmp_path):
     config (and the manifest records it)."""
     import json
 
-    from synthtraj.samples import GeneratorConfig
+    from synthtraj.generator.samples import GeneratorConfig
     from synthtraj.settings import apply
 
     flags = ["--n", "4", "--seed", "7", "--branching", "3", "--lane-width", "5", "--no-shift", *FAST]

@@ -13,12 +13,12 @@ MAX_LINES = 60
 # Files other branches edit now (session 28), exempt from the size rule until they merge; the list shrinks as
 # they are split. Of them only chain.py (MarkovChain.fit) and samples.py (extra_futures) are over today.
 SIZE_EXEMPT = {
-    "synthtraj/samples.py",
-    "synthtraj/maps.py",
-    "synthtraj/mapfit.py",
-    "synthtraj/chain.py",
-    "synthtraj/compare.py",
-    "synthtraj/c2st.py",
+    "synthtraj/generator/samples.py",
+    "synthtraj/generator/maps.py",
+    "synthtraj/generator/mapfit.py",
+    "synthtraj/generator/chain.py",
+    "synthtraj/reports/compare.py",
+    "synthtraj/reports/c2st.py",
     "synthtraj/cli.py",
     "tests/test_noise.py",
     "tests/test_maps_fitted.py",
@@ -27,7 +27,7 @@ SIZE_EXEMPT = {
 }
 # Function-level imports that close a loop today: mapfit.fit_path_maps asks datasets.detect for the format
 # (datasets -> chain -> mapfit -> datasets). To go when mapfit.py is free to edit.
-LOOP_EXEMPT = {("synthtraj.mapfit", "synthtraj.datasets")}
+LOOP_EXEMPT = {("synthtraj.generator.mapfit", "synthtraj.datasets")}
 # Modules that build command lines: the only ones that may import the click types (synthtraj.options).
 CLI_MODULES = {"synthtraj.cli", "predictor.cli", "predictor.train", "predictor.evaluate",
                "predictor.experiments"}

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from synthtraj import compare as cmp
 from synthtraj.cli import cli
 from synthtraj.geometry import from_offsets, heading, to_offsets
-from synthtraj.sample import Sample
-from synthtraj.shards import ShardWriter
+from synthtraj.reports import compare as cmp
+from synthtraj.store.sample import Sample
+from synthtraj.store.shards import ShardWriter
 
 CFG = cmp.CompareConfig()
 

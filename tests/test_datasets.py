@@ -13,12 +13,13 @@ import pytest
 from click.testing import CliRunner
 
 import synthtraj
-from synthtraj import datasets, kitti, tracks
-from synthtraj.chain import MarkovChain
+from synthtraj import datasets
 from synthtraj.cli import cli
-from synthtraj.inspection import check_dir
-from synthtraj.samples import kitti_sample
-from synthtraj.shards import ShardReader
+from synthtraj.generator.chain import MarkovChain
+from synthtraj.generator.samples import kitti_sample
+from synthtraj.reports.inspection import check_dir
+from synthtraj.sources import kitti, tracks
+from synthtraj.store.shards import ShardReader
 
 HEADER = ["scene", "track_id", "t", "x", "y", "class"]
 

@@ -7,11 +7,11 @@ import cv2
 import numpy as np
 import pytest
 
-from synthtraj import drawing
-from synthtraj.drawing import LABEL_BGR, STRIP_BGR, TEXT_BGR, Axes, View, nice_ticks
 from synthtraj.geometry import MAP_SIZE
-from synthtraj.sample import Sample
-from synthtraj.shards import ShardWriter
+from synthtraj.reports import drawing
+from synthtraj.reports.drawing import LABEL_BGR, STRIP_BGR, TEXT_BGR, Axes, View, nice_ticks
+from synthtraj.store.sample import Sample
+from synthtraj.store.shards import ShardWriter
 
 ROAD = tuple(int(c) for c in LABEL_BGR[1])
 
@@ -122,7 +122,7 @@ def test_foxglove_image_and_frame(tmp_path):
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory
 
-    from synthtraj.foxglove import export
+    from synthtraj.reports.foxglove import export
 
     d = tmp_path / "ds"
     d.mkdir()
@@ -161,7 +161,7 @@ def test_nice_ticks_and_axes():
 
 
 def test_compare_panels_have_axes():
-    from synthtraj.compare import BY_NAME, _panel
+    from synthtraj.reports.compare import BY_NAME, _panel
 
     rng = np.random.default_rng(0)
     entry = {"w1": 1.0, "reference_w1": 0.5}
@@ -178,7 +178,7 @@ def test_compare_panels_have_axes():
 def test_kitti_vehicles_keep_to_minus_x(kitti_root):
     """The fact the orientation rests on: on KITTI's train drives (right-hand traffic) a moving vehicle's
     road reaches farther on its +x side, so +x is the driver's left and a top view shows +x on the left."""
-    from synthtraj.kitti import iter_windows
+    from synthtraj.sources.kitti import iter_windows
 
     plus, minus = [], []
     for w in iter_windows(kitti_root, "train", "clean"):

@@ -11,13 +11,13 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from synthtraj import engines
-from synthtraj.chain import default_chain
 from synthtraj.cli import cli
-from synthtraj.engines import generate_dataset
 from synthtraj.errors import SynthtrajError
-from synthtraj.samples import GeneratorConfig
-from synthtraj.shards import MANIFEST, PLAN
+from synthtraj.generator import engines
+from synthtraj.generator.chain import default_chain
+from synthtraj.generator.engines import generate_dataset
+from synthtraj.generator.samples import GeneratorConfig
+from synthtraj.store.shards import MANIFEST, PLAN
 
 N, SHARD = 80, 10  # 8 shards: enough that an interrupt leaves work to resume
 SEED = 11
@@ -118,10 +118,10 @@ def _dies_once(marker: str, shard_to_kill: int, after: int = 5):
     `shard_to_kill`, once per marker file: the shard's .tmp file is half written when it dies."""
 
     def task(args: tuple, shard: int) -> dict:
-        import synthtraj.engines
-        import synthtraj.shards
+        import synthtraj.generator.engines
+        import synthtraj.store.shards
 
-        real = synthtraj.shards.write_shard
+        real = synthtraj.store.shards.write_shard
 
         def dying(directory, k, samples, metadata):
             def feed():
@@ -133,11 +133,11 @@ def _dies_once(marker: str, shard_to_kill: int, after: int = 5):
 
             return real(directory, k, feed() if k == shard_to_kill else samples, metadata)
 
-        synthtraj.shards.write_shard = dying
+        synthtraj.store.shards.write_shard = dying
         try:
-            return synthtraj.engines.write_shard_task(args, shard)
+            return synthtraj.generator.engines.write_shard_task(args, shard)
         finally:
-            synthtraj.shards.write_shard = real
+            synthtraj.store.shards.write_shard = real
 
     return task
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from synthtraj.files import atomic_write, is_temp_of, temp_name, write_atomic
+from synthtraj.store.files import atomic_write, is_temp_of, temp_name, write_atomic
 
 
 def test_atomic_write_replaces_whole_file(tmp_path):

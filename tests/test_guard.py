@@ -8,10 +8,10 @@ import numpy as np
 from click.testing import CliRunner
 from test_c2st import moving, samples
 
-from synthtraj import c2st
-from synthtraj import compare as cmp
 from synthtraj.cli import cli
-from synthtraj.shards import ShardWriter
+from synthtraj.reports import c2st
+from synthtraj.reports import compare as cmp
+from synthtraj.store.shards import ShardWriter
 
 CFG = cmp.CompareConfig()
 

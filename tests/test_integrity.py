@@ -17,13 +17,13 @@ import pytest
 from mcap.reader import make_reader
 
 from predictor.data import ShardDataset
-from synthtraj.chain import default_chain
-from synthtraj.engines import generate_dataset
 from synthtraj.errors import ShardError, SynthtrajError
-from synthtraj.inspection import check_dir
-from synthtraj.outdir import JOURNAL, LOCK, PLAN, OutputLock
-from synthtraj.samples import GeneratorConfig
-from synthtraj.shards import MANIFEST, ShardReader, ShardWriter, shard_name
+from synthtraj.generator.chain import default_chain
+from synthtraj.generator.engines import generate_dataset
+from synthtraj.generator.samples import GeneratorConfig
+from synthtraj.reports.inspection import check_dir
+from synthtraj.store.outdir import JOURNAL, LOCK, PLAN, OutputLock
+from synthtraj.store.shards import MANIFEST, ShardReader, ShardWriter, shard_name
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from test_shards import make_sample
@@ -188,7 +188,7 @@ def test_foxglove_view_and_doctor(tmp_path):
 
     from mcap_protobuf.decoder import DecoderFactory
 
-    from synthtraj.foxglove import export
+    from synthtraj.reports.foxglove import export
 
     d = write_dir(tmp_path / "ds", 12, shard_size=10)
     view = tmp_path / "view.mcap"

@@ -1,4 +1,4 @@
-"""KITTI adapter (synthtraj.kitti): small synthetic MANTRA-format folders, and the real data when
+"""KITTI adapter (synthtraj.sources.kitti): small synthetic MANTRA-format folders, and the real data when
 present."""
 
 from __future__ import annotations
@@ -10,10 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
-from synthtraj import kitti
-from synthtraj.chain import ChainConfig, MarkovChain, default_chain
 from synthtraj.errors import KittiError
+from synthtraj.generator.chain import ChainConfig, MarkovChain, default_chain
 from synthtraj.geometry import from_canonical
+from synthtraj.sources import kitti
 
 MAP_SHAPE = (200, 240)  # rows (2y), cols (2x): a 120 m x 100 m world
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from synthtraj.maps import (
+from synthtraj.generator.maps import (
     ROAD,
     SIDEWALK,
     Holes,

@@ -1,4 +1,4 @@
-"""Fitted maps (synthtraj.mapfit): the fit recovers planted values, the generator shows what they say (reach,
+"""Fitted maps (synthtraj.generator.mapfit): the fit recovers planted values, the generator shows what they say (reach,
 holes away from the path), the chain file carries them, and the paper's preset keeps the paper's network."""
 
 from __future__ import annotations
@@ -10,12 +10,20 @@ import cv2
 import numpy as np
 import pytest
 
-from synthtraj.chain import MarkovChain, default_chain
 from synthtraj.errors import ChainError, SynthtrajError
+from synthtraj.generator.chain import MarkovChain, default_chain
+from synthtraj.generator.mapfit import (
+    HOLE_BANDS,
+    NO_MAPS,
+    MapStats,
+    fit_maps,
+    line_fields,
+    measure_window,
+    path_line,
+)
+from synthtraj.generator.maps import ROAD, SHIFT, SIDEWALK, draw, to_pixels
+from synthtraj.generator.samples import GeneratorConfig, build_samples
 from synthtraj.geometry import MAP_RES, MAP_SIZE
-from synthtraj.mapfit import HOLE_BANDS, NO_MAPS, MapStats, fit_maps, line_fields, measure_window, path_line
-from synthtraj.maps import ROAD, SHIFT, SIDEWALK, draw, to_pixels
-from synthtraj.samples import GeneratorConfig, build_samples
 
 SMALL = GeneratorConfig(bank_size=256, bank_steps=300)
 AX = (np.arange(MAP_SIZE) - MAP_SIZE / 2 + 0.5) * MAP_RES  # pixel centres, metres

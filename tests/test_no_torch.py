@@ -20,8 +20,8 @@ def _run_python(code: str) -> subprocess.CompletedProcess:
 
 
 def test_importing_synthtraj_never_imports_torch():
-    modules = sorted(f"synthtraj.{m.name}" for m in pkgutil.iter_modules(synthtraj.__path__))
-    assert "synthtraj.cli" in modules and "synthtraj.samples" in modules
+    modules = sorted(m.name for m in pkgutil.walk_packages(synthtraj.__path__, "synthtraj."))
+    assert "synthtraj.cli" in modules and "synthtraj.generator.samples" in modules
     code = (f"import sys; import {', '.join(modules)}; "
             "bad = sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.')); print(bad)")
     p = _run_python(code)

@@ -4,7 +4,8 @@ smooth path is what the fit recovers and what the generator lays back on a smoot
 import numpy as np
 import pytest
 
-from synthtraj.chain import (
+from synthtraj.errors import ChainError
+from synthtraj.generator.chain import (
     NOISE_BLOCKS,
     NOISE_FAST,
     NOISE_SMOOTH,
@@ -15,9 +16,8 @@ from synthtraj.chain import (
     held_headings,
     tracker_noise,
 )
-from synthtraj.errors import ChainError
+from synthtraj.generator.samples import tracker_noise as lay_noise
 from synthtraj.geometry import PAST_LEN
-from synthtraj.samples import tracker_noise as lay_noise
 
 SIGMA = {"slow": (0.03, 0.01), "fast": (0.08, 0.02)}  # planted (along, across) noise std, metres
 SPEED = {"slow": 0.2, "fast": 1.2}  # m/step of the straight smooth paths

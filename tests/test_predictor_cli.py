@@ -23,7 +23,7 @@ from predictor.checkpoint import save_checkpoint
 from predictor.data import BalancedBatchSampler, ShardDataset, trajectories
 from predictor.model import ModelConfig, Predictor, fit_anchors, fit_linear_prior, fit_mlp_prior
 from synthtraj.settings import to_toml
-from synthtraj.shards import ShardWriter
+from synthtraj.store.shards import ShardWriter
 
 _TMP = Path(tempfile.mkdtemp(prefix="predictor-cli-"))
 (_TMP / "fp32.toml").write_text('[train]\nprecision = "fp32"\n')

@@ -20,8 +20,8 @@ from predictor.data import (
 )
 from predictor.model import ModelConfig
 from synthtraj.errors import ShardError
-from synthtraj.sample import Sample
-from synthtraj.shards import ShardWriter
+from synthtraj.store.sample import Sample
+from synthtraj.store.shards import ShardWriter
 
 
 def toy_sample(i: int, rng: np.random.Generator, source: str, n_futures: int | None) -> Sample:

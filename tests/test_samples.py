@@ -8,14 +8,20 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from synthtraj.chain import default_chain
-from synthtraj.engines import generate_dataset
 from synthtraj.errors import SynthtrajError
-from synthtraj.files import temp_name
-from synthtraj.inspection import check_dir
-from synthtraj.maps import draw
-from synthtraj.samples import GeneratorConfig, build_sample, build_samples, convert_kitti, generate_sample
-from synthtraj.shards import MANIFEST, ShardReader, shard_name
+from synthtraj.generator.chain import default_chain
+from synthtraj.generator.engines import generate_dataset
+from synthtraj.generator.maps import draw
+from synthtraj.generator.samples import (
+    GeneratorConfig,
+    build_sample,
+    build_samples,
+    convert_kitti,
+    generate_sample,
+)
+from synthtraj.reports.inspection import check_dir
+from synthtraj.store.files import temp_name
+from synthtraj.store.shards import MANIFEST, ShardReader, shard_name
 
 SMALL = GeneratorConfig(bank_size=256, bank_steps=300)  # a small bank keeps the tests fast
 # metres the tracker noise may bring two futures' ends closer than min_future_sep, which holds on the smooth
@@ -171,8 +177,8 @@ def test_convert_test_split(tmp_path, kitti_root):
 def test_batch_equals_single(chain):
     """build_samples computes a batch with array operations; every sample equals the one built alone, and the
     shard writer's batched generator gives the same samples."""
-    from synthtraj.codec import encode
-    from synthtraj.samples import generate_samples
+    from synthtraj.generator.samples import generate_samples
+    from synthtraj.store.codec import encode
 
     batch = build_samples(SMALL, chain, 4, range(30, 70))
     for k in (0, 7, 23, 39):
@@ -298,7 +304,7 @@ def test_branching_one_is_a_road_without_intersections(chain):
 def test_paired_switches(chain, maps):
     """A switch changes only its own feature: every other draw of a sample stays the same, with fitted maps
     (the real window a map's reach is drawn from stays too) and with the paper's."""
-    from synthtraj.maps import ROAD
+    from synthtraj.generator.maps import ROAD
 
     cfg = replace(SMALL, maps=maps)
 
@@ -332,8 +338,8 @@ def test_paired_switches(chain, maps):
 def test_a_chain_without_noise_windows_is_refused(chain):
     """A chain fitted on no track of 60 points has neither tracker-noise windows nor window speeds: generate
     says so, naming match_speeds for the second."""
-    from synthtraj.chain import ChainConfig, MarkovChain
-    from synthtraj.samples import check_chain
+    from synthtraj.generator.chain import ChainConfig, MarkovChain
+    from synthtraj.generator.samples import check_chain
 
     rng = np.random.default_rng(0)
     short = MarkovChain.fit([np.cumsum(rng.normal(0.5, 0.1, (40, 2)), axis=0) for _ in range(20)],
@@ -347,7 +353,7 @@ def test_a_chain_without_noise_windows_is_refused(chain):
 def test_every_switch_keeps_the_other_draws():
     """Paired switches: turning a stage off (or on) leaves the words of every other stage, and of every other
     field of its own stage, as they were for every sample; a stage switched off draws nothing."""
-    from synthtraj.samples import stage_draws
+    from synthtraj.generator.samples import stage_draws
 
     base = stage_draws(SMALL, 3, list(range(50)))
     for switch in ("lidar_noise", "shift", "unreachable", "match_speeds", "pull_away"):
@@ -363,8 +369,8 @@ def test_smooth_motion_makes_speed_changes_last(chain):
     trend stays, 1.2 s swings go, headings across the +-pi wrap are averaged unwrapped); in generated samples
     the speed change of one second then goes on in the next (compare's speed_persistence, KITTI 0.78) where
     the spliced chain motion's undo themselves."""
-    from synthtraj.bank import smooth_motion
-    from synthtraj.compare import measure_tracks, share
+    from synthtraj.generator.bank import smooth_motion
+    from synthtraj.reports.compare import measure_tracks, share
 
     trend = np.linspace(0.5, 1.5, 200)[None]  # m/step: a steady acceleration
     wobble = 0.3 * np.sin(np.arange(200) * 2 * np.pi / 12)[None]  # 1.2 s speed swings
@@ -423,7 +429,7 @@ def test_standing_vehicles_get_futures_that_pull_away(chain):
 
 
 def test_distance_to_path_is_the_nearest_segment_distance():
-    from synthtraj.samples import _distance_to_path
+    from synthtraj.generator.samples import _distance_to_path
 
     rng = np.random.default_rng(3)
     path = np.cumsum(rng.normal(size=(4, 12, 2)), axis=1)  # (n, m, 2) metres

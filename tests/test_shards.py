@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from synthtraj.errors import ShardError
-from synthtraj.files import temp_name
-from synthtraj.inspection import check_dir, inspect_dir
-from synthtraj.sample import Sample
-from synthtraj.shards import MANIFEST, ShardReader, ShardWriter, shard_name
+from synthtraj.reports.inspection import check_dir, inspect_dir
+from synthtraj.store.files import temp_name
+from synthtraj.store.sample import Sample
+from synthtraj.store.shards import MANIFEST, ShardReader, ShardWriter, shard_name
 
 
 def make_sample(i: int, n_futures: int | None = None) -> Sample:
@@ -182,7 +182,7 @@ def test_fuzz_truncation_and_bit_flips(tmp_path):
 def test_fast_encode_matches_protobuf_runtime_and_decodes_back():
     """The hand-written wire format equals the protobuf runtime's deterministic bytes and decodes (from bytes
     or a view of them) to the sample written."""
-    from synthtraj.codec import _decode_upb, _encode_upb, decode, encode
+    from synthtraj.store.codec import _decode_upb, _encode_upb, decode, encode
 
     for i in range(12):
         s = make_sample(i)
@@ -206,7 +206,7 @@ def test_maps_pack_four_labels_a_byte_and_version_1_messages_still_read():
     """Schema 2 packs maps of labels 0..3 into 2 bits a pixel (a quarter of the bytes); a map with a label >=
     4 (or a pixel count not a multiple of 4) stays one byte a pixel; a version 1 message (no map_bits, one
     byte a pixel) decodes to the same sample; a map_bits this synthtraj does not know is a ShardError."""
-    from synthtraj.codec import SampleProto, decode, encode, pack_map, unpack_map
+    from synthtraj.store.codec import SampleProto, decode, encode, pack_map, unpack_map
 
     s = make_sample(4)
     s.map[0, :4] = [3, 0, 1, 2]  # every label at every position in a byte
@@ -246,7 +246,7 @@ def test_a_schema_1_set_still_reads_and_checks(tmp_path, monkeypatch):
     """Sets written before schema 2 (maps one byte a pixel, version 1 in the manifest and every channel) open,
     decode to the same samples and pass `inspect --check` (--resume refuses to add schema 2 shards to such a
     set: tests/test_integrity.py)."""
-    from synthtraj import codec, shards
+    from synthtraj.store import codec, shards
 
     monkeypatch.setattr(codec, "pack_map", lambda m: (m, 0))  # what synthtraj 0.5.0 and older wrote
     monkeypatch.setattr(shards, "SCHEMA_VERSION", 1)
@@ -261,7 +261,7 @@ def test_a_schema_1_set_still_reads_and_checks(tmp_path, monkeypatch):
         np.testing.assert_array_equal(r[i].futures, make_sample(i).futures)
     from mcap.reader import make_reader
 
-    from synthtraj.codec import SampleProto
+    from synthtraj.store.codec import SampleProto
 
     with open(d / shard_name(0), "rb") as f:
         msg = SampleProto.FromString(next(make_reader(f).iter_messages())[2].data)

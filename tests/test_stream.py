@@ -15,9 +15,9 @@ from predictor.cli import PredictorError
 from predictor.data import ShardDataset, collate
 from predictor.model import ModelConfig
 from predictor.stream import GeneratedSamples, SyntheticStream, run_seed
-from synthtraj.chain import default_chain
-from synthtraj.engines import generate_dataset
-from synthtraj.samples import GeneratorConfig
+from synthtraj.generator.chain import default_chain
+from synthtraj.generator.engines import generate_dataset
+from synthtraj.generator.samples import GeneratorConfig
 
 CFG = ModelConfig(width=8)
 

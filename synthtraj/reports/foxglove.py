@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from synthtraj.drawing import LABEL_BGR, render_sample, with_legend
 from synthtraj.errors import SynthtrajError
-from synthtraj.files import atomic_write
 from synthtraj.geometry import MAP_RES, MAP_SIZE
-from synthtraj.shards import ShardReader
+from synthtraj.reports.drawing import LABEL_BGR, render_sample, with_legend
+from synthtraj.store.files import atomic_write
+from synthtraj.store.shards import ShardReader
 
 FRAME, TOP = "canonical", "top_view"
 TOPICS = {"/tf": "foxglove.FrameTransform", "/map": "foxglove.Grid", "/image": "foxglove.RawImage",

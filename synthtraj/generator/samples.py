@@ -18,7 +18,7 @@ The recipe (paper, docs/design.md), one function per stage, called in this order
 5. `shift_offset`: the trajectory shifted across its road, biased to the driver's right (-x canonical, as
    measured on real KITTI samples): the map moves, the trajectory stays in the canonical frame.
 6. `rasterise`: roads and sidewalks planned as strokes and drawn (maps). With fitted maps (the default,
-   --maps fitted; the chain's map statistics, synthtraj.mapfit) each map then shows only what a real map
+   --maps fitted; the chain's map statistics, synthtraj.generator.mapfit) each map then shows only what a real map
    around a vehicle shows (`show_reach`): the vehicle's road as wide, its sidewalks as wide, and the map
    reaching as far behind, ahead and sideways of the path as in one real window drawn at random (stage
    "maps"), so side roads are stubs and the map fades with distance; the roads under the past and every
@@ -47,7 +47,8 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-from synthtraj.bank import (
+from synthtraj.errors import SynthtrajError
+from synthtraj.generator.bank import (
     GO_STILL,
     TURN_STEPS,
     WINDOW,
@@ -65,12 +66,9 @@ from synthtraj.bank import (
     unit,
     wrap,
 )
-from synthtraj.chain import NOISE_BLOCKS, MarkovChain, TrackerNoise, held_headings
-from synthtraj.errors import SynthtrajError
-from synthtraj.geometry import FUTURE_LEN, MAP_SIZE, PAST_LEN, canonical_angles
-from synthtraj.limits import MAX_BANK_SIZE
-from synthtraj.mapfit import line_fields, path_line
-from synthtraj.maps import (
+from synthtraj.generator.chain import NOISE_BLOCKS, MarkovChain, TrackerNoise, held_headings
+from synthtraj.generator.mapfit import line_fields, path_line
+from synthtraj.generator.maps import (
     HALF,
     SIDEWALK_LEVELS,
     TEXTURE,
@@ -86,8 +84,10 @@ from synthtraj.maps import (
     resample_rows,
     spare_holes,
 )
-from synthtraj.sample import Sample
+from synthtraj.geometry import FUTURE_LEN, MAP_SIZE, PAST_LEN, canonical_angles
+from synthtraj.limits import MAX_BANK_SIZE
 from synthtraj.settings import check, setting
+from synthtraj.store.sample import Sample
 
 __all__ = ["GeneratorConfig", "Sample", "build_sample", "build_samples", "generate_sample", "generate_samples",
            "iter_samples", "make_bank"]
@@ -102,7 +102,7 @@ class GeneratorConfig:
 
     maps: str = setting(
         "fitted", "fitted: maps like the real ones the chain was fitted with (its map statistics, "
-        "synthtraj.mapfit): the vehicle's road, sidewalks, side roads and the map's reach as in a real "
+        "synthtraj.generator.mapfit): the vehicle's road, sidewalks, side roads and the map's reach as in a real "
         "window, holes by distance from the path; paper: the paper's one- or two-lane roads across the whole "
         "map (also what a chain fitted without maps gives).", choices=("fitted", "paper"))
     lane_width: float = setting(6.0, "Metres per lane (paper: 6).", range="(0, 30]")
@@ -158,7 +158,7 @@ class GeneratorConfig:
     shift_std: float = setting(0.15, "Std of the lateral offset, share of the road width.", range="[0, 1]")
     bank_size: int = setting(
         1024, "Chain walks drawn once per run and process that every sample's motion is spliced from "
-        "(synthtraj.bank).", range=f"[16, {MAX_BANK_SIZE}]")
+        "(synthtraj.generator.bank).", range=f"[16, {MAX_BANK_SIZE}]")
     bank_steps: int = setting(400, "Steps per bank walk.", range="[200, 100000]")
     piece: int = setting(20, "Steps of each bank piece a vehicle's motion is spliced from.",
                          range=f"[{TURN_STEPS + 1}, {WINDOW}]")
@@ -777,7 +777,7 @@ def generate_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, lo:
 
 # ------------------------------------------------------------------------------------------------- KITTI
 def kitti_sample(index: int, window, split: str, protocol: str) -> Sample:
-    """A real KITTI window (synthtraj.kitti.Window) as a Sample with one future."""
+    """A real KITTI window (synthtraj.sources.kitti.Window) as a Sample with one future."""
     return Sample(
         index=index,
         source="kitti",
@@ -795,9 +795,10 @@ def convert_kitti(root: str | os.PathLike, out: str | os.PathLike, split: str = 
     """Write the real windows of a KITTI split (MANTRA format) into shards, one future each; returns the
     manifest (2907 test / 8613 train samples for the real data). With `val_drives`, split "train" leaves
     those train drives out and "val" writes them alone."""
-    from synthtraj import __version__, kitti
-    from synthtraj.outdir import OutputLock, prepare_output, remove_ours
-    from synthtraj.shards import ShardWriter
+    from synthtraj import __version__
+    from synthtraj.sources import kitti
+    from synthtraj.store.outdir import OutputLock, prepare_output, remove_ours
+    from synthtraj.store.shards import ShardWriter
 
     if shard_size < 1:
         raise SynthtrajError(f"--shard-size must be >= 1, got {shard_size}")

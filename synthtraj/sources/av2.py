@@ -1,7 +1,7 @@
 """Argoverse 2 motion-forecasting adapter: `scenario_<id>.parquet` + `log_map_archive_<id>.json` per scenario.
 
 Tracks: the parquet columns track_id, timestep, position_x, position_y (metres, city frame), object_type,
-object_category, observed, focal_track_id and city, at 10 Hz (read through `synthtraj.tracks`, so a
+object_category, observed, focal_track_id and city, at 10 Hz (read through `synthtraj.sources.tracks`, so a
 gap in a track's timesteps splits it). Windows are 20 past + 40 future points like KITTI's, every start of
 every track (stride 1); `focal_only` keeps one window per scenario, the focal track's, whose present is its
 last observed timestep (AV2's own prediction subject and time).
@@ -22,9 +22,9 @@ import numpy as np
 
 from synthtraj.errors import DataError
 from synthtraj.geometry import FUTURE_LEN, MAP_RES, MAP_SIZE, PAST_LEN, to_canonical
-from synthtraj.kitti import Track
 from synthtraj.safety import loads_json
-from synthtraj.tracks import TableConfig, read_columns, table_tracks
+from synthtraj.sources.kitti import Track
+from synthtraj.sources.tracks import TableConfig, read_columns, table_tracks
 
 VEHICLES = ("vehicle", "bus")  # --classes vehicles
 CROSSING = 3  # label of a pedestrian crossing with crossings="label"

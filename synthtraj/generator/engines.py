@@ -205,8 +205,8 @@ def _init_pool_worker(*args) -> None:
 
 def _write_one(shard: int) -> dict:
     """Generate and write one shard (a pool task); returns its manifest entry."""
-    from synthtraj.samples import generate_samples
-    from synthtraj.shards import write_shard
+    from synthtraj.generator.samples import generate_samples
+    from synthtraj.store.shards import write_shard
 
     w = _WORKER
     lo, hi = shard * w["shard_size"], min(w["n"], (shard + 1) * w["shard_size"])
@@ -269,8 +269,8 @@ def _check_size(n: int, shard_size: int, workers: int | None, seed: int) -> int:
 
 def _resume_check(metadata: dict):
     """The `prepare_output` check of --resume: the folder was written by a run with these options."""
-    from synthtraj.outdir import read_plan
-    from synthtraj.shards import MANIFEST, SCHEMA_VERSION, load_manifest, shard_metadata
+    from synthtraj.store.outdir import read_plan
+    from synthtraj.store.shards import MANIFEST, SCHEMA_VERSION, load_manifest, shard_metadata
 
     def check(d: Path) -> None:
         if not any(p.name != ".lock" for p in d.iterdir()):
@@ -298,8 +298,8 @@ def _resume_check(metadata: dict):
 def _finished(d: Path, n_shards: int) -> dict[int, dict]:
     """Shards of an interrupted (or complete) run that --resume keeps: those recorded in the journal (or the
     manifest) whose file on disk still has exactly the recorded size and sha256."""
-    from synthtraj.outdir import read_journal, read_plan
-    from synthtraj.shards import MANIFEST, kept_entry, load_manifest, shard_name
+    from synthtraj.store.outdir import read_journal, read_plan
+    from synthtraj.store.shards import MANIFEST, kept_entry, load_manifest, shard_name
 
     if read_plan(d) is not None:
         recorded = read_journal(d)
@@ -335,7 +335,7 @@ def _collect(d: Path, results: Iterator[dict], pool, entries: dict[int, dict],
              on_shard: Callable[[dict], None] | None) -> None:
     """Journal each finished shard's entry into `entries` (by shard number); on any failure, stop the tasks
     and the pool, and drop the plan if nothing finished. The temps of killed writers go in any case."""
-    from synthtraj.outdir import append_journal, finish_plan, remove_temps
+    from synthtraj.store.outdir import append_journal, finish_plan, remove_temps
 
     try:
         for e in results:
@@ -366,9 +366,9 @@ def generate_dataset(out: str | os.PathLike, n: int, config, chain, seed: int = 
     locked for the run: a second run on it fails at once. `on_shard(entry)` per shard done.
     `engine(args, shards)`, if given, runs `write_shard_task(args, k)` for each shard k elsewhere (Ray) and
     yields the manifest entries as they finish, instead of the local pool."""
-    from synthtraj.outdir import OutputLock, append_journal, finish_plan, prepare_output, write_plan
-    from synthtraj.samples import check_chain
-    from synthtraj.shards import MANIFEST, SCHEMA_VERSION, make_manifest, write_json_atomic
+    from synthtraj.generator.samples import check_chain
+    from synthtraj.store.outdir import OutputLock, append_journal, finish_plan, prepare_output, write_plan
+    from synthtraj.store.shards import MANIFEST, SCHEMA_VERSION, make_manifest, write_json_atomic
 
     n_shards = _check_size(n, shard_size, workers, seed)
     config.validate()

@@ -202,8 +202,8 @@ def fit_maps(windows: Iterable, source: str = "") -> MapStats | None:
 def fit_path_maps(path: str | os.PathLike, fmt: str, split: str) -> MapStats | None:
     """The map statistics of fit-chain's input: a KITTI folder's split (its maps/ next to kitti_dataset.json);
     None for inputs without maps (track tables, AV2: the generator then draws the paper's maps)."""
-    from synthtraj import kitti
     from synthtraj.datasets import detect
+    from synthtraj.sources import kitti
 
     if (detect(path) if fmt == "auto" else fmt) != "kitti":
         return None
@@ -214,7 +214,7 @@ def fit_path_maps(path: str | os.PathLike, fmt: str, split: str) -> MapStats | N
 
 def fit_kitti(root: str | os.PathLike, split: str, val_drives: tuple[int, ...] = ()) -> MapStats | None:
     """MapStats of a KITTI split's windows (clean protocol: every real past, its map rotated)."""
-    from synthtraj import kitti
+    from synthtraj.sources import kitti
 
     windows = kitti.iter_windows(root, split, "clean", with_maps=True, val_drives=val_drives)
     return fit_maps(windows, f"KITTI {split} maps")

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from synthtraj.chain import MarkovChain
+from synthtraj.generator.chain import MarkovChain
 
 BANK_KEY = (0xBA4C, 0x5EED)  # appended to the seed: the bank's random stream, never a sample's
 TANGENT = 3.0  # metres over which a road's end direction is measured

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from synthtraj.codec import check_sample
 from synthtraj.errors import ShardError
-from synthtraj.outdir import STATE_FILES, is_ours
-from synthtraj.shards import _READ_ERRORS, ShardReader, _OpenShard, load_manifest
+from synthtraj.store.codec import check_sample
+from synthtraj.store.outdir import STATE_FILES, is_ours
+from synthtraj.store.shards import _READ_ERRORS, ShardReader, _OpenShard, load_manifest
 
 
 def check_dir(path: str | os.PathLike) -> list[str]:

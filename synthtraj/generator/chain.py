@@ -31,12 +31,12 @@ from sklearn.cluster import KMeans
 
 from synthtraj import __version__
 from synthtraj.errors import ChainError, SynthtrajError
-from synthtraj.files import atomic_write
+from synthtraj.generator.mapfit import NO_MAPS, MapStats
 from synthtraj.geometry import FUTURE_LEN, PAST_LEN, from_offsets, wrap_degrees
 from synthtraj.limits import CLUSTERS, MAX_CLUSTERS, SEED32_MAX
-from synthtraj.mapfit import NO_MAPS, MapStats
 from synthtraj.safety import loads_json
 from synthtraj.settings import check, setting
+from synthtraj.store.files import atomic_write
 
 FORMAT_VERSION = 5  # the .npz layout written by MarkovChain.save (2: initial-state weights, 3: jitter,
 #   4: window speeds, 5: the tracker-noise model replaces the jitter bank)
@@ -49,7 +49,7 @@ HELD = 1e-3  # m/step: a smoothed step shorter than this has no direction of its
 WINDOW = PAST_LEN + FUTURE_LEN  # points of a sample; chain walks start where real windows of this length start
 NOISE_BLOCK = 20  # steps (2 s) per bootstrap block: KITTI's residual steps decorrelate within ~15 (|acf| < 0.1)
 NOISE_BLOCKS = -(-(WINDOW - 1) // NOISE_BLOCK)  # blocks that give a window's WINDOW - 1 steps (3)
-DEFAULT_CHAIN_PATH = Path(__file__).parent / "data" / "default_chain.npz"
+DEFAULT_CHAIN_PATH = Path(__file__).parents[1] / "data" / "default_chain.npz"
 
 
 @dataclass
@@ -349,7 +349,7 @@ class MarkovChain:
         self.meta = meta  # provenance: sources, counts, package version
         self.noise = noise  # what real tracks do around their smoothed path (tracker_noise)
         self.window_speeds = speeds  # (W,) float32 mean step length (m/step) of each real window (window_speeds)
-        # map statistics fitted from the real maps the tracks come with (synthtraj.mapfit); None: fitted without
+        # map statistics fitted from the real maps the tracks come with (synthtraj.generator.mapfit); None: fitted without
         # maps (a tracks table), the generator draws the paper's maps
         self.maps = maps
         self.sha256 = self._digest()

@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 
 from synthtraj.errors import SynthtrajError
-from synthtraj.files import write_atomic
 from synthtraj.geometry import MAP_RES, MAP_SIZE
+from synthtraj.store.files import write_atomic
 
 LABEL_BGR = np.array([[0, 0, 0], [128, 0, 128], [203, 192, 255]], np.uint8)  # background, road, sidewalk
 PAST_BGR = (0, 0, 255)  # red

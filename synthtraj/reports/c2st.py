@@ -15,7 +15,7 @@ every test, so that a generator is not tuned to one family's blind spots:
 The headline `accuracy` of a test is the higher of the two, `se` its binomial standard error over the rows
 tested (the precision of the count; the drive-to-drive scatter is larger, which the real halves' reference
 shows). Every fit of every test of a `breakdown` runs in one pool of `jobs` processes; everything is
-deterministic for a seed, whatever the number of processes. Features are built by `synthtraj.compare`
+deterministic for a seed, whatever the number of processes. Features are built by `synthtraj.reports.compare`
 (trajectory kinematics, map label shares); this module only turns feature matrices into accuracies.
 """
 

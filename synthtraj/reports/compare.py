@@ -63,7 +63,7 @@ Real KITTI samples have one future: the spread and other-road statistics are n/a
 - label shares by ring (report key `label_rings`): background, road and sidewalk pixels / pixels of each ring
   `label_rings` (0-5, 5-10, 10-20, 20-30, 30-45, 45-60, 60-90 m, 90+ m: the map's corners), pooled over maps.
 
-*two-sample tests* (report key `two_sample`; synthtraj/c2st.py): a classifier is trained to tell real samples
+*two-sample tests* (report key `two_sample`; synthtraj/reports/c2st.py): a classifier is trained to tell real samples
 from synthetic ones; its 5-fold balanced accuracy on equal counts (at most `c2st_samples` per side, drawn by
 `seed`) is 0.5 where it cannot tell them apart. Two families (gradient boosting, logistic regression on
 standardised features) judge each test; the higher is the headline. The same test between the two halves of
@@ -97,9 +97,9 @@ from dataclasses import asdict, dataclass, field
 import cv2
 import numpy as np
 
-from synthtraj.drawing import Axes, draw_axes, nice_ticks
 from synthtraj.errors import SynthtrajError
 from synthtraj.geometry import FPS, FUTURE_LEN, MAP_RES, MAP_SIZE, PAST_LEN, wrap_degrees
+from synthtraj.reports.drawing import Axes, draw_axes, nice_ticks
 
 REPORT_FORMAT = "synthtraj-compare"
 REPORT_VERSION = 1
@@ -121,7 +121,7 @@ class CompareConfig:
     futures: str = "each"  # motion over the past + "each" future, or + the "own" (first) future only
     seed: int = 0  # random halves when REAL carries no drive tag; the two-sample tests' draws and folds
     batch: int = 500  # samples measured at once (memory: about 0.2 MB per sample)
-    # two-sample tests (synthtraj/c2st.py), map statistics along the path, memorisation guard
+    # two-sample tests (synthtraj/reports/c2st.py), map statistics along the path, memorisation guard
     c2st_samples: int = 2000  # rows per side at most in a two-sample test (equal counts, drawn by `seed`)
     c2st_folds: int = 5  # cross-validation folds of a two-sample test
     c2st_least: int = 50  # rows per side below which a two-sample test is n/a
@@ -467,7 +467,7 @@ def concat(parts: list[Measures]) -> Measures:
 
 def check_set(path: str | os.PathLike) -> None:
     """SynthtrajError naming `path` unless it is a shard directory with samples (reads the manifest only)."""
-    from synthtraj.shards import load_manifest
+    from synthtraj.store.shards import load_manifest
 
     if load_manifest(path)["count"] == 0:
         raise SynthtrajError(f"{path}: the shard set holds no samples")
@@ -482,7 +482,7 @@ def measure_dir(path: str | os.PathLike, cfg: CompareConfig | None = None, worke
     """Read a shard directory in batches (the shard reader, every file checked against its manifest) and
     measure it, on `workers` processes (None: every core). SynthtrajError naming the directory when it is
     missing, not a shard set, corrupt or empty."""
-    from synthtraj.shards import ShardReader
+    from synthtraj.store.shards import ShardReader
 
     cfg = cfg or CompareConfig()
     check_set(path)
@@ -589,11 +589,11 @@ def map_groups(cfg: CompareConfig) -> dict[str, np.ndarray]:
 
 def two_sample_tests(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig, jobs: int = 1,
                      note: Callable[[str], None] | None = None) -> dict:
-    """The trajectory and the map C2ST (synthtraj/c2st.py) of real against synthetic, each with the reference
+    """The trajectory and the map C2ST (synthtraj/reports/c2st.py) of real against synthetic, each with the reference
     between the real halves (`first` (n,) bool), speed bins and feature groups; a real drive's samples stay in
     one cross-validation fold. The classifiers run on `jobs` processes (any number gives the same report);
     `note` gets a line as each kind's tests start."""
-    from synthtraj import c2st
+    from synthtraj.reports import c2st
 
     out = {}
     drives = np.unique(real.groups, return_inverse=True)[1] if real.n else np.zeros(0, np.int64)

@@ -30,8 +30,8 @@ import numpy as np
 
 from synthtraj.errors import DataError
 from synthtraj.geometry import FPS, MAP_RES, MAP_SIZE, rotation
-from synthtraj.kitti import Track
 from synthtraj.safety import loads_json
+from synthtraj.sources.kitti import Track
 
 ALIASES = {  # canonical column -> accepted names, first match wins
     "scene": ("scene", "scenario_id"),

@@ -5,7 +5,7 @@ A map is planned as strokes (polylines in pixels grouped by thickness and label)
 A road's sidewalk width changes from one stretch to the next (0..sidewalk_max), which gives irregular
 borders. LiDAR-like noise (`apply_holes`) turns road and sidewalk pixels to background as KITTI's LiDAR maps
 lose them: single pixels, most on the sidewalks that border the drivable area, and 1, 2 and 4 m cells, a
-little more far from the centre. Fitted maps (synthtraj.mapfit) cut a drawn map to a real map's reach around
+little more far from the centre. Fitted maps (synthtraj.generator.mapfit) cut a drawn map to a real map's reach around
 the path (`reach_mask`) and place the holes by distance from the path (`hole_profile`, `spare_holes`).
 
 Pixel convention (docs/design.md): canonical point (x, y) metres falls at row 180 + 2y, column 180 + 2x; a cv2
@@ -21,8 +21,8 @@ import cv2
 import numpy as np
 
 from synthtraj.errors import SynthtrajError
+from synthtraj.generator.mapfit import HOLE_BANDS
 from synthtraj.geometry import MAP_RES, MAP_SIZE
-from synthtraj.mapfit import HOLE_BANDS
 
 BACKGROUND, ROAD, SIDEWALK = 0, 1, 2
 SHIFT = 2  # cv2 fractional bits: points are drawn with 1/4 pixel precision

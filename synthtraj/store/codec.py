@@ -15,7 +15,7 @@ from google.protobuf.message import DecodeError
 
 from synthtraj.errors import ShardError
 from synthtraj.geometry import FUTURE_LEN, MAP_RES, MAP_SIZE, PAST_LEN
-from synthtraj.sample import Sample
+from synthtraj.store.sample import Sample
 
 SCHEMA_VERSION = 2  # what writers write; bump when the message layout changes
 READ_VERSIONS = (1, 2)  # what readers read; 1: the map one byte a pixel, always; 2 adds map_bits (field 10)

@@ -10,8 +10,8 @@ resumed run matches an uninterrupted one; each shard's sha256 is taken from the 
 Every zstd frame carries a content checksum, which any MCAP reader checks as it decompresses a chunk. By
 default the reader also checks each shard's size and sha256 against the manifest the first time a process
 opens it (`verify=False` skips the sha256), and raises ShardError naming the file on any mismatch or decode
-failure. The message codec is synthtraj.codec; the output folder rules (lock, plan)
-synthtraj.outdir.
+failure. The message codec is synthtraj.store.codec; the output folder rules (lock, plan)
+synthtraj.store.outdir.
 """
 
 from __future__ import annotations
@@ -34,7 +34,8 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Schema
 
 from synthtraj import __version__
-from synthtraj.codec import (
+from synthtraj.errors import ShardError
+from synthtraj.store.codec import (
     READ_VERSIONS,
     SCHEMA_DATA,
     SCHEMA_NAME,
@@ -44,11 +45,10 @@ from synthtraj.codec import (
     decode,
     encode_parts,
 )
-from synthtraj.errors import ShardError
-from synthtraj.files import atomic_write, write_atomic
-from synthtraj.mcap_writer import McapWriter
-from synthtraj.outdir import MANIFEST, PLAN, valid_entry
-from synthtraj.sample import Sample
+from synthtraj.store.files import atomic_write, write_atomic
+from synthtraj.store.mcap_writer import McapWriter
+from synthtraj.store.outdir import MANIFEST, PLAN, valid_entry
+from synthtraj.store.sample import Sample
 
 TOPIC = "/sample"
 FORMAT = "synthtraj-shards"

@@ -18,7 +18,7 @@ import os
 from pathlib import Path
 
 from synthtraj.errors import ShardError
-from synthtraj.files import TMP_SUFFIX, write_atomic
+from synthtraj.store.files import TMP_SUFFIX, write_atomic
 
 MANIFEST = "manifest.json"
 PLAN = ".plan.json"  # written first by `generate`, removed when the manifest is written
