@@ -255,7 +255,8 @@ class _Progress:
             click.echo("note: stderr could not be written; no progress was shown")
 
 
-GENERATE_PRESETS = {"paper": {"generator": __import__("synthtraj.generator.samples", fromlist=["PAPER"]).PAPER}}
+GENERATE_PRESETS = {
+    "paper": {"generator": __import__("synthtraj.generator.samples", fromlist=["PAPER"]).PAPER}}
 # the maps' preset and the paper's map parameters (two_lane_prob: --config), then its ablations
 _PAPER_MAP = ("maps", "lane_width", "sidewalk_max")
 
@@ -357,14 +358,16 @@ def convert(path: Path, output: Path, split: str | None, val_drives: str, protoc
 @click.argument("real", type=InputPath())
 @click.argument("synthetic", type=InputPath())
 @click.option("--png", type=OutputFile(),
-              help="Draw each statistic's two distributions overlaid (real blue, synthetic orange) into this PNG.")
+              help="Draw each statistic's two distributions overlaid (real blue, synthetic orange) into "
+                   "this PNG.")
 @click.option("--json", "json_path", type=OutputFile(),
-              help="Write the full report (every statistic, the reference split) as JSON. Written atomically.")
+              help="Write the full report (every statistic, the reference split) as JSON. Written "
+                   "atomically.")
 @click.option("--workers", default="auto", show_default=True,
               help="Processes that read and measure (auto = CPU cores); any number gives the same report.")
 @click.option("--futures", default="each", show_default=True, type=click.Choice(["each", "own"]),
-              help="Motion over the past + each future (a sample with F futures gives F trajectories), or + the "
-                   "vehicle's own (first) future only, one trajectory per sample as in real data.")
+              help="Motion over the past + each future (a sample with F futures gives F trajectories), or "
+                   "+ the vehicle's own (first) future only, one trajectory per sample as in real data.")
 @click.option("--held-out", type=InputPath(),
               help="Real shards the chain was not fitted on (e.g. convert --split val --val-drives 9,13,28 "
                    "beside a chain fitted without them): the memorisation guard compares synthetic and these "
@@ -374,8 +377,9 @@ def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | Non
     """Realism report of the SYNTHETIC shard directory against the REAL one.
 
     Per statistic (motion, maps, futures; definitions in synthtraj/reports/compare.py and the README): median
-    [p5, p95] of both sets and their Wasserstein-1 distance, or for shares the two values and their difference;
-    beside it the same distance between two halves of REAL (split by drive), what real data is to itself.
+    [p5, p95] of both sets and their Wasserstein-1 distance, or for shares the two values and their
+    difference; beside it the same distance between two halves of REAL (split by drive), what real data is to
+    itself.
     """
     from synthtraj.reports import compare as cmp
     from synthtraj.store.shards import write_json_atomic
@@ -385,8 +389,8 @@ def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | Non
     t0 = time.perf_counter()
     err = SafeStderr(sys.stderr)
     note = lambda line: click.echo(f"compare: {line} ({time.perf_counter() - t0:.0f} s)", file=err)
-    report, real_m, syn_m = cmp.compare(real, synthetic, cmp.CompareConfig(futures=futures), workers=n_workers,
-                                        held_out_dir=held_out, note=note)
+    report, real_m, syn_m = cmp.compare(real, synthetic, cmp.CompareConfig(futures=futures),
+                                        workers=n_workers, held_out_dir=held_out, note=note)
     dt = time.perf_counter() - t0
     ref = report["reference"]
     zeroed = report["real"]["zeroed"]

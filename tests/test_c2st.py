@@ -1,4 +1,5 @@
-"""Two-sample tests (synthtraj/reports/c2st.py) and compare's map statistics along the path and memorisation guard."""
+"""Two-sample tests (synthtraj/reports/c2st.py) and compare's map statistics along the path and memorisation
+guard."""
 
 from __future__ import annotations
 
@@ -38,7 +39,8 @@ def samples(xy: np.ndarray, maps: np.ndarray | None = None, videos: list[str] | 
 def test_same_distribution_near_half_shifted_copy_near_one():
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=(250, 6)), rng.normal(size=(250, 6))
-    same, shifted = c2st.accuracies(a, b, 5, 0), c2st.accuracies(a, a + 1.5, 5, 0)  # shift: 1.5 sd per feature
+    # shift: 1.5 sd per feature
+    same, shifted = c2st.accuracies(a, b, 5, 0), c2st.accuracies(a, a + 1.5, 5, 0)
     for family in c2st.FAMILIES:
         assert abs(same[family] - 0.5) < 0.1 and shifted[family] > 0.9, family
     assert c2st.accuracies(a, b, 5, 0, jobs=2) == same  # folds on two processes: the same

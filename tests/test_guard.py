@@ -56,7 +56,8 @@ def test_compare_cli_takes_a_held_out_set(tmp_path, monkeypatch):
                 s.source = "synthetic" if name == "syn" else "kitti"
                 w.write(s)
     run = CliRunner().invoke(cli, ["compare", str(tmp_path / "real"), str(tmp_path / "syn"), "--held-out",
-                                   str(tmp_path / "held"), "--json", str(tmp_path / "r.json"), "--workers", "1"])
+                                   str(tmp_path / "held"), "--json", str(tmp_path / "r.json"),
+                                   "--workers", "1"])
     assert run.exit_code == 0, run.output
     rep = json.loads((tmp_path / "r.json").read_text())
     assert rep["held_out"]["samples"] == 80 and rep["memorisation"]["design"] == "held-out set"

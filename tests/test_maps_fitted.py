@@ -1,5 +1,6 @@
-"""Fitted maps (synthtraj.generator.mapfit): the fit recovers planted values, the generator shows what they say (reach,
-holes away from the path), the chain file carries them, and the paper's preset keeps the paper's network."""
+"""Fitted maps (synthtraj.generator.mapfit): the fit recovers planted values, the generator shows what they
+say (reach, holes away from the path), the chain file carries them, and the paper's preset keeps the paper's
+network."""
 
 from __future__ import annotations
 
@@ -88,8 +89,8 @@ def test_generated_maps_keep_to_the_fitted_reach():
         # the sample's paths carry the tracker noise (the frame turns by its angle): 3 m of slack
         own_roads = np.zeros(shown.shape, np.uint8)  # within a road's half width and sidewalk (+ 3 m)
         px = int(2 * (10.0 / 2 + cfg.sidewalk_max + 3.0) / MAP_RES)
-        cv2.polylines(own_roads, [to_pixels(p.astype(np.float64)) for p in [s.past, *s.futures]], False, 1, px,
-                      cv2.LINE_8, SHIFT)
+        cv2.polylines(own_roads, [to_pixels(p.astype(np.float64)) for p in [s.past, *s.futures]], False, 1,
+                      px, cv2.LINE_8, SHIFT)
         outside = (dist > 12.0 + 3.0) & (own_roads == 0)
         far += int((shown & outside).sum())
         r = np.hypot(X, Y)

@@ -48,9 +48,10 @@ def _standing(n: int, rng) -> list[np.ndarray]:
 @pytest.fixture(scope="module")
 def toy():
     rng = np.random.default_rng(7)
-    tracks = {"slow": _moving(SPEED["slow"], SIGMA["slow"], 30, rng), "fast": _moving(SPEED["fast"], SIGMA["fast"], 30, rng),
-              "standing": _standing(30, rng)}
-    return tracks, tracker_noise([t for group in tracks.values() for t in group] + [np.zeros((WINDOW - 1, 2))])
+    tracks = {"slow": _moving(SPEED["slow"], SIGMA["slow"], 30, rng),
+              "fast": _moving(SPEED["fast"], SIGMA["fast"], 30, rng), "standing": _standing(30, rng)}
+    return tracks, tracker_noise([t for group in tracks.values() for t in group]
+                                 + [np.zeros((WINDOW - 1, 2))])
 
 
 def test_fit_recovers_the_planted_noise_per_regime(toy):
@@ -139,7 +140,8 @@ def test_replay_keeps_each_regimes_noise_and_copies_no_window(toy):
         step = np.diff(res, axis=1)  # (300, 59, 2)
         real = np.diff(noise.residuals(np.flatnonzero(regime == k)), axis=1)  # every stored window's steps
         if k:
-            np.testing.assert_allclose(step.reshape(-1, 2).std(axis=0), real.reshape(-1, 2).std(axis=0), rtol=0.1)
+            np.testing.assert_allclose(step.reshape(-1, 2).std(axis=0), real.reshape(-1, 2).std(axis=0),
+                                       rtol=0.1)
             np.testing.assert_allclose(res.reshape(-1, 2).std(axis=0), SIGMA["slow" if k == 1 else "fast"],
                                        rtol=0.15)
         else:  # still steps with rare jumps, as planted
@@ -148,13 +150,15 @@ def test_replay_keeps_each_regimes_noise_and_copies_no_window(toy):
         gap = np.minimum(_nearest(flat, real.reshape(len(real), -1)),
                          _nearest(flat, (real * [1.0, -1.0]).reshape(len(real), -1)))  # or its mirror
         copies = (gap < 1e-6).mean()
-        # moving: none; standing: only a sequence with at most one jump can be some window's (0.95^59 are still)
+        # moving: none; standing: only a sequence with at most one jump can be some window's (0.95^59 are
+        # still)
         assert copies == 0 if k else copies < 0.1, (k, copies)
 
 
 def test_chain_file_keeps_the_noise_model_and_refuses_old_files(toy, tmp_path):
     tracks, noise = toy
-    chain = MarkovChain.fit([t for group in tracks.values() for t in group], ChainConfig(clusters=10, n_init=1))
+    chain = MarkovChain.fit([t for group in tracks.values() for t in group],
+                            ChainConfig(clusters=10, n_init=1))
     assert chain.summary()["noise_windows"] == len(noise.starts)
     chain.save(tmp_path / "c.npz")
     back = MarkovChain.load(tmp_path / "c.npz")
@@ -163,7 +167,8 @@ def test_chain_file_keeps_the_noise_model_and_refuses_old_files(toy, tmp_path):
     assert back.sha256 == chain.sha256 and back.noise.window == NOISE_SMOOTH
     with np.load(tmp_path / "c.npz") as z:
         good = {k: z[k] for k in z.files}
-    for name, change, match in (("v4", {"version": np.int64(4)}, "version 4 holds no tracker-noise model; refit"),
+    for name, change, match in (("v4", {"version": np.int64(4)},
+                                 "version 4 holds no tracker-noise model; refit"),
                                 ("nan", {"noise_points": good["noise_points"] * np.nan}, "noise_points"),
                                 ("starts", {"noise_starts": good["noise_starts"] + len(good["noise_points"])},
                                  "noise_starts"),

@@ -2,13 +2,14 @@
 
 Each step of a track is a polar offset [rho m, theta deg] (`track_offsets`): rho the step's length, theta the
 change of heading, with headings taken from the track smoothed over `smooth` points and held where the vehicle
-is still (a stopped vehicle does not spin; its tracker jitter is smoothed away). K-means groups the offsets into
-C clusters, on (sqrt rho, theta, the speed averaged over `regime` points), so a state knows how fast the vehicle
-has been going for a few seconds; a state is the tuple of the last N cluster ids; transition probabilities are
-the counts of observed (N+1)-grams within each track, normalised per state. Sampling starts from the states at
-which real 6 s windows start, draws the next cluster from the row of the current state (backing off to shorter
-histories for states never left) and then an offset from that cluster's real members, so synthetic steps are
-real steps re-ordered. data/README.md gives the numbers behind each departure from the paper.
+is still (a stopped vehicle does not spin; its tracker jitter is smoothed away). K-means groups the offsets
+into C clusters, on (sqrt rho, theta, the speed averaged over `regime` points), so a state knows how fast the
+vehicle has been going for a few seconds; a state is the tuple of the last N cluster ids; transition
+probabilities are the counts of observed (N+1)-grams within each track, normalised per state. Sampling starts
+from the states at which real 6 s windows start, draws the next cluster from the row of the current state
+(backing off to shorter histories for states never left) and then an offset from that cluster's real members,
+so synthetic steps are real steps re-ordered. data/README.md gives the numbers behind each departure from the
+paper.
 """
 
 from __future__ import annotations
@@ -46,8 +47,10 @@ NOISE_STANDING, NOISE_FAST = 0.05, 0.5  # m/step (0.5 and 5 m/s): edges of the t
 NOISE_MAX_POINTS = 60_000  # most track points the noise model keeps (~1 MB in the file; KITTI train: 29k)
 NOISE_NEAREST = 32  # a sample's noise blocks come from this many real windows of closest speed in its regime
 HELD = 1e-3  # m/step: a smoothed step shorter than this has no direction of its own (held_headings)
-WINDOW = PAST_LEN + FUTURE_LEN  # points of a sample; chain walks start where real windows of this length start
-NOISE_BLOCK = 20  # steps (2 s) per bootstrap block: KITTI's residual steps decorrelate within ~15 (|acf| < 0.1)
+# points of a sample; chain walks start where real windows of this length start
+WINDOW = PAST_LEN + FUTURE_LEN
+# steps (2 s) per bootstrap block: KITTI's residual steps decorrelate within ~15 (|acf| < 0.1)
+NOISE_BLOCK = 20
 NOISE_BLOCKS = -(-(WINDOW - 1) // NOISE_BLOCK)  # blocks that give a window's WINDOW - 1 steps (3)
 DEFAULT_CHAIN_PATH = Path(__file__).parents[1] / "data" / "default_chain.npz"
 
@@ -125,7 +128,8 @@ def _encode(states: np.ndarray, c: int) -> np.ndarray:
 
 def _moving_average(a: np.ndarray, w: int, mode: str) -> np.ndarray:
     """Centred moving average of w points along axis 0 of a (T, ...), w cut to the largest odd <= T; the ends
-    are padded by np.pad `mode` ("reflect" with reflect_type odd extrapolates positions, "edge" holds speeds)."""
+    are padded by np.pad `mode` ("reflect" with reflect_type odd extrapolates
+    positions, "edge" holds speeds)."""
     w = min(w, len(a) - (1 - len(a) % 2))
     if w <= 1:
         return a
@@ -231,9 +235,9 @@ class TrackerNoise:
     def pick(self, speed: np.ndarray, u: np.ndarray) -> np.ndarray:
         """(n,) windows for smooth motions of mean speeds `speed` (n,) m/step: of the windows of the same
         regime (standing < NOISE_STANDING <= slow < NOISE_FAST <= fast), one of the NOISE_NEAREST of closest
-        speed, chosen by uniforms u (n,); any regime's where that regime has no window. A standing motion takes
-        any standing window: its smooth path is a point, whatever the chain's creep (the nearest ones would be
-        the real windows that jump least)."""
+        speed, chosen by uniforms u (n,); any regime's where that regime has no window. A standing motion
+        takes any standing window: its smooth path is a point, whatever the chain's creep (the nearest ones
+        would be the real windows that jump least)."""
         k = np.searchsorted([NOISE_STANDING, NOISE_FAST], speed, side="right")  # 0, 1, 2
         lo, hi = self.edges[k], self.edges[k + 1]
         empty = lo == hi
@@ -304,7 +308,8 @@ def tracker_noise(tracks: list[np.ndarray], seed: int = 0, window: int = NOISE_S
         z = np.zeros((0, 2), np.float32)
         return TrackerNoise(z, z.copy(), np.zeros(0, np.int32), np.zeros(0, np.float32), window)
     return TrackerNoise(np.concatenate(pts).astype(np.float32), np.concatenate(sm).astype(np.float32),
-                        np.concatenate(starts).astype(np.int32), np.concatenate(speed).astype(np.float32), window)
+                        np.concatenate(starts).astype(np.int32), np.concatenate(speed).astype(np.float32),
+                        window)
 
 
 def _features(off: np.ndarray, config: ChainConfig) -> np.ndarray:
@@ -323,7 +328,7 @@ def _draw(cdf: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 
 class MarkovChain:
-    """A fitted chain: centroids (C, 2) [rho m, theta deg], members per cluster, transitions of orders 1..N."""
+    """A fitted chain: centroids (C, 2) [rho m, theta deg], members per cluster, transitions of order 1..N."""
 
     def __init__(
         self,
@@ -345,12 +350,14 @@ class MarkovChain:
         self.member_start = member_start  # (C+1,) int64: cluster c owns members[start[c]:start[c+1]]
         self.tables = tables  # tables[k-1] holds the transitions of order k, k = 1..N
         self.unigram = unigram  # (C,) int64 cluster frequencies, the last back-off
-        self.initial = initial  # (S,) int64 weight of each order-N state as a walk's start (real window starts)
+        # (S,) int64 weight of each order-N state as a walk's start (real window starts)
+        self.initial = initial
         self.meta = meta  # provenance: sources, counts, package version
         self.noise = noise  # what real tracks do around their smoothed path (tracker_noise)
-        self.window_speeds = speeds  # (W,) float32 mean step length (m/step) of each real window (window_speeds)
-        # map statistics fitted from the real maps the tracks come with (synthtraj.generator.mapfit); None: fitted without
-        # maps (a tracks table), the generator draws the paper's maps
+        # (W,) float32 mean step length (m/step) of each real window (window_speeds)
+        self.window_speeds = speeds
+        # map statistics fitted from the real maps the tracks come with (synthtraj.generator.mapfit); None:
+        # fitted without maps (a tracks table), the generator draws the paper's maps
         self.maps = maps
         self.sha256 = self._digest()
 
@@ -370,8 +377,8 @@ class MarkovChain:
         provenance: dict[str, str] | None = None,
     ) -> MarkovChain:
         """Fit on tracks, each (T, 2) metres at 10 Hz. Tracks with fewer than 3 points give no offset and are
-        skipped. sources: {file name: sha256} and provenance (for example {"split": "train", "classes": "all"})
-        are recorded in the file. Raises ChainError on bad input."""
+        skipped. sources: {file name: sha256} and provenance (for example {"split": "train", "classes":
+        "all"}) are recorded in the file. Raises ChainError on bad input."""
         config = config or ChainConfig()
         config.validate()
         seqs, feats, glitches, n_skipped, n_still = [], [], [], 0, 0
@@ -403,7 +410,8 @@ class MarkovChain:
         labels = km.fit_predict(feat / np.where(scale > 0, scale, 1.0))
         c = config.clusters
         sizes = np.bincount(labels, minlength=c)
-        centers = np.stack([np.bincount(labels, offsets[:, j], minlength=c) for j in (0, 1)], 1) / sizes[:, None]
+        sums = np.stack([np.bincount(labels, offsets[:, j], minlength=c) for j in (0, 1)], 1)
+        centers = sums / sizes[:, None]
         # Relabel clusters by increasing centroid rho, then theta, so ids are stable and readable.
         order = np.lexsort((centers[:, 1], centers[:, 0]))
         rank = np.empty_like(order)
@@ -418,12 +426,14 @@ class MarkovChain:
         keep = ~glitch | ~np.isin(labels, labels[~glitch])
         by_cluster = np.argsort(labels[keep], kind="stable")
         members = offsets[keep][by_cluster].astype(np.float32)
-        member_start = np.concatenate([[0], np.cumsum(np.bincount(labels[keep], minlength=c))]).astype(np.int64)
+        member_start = np.concatenate([[0], np.cumsum(np.bincount(labels[keep], minlength=c))])
+        member_start = member_start.astype(np.int64)
         unigram = np.bincount(labels[~glitch], minlength=c).astype(np.int64)
 
         # Cluster sequences per track (split at glitches), then (k+1)-gram counts for every order k = 1..N.
         bounds = np.cumsum([0] + [len(s) for s in seqs])
-        label_seqs = [run for a, b in itertools.pairwise(bounds) for run in split_at(labels[a:b], glitch[a:b])]
+        label_seqs = [run for a, b in itertools.pairwise(bounds)
+                      for run in split_at(labels[a:b], glitch[a:b])]
         tables = []
         for k in range(1, config.order + 1):
             grams = [np.lib.stride_tricks.sliding_window_view(s, k + 1) for s in label_seqs if len(s) > k]
@@ -439,13 +449,14 @@ class MarkovChain:
         seen = [np.lib.stride_tricks.sliding_window_view(s, n) for s in label_seqs if len(s) >= n]
         seen = np.unique(_encode(np.concatenate(seen), c))
         dead_ends = int(len(seen) - np.isin(seen, tables[-1].codes).sum())
-        # Walks start where real windows start: the state of offsets s..s+N-1 for every window start s (a track
-        # of T points has T - WINDOW of them, as kitti.window_count; offset s is the window's second step);
-        # without any window, where states were left.
+        # Walks start where real windows start: the state of offsets s..s+N-1 for every window start s (a
+        # track of T points has T - WINDOW of them, as kitti.window_count; offset s is the window's second
+        # step); without any window, where states were left.
         starts = [np.lib.stride_tricks.sliding_window_view(q, n)[: max(len(q) + 2 - WINDOW, 0)]
                   for q in label_seqs if len(q) >= n]
         starts = np.concatenate(starts) if starts else np.zeros((0, n), dtype=np.int64)
-        initial = np.bincount(np.searchsorted(tables[-1].codes, _encode(starts, c)), minlength=len(tables[-1].codes))
+        initial = np.bincount(np.searchsorted(tables[-1].codes, _encode(starts, c)),
+                              minlength=len(tables[-1].codes))
         if initial.sum() == 0:
             initial = tables[-1].counts.sum(axis=1)
 
@@ -585,7 +596,8 @@ class MarkovChain:
             raise ChainError(f"{path}: folder {path.parent} does not exist")
         meta = dict(self.meta, sha256=self.sha256)
         buf = io.BytesIO()
-        np.savez_compressed(buf, version=np.int64(FORMAT_VERSION), meta=np.array(json.dumps(meta)), **self._arrays())
+        np.savez_compressed(buf, version=np.int64(FORMAT_VERSION), meta=np.array(json.dumps(meta)),
+                            **self._arrays())
         try:  # never write a chain that load (inspect, generate) refuses
             type(self)._read(io.BytesIO(buf.getvalue()), path)
         except ChainError as e:
@@ -596,8 +608,8 @@ class MarkovChain:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> MarkovChain:
-        """Read a file written by `save`. ChainError naming the file if missing, truncated, corrupt, edited (the
-        recorded sha256 is required and must match; every value is checked before it is used) or of an
+        """Read a file written by `save`. ChainError naming the file if missing, truncated, corrupt, edited
+        (the recorded sha256 is required and must match; every value is checked before it is used) or of an
         unknown version."""
         path = Path(path)
         if not path.is_file():
@@ -613,8 +625,8 @@ class MarkovChain:
                     raise ChainError(f"{path}: not a synthtraj chain file (no version)")
                 version = int(z["version"])
                 if version in (2, 3, 4):
-                    raise ChainError(f"{path}: chain file version {version} holds no tracker-noise model; refit "
-                                     "it with synthtraj fit-chain")
+                    raise ChainError(f"{path}: chain file version {version} holds no tracker-noise model; "
+                                     "refit it with synthtraj fit-chain")
                 if version not in READ_VERSIONS:
                     raise ChainError(f"{path}: chain file version {version}; this synthtraj reads versions "
                                      f"{', '.join(map(str, READ_VERSIONS))}")
@@ -637,11 +649,12 @@ class MarkovChain:
             except SynthtrajError as e:
                 raise ChainError(str(e)) from None
             chain = cls(config, centroids, members, member_start, tables, unigram, initial,
-                        {k: v for k, v in meta.items() if k != "sha256"}, _checked_noise(data), _checked_speeds(data),
-                        maps)
+                        {k: v for k, v in meta.items() if k != "sha256"}, _checked_noise(data),
+                        _checked_speeds(data), maps)
         except ChainError as e:
             msg = str(e)
-            raise ChainError(msg if msg.startswith(f"{path}:") else f"{path}: corrupt chain file ({msg})") from None
+            msg = msg if msg.startswith(f"{path}:") else f"{path}: corrupt chain file ({msg})"
+            raise ChainError(msg) from None
         except (OSError, ValueError, KeyError, IndexError, TypeError, EOFError, MemoryError, OverflowError,
                 RuntimeError, struct.error, zlib.error, zipfile.BadZipFile) as e:  # RuntimeError: zipfile's
             # "encrypted" flag and unknown compression methods (NotImplementedError), too deep JSON
@@ -662,7 +675,8 @@ class MarkovChain:
             "tracks_used": self.meta.get("tracks_used"),
             "offsets": self.meta.get("offsets"),
             "offsets_still": self.meta.get("offsets_still"),  # heading held, smoothed length
-            "glitch_steps": self.meta.get("glitch_steps"),  # clustered, never drawn (None: fitted before 0.8.0)
+            # clustered, never drawn (None: fitted before 0.8.0)
+            "glitch_steps": self.meta.get("glitch_steps"),
             "window_starts": self.meta.get("window_starts"),  # where walks start
             "clusters": self.config.clusters,
             "order": self.config.order,

@@ -74,15 +74,16 @@ class MapStats:
         """Read `to_arrays`'s keys back; None when the file has none (a chain fitted without maps)."""
         if "map_windows" not in data:
             return None
-        windows, holes = np.asarray(data["map_windows"], np.float32), np.asarray(data["map_holes"], np.float32)
-        return cls(windows, holes, source)
+        return cls(np.asarray(data["map_windows"], np.float32), np.asarray(data["map_holes"], np.float32),
+                   source)
 
     def summary(self) -> str:
         """One line: windows and the median width and reach."""
         med = np.median(self.windows, axis=0)
         source = f" ({self.source})" if self.source else ""
         return (f"{len(self.windows)} real windows{source}; median road width {med[0]:.1f} m, reach "
-                f"{med[1]:.0f} m behind, {med[2]:.0f} m ahead, {med[3]:.0f} m sideways, sidewalks {med[4]:.1f} m; "
+                f"{med[1]:.0f} m behind, {med[2]:.0f} m ahead, {med[3]:.0f} m sideways, "
+                f"sidewalks {med[4]:.1f} m; "
                 "hole shares by distance from the path " + " ".join(f"{h:.2f}" for h in self.holes))
 
 
@@ -107,10 +108,10 @@ def _unit(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
 
 def line_fields(line: np.ndarray, present: int, coarse: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """(distance, arc) (360, 360) float32 metres: each pixel's distance to the polyline `line` (k, 2)
-    canonical metres and the arc position (along the line, from point `present`; < 0 behind) of its nearest line point.
-    One cv2 distance transform with labels (a label per line cell, in row-major order) on a grid of FIELD_CELL
-    metres, repeated to the map's pixels (the reach it cuts is a statistic, not a border to the pixel); with
-    `coarse`, the (FIELD_SIZE, FIELD_SIZE) grids themselves."""
+    canonical metres and the arc position (along the line, from point `present`; < 0 behind) of its nearest
+    line point. One cv2 distance transform with labels (a label per line cell, in row-major order) on a grid
+    of FIELD_CELL metres, repeated to the map's pixels (the reach it cuts is a statistic, not a border to the
+    pixel); with `coarse`, the (FIELD_SIZE, FIELD_SIZE) grids themselves."""
     seg = np.diff(line, axis=0)
     arc = np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
     at = np.arange(0.0, arc[-1], LINE_STEP)

@@ -5,8 +5,9 @@ A map is planned as strokes (polylines in pixels grouped by thickness and label)
 A road's sidewalk width changes from one stretch to the next (0..sidewalk_max), which gives irregular
 borders. LiDAR-like noise (`apply_holes`) turns road and sidewalk pixels to background as KITTI's LiDAR maps
 lose them: single pixels, most on the sidewalks that border the drivable area, and 1, 2 and 4 m cells, a
-little more far from the centre. Fitted maps (synthtraj.generator.mapfit) cut a drawn map to a real map's reach around
-the path (`reach_mask`) and place the holes by distance from the path (`hole_profile`, `spare_holes`).
+little more far from the centre. Fitted maps (synthtraj.generator.mapfit) cut a drawn map to a real map's
+reach around the path (`reach_mask`) and place the holes by distance from the path (`hole_profile`,
+`spare_holes`).
 
 Pixel convention (docs/design.md): canonical point (x, y) metres falls at row 180 + 2y, column 180 + 2x; a cv2
 point is (column, row). Labels: 0 background, 1 road, 2 sidewalk.
@@ -50,7 +51,8 @@ def resample(polys: list[np.ndarray], spacing: float = SPACING, centre: np.ndarr
     `resample_rows`. Returns (R, K, 2) padded with each road's last point, and the counts (R,)."""
     size = max(len(p) for p in polys)
     rows = np.stack([np.concatenate([p, np.repeat(p[-1:], size - len(p), axis=0)]) for p in polys])
-    centres = None if centre is None else np.broadcast_to(np.asarray(centre, dtype=np.float64), (len(polys), 2))
+    centres = (None if centre is None
+               else np.broadcast_to(np.asarray(centre, dtype=np.float64), (len(polys), 2)))
     return resample_rows(rows, centres, spacing, radius)
 
 
@@ -85,7 +87,8 @@ def resample_rows(pts: np.ndarray, centre: np.ndarray | None = None, spacing: fl
     # a last column per row holds its last point. Only the counts (R,) points are computed, then padded
     kmax = int(counts.max())
     regular = counts - 1
-    before = np.clip(np.ceil((arc - start[:, None]) / spacing).astype(np.int64), 0, regular[:, None])  # (R, L)
+    before = np.ceil((arc - start[:, None]) / spacing).astype(np.int64)
+    before = np.clip(before, 0, regular[:, None])  # (R, L)
     per = np.empty((r, n), np.int64)
     np.subtract(before[:, 1:], before[:, :-1], out=per[:, :-1])
     per[:, -2] = regular - before[:, -2]  # anything left goes to the last segment
@@ -119,8 +122,9 @@ def plan_roads(roads: np.ndarray, counts: np.ndarray, widths: np.ndarray, sidewa
     return plan_maps(roads, counts, widths, np.zeros(len(roads), np.int64), levels, 1, sidewalk_max, piece)[0]
 
 
-def plan_maps(roads: np.ndarray, counts: np.ndarray, widths: np.ndarray, owner: np.ndarray, levels: np.ndarray,
-              n_maps: int, sidewalk_max: float | np.ndarray, piece: float) -> list[MapPlan]:
+def plan_maps(roads: np.ndarray, counts: np.ndarray, widths: np.ndarray, owner: np.ndarray,
+              levels: np.ndarray, n_maps: int, sidewalk_max: float | np.ndarray,
+              piece: float) -> list[MapPlan]:
     """Plan the roads of several maps at once: roads (R, K, 2) canonical metres, SPACING apart, padded after
     counts (R,); widths (R,) metres; owner (R,) the map of each road (0..n_maps-1); levels (R, P) sidewalk
     levels 0..SIDEWALK_LEVELS-1 of each road's stretches (stretch p uses column p mod P); sidewalk_max metres,
@@ -293,14 +297,16 @@ def spare_holes(pixels: np.ndarray, cells: np.ndarray, spare: np.ndarray, lut: n
     stays where the random byte `spare` (360, 360) uint8 is below lut[distance] x `scale` (this map's hole
     share relative to the mean map's); `dist` may be mapfit's coarse grid, repeated to the pixels."""
     idx = _to_map(np.minimum(dist * 4, len(lut) - 1).astype(np.uint8))
-    spare = _to_map(np.ascontiguousarray(spare[::HOLE_BLOCK, ::HOLE_BLOCK]))  # one byte per block: holes in clumps
+    # one byte per block: holes in clumps
+    spare = _to_map(np.ascontiguousarray(spare[::HOLE_BLOCK, ::HOLE_BLOCK]))
     table = np.minimum(np.rint(lut * scale), 255).astype(np.uint8) if scale != 1.0 else lut
     spared = (spare >= table[idx]).view(np.uint8) * np.uint8(255)
     return pixels | (spared & np.uint8(3)), cells | spared
 
 
 def _to_map(grid: np.ndarray) -> np.ndarray:
-    """A uint8 grid (k, k) repeated to the map's pixels (360, 360) (nearest neighbour); a map-sized one as it is."""
+    """A uint8 grid (k, k) repeated to the map's pixels (360, 360) (nearest neighbour);
+    a map-sized one as it is."""
     if grid.shape[0] == MAP_SIZE:
         return grid
     return cv2.resize(grid, (MAP_SIZE, MAP_SIZE), interpolation=cv2.INTER_NEAREST)
@@ -310,8 +316,9 @@ def reach_mask(canvas: np.ndarray, dist: np.ndarray, arc: np.ndarray, reach: np.
                paths: list[np.ndarray], radius: float) -> None:
     """Show only what a real map of the vehicle's surroundings shows (mapfit), in place: road and sidewalk
     pixels of canvas (360, 360) stay within reach[3] metres of the path line (`dist`) and between reach[1]
-    metres behind and reach[2] ahead along it (`arc`; both (360, 360) or mapfit's coarse grids), and within `radius` metres of the trajectories `paths`
-    (each (k, 2) canonical metres: the past and every future stay on their road)."""
+    metres behind and reach[2] ahead along it (`arc`; both (360, 360) or mapfit's coarse grids), and within
+    `radius` metres of the trajectories `paths` (each (k, 2) canonical metres: the past and every future stay
+    on their road)."""
     keep = _to_map(((dist <= reach[3]) & (arc >= -reach[1]) & (arc <= reach[2])).view(np.uint8))
     px = max(round(2 * radius / MAP_RES), 1)
     pts = [to_pixels(np.asarray(p, np.float64)) for p in paths]

@@ -18,11 +18,11 @@ The recipe (paper, docs/design.md), one function per stage, called in this order
 5. `shift_offset`: the trajectory shifted across its road, biased to the driver's right (-x canonical, as
    measured on real KITTI samples): the map moves, the trajectory stays in the canonical frame.
 6. `rasterise`: roads and sidewalks planned as strokes and drawn (maps). With fitted maps (the default,
-   --maps fitted; the chain's map statistics, synthtraj.generator.mapfit) each map then shows only what a real map
-   around a vehicle shows (`show_reach`): the vehicle's road as wide, its sidewalks as wide, and the map
+   --maps fitted; the chain's map statistics, synthtraj.generator.mapfit) each map then shows only what a real
+   map around a vehicle shows (`show_reach`): the vehicle's road as wide, its sidewalks as wide, and the map
    reaching as far behind, ahead and sideways of the path as in one real window drawn at random (stage
-   "maps"), so side roads are stubs and the map fades with distance; the roads under the past and every
-   future stay. --maps paper (or a chain fitted without maps): the paper's roads across the whole map.
+   "maps"), so side roads are stubs and the map fades with distance; the roads under the past and every future
+   stay. --maps paper (or a chain fitted without maps): the paper's roads across the whole map.
 7. `noise_windows`: holes like those of KITTI's LiDAR maps (maps.apply_holes), applied to each map as it is
    drawn; with fitted maps placed by distance from the path as in the real maps (few under the path).
 8. `tracker_noise`: a residual sequence of the vehicle's speed regime, bootstrapped from blocks of real
@@ -89,8 +89,8 @@ from synthtraj.limits import MAX_BANK_SIZE
 from synthtraj.settings import check, setting
 from synthtraj.store.sample import Sample
 
-__all__ = ["GeneratorConfig", "Sample", "build_sample", "build_samples", "generate_sample", "generate_samples",
-           "iter_samples", "make_bank"]
+__all__ = ["GeneratorConfig", "Sample", "build_sample", "build_samples", "generate_sample",
+           "generate_samples", "iter_samples", "make_bank"]
 
 
 @dataclass
@@ -102,9 +102,9 @@ class GeneratorConfig:
 
     maps: str = setting(
         "fitted", "fitted: maps like the real ones the chain was fitted with (its map statistics, "
-        "synthtraj.generator.mapfit): the vehicle's road, sidewalks, side roads and the map's reach as in a real "
-        "window, holes by distance from the path; paper: the paper's one- or two-lane roads across the whole "
-        "map (also what a chain fitted without maps gives).", choices=("fitted", "paper"))
+        "synthtraj.generator.mapfit): the vehicle's road, sidewalks, side roads and the map's reach as in a "
+        "real window, holes by distance from the path; paper: the paper's one- or two-lane roads across the "
+        "whole map (also what a chain fitted without maps gives).", choices=("fitted", "paper"))
     lane_width: float = setting(6.0, "Metres per lane (paper: 6).", range="(0, 30]")
     two_lane_prob: float = setting(0.3, "Share of roads with two lanes, double width (paper: 'some').",
                                    range="[0, 1]")
@@ -195,10 +195,11 @@ PAPER = {"fork_share": 0.0, "match_speeds": False, "pull_away": False, "maps": "
 # the settings `synthtraj generate` has a flag for (their errors name the flag; the others live in --config)
 GENERATE_FLAGS = ("maps", "lane_width", "sidewalk_max", "branching", "max_futures", "unreachable",
                   "lidar_noise", "shift")
-HOLE_HEADROOM = 2.5  # fitted maps' holes can reach this many times the mean real map's (capped at 0.9 a pixel)
+# fitted maps' holes can reach this many times the mean real map's (capped at 0.9 a pixel)
+HOLE_HEADROOM = 2.5
 SIDEWALK_FIT_MAX = 6.0  # m: widest sidewalk of fitted maps (the real ratio of sidewalk to road, at its p99)
-# 0.5.0-0.8.0's default futures, the chain's continuations only (mostly other speeds on the same road): with no
-# fork, lateral_accel changes nothing, so this alone gives 0.8.0's samples (and the paper's mechanism)
+# 0.5.0-0.8.0's default futures, the chain's continuations only (mostly other speeds on the same road): with
+# no fork, lateral_accel changes nothing, so this alone gives 0.8.0's samples (and the paper's mechanism)
 CONTINUATIONS = {"fork_share": 0.0}
 
 PRE = (10, 60)  # road steps before the past (uniform range)
@@ -212,7 +213,7 @@ LEVEL_COLUMNS = 96  # sidewalk stretches drawn per road (a longer road reuses th
 COARSE_CELL, COARSE_SIZE = 2.0, 100  # metres per cell and cells per side of the unreachable-road check
 MASK_STEP = 16  # chain steps per mask stroke: ~5 m at the bank's median 0.33 m/step, 32 m at 2 m/step
 QUANTUM = 1 << 16  # synthetic positions are rounded to 1/65536 m: float32 low bytes become zeros, and
-#   steps stay finer than KITTI's standing tracks' (0.15 mm at their p10; 1/1024 m made 1 mm steps exact zeros)
+# steps stay finer than KITTI's standing tracks' (0.15 mm at their p10; 1/1024 m made 1 mm steps exact zeros)
 
 
 # ------------------------------------------------------------------------------------------------- draws
@@ -274,7 +275,8 @@ def _direction(a: np.ndarray, b: np.ndarray, fallback: np.ndarray) -> np.ndarray
 def _with_ends(seg: np.ndarray, out_start: np.ndarray, out_end: np.ndarray, start, end) -> np.ndarray:
     """Polylines (n, k, 2) prolonged straight by EXTEND metres at the start and end where `start`, `end`
     (n,) are true (else the end point is repeated). Returns (n, k + 2, 2)."""
-    first = seg[:, 0] + EXTEND * out_start * np.broadcast_to(np.asarray(start, np.float64), (len(seg),))[:, None]
+    first = (seg[:, 0]
+             + EXTEND * out_start * np.broadcast_to(np.asarray(start, np.float64), (len(seg),))[:, None])
     last = seg[:, -1] + EXTEND * out_end * np.broadcast_to(np.asarray(end, np.float64), (len(seg),))[:, None]
     return np.concatenate([first[:, None], seg, last[:, None]], axis=1)
 
@@ -314,7 +316,8 @@ class Vehicle:
     motion_ids: np.ndarray  # (n, 59) int64 bank steps of the segment's 59 steps (see bank.splice)
 
 
-def vehicle_road(config: GeneratorConfig, bank: TrajectoryBank, d: dict, speeds: np.ndarray | None = None) -> Vehicle:
+def vehicle_road(config: GeneratorConfig, bank: TrajectoryBank, d: dict,
+                 speeds: np.ndarray | None = None) -> Vehicle:
     """Stage 1: the vehicle's motion (spliced from the bank: its own, shared with no other sample) and road.
     With `speeds` (real windows' mean speeds, m/step; --match-speeds), the motion starts where the bank's
     next 10 s average one of them, drawn uniformly: the samples' speeds follow the real windows'."""
@@ -404,7 +407,8 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
         a road the whole ROAD_STEPS (a prefix is computed alike)."""
         speed, heading = motion(bank, start[r], steps, h.ravel()[r])
         speed, heading = smooth_motion(speed, heading, bank.smooth)  # as the own motion
-        rate = np.minimum(config.lateral_accel / np.maximum(10 * speed, 0.1), np.radians(config.max_yaw_rate)) / 10
+        rate = np.minimum(config.lateral_accel / np.maximum(10 * speed, 0.1),
+                          np.radians(config.max_yaw_rate)) / 10
         return speed, heading, side[r, None] * np.minimum(np.cumsum(rate, axis=1), turn_to[:, None])
 
     t = np.arange(FUTURE_LEN)[None, None, :]
@@ -417,8 +421,10 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
                         pts[b_[..., None], np.arange(ne)[None, :, None], np.maximum(t + 1 - j[..., None], 0)])
 
     def separate(end: np.ndarray, others: np.ndarray, ok: np.ndarray) -> np.ndarray:
-        """(n,): end (n, 2) at least min_future_sep from the own future's end and the kept `others` (n, NE, 2)."""
-        prev = np.linalg.norm(end[:, None] - np.concatenate([vehicle.future[:, None, -1], others], axis=1), axis=-1)
+        """(n,): end (n, 2) at least min_future_sep from the own future's end and the
+        kept `others` (n, NE, 2)."""
+        prev = np.linalg.norm(end[:, None] - np.concatenate([vehicle.future[:, None, -1], others], axis=1),
+                              axis=-1)
         return np.where(ok, prev, np.inf).min(axis=1) >= config.min_future_sep
 
     speed, heading, ramp = steer(np.arange(n * ne), FUTURE_LEN - FORK_AHEAD[0], alpha)
@@ -488,7 +494,8 @@ def forks(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicle, count
 def unreachable_roads(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicle, roads: Roads,
                       d: dict) -> np.ndarray:
     """Stage 4: road fragments placed anywhere whose points stay off a coarse mask of the reachable roads
-    (grown by their sidewalks and a gap); 1..max_unreachable of them join the roads. Returns their count (n,)."""
+    (grown by their sidewalks and a gap); 1..max_unreachable of them join the roads.
+    Returns their count (n,)."""
     n = len(vehicle.span)
     nu = 3 * config.max_unreachable
     rows = np.arange(n)
@@ -502,8 +509,8 @@ def unreachable_roads(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Ve
                            np.full((n, 1), vehicle.polyline.shape[1] - 1)], axis=1)
     _draw_mask(taken, vehicle.polyline[rows[:, None], ends], rows, vehicle.width + grow)
     for pts, owner, width in zip(roads.points, roads.owner, roads.width):
-        _draw_mask(taken, pts[:, np.r_[0 : ROAD_STEPS + 1 : MASK_STEP, ROAD_STEPS + 1, ROAD_STEPS + 2]], owner,
-                   width + grow)
+        _draw_mask(taken, pts[:, np.r_[0 : ROAD_STEPS + 1 : MASK_STEP, ROAD_STEPS + 1, ROAD_STEPS + 2]],
+                   owner, width + grow)
     o = np.arange(n * nu) // nu
     at = -HALF + 2 * HALF * d["at"].reshape(n * nu, 2)
     speed = 0.5 + d["speed"].ravel()
@@ -511,7 +518,8 @@ def unreachable_roads(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Ve
     heading = np.pi * (2 * d["heading"].ravel() - 1)
     # the candidates: every fourth chain step (2-6 m apart at their 0.5-1.5 m/step: they cannot step over a
     # mask stroke, 15 m or wider) and the last one, each on the mask's 2 m grid; only the chosen are cut whole
-    probe = cut(bank, start[:, 0], start[:, 1], ROAD_STEPS, at, heading, np.r_[0 : ROAD_STEPS + 1 : 4, ROAD_STEPS])
+    probe = cut(bank, start[:, 0], start[:, 1], ROAD_STEPS, at, heading,
+                np.r_[0 : ROAD_STEPS + 1 : 4, ROAD_STEPS])
     cell = np.floor(probe[0] / COARSE_CELL + COARSE_SIZE / 2).astype(np.int64)
     ok = ((cell >= 0) & (cell < COARSE_SIZE)).all(axis=2)  # points on the grid
     cell = np.clip(cell, 0, COARSE_SIZE - 1)
@@ -526,7 +534,8 @@ def unreachable_roads(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Ve
 
 def shift_offset(config: GeneratorConfig, vehicle: Vehicle, d: dict) -> np.ndarray:
     """Stage 5: (n, 2) metres, the vehicle's offset from its road's centre line: across the road at the
-    present, a share N(shift_mean, shift_std) of the road width clipped to +-0.45, > 0 = the driver's right."""
+    present, a share N(shift_mean, shift_std) of the road width clipped to +-0.45,
+    > 0 = the driver's right."""
     un = d["normal"]  # Box-Muller: a standard normal from two uniforms
     normal = np.sqrt(-2 * np.log1p(-un[:, 0])) * np.cos(2 * np.pi * un[:, 1])
     dd = vehicle.width * np.clip(config.shift_mean + config.shift_std * normal, -0.45, 0.45)
@@ -541,9 +550,10 @@ def tracker_noise(noise: TrackerNoise, past: np.ndarray, futures: np.ndarray, ke
     d["offset"], d["mirror"] (n, NOISE_BLOCKS)) laid onto the smooth past + each kept future, (n, 20, 2) and
     (n, F, 40, 2) metres (`kept` (n, F); the own future, column 0, always is), along and across each path's
     direction. A standing sequence replaces the own path by its mean point, turned so that its past[-5] lies
-    behind past[-1] along the road; a future that pulls away from it goes on smooth from where it leaves.
-    Then past and futures are re-expressed in the frame of the noisy past (origin past[-1], past[-5] on -y),
-    as `convert` takes a real track's frame from its noisy points; the map is not moved. Futures not kept are returned as they came."""
+    behind past[-1] along the road; a future that pulls away from it goes on smooth from where it leaves. Then
+    past and futures are re-expressed in the frame of the noisy past (origin past[-1], past[-5] on -y), as
+    `convert` takes a real track's frame from its noisy points; the map is not moved. Futures not kept are
+    returned as they came."""
     r, f = np.nonzero(kept)  # row-major: each sample's own future first
     tracks = np.concatenate([past[r], futures[r, f]], axis=1)  # (m, 60, 2): past + one kept future
     own = tracks[f == 0]  # (n, 60, 2)
@@ -588,8 +598,8 @@ def rasterise(config: GeneratorConfig, vehicle: Vehicle, roads: Roads, offset: n
     oth_r, oth_n = resample_rows(others[:, ::2] - offset[owner[n:], None], np.zeros((len(others), 2)))
     kmax = max(main_r.shape[1], oth_r.shape[1])
     pts = np.concatenate([_pad_to(main_r, kmax), _pad_to(oth_r, kmax)])  # (R, K, 2)
-    return plan_maps(pts, np.concatenate([main_n, oth_n]), np.concatenate([vehicle.width, *roads.width]), owner,
-                     np.concatenate([vehicle.levels, *roads.levels]), n,
+    return plan_maps(pts, np.concatenate([main_n, oth_n]), np.concatenate([vehicle.width, *roads.width]),
+                     owner, np.concatenate([vehicle.levels, *roads.levels]), n,
                      config.sidewalk_max if sidewalk_max is None else sidewalk_max, config.sidewalk_piece)
 
 
@@ -614,7 +624,8 @@ def noise_windows(config: GeneratorConfig, seed: int, d: dict, shares: np.ndarra
         cells = masks[k, dy : dy + MAP_SIZE, dx : dx + MAP_SIZE]
         if lut is not None and dist is not None:
             scale = 1.0 if level is None else level[r]  # the lookup's largest share has the headroom
-            pixels, cells = spare_holes(pixels, cells, spare[y : y + MAP_SIZE, x : x + MAP_SIZE], lut, dist, scale)
+            pixels, cells = spare_holes(pixels, cells, spare[y : y + MAP_SIZE, x : x + MAP_SIZE], lut, dist,
+                                        scale)
         apply_holes(m, pixels, cells)
 
     return noise
@@ -679,7 +690,8 @@ def stage_draws(config: GeneratorConfig, seed: int, indices: list[int]) -> dict[
     joins = -(-SPAN_MAX // config.piece) - 1
     spec = {
         "road": ({"pre": 1, "post": 1, "lanes": 1, "first": 1, "joins": joins, "near": 1}, LEVEL_COLUMNS),
-        "futures": ({"want": 1, "j": ne, "side": 1, "angle": ne, "pick": ne, "lanes": ne, "kind": ne}, ne * LEVEL_COLUMNS),
+        "futures": ({"want": 1, "j": ne, "side": 1, "angle": ne, "pick": ne, "lanes": ne, "kind": ne},
+                    ne * LEVEL_COLUMNS),
         "forks": ({"branching": 1, "at": 4 * nb, "turn": nb, "sign": nb, "speed": nb, "pick": nb, "cross": nb,
                    "lanes": nb}, nb * LEVEL_COLUMNS),
     }
@@ -693,15 +705,16 @@ def stage_draws(config: GeneratorConfig, seed: int, indices: list[int]) -> dict[
     spec["tracker_noise"] = ({"window": NOISE_BLOCKS, "offset": NOISE_BLOCKS, "mirror": NOISE_BLOCKS}, 0)
     if config.maps == "fitted":
         spec["maps"] = ({"window": 1}, 0)
-    return {stage: _stream(seed, stage, indices, fields, n_bytes) for stage, (fields, n_bytes) in spec.items()}
+    return {stage: _stream(seed, stage, indices, fields, n_bytes)
+            for stage, (fields, n_bytes) in spec.items()}
 
 
 def check_chain(config: GeneratorConfig, chain: MarkovChain) -> None:
     """SynthtrajError unless `chain` holds what `config` draws from (the tracker-noise windows, the real
     window speeds of `match_speeds`): a chain fitted on no track of SEGMENT points holds neither."""
     if len(chain.noise.starts) == 0:
-        raise SynthtrajError(f"the chain has no tracker-noise windows (fitted on no track of {SEGMENT} points); "
-                             "refit it on longer tracks")
+        raise SynthtrajError(f"the chain has no tracker-noise windows (fitted on no track of {SEGMENT} "
+                             "points); refit it on longer tracks")
     if config.match_speeds and len(chain.window_speeds) == 0:
         raise SynthtrajError(f"match_speeds: the chain has no real window speeds (fitted on no track of "
                              f"{SEGMENT} points); set match_speeds = false in --config")
@@ -734,13 +747,15 @@ def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
     n_unreach = (unreachable_roads(config, bank, vehicle, roads, d["unreachable"]) if config.unreachable
                  else np.zeros(n, np.int64))
     offset = shift_offset(config, vehicle, d["shift"]) if config.shift else np.zeros((n, 2))
-    plans = rasterise(config, vehicle, roads, offset, None if reach is None else fitted_sidewalks(config, reach))
+    plans = rasterise(config, vehicle, roads, offset,
+                      None if reach is None else fitted_sidewalks(config, reach))
     shares = None if reach is None else chain.maps.holes.astype(np.float64)
     level = None if reach is None else reach[:, 5].tolist()
     noise = noise_windows(config, seed, d["noise"], shares, level) if config.lidar_noise else None
     past, futures = tracker_noise(chain.noise, vehicle.past, futures, kept, d["tracker_noise"])
     q_past, q_fut = _quantize(past), _quantize(futures)
-    tags = zip(branching.tolist(), n_unreach.tolist(), np.rint(vehicle.width / config.lane_width).astype(int).tolist())
+    lanes = np.rint(vehicle.width / config.lane_width).astype(int)
+    tags = zip(branching.tolist(), n_unreach.tolist(), lanes.tolist())
     for r, (index, (b, m, k)) in enumerate(zip(indices, tags)):
         canvas = draw(plans[r])
         dist = None if reach is None else show_reach(config, canvas, reach[r], past[r], futures[r][kept[r]])
@@ -750,13 +765,16 @@ def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
                       tags={"branches": str(b), "unreachable": str(m), "lanes": str(k)}), plans[r])
 
 
-def build_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, indices) -> list[tuple[Sample, MapPlan]]:
+def build_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
+                  indices) -> list[tuple[Sample, MapPlan]]:
     """Samples `indices` of run `seed` and the plans of their maps, as a list (see `iter_samples`)."""
     return list(iter_samples(config, chain, seed, indices))
 
 
-def build_sample(config: GeneratorConfig, chain: MarkovChain, seed: int, index: int) -> tuple[Sample, MapPlan]:
-    """Sample `index` of run `seed` and the plan (strokes) of its map; the sample's map is drawn and noised."""
+def build_sample(config: GeneratorConfig, chain: MarkovChain, seed: int,
+                 index: int) -> tuple[Sample, MapPlan]:
+    """Sample `index` of run `seed` and the plan (strokes) of its map; the sample's map is drawn and
+    noised."""
     return build_samples(config, chain, seed, [index])[0]
 
 
@@ -768,7 +786,8 @@ def generate_sample(config: GeneratorConfig, chain: MarkovChain, seed: int, inde
 BATCH = 100  # samples computed together by generate_samples
 
 
-def generate_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, lo: int, hi: int) -> Iterator[Sample]:
+def generate_samples(config: GeneratorConfig, chain: MarkovChain, seed: int, lo: int,
+                     hi: int) -> Iterator[Sample]:
     """Samples lo..hi-1 of run `seed`, computed BATCH at a time (the same samples as generate_sample)."""
     for start in range(lo, hi, BATCH):
         for sample, _ in iter_samples(config, chain, seed, range(start, min(hi, start + BATCH))):
@@ -789,9 +808,9 @@ def kitti_sample(index: int, window, split: str, protocol: str) -> Sample:
     )
 
 
-def convert_kitti(root: str | os.PathLike, out: str | os.PathLike, split: str = "test", protocol: str = "mantra",
-                  shard_size: int = 1000, overwrite: bool = False, on_shard: Callable[[dict], None] | None = None,
-                  val_drives: tuple[int, ...] = ()) -> dict:
+def convert_kitti(root: str | os.PathLike, out: str | os.PathLike, split: str = "test",
+                  protocol: str = "mantra", shard_size: int = 1000, overwrite: bool = False,
+                  on_shard: Callable[[dict], None] | None = None, val_drives: tuple[int, ...] = ()) -> dict:
     """Write the real windows of a KITTI split (MANTRA format) into shards, one future each; returns the
     manifest (2907 test / 8613 train samples for the real data). With `val_drives`, split "train" leaves
     those train drives out and "val" writes them alone."""

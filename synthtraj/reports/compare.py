@@ -10,10 +10,10 @@ difference between the two halves.
 
 Statistics (canonical frame, 10 Hz, metres; `CompareConfig` holds every threshold):
 
-*motion*, over each 6 s trajectory = the past (20 points) followed by one future (40 points), so a sample
-with F futures gives F trajectories (`futures="each"`, the default; `"own"`: only the first future, the
-vehicle's own, so a sample gives one trajectory as a real one does). Samples tagged `zeroed=true` (MANTRA's loader zeroed their past and
-future, `convert --protocol mantra`) give none: their trajectories are not measurements.
+*motion*, over each 6 s trajectory = the past (20 points) followed by one future (40 points), so a sample with
+F futures gives F trajectories (`futures="each"`, the default; `"own"`: only the first future, the vehicle's
+own, so a sample gives one trajectory as a real one does). Samples tagged `zeroed=true` (MANTRA's loader
+zeroed their past and future, `convert --protocol mantra`) give none: their trajectories are not measurements.
 - `speed` m/s: |p[t+1] - p[t]| * 10 over every step.
 - `acceleration` m/s²: difference of consecutive speeds * 10 over every step.
 - `yaw_rate` deg/s: wrapped heading change between consecutive steps * 10, where both steps are at least
@@ -50,9 +50,9 @@ future, `convert --protocol mantra`) give none: their trajectories are not measu
 - `futures`: futures per sample.
 - `endpoint_spread` m: the largest distance between two futures' end points, on samples with two or more.
 - `other_road` (share): extra futures (all but the first, the vehicle's own) that leave on another road: their
-  end point lies more than `other_road_m` (6 m, a lane) from the vehicle's own future, that is its 40-point path
-  prolonged straight for `prolong_m` (100 m) along its last second's heading (so a faster or slower copy of the
-  own future counts as the same road).
+  end point lies more than `other_road_m` (6 m, a lane) from the vehicle's own future, that is its 40-point
+  path prolonged straight for `prolong_m` (100 m) along its last second's heading (so a faster or slower copy
+  of the own future counts as the same road).
 Real KITTI samples have one future: the spread and other-road statistics are n/a there (null in JSON) and
 `futures` is 1 everywhere.
 
@@ -63,10 +63,10 @@ Real KITTI samples have one future: the spread and other-road statistics are n/a
 - label shares by ring (report key `label_rings`): background, road and sidewalk pixels / pixels of each ring
   `label_rings` (0-5, 5-10, 10-20, 20-30, 30-45, 45-60, 60-90 m, 90+ m: the map's corners), pooled over maps.
 
-*two-sample tests* (report key `two_sample`; synthtraj/reports/c2st.py): a classifier is trained to tell real samples
-from synthetic ones; its 5-fold balanced accuracy on equal counts (at most `c2st_samples` per side, drawn by
-`seed`) is 0.5 where it cannot tell them apart. Two families (gradient boosting, logistic regression on
-standardised features) judge each test; the higher is the headline. The same test between the two halves of
+*two-sample tests* (report key `two_sample`; synthtraj/reports/c2st.py): a classifier is trained to tell real
+samples from synthetic ones; its 5-fold balanced accuracy on equal counts (at most `c2st_samples` per side,
+drawn by `seed`) is 0.5 where it cannot tell them apart. Two families (gradient boosting, logistic regression
+on standardised features) judge each test; the higher is the headline. The same test between the two halves of
 REAL is its reference. Each test is also run per speed bin (mean speed over the 6 s: `speed_bins`; with its
 reference) and on each feature group alone. A real drive's samples stay in one cross-validation fold: its
 overlapping windows and its map are near copies of each other, which a classifier would otherwise recognise.
@@ -78,11 +78,11 @@ overlapping windows and its map are near copies of each other, which a classifie
 
 *memorisation guard* (report key `memorisation`): the median distance from each synthetic 6 s path to its
 nearest real path (root mean square of the 60 point distances, canonical frame), beside the same for real
-paths the generator never saw, per speed bin; `memorised` is true when synthetic's moving paths are the closer.
-With `--held-out DIR` (real samples the chain was not fitted on: `convert --split val --val-drives ...` beside
-a chain fitted without those drives) the index is REAL, the chain's training windows, and DIR the held-out
-set. Without it the index is the first real half and the held-out set the second; a chain fitted on all of
-REAL saw both, so this design is conservative (a faithful generator can come out closer).
+paths the generator never saw, per speed bin; `memorised` is true when synthetic's moving paths are the
+closer. With `--held-out DIR` (real samples the chain was not fitted on: `convert --split val --val-drives
+...` beside a chain fitted without those drives) the index is REAL, the chain's training windows, and DIR the
+held-out set. Without it the index is the first real half and the held-out set the second; a chain fitted on
+all of REAL saw both, so this design is conservative (a faithful generator can come out closer).
 """
 
 from __future__ import annotations
@@ -116,7 +116,7 @@ class CompareConfig:
     fast: float = 15.0  # m/s: pasts whose last second is at least this fast give fast_speed_change
     closing_px: int = 13  # px, kernel of the closing that makes the road area (6.5 m)
     bands: tuple[float, ...] = (0.0, 30.0, 60.0, 90.0)  # m from the present, hole-share bands
-    other_road_m: float = 6.0  # m, an extra future ending farther than this from the own path leaves on another
+    other_road_m: float = 6.0  # m, an extra future ending farther than this from the own path: another road
     prolong_m: float = 100.0  # m, the own future is prolonged straight this far
     futures: str = "each"  # motion over the past + "each" future, or + the "own" (first) future only
     seed: int = 0  # random halves when REAL carries no drive tag; the two-sample tests' draws and folds
@@ -220,11 +220,12 @@ def motion(tracks: np.ndarray, cfg: CompareConfig) -> dict[str, np.ndarray]:
     pairs = np.where(pair_ok[..., None], pairs, np.nan)
     chord = np.linalg.norm(c, axis=-1) / 1.0  # (T, 5) m/s; chord 0 is the past's last second, 4 the future's
     dv = np.diff(chord, axis=1)  # (T, 4) m/s per second
-    speed_pairs = np.where(pair_ok[..., None], np.stack([dv[:, :-1], dv[:, 1:]], axis=-1), np.nan)  # (T, 3, 2)
+    # (T, 3, 2)
+    speed_pairs = np.where(pair_ok[..., None], np.stack([dv[:, :-1], dv[:, 1:]], axis=-1), np.nan)
     keeps = np.where(chord[:, 0] >= cfg.fast, chord[:, 4] - chord[:, 0], np.nan)  # (T,)
     return {"speed": speed, "acceleration": accel, "yaw_rate": yaw, "net_turn": np.where(ok, turn, np.nan),
-            "stop_and_go": np.where(ok, stop_go, np.nan), "turn_persistence": pairs, "speed_persistence": speed_pairs,
-            "fast_speed_change": keeps}
+            "stop_and_go": np.where(ok, stop_go, np.nan), "turn_persistence": pairs,
+            "speed_persistence": speed_pairs, "fast_speed_change": keeps}
 
 
 def _band_index(cfg: CompareConfig) -> np.ndarray:
@@ -235,11 +236,12 @@ def _band_index(cfg: CompareConfig) -> np.ndarray:
     return np.where(dist < cfg.bands[-1], band, -1)
 
 
-def map_measures(maps: np.ndarray, cfg: CompareConfig) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+def map_measures(maps: np.ndarray,
+                 cfg: CompareConfig) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """maps (B, 360, 360) uint8 -> (per-sample values by name, hole sizes m² (H,), their sample rows (H,)).
 
-    Per-sample: road and sidewalk shares (B,), road width at the present (B,) m (NaN when the present is outside
-    the road area) and per band the (hole pixels, road-area pixels) counts (B, 2)."""
+    Per-sample: road and sidewalk shares (B,), road width at the present (B,) m (NaN when the present is
+    outside the road area) and per band the (hole pixels, road-area pixels) counts (B, 2)."""
     kernel = np.ones((cfg.closing_px, cfg.closing_px), np.uint8)
     band = _band_index(cfg)
     bands = [(band == k).view(np.uint8) * 255 for k in range(len(cfg.bands) - 1)]  # 0/255 masks
@@ -358,7 +360,8 @@ def on_road(maps: np.ndarray, paths: np.ndarray) -> np.ndarray:
 
 def future_measures(futures: list[np.ndarray], cfg: CompareConfig) -> dict[str, np.ndarray]:
     """futures: per sample (F, 40, 2) metres -> futures per sample (B,), end-point spread (B,) (NaN with one
-    future), and other-road flags of the extra futures (E,) with their sample rows (E,) under "other_road_row"."""
+    future), and other-road flags of the extra futures (E,) with their sample rows (E,) under
+    "other_road_row"."""
     count = np.array([len(f) for f in futures])
     ends = [f[:, -1].astype(np.float64) for f in futures]
     spread = np.array([np.linalg.norm(e[:, None] - e[None], axis=-1).max() if len(e) > 1 else np.nan
@@ -424,7 +427,8 @@ def measure_tracks(tracks: np.ndarray, groups: list[str], cfg: CompareConfig | N
     cfg = cfg or CompareConfig()
     m = Measures(groups=list(groups))
     rows = np.arange(len(tracks))
-    _put_motion(m, np.asarray(tracks, np.float64), rows, np.asarray(tracks, np.float64)[:, :PAST_LEN], rows, cfg)
+    paths = np.asarray(tracks, np.float64)
+    _put_motion(m, paths, rows, paths[:, :PAST_LEN], rows, cfg)
     return m
 
 
@@ -478,7 +482,8 @@ def _measure_range(args: tuple) -> Measures:
     return measure_samples([reader[i] for i in range(a, b)], cfg, a)
 
 
-def measure_dir(path: str | os.PathLike, cfg: CompareConfig | None = None, workers: int | None = 1) -> Measures:
+def measure_dir(path: str | os.PathLike, cfg: CompareConfig | None = None,
+                workers: int | None = 1) -> Measures:
     """Read a shard directory in batches (the shard reader, every file checked against its manifest) and
     measure it, on `workers` processes (None: every core). SynthtrajError naming the directory when it is
     missing, not a shard set, corrupt or empty."""
@@ -529,7 +534,8 @@ def share(name: str, v: np.ndarray) -> float | None:
 
 
 def summary(v: np.ndarray) -> dict | None:
-    """n, median, p5, p95 of a sorted distribution (linear interpolation, as np.percentile); None when empty."""
+    """n, median, p5, p95 of a sorted distribution (linear interpolation, as
+    np.percentile); None when empty."""
     if len(v) == 0:
         return None
     q = np.array([0.5, 0.05, 0.95]) * (len(v) - 1)
@@ -589,10 +595,10 @@ def map_groups(cfg: CompareConfig) -> dict[str, np.ndarray]:
 
 def two_sample_tests(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig, jobs: int = 1,
                      note: Callable[[str], None] | None = None) -> dict:
-    """The trajectory and the map C2ST (synthtraj/reports/c2st.py) of real against synthetic, each with the reference
-    between the real halves (`first` (n,) bool), speed bins and feature groups; a real drive's samples stay in
-    one cross-validation fold. The classifiers run on `jobs` processes (any number gives the same report);
-    `note` gets a line as each kind's tests start."""
+    """The trajectory and the map C2ST (synthtraj/reports/c2st.py) of real against synthetic, each with the
+    reference between the real halves (`first` (n,) bool), speed bins and feature groups; a real drive's
+    samples stay in one cross-validation fold. The classifiers run on `jobs` processes (any number gives the
+    same report); `note` gets a line as each kind's tests start."""
     from synthtraj.reports import c2st
 
     out = {}
@@ -684,23 +690,27 @@ def report(real: Measures, syn: Measures, cfg: CompareConfig, real_path: str = "
         ref = _distance(st, a, b)
         entry = {"name": st.name, "group": st.group, "unit": st.unit, "kind": st.kind, "title": st.title}
         if st.kind == "distribution":
-            entry |= {"real": summary(r), "synthetic": summary(s), "w1": _distance(st, r, s), "reference_w1": ref}
+            entry |= {"real": summary(r), "synthetic": summary(s), "w1": _distance(st, r, s),
+                      "reference_w1": ref}
         else:
-            entry |= {"real": share(st.name, r), "synthetic": share(st.name, s), "difference": _distance(st, r, s),
+            entry |= {"real": share(st.name, r), "synthetic": share(st.name, s),
+                      "difference": _distance(st, r, s),
                       "reference_difference": None if ref is None else abs(ref),
                       "n_real": len(r), "n_synthetic": len(s)}
         stats.append(entry)
+    held_entry = ({} if held is None
+                  else {"held_out": {"path": held_path, "samples": held.n, "zeroed": held.zeroed}})
+    paths = "path" in real.values and "path" in syn.values
     return {
         "format": REPORT_FORMAT,
         "version": REPORT_VERSION,
         "real": {"path": real_path, "samples": real.n, "zeroed": real.zeroed},
         "synthetic": {"path": syn_path, "samples": syn.n, "zeroed": syn.zeroed},
-    } | ({} if held is None else {"held_out": {"path": held_path, "samples": held.n, "zeroed": held.zeroed}}) | {
+    } | held_entry | {
         "reference": {"split": how, "samples": [ha.n, hb.n], "drives": drives},
         "config": asdict(cfg),
         "statistics": stats,
-    } | (_path_reports(real, syn, first, cfg, workers, held, note) if "path" in real.values and "path" in syn.values
-         else {})
+    } | (_path_reports(real, syn, first, cfg, workers, held, note) if paths else {})
 
 
 def _path_reports(real: Measures, syn: Measures, first: np.ndarray, cfg: CompareConfig, jobs: int,
@@ -710,8 +720,8 @@ def _path_reports(real: Measures, syn: Measures, first: np.ndarray, cfg: Compare
     tests = two_sample_tests(real, syn, first, cfg, jobs, note)
     note("memorisation guard")
     return {"two_sample": tests, "label_rings": label_rings(real, syn, first, cfg),
-            "memorisation": memorisation(real, syn, first, cfg, held if held is not None and "path" in held.values
-                                         else None)}
+            "memorisation": memorisation(real, syn, first, cfg,
+                                         held if held is not None and "path" in held.values else None)}
 
 
 def compare(real_dir: str | os.PathLike, synthetic_dir: str | os.PathLike, cfg: CompareConfig | None = None,
@@ -762,8 +772,8 @@ def times_reference(distance: float | None, reference: float | None) -> str:
 def table(rep: dict) -> str:
     """Markdown table of a report: one row per statistic; W1 (or the difference of shares, synthetic - real)
     beside the real-vs-real reference, and their ratio."""
-    head = ("| statistic | unit | real: median [p5, p95] or value | synthetic | W1 or difference | real halves "
-            "| x real halves |")
+    head = ("| statistic | unit | real: median [p5, p95] or value | synthetic | W1 or difference "
+            "| real halves | x real halves |")
     lines = [head, "|---|---|---|---|---|---|---|"]
     for e in rep["statistics"]:
         u = e["unit"]
@@ -772,7 +782,8 @@ def table(rep: dict) -> str:
             cells = [fmt_summary(e["real"], u), fmt_summary(e["synthetic"], u), fmt(d, u), fmt(ref, u)]
         else:
             d, ref = e["difference"], e["reference_difference"]
-            cells = [fmt(e["real"], u), fmt(e["synthetic"], u), "n/a" if d is None else f"{d:+.3f}", fmt(ref, u)]
+            cells = [fmt(e["real"], u), fmt(e["synthetic"], u), "n/a" if d is None else f"{d:+.3f}",
+                     fmt(ref, u)]
         lines.append(f"| {e['title']} | {u} | " + " | ".join([*cells, times_reference(d, ref)]) + " |")
     if "two_sample" in rep:
         lines += ["", two_sample_table(rep["two_sample"]), "", rings_table(rep["label_rings"]), "",
@@ -830,8 +841,10 @@ def guard_line(guard: dict) -> str:
                False: "ok, synthetic is not closer than held-out real"}[guard["memorised"]]
     halves = guard.get("design", "real halves") == "real halves"
     index, other = (("the first real half", "the second half") if halves else ("REAL", "the held-out set"))
-    bins = ", ".join(f"{b} {fmt(a, 'm')} / {fmt(c, 'm')}" for b, a, c in zip(guard["bins"], s["bins"], h["bins"]))
-    note = " (conservative: the chain may have seen both halves; --held-out gives the sound test)" if halves else ""
+    bins = ", ".join(f"{b} {fmt(a, 'm')} / {fmt(c, 'm')}"
+                     for b, a, c in zip(guard["bins"], s["bins"], h["bins"]))
+    note = (" (conservative: the chain may have seen both halves; --held-out gives the sound test)" if halves
+            else "")
     return (f"memorisation guard{note}: median distance to the nearest of {guard['index']} paths of {index} "
             f"(RMS over 60 points, m), synthetic / {other}: moving paths {fmt(s['median_moving'], 'm')} / "
             f"{fmt(h['median_moving'], 'm')}, all paths {fmt(s['median'], 'm')} / {fmt(h['median'], 'm')}; "
@@ -849,8 +862,8 @@ def _tick(v: float) -> str:
 def _panel(st: Statistic, entry: dict, real: np.ndarray, syn: np.ndarray, w: int = 320, h: int = 230
            ) -> np.ndarray:
     """One panel (h, w, 3) uint8 with axes: the two distributions' histograms (share of values per bin, 50
-    bins over the pooled p1..p99) overlaid, or two bars for a share; the title carries W1 or the difference and
-    the reference."""
+    bins over the pooled p1..p99) overlaid, or two bars for a share; the title carries W1 or the difference
+    and the reference."""
     img = np.full((h, w, 3), 255, np.uint8)
     box = (46, 48, w - 12, h - 36)  # left, top, right, bottom of the plot area
     if st.kind == "distribution":
@@ -921,8 +934,8 @@ def render_png(rep: dict, real: Measures, syn: Measures, cols: int = 4) -> np.nd
     head = np.full((28, grid.shape[1], 3), 255, np.uint8)
     cv2.putText(head, f"real {rep['real']['path']}", (10, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, REAL_BGR, 1,
                 cv2.LINE_AA)
-    cv2.putText(head, f"synthetic {rep['synthetic']['path']}", (grid.shape[1] // 2, 19), cv2.FONT_HERSHEY_SIMPLEX,
-                0.5, SYN_BGR, 1, cv2.LINE_AA)
+    cv2.putText(head, f"synthetic {rep['synthetic']['path']}", (grid.shape[1] // 2, 19),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.5, SYN_BGR, 1, cv2.LINE_AA)
     return np.concatenate([head, grid, two_sample_png(rep, grid.shape[1])])
 
 
