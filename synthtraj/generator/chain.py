@@ -327,6 +327,102 @@ def _draw(cdf: np.ndarray, u: np.ndarray) -> np.ndarray:
     return np.minimum((cdf <= u[:, None]).sum(axis=1), cdf.shape[1] - 1)
 
 
+def _track_offsets_all(tracks: list[np.ndarray], config: ChainConfig):
+    """MarkovChain.fit's first step: per usable track its offsets (T-1, 2), K-means features and glitch flags,
+    with the count of tracks skipped as too short and of offsets whose heading was held."""
+    seqs, feats, glitches, n_skipped, n_still = [], [], [], 0, 0
+    for i, xy in enumerate(tracks):
+        xy = np.asarray(xy, dtype=np.float64)
+        if xy.ndim != 2 or xy.shape[1] != 2:
+            raise ChainError(f"track {i}: expected shape (T, 2), got {xy.shape}")
+        if not np.isfinite(xy).all():
+            raise ChainError(f"track {i} holds NaN or inf")
+        if len(xy) < 3:
+            n_skipped += 1
+            continue
+        off, still = track_offsets(xy, config.smooth, config.still)
+        n_still += int(still.sum())
+        seqs.append(off)
+        feats.append(_features(off, config))
+        glitches.append(glitch_offsets(xy, config.max_jump))
+    if not seqs:
+        raise ChainError("no offsets to fit: every track is shorter than 3 points")
+    return seqs, feats, glitches, n_skipped, n_still
+
+
+def _cluster(offsets: np.ndarray, feat: np.ndarray, config: ChainConfig):
+    """K-means on the features feat (M, F): (labels (M,), centroids (C, 2), the fitted KMeans), the clusters
+    relabelled by increasing centroid rho, then theta, so ids are stable and readable."""
+    n_distinct = len(np.unique(feat, axis=0))
+    if config.clusters > n_distinct:
+        raise ChainError(
+            f"--clusters {config.clusters} is larger than the {n_distinct} distinct offsets available"
+        )
+    km = KMeans(n_clusters=config.clusters, n_init=config.n_init, random_state=config.seed)
+    scale = feat.std(axis=0) if config.standardize else np.ones(feat.shape[1])
+    labels = km.fit_predict(feat / np.where(scale > 0, scale, 1.0))
+    c = config.clusters
+    sizes = np.bincount(labels, minlength=c)
+    sums = np.stack([np.bincount(labels, offsets[:, j], minlength=c) for j in (0, 1)], 1)
+    centers = sums / sizes[:, None]
+    order = np.lexsort((centers[:, 1], centers[:, 0]))
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    labels = rank[labels]
+    centroids = centers[order].astype(np.float64)  # (C, 2) mean member [rho m, theta deg]
+    return labels, centroids, km
+
+
+def _members(offsets: np.ndarray, labels: np.ndarray, glitch: np.ndarray, c: int):
+    """(members (K, 2) float32 sorted by cluster, member_start (C + 1,), unigram (C,)).
+
+    Glitch steps are clustered (the clusters stay those of every real step) but never drawn: they are no
+    cluster's members (but of a cluster that only they fill, which no count leads to), no unigram count, and
+    the tracks are split at them, so no transition runs through one."""
+    keep = ~glitch | ~np.isin(labels, labels[~glitch])
+    by_cluster = np.argsort(labels[keep], kind="stable")
+    members = offsets[keep][by_cluster].astype(np.float32)
+    member_start = np.concatenate([[0], np.cumsum(np.bincount(labels[keep], minlength=c))])
+    member_start = member_start.astype(np.int64)
+    unigram = np.bincount(labels[~glitch], minlength=c).astype(np.int64)
+    return members, member_start, unigram
+
+
+def _ngram_tables(label_seqs: list[np.ndarray], c: int, order: int) -> list[_Table]:
+    """The (k+1)-gram counts of the cluster sequences for every order k = 1..order."""
+    tables = []
+    for k in range(1, order + 1):
+        grams = [np.lib.stride_tricks.sliding_window_view(s, k + 1) for s in label_seqs if len(s) > k]
+        grams = np.concatenate(grams) if grams else np.zeros((0, k + 1), dtype=np.int64)
+        codes, inverse = np.unique(_encode(grams[:, :k], c), return_inverse=True)
+        counts = np.zeros((len(codes), c), dtype=np.int64)
+        np.add.at(counts, (inverse.ravel(), grams[:, k]), 1)
+        states = np.stack([(codes // c ** (k - 1 - j)) % c for j in range(k)], axis=1)
+        tables.append(_Table(states.astype(np.int64), counts))
+    if len(tables[-1].codes) == 0:
+        raise ChainError(f"--order {order}: no track has more than {order} usable offsets")
+    return tables
+
+
+def _walk_starts(label_seqs: list[np.ndarray], tables: list[_Table], c: int, n: int):
+    """(window starts (S, n), initial weight of each order-n state (S,), dead-end states seen but never left).
+
+    Walks start where real windows start: the state of offsets s..s+N-1 for every window start s (a track of
+    T points has T - WINDOW of them, as kitti.window_count; offset s is the window's second step); without
+    any window, where states were left."""
+    seen = [np.lib.stride_tricks.sliding_window_view(s, n) for s in label_seqs if len(s) >= n]
+    seen = np.unique(_encode(np.concatenate(seen), c))
+    dead_ends = int(len(seen) - np.isin(seen, tables[-1].codes).sum())
+    starts = [np.lib.stride_tricks.sliding_window_view(q, n)[: max(len(q) + 2 - WINDOW, 0)]
+              for q in label_seqs if len(q) >= n]
+    starts = np.concatenate(starts) if starts else np.zeros((0, n), dtype=np.int64)
+    initial = np.bincount(np.searchsorted(tables[-1].codes, _encode(starts, c)),
+                          minlength=len(tables[-1].codes))
+    if initial.sum() == 0:
+        initial = tables[-1].counts.sum(axis=1)
+    return starts, initial, dead_ends
+
+
 class MarkovChain:
     """A fitted chain: centroids (C, 2) [rho m, theta deg], members per cluster, transitions of order 1..N."""
 
@@ -381,84 +477,18 @@ class MarkovChain:
         "all"}) are recorded in the file. Raises ChainError on bad input."""
         config = config or ChainConfig()
         config.validate()
-        seqs, feats, glitches, n_skipped, n_still = [], [], [], 0, 0
-        for i, xy in enumerate(tracks):
-            xy = np.asarray(xy, dtype=np.float64)
-            if xy.ndim != 2 or xy.shape[1] != 2:
-                raise ChainError(f"track {i}: expected shape (T, 2), got {xy.shape}")
-            if not np.isfinite(xy).all():
-                raise ChainError(f"track {i} holds NaN or inf")
-            if len(xy) < 3:
-                n_skipped += 1
-                continue
-            off, still = track_offsets(xy, config.smooth, config.still)
-            n_still += int(still.sum())
-            seqs.append(off)
-            feats.append(_features(off, config))
-            glitches.append(glitch_offsets(xy, config.max_jump))
-        if not seqs:
-            raise ChainError("no offsets to fit: every track is shorter than 3 points")
+        seqs, feats, glitches, n_skipped, n_still = _track_offsets_all(tracks, config)
         offsets = np.concatenate(seqs)  # (M, 2) [rho m, theta deg]
-        feat = np.concatenate(feats)  # (M, F) K-means coordinates
-        n_distinct = len(np.unique(feat, axis=0))
-        if config.clusters > n_distinct:
-            raise ChainError(
-                f"--clusters {config.clusters} is larger than the {n_distinct} distinct offsets available"
-            )
-        km = KMeans(n_clusters=config.clusters, n_init=config.n_init, random_state=config.seed)
-        scale = feat.std(axis=0) if config.standardize else np.ones(feat.shape[1])
-        labels = km.fit_predict(feat / np.where(scale > 0, scale, 1.0))
+        labels, centroids, km = _cluster(offsets, np.concatenate(feats), config)
         c = config.clusters
-        sizes = np.bincount(labels, minlength=c)
-        sums = np.stack([np.bincount(labels, offsets[:, j], minlength=c) for j in (0, 1)], 1)
-        centers = sums / sizes[:, None]
-        # Relabel clusters by increasing centroid rho, then theta, so ids are stable and readable.
-        order = np.lexsort((centers[:, 1], centers[:, 0]))
-        rank = np.empty_like(order)
-        rank[order] = np.arange(len(order))
-        labels = rank[labels]
-        centroids = centers[order].astype(np.float64)  # (C, 2) mean member [rho m, theta deg]
-
-        # Glitch steps are clustered (the clusters stay those of every real step) but never drawn: they are
-        # no cluster's members (but of a cluster that only they fill, which no count leads to), no unigram
-        # count, and the tracks are split at them, so no transition runs through one.
         glitch = np.concatenate(glitches)  # (M,) bool
-        keep = ~glitch | ~np.isin(labels, labels[~glitch])
-        by_cluster = np.argsort(labels[keep], kind="stable")
-        members = offsets[keep][by_cluster].astype(np.float32)
-        member_start = np.concatenate([[0], np.cumsum(np.bincount(labels[keep], minlength=c))])
-        member_start = member_start.astype(np.int64)
-        unigram = np.bincount(labels[~glitch], minlength=c).astype(np.int64)
-
+        members, member_start, unigram = _members(offsets, labels, glitch, c)
         # Cluster sequences per track (split at glitches), then (k+1)-gram counts for every order k = 1..N.
         bounds = np.cumsum([0] + [len(s) for s in seqs])
         label_seqs = [run for a, b in itertools.pairwise(bounds)
                       for run in split_at(labels[a:b], glitch[a:b])]
-        tables = []
-        for k in range(1, config.order + 1):
-            grams = [np.lib.stride_tricks.sliding_window_view(s, k + 1) for s in label_seqs if len(s) > k]
-            grams = np.concatenate(grams) if grams else np.zeros((0, k + 1), dtype=np.int64)
-            codes, inverse = np.unique(_encode(grams[:, :k], c), return_inverse=True)
-            counts = np.zeros((len(codes), c), dtype=np.int64)
-            np.add.at(counts, (inverse.ravel(), grams[:, k]), 1)
-            states = np.stack([(codes // c ** (k - 1 - j)) % c for j in range(k)], axis=1)
-            tables.append(_Table(states.astype(np.int64), counts))
-        if len(tables[-1].codes) == 0:
-            raise ChainError(f"--order {config.order}: no track has more than {config.order} usable offsets")
-        n = config.order
-        seen = [np.lib.stride_tricks.sliding_window_view(s, n) for s in label_seqs if len(s) >= n]
-        seen = np.unique(_encode(np.concatenate(seen), c))
-        dead_ends = int(len(seen) - np.isin(seen, tables[-1].codes).sum())
-        # Walks start where real windows start: the state of offsets s..s+N-1 for every window start s (a
-        # track of T points has T - WINDOW of them, as kitti.window_count; offset s is the window's second
-        # step); without any window, where states were left.
-        starts = [np.lib.stride_tricks.sliding_window_view(q, n)[: max(len(q) + 2 - WINDOW, 0)]
-                  for q in label_seqs if len(q) >= n]
-        starts = np.concatenate(starts) if starts else np.zeros((0, n), dtype=np.int64)
-        initial = np.bincount(np.searchsorted(tables[-1].codes, _encode(starts, c)),
-                              minlength=len(tables[-1].codes))
-        if initial.sum() == 0:
-            initial = tables[-1].counts.sum(axis=1)
+        tables = _ngram_tables(label_seqs, c, config.order)
+        starts, initial, dead_ends = _walk_starts(label_seqs, tables, c, config.order)
 
         meta = {
             "format_version": FORMAT_VERSION,

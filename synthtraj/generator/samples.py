@@ -40,6 +40,7 @@ same samples for any number of workers, and an interrupted run can resume.
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
@@ -384,22 +385,13 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
     if ne == 0:
         return futures, kept
     b_ = np.arange(n)[:, None]
-    j = FORK_AHEAD[0] + _floor_int(d["j"], FORK_AHEAD[1] - FORK_AHEAD[0] + 1)  # (n, NE) future steps before
-    q = vehicle.present[:, None] + j  # road point of each fork
-    v, h = vehicle.speed[b_, q - 1], vehicle.heading[b_, q - 1]
-    turn = wrap(h - vehicle.heading[b_, q - 1 - TURN_STEPS])
-    start = pick(bank, v.ravel(), turn.ravel(), d["pick"].ravel(), join_tol(v.ravel()))
-    if config.pull_away:  # a vehicle that stood through its past up to the try's point may go instead
-        steps = vehicle.present[:, None] - PAST_LEN + 1 + np.arange(PAST_LEN - 1 + FORK_AHEAD[1])  # (n, 33)
-        fastest = np.maximum.accumulate(vehicle.speed[b_, steps], axis=1)  # (n, 33) m/step so far
-        standing = fastest[b_, PAST_LEN - 2 + j] < GO_STILL  # (n, NE): up to step q - 1
-        start = pull_away(bank, start, standing.ravel(), v.ravel(), d["pick"].ravel())
+    j, h, start = _try_starts(config, bank, vehicle, d)
     # steer onto the fork: the heading ramps to +-alpha at a bounded lateral acceleration and yaw rate;
     # a continuation (alpha 0) keeps the chain's own headings
     fork = d["kind"] < config.fork_share  # (n, NE)
     alpha = (np.radians(config.turn_min + (config.turn_max - config.turn_min) * d["angle"]) * fork).ravel()
     side = (np.where(d["side"][:, :1] < 0.5, -1.0, 1.0) * (-1.0) ** np.arange(ne)).ravel()  # alternate sides
-    at = vehicle.road[b_, q].reshape(-1, 2)
+    at = vehicle.road[b_, vehicle.present[:, None] + j].reshape(-1, 2)
 
     def steer(r: np.ndarray, steps: int, turn_to: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Speeds (len(r), steps), chain headings and the added heading of a turn by turn_to (len(r),) radians
@@ -420,39 +412,75 @@ def extra_futures(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicl
         return np.where(own[..., None], vehicle.future[:, None],
                         pts[b_[..., None], np.arange(ne)[None, :, None], np.maximum(t + 1 - j[..., None], 0)])
 
-    def separate(end: np.ndarray, others: np.ndarray, ok: np.ndarray) -> np.ndarray:
-        """(n,): end (n, 2) at least min_future_sep from the own future's end and the
-        kept `others` (n, NE, 2)."""
-        prev = np.linalg.norm(end[:, None] - np.concatenate([vehicle.future[:, None, -1], others], axis=1),
-                              axis=-1)
-        return np.where(ok, prev, np.inf).min(axis=1) >= config.min_future_sep
-
     speed, heading, ramp = steer(np.arange(n * ne), FUTURE_LEN - FORK_AHEAD[0], alpha)
     path = own_path(vehicle)
     cand = candidates(speed, heading + ramp)  # forks where `fork`, continuations elsewhere
     ends = cand[:, :, -1].copy()  # (n, NE, 2)
     off = _distance_to_path(ends, path) > config.lane_width
-    # keep as continuations would be kept; each kept try takes its fork where that leaves the path
     cont = candidates(speed, heading) if fork.any() else cand
-    c_end, c_kept = cont[:, :, -1], kept.copy()
-    chosen = np.zeros((n, ne), bool)
-    for k in range(ne):
-        c_kept[:, k + 1] = (k < want - 1) & separate(c_end[:, k], c_end, c_kept)
-        chosen[:, k] = c_kept[:, k + 1] & fork[:, k] & off[:, k] & separate(ends[:, k], ends, kept)
-        ends[:, k] = np.where(chosen[:, k, None], ends[:, k], c_end[:, k])
-        kept[:, k + 1] = c_kept[:, k + 1] & separate(ends[:, k], ends, kept)
+    c_end = cont[:, :, -1]
+    chosen = _keep_tries(want, fork, off, ends, c_end, kept,
+                         functools.partial(_separate, config.min_future_sep, vehicle.future[:, None, -1]))
     cand = np.where(chosen[..., None, None], cand, cont)
     off = np.where(chosen, True, _distance_to_path(c_end, path) > config.lane_width)
     alpha = alpha * chosen.ravel()  # a road drawn for a continuation that ends off the path goes straight on
     futures[:, 1:] = cand
     owner, slot = np.nonzero(kept[:, 1:] & off)
     speed, heading, ramp = steer(owner * ne + slot, ROAD_STEPS, alpha[owner * ne + slot])
-    fh = heading + ramp
-    seg = positions(speed, fh, at[owner * ne + slot])
+    _add_try_roads(config, roads, d, speed, heading + ramp, at[owner * ne + slot], owner, slot, ne)
+    return futures, kept
+
+
+def _try_starts(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicle,
+                d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """extra_futures' tries: (future steps before each try's point j (n, NE), the heading there (n, NE), the
+    bank start of each try (n * NE,)). A vehicle that stood through its past up to the try's point may go
+    instead (`pull_away`)."""
+    b_ = np.arange(len(vehicle.future))[:, None]
+    j = FORK_AHEAD[0] + _floor_int(d["j"], FORK_AHEAD[1] - FORK_AHEAD[0] + 1)  # (n, NE) future steps before
+    q = vehicle.present[:, None] + j  # road point of each fork
+    v, h = vehicle.speed[b_, q - 1], vehicle.heading[b_, q - 1]
+    turn = wrap(h - vehicle.heading[b_, q - 1 - TURN_STEPS])
+    start = pick(bank, v.ravel(), turn.ravel(), d["pick"].ravel(), join_tol(v.ravel()))
+    if config.pull_away:  # a vehicle that stood through its past up to the try's point may go instead
+        steps = vehicle.present[:, None] - PAST_LEN + 1 + np.arange(PAST_LEN - 1 + FORK_AHEAD[1])  # (n, 33)
+        fastest = np.maximum.accumulate(vehicle.speed[b_, steps], axis=1)  # (n, 33) m/step so far
+        standing = fastest[b_, PAST_LEN - 2 + j] < GO_STILL  # (n, NE): up to step q - 1
+        start = pull_away(bank, start, standing.ravel(), v.ravel(), d["pick"].ravel())
+    return j, h, start
+
+
+def _separate(min_sep: float, own_end: np.ndarray, end: np.ndarray, others: np.ndarray,
+              ok: np.ndarray) -> np.ndarray:
+    """(n,): end (n, 2) at least min_sep from the own future's end own_end (n, 1, 2) and the kept `others`
+    (n, NE, 2)."""
+    prev = np.linalg.norm(end[:, None] - np.concatenate([own_end, others], axis=1), axis=-1)
+    return np.where(ok, prev, np.inf).min(axis=1) >= min_sep
+
+
+def _keep_tries(want: np.ndarray, fork: np.ndarray, off: np.ndarray, ends: np.ndarray, c_end: np.ndarray,
+                kept: np.ndarray, separate: Callable) -> np.ndarray:
+    """Keep the tries as continuations would be kept (`kept` (n, NE + 1) and `ends` (n, NE, 2) updated in
+    place); each kept try takes its fork where that leaves the path. Returns the forks taken (n, NE)."""
+    n, ne = fork.shape
+    c_kept = kept.copy()
+    chosen = np.zeros((n, ne), bool)
+    for k in range(ne):
+        c_kept[:, k + 1] = (k < want - 1) & separate(c_end[:, k], c_end, c_kept)
+        chosen[:, k] = c_kept[:, k + 1] & fork[:, k] & off[:, k] & separate(ends[:, k], ends, kept)
+        ends[:, k] = np.where(chosen[:, k, None], ends[:, k], c_end[:, k])
+        kept[:, k + 1] = c_kept[:, k + 1] & separate(ends[:, k], ends, kept)
+    return chosen
+
+
+def _add_try_roads(config: GeneratorConfig, roads: Roads, d: dict, speed: np.ndarray, fh: np.ndarray,
+                   at: np.ndarray, owner: np.ndarray, slot: np.ndarray, ne: int) -> None:
+    """The road of each kept extra future that ends off the own path: its motion (speed, headings fh) from
+    its point `at`, with a straight end; joins `roads` for sample `owner`, try `slot`."""
+    seg = positions(speed, fh, at)
     out_e = _direction(seg[:, -11], seg[:, -1], fh[:, -1])
     roads.add(_with_ends(seg, out_e, out_e, False, True), owner, _lanes(config, d["lanes"][owner, slot]),
               _levels(d["bytes"], ne)[owner, slot])
-    return futures, kept
 
 
 def forks(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Vehicle, count: np.ndarray, d: dict,
