@@ -101,7 +101,7 @@ def fit_chain(ctx: click.Context, path: Path, output: Path, split: str | None, c
     scenarios (see README "Your own data"). Offsets are steps of rho metres and theta degrees of heading
     change at 10 Hz. --preset paper fits the seed paper's chain (C = 40 clusters of the raw offsets).
     """
-    from synthtraj.datasets import Filters, fit_tracks
+    from synthtraj.datasets import Filters, detect, fit_tracks
     from synthtraj.generator.chain import MarkovChain
     from synthtraj.generator.mapfit import fit_path_maps
 
@@ -116,7 +116,8 @@ def fit_chain(ctx: click.Context, path: Path, output: Path, split: str | None, c
                                                                        focal_only), hz,
                                              time_unit=time_unit, xy_unit=xy_unit)
     chain = MarkovChain.fit(tracks, config, sources, provenance)
-    chain = chain.with_maps(fit_path_maps(path, fmt, split or "train"))  # where the tracks come with maps
+    # where the tracks come with maps
+    chain = chain.with_maps(fit_path_maps(path, detect(path) if fmt == "auto" else fmt, split or "train"))
     chain.save(output)
     _print_summary(chain.summary())
     click.echo(f"{'time:':<22}{time.perf_counter() - t0:.1f} s")

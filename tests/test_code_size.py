@@ -10,24 +10,6 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("synthtraj", "predictor")
 MAX_LINES = 60
 
-# Files other branches edit now (session 28), exempt from the size rule until they merge; the list shrinks as
-# they are split. Of them only chain.py (MarkovChain.fit) and samples.py (extra_futures) are over today.
-SIZE_EXEMPT = {
-    "synthtraj/generator/samples.py",
-    "synthtraj/generator/maps.py",
-    "synthtraj/generator/mapfit.py",
-    "synthtraj/generator/chain.py",
-    "synthtraj/reports/compare.py",
-    "synthtraj/reports/c2st.py",
-    "synthtraj/cli.py",
-    "tests/test_noise.py",
-    "tests/test_maps_fitted.py",
-    "tests/test_c2st.py",
-    "tests/test_guard.py",
-}
-# Function-level imports that close a loop today: mapfit.fit_path_maps asks datasets.detect for the format
-# (datasets -> chain -> mapfit -> datasets). To go when mapfit.py is free to edit.
-LOOP_EXEMPT = {("synthtraj.generator.mapfit", "synthtraj.datasets")}
 # Modules that build command lines: the only ones that may import the click types (synthtraj.options).
 CLI_MODULES = {"synthtraj.cli", "predictor.cli", "predictor.train", "predictor.evaluate",
                "predictor.experiments"}
@@ -53,8 +35,6 @@ def test_no_function_over_60_lines():
     long = []
     for path in _sources("synthtraj", "predictor", "bench", "tests"):
         rel = path.relative_to(ROOT).as_posix()
-        if rel in SIZE_EXEMPT:
-            continue
         long += [f"{rel}: {name} ({n} lines)" for name, n in _functions(ast.parse(path.read_text()))
                  if n > MAX_LINES]
     assert not long, "functions over 60 lines (def to last line): " + "; ".join(long)
@@ -111,11 +91,7 @@ def _loops(graph: dict[str, set[str]]) -> list[list[str]]:
 
 
 def test_no_import_loop():
-    graph = _graph()
-    for src, dst in LOOP_EXEMPT:
-        assert dst in graph[src], f"LOOP_EXEMPT lists {src} -> {dst}, which is gone: drop it from the list"
-        graph[src].discard(dst)
-    loops = _loops(graph)
+    loops = _loops(_graph())
     assert not loops, "import loops: " + "; ".join(" -> ".join(loop) for loop in loops)
 
 

@@ -201,12 +201,12 @@ def fit_maps(windows: Iterable, source: str = "") -> MapStats | None:
 
 
 def fit_path_maps(path: str | os.PathLike, fmt: str, split: str) -> MapStats | None:
-    """The map statistics of fit-chain's input: a KITTI folder's split (its maps/ next to kitti_dataset.json);
-    None for inputs without maps (track tables, AV2: the generator then draws the paper's maps)."""
-    from synthtraj.datasets import detect
+    """The map statistics of fit-chain's input of format `fmt` (as synthtraj.datasets.detect names it): a
+    KITTI folder's split (its maps/ next to kitti_dataset.json); None for inputs without maps (track tables,
+    AV2: the generator then draws the paper's maps)."""
     from synthtraj.sources import kitti
 
-    if (detect(path) if fmt == "auto" else fmt) != "kitti":
+    if fmt != "kitti":
         return None
     if not all(kitti.map_path(path, d).is_file() for d in kitti.SPLITS[split]):
         return None  # a KITTI folder without its maps: the tracks alone
