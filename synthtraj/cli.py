@@ -379,8 +379,8 @@ def compare(real: Path, synthetic: Path, png: Path | None, json_path: Path | Non
 
     Per statistic (motion, maps, futures; definitions in synthtraj/reports/compare.py and the README): median
     [p5, p95] of both sets and their Wasserstein-1 distance, or for shares the two values and their
-    difference; beside it the same distance between two halves of REAL (split by drive), what real data is to
-    itself.
+    difference; beside it the same distance between two halves of REAL (split by drive), what real data
+    is to itself.
     """
     from synthtraj.reports import compare as cmp
     from synthtraj.store.shards import write_json_atomic

@@ -8,8 +8,8 @@ vehicle has been going for a few seconds; a state is the tuple of the last N clu
 probabilities are the counts of observed (N+1)-grams within each track, normalised per state. Sampling starts
 from the states at which real 6 s windows start, draws the next cluster from the row of the current state
 (backing off to shorter histories for states never left) and then an offset from that cluster's real members,
-so synthetic steps are real steps re-ordered. data/README.md gives the numbers behind each departure from the
-paper.
+so synthetic steps are real steps re-ordered. data/README.md gives the numbers behind each departure from
+the paper.
 """
 
 from __future__ import annotations
