@@ -736,13 +736,11 @@ def compare(real_dir: str | os.PathLike, synthetic_dir: str | os.PathLike, cfg: 
     dirs = [real_dir, synthetic_dir] + ([] if held_out_dir is None else [held_out_dir])
     for d in dirs:
         check_set(d)  # all checked before minutes of measuring
-    note(f"measuring {real_dir}")
-    real = measure_dir(real_dir, cfg, workers)
-    note(f"measuring {synthetic_dir}")
-    syn = measure_dir(synthetic_dir, cfg, workers)
-    if held_out_dir is not None:
-        note(f"measuring {held_out_dir}")
-    held = None if held_out_dir is None else measure_dir(held_out_dir, cfg, workers)
+    measured = []
+    for d in dirs:
+        note(f"measuring {d}")
+        measured.append(measure_dir(d, cfg, workers))
+    real, syn, held = (measured + [None])[:3]
     jobs = workers or os.cpu_count() or 1
     rep = report(real, syn, cfg, str(real_dir), str(synthetic_dir), jobs, held, str(held_out_dir or ""), note)
     return rep, real, syn
