@@ -5,7 +5,7 @@ Public API (README "Your own data"): `fit_chain(tracks, ...)` fits the Markov ch
 world frame for write_samples. Everything else is reached through the `synthtraj` command.
 """
 
-__version__ = "0.12.0"
+__version__ = "0.13.0"
 __all__ = ["WorldMap", "fit_chain", "write_samples"]
 
 

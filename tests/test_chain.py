@@ -349,7 +349,7 @@ def test_load_errors_name_the_file(chain, tmp_path):
         arrays = {k: z[k] for k in z.files}
     v1 = tmp_path / "v1.npz"
     np.savez(v1, **{**arrays, "version": np.int64(1)})
-    with pytest.raises(ChainError, match="v1.npz: chain file version 1; this synthtraj reads versions 5"):
+    with pytest.raises(ChainError, match="v1.npz: chain file version 1; this synthtraj reads versions 6"):
         MarkovChain.load(v1)
     tampered = tmp_path / "tampered.npz"
     np.savez(tampered, **{**arrays, "centroids": arrays["centroids"] + 1})

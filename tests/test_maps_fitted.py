@@ -14,6 +14,7 @@ import pytest
 from synthtraj.errors import ChainError, SynthtrajError
 from synthtraj.generator.chain import MarkovChain, default_chain
 from synthtraj.generator.mapfit import (
+    COLUMNS,
     HOLE_BANDS,
     NO_MAPS,
     MapStats,
@@ -21,6 +22,8 @@ from synthtraj.generator.mapfit import (
     line_fields,
     measure_window,
     path_line,
+    road_angle,
+    turn_map,
 )
 from synthtraj.generator.maps import ROAD, SHIFT, SIDEWALK, draw, to_pixels
 from synthtraj.generator.samples import GeneratorConfig, build_samples
@@ -55,12 +58,37 @@ def test_fit_recovers_planted_values():
     assert reach[3] == pytest.approx(0.98 * 8.0, abs=0.6)  # 98th percentile of the distance sideways
     assert reach[4] == pytest.approx(2.0, abs=0.3)  # sidewalk pixels / road pixels x width / 2
     assert 0 < reach[5] < 0.3  # its own hole share
+    assert reach[6] == pytest.approx(0.0, abs=0.5) and reach[7] == 0.0 and reach[8] == pytest.approx(1.0)
     stats = fit_maps([toy_window(seed=s) for s in range(12)])
-    share = dict(zip(HOLE_BANDS, stats.holes))
+    share = dict(zip(HOLE_BANDS, stats.holes[2]))  # a fast window's (1 m/step); no slow or standing ones:
+    np.testing.assert_array_equal(stats.holes[0], stats.holes[2])  # those regimes take every window's
     assert share[0.0] == 0 and share[2.0] == 0  # none under the path
     assert share[4.0] == pytest.approx(0.3 * 2 / 4, abs=0.03)  # 4..6 m of the 4..8 m band is road
     assert len(stats.windows) == 12 and stats.windows[:, 5].mean() == pytest.approx(1.0)  # relative
     assert fit_maps([toy_window()] * 3) is None  # too few windows: the paper's maps
+
+
+def standing_window(angle: float, shift: float = 0.0):
+    """toy_window's road moved `shift` metres to +x (so the present is on its right, -x, side), then turned by
+    `angle` radians (counter-clockwise, +y towards -x); the vehicle stands at the present."""
+    w = toy_window(ahead=80.0, behind=80.0, hole=0.0)
+    m = np.roll(w.map, round(shift / MAP_RES), axis=1)
+    return SimpleNamespace(map=turn_map(m, angle), past=np.zeros((20, 2)), future=np.zeros((40, 2)))
+
+
+def test_standing_window_measured_in_its_road_frame():
+    """A standing vehicle's road at 40 deg to its frame: the fit finds the angle and measures width and offset
+    across the road; a vehicle parked beside the road has an offset beyond half the width. Moving windows
+    keep angle 0."""
+    assert road_angle(turn_map(toy_window().map, 0.7)) == pytest.approx(0.7, abs=0.03)
+    assert road_angle(turn_map(toy_window().map, -1.2)) == pytest.approx(-1.2, abs=0.03)
+    values, _ = measure_window(*vars(standing_window(0.7)).values())
+    assert values[COLUMNS.index("angle")] == pytest.approx(0.7, abs=0.03)
+    assert values[0] == pytest.approx(12.0, abs=1.5) and values[8] == 0.0
+    values, _ = measure_window(*vars(standing_window(0.3, shift=9.0)).values())
+    assert values[6] == pytest.approx(9.0, abs=1.0) and values[6] > values[0] / 2  # beside the road, right
+    values, _ = measure_window(*vars(toy_window()).values())
+    assert values[7] == 0.0
 
 
 def test_line_fields_distance_and_arc():
@@ -72,9 +100,14 @@ def test_line_fields_distance_and_arc():
     assert arc[at(0, 60)] == pytest.approx(60, abs=1.5) and arc[at(-3, -70)] == pytest.approx(-70, abs=1.5)
 
 
-def planted(behind=20.0, ahead=30.0, side=12.0, holes=(0.0, 0.0, 0.1, 0.2, 0.4, 0.4), width=10.0):
-    windows = np.tile(np.array([[width, behind, ahead, side, 1.0, 1.0]], np.float32), (20, 1))
-    return default_chain().with_maps(MapStats(windows, np.array(holes, np.float32), "planted"))
+def planted(behind=20.0, ahead=30.0, side=12.0, holes=(0.0, 0.0, 0.1, 0.2, 0.4, 0.4), width=10.0,
+            angle=0.0):
+    """The default chain with planted map statistics: 20 windows of each regime (standing ones at `angle`),
+    the same hole shares for all three."""
+    row = [width, behind, ahead, side, 1.0, 1.0, 0.0]
+    windows = np.array([row + [angle if v == 0 else 0.0, v] for v in (0.0, 0.2, 1.0) for _ in range(20)],
+                       np.float32)
+    return default_chain().with_maps(MapStats(windows, np.tile(np.array(holes, np.float32), (3, 1)), "planted"))
 
 
 def test_generated_maps_keep_to_the_fitted_reach():
@@ -157,5 +190,20 @@ def test_chain_file_carries_the_map_statistics(tmp_path):
     np.savez(tmp_path / "bad.npz", **data)
     with pytest.raises(ChainError, match="bad.npz"):
         MarkovChain.load(tmp_path / "bad.npz")
+    with pytest.raises(SynthtrajError, match="refit"):  # an older chain file's statistics
+        MapStats(np.ones((3, 6)), np.zeros(len(HOLE_BANDS)))
     with pytest.raises(SynthtrajError):
-        MapStats(np.full((3, 6), -1.0), np.zeros(len(HOLE_BANDS)))
+        MapStats(np.full((3, len(COLUMNS)), -1.0), np.zeros((3, len(HOLE_BANDS))))
+
+
+def test_standing_maps_turned_by_the_window_angle():
+    """Standing samples' roads lie at the planted angle to their frame; moving samples' roads run along +y."""
+    chain = planted(angle=0.8, width=12.0, side=40.0, ahead=80.0, behind=80.0)
+    standing, moving = [], []
+    for s, _ in build_samples(replace(SMALL, lidar_noise=False), chain, 0, range(60)):
+        path = np.concatenate([s.past, s.futures[0]])
+        speed = np.hypot(*np.diff(path, axis=0).T).mean()
+        (standing if speed < 0.02 else moving if speed > 0.2 else []).append(road_angle(s.map))
+    assert len(standing) >= 5 and len(moving) >= 5
+    assert np.median(standing) == pytest.approx(0.8, abs=0.15)
+    assert np.median(np.abs(moving)) < 0.15

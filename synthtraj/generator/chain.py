@@ -33,17 +33,19 @@ from sklearn.cluster import KMeans
 from synthtraj import __version__
 from synthtraj.errors import ChainError, SynthtrajError
 from synthtraj.generator.mapfit import NO_MAPS, MapStats
+from synthtraj.generator.regimes import FAST, STANDING, SpeedIndex
 from synthtraj.geometry import FUTURE_LEN, PAST_LEN, from_offsets, wrap_degrees
 from synthtraj.limits import CLUSTERS, MAX_CLUSTERS, SEED32_MAX
 from synthtraj.safety import loads_json
 from synthtraj.settings import check, setting
 from synthtraj.store.files import atomic_write
 
-FORMAT_VERSION = 5  # the .npz layout written by MarkovChain.save (2: initial-state weights, 3: jitter,
-#   4: window speeds, 5: the tracker-noise model replaces the jitter bank)
-READ_VERSIONS = (5,)  # older files hold no tracker-noise model: refit them
+FORMAT_VERSION = 6  # the .npz layout written by MarkovChain.save (2: initial-state weights, 3: jitter,
+#   4: window speeds, 5: the tracker-noise model replaces the jitter bank, 6: map windows' offsets, angles
+#   and speeds, hole shares per regime)
+READ_VERSIONS = (6,)  # older files hold no tracker-noise model or per-regime map statistics: refit them
 NOISE_SMOOTH = 31  # points (3.1 s) of the moving average a track's tracker noise is measured around
-NOISE_STANDING, NOISE_FAST = 0.05, 0.5  # m/step (0.5 and 5 m/s): edges of the three noise regimes (fixed)
+NOISE_STANDING, NOISE_FAST = STANDING, FAST  # m/step: the noise regimes are the speed regimes (regimes.py)
 NOISE_MAX_POINTS = 60_000  # most track points the noise model keeps (~1 MB in the file; KITTI train: 29k)
 NOISE_NEAREST = 32  # a sample's noise blocks come from this many real windows of closest speed in its regime
 HELD = 1e-3  # m/step: a smoothed step shorter than this has no direction of its own (held_headings)
@@ -225,26 +227,15 @@ class TrackerNoise:
     starts: np.ndarray  # (W,) int32: window w is points[starts[w] : starts[w] + WINDOW]
     speed: np.ndarray  # (W,) float32 m/step: mean step length of each window's smoothed path
     window: int = NOISE_SMOOTH  # points of that moving average; synthetic motion is smoothed alike
-    order: np.ndarray = field(init=False)  # (W,) windows by speed
-    edges: np.ndarray = field(init=False)  # (4,) rows of `order` where each regime starts, and W
+    index: SpeedIndex = field(init=False)  # the windows by speed, for `pick`
 
     def __post_init__(self) -> None:
-        self.order = np.argsort(self.speed, kind="stable")
-        self.edges = np.searchsorted(self.speed[self.order], [0.0, NOISE_STANDING, NOISE_FAST, np.inf])
+        self.index = SpeedIndex(self.speed)
 
     def pick(self, speed: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """(n,) windows for smooth motions of mean speeds `speed` (n,) m/step: of the windows of the same
-        regime (standing < NOISE_STANDING <= slow < NOISE_FAST <= fast), one of the NOISE_NEAREST of closest
-        speed, chosen by uniforms u (n,); any regime's where that regime has no window. A standing motion
-        takes any standing window: its smooth path is a point, whatever the chain's creep (the nearest ones
-        would be the real windows that jump least)."""
-        k = np.searchsorted([NOISE_STANDING, NOISE_FAST], speed, side="right")  # 0, 1, 2
-        lo, hi = self.edges[k], self.edges[k + 1]
-        empty = lo == hi
-        lo, hi = np.where(empty, 0, lo), np.where(empty, len(self.order), hi)
-        m = np.where(k == 0, hi - lo, np.minimum(hi - lo, NOISE_NEAREST))
-        first = np.clip(np.searchsorted(self.speed[self.order], speed) - m // 2, lo, hi - m)
-        return self.order[first + np.minimum((u * m).astype(np.int64), m - 1)]
+        """(n,) windows for smooth motions of mean speeds `speed` (n,) m/step: one of the NOISE_NEAREST of
+        closest speed in the same regime, by uniforms u (n,) (regimes.SpeedIndex.pick)."""
+        return self.index.pick(speed, u, NOISE_NEAREST)
 
     def residuals(self, w: np.ndarray) -> np.ndarray:
         """(n, WINDOW, 2) [along, across] metres of windows w (n,): each point's offset from the smoothed path
@@ -659,7 +650,7 @@ class MarkovChain:
                                      "refit it with synthtraj fit-chain")
                 if version not in READ_VERSIONS:
                     raise ChainError(f"{path}: chain file version {version}; this synthtraj reads versions "
-                                     f"{', '.join(map(str, READ_VERSIONS))}")
+                                     f"{', '.join(map(str, READ_VERSIONS))} (refit it with synthtraj fit-chain)")
                 data = {name: z[name] for name in z.files}
             meta = loads_json(str(data["meta"]))
             config = _checked_config(meta)

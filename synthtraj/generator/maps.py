@@ -268,10 +268,10 @@ def apply_holes(canvas: np.ndarray, pixels: np.ndarray, cells: np.ndarray) -> No
 
 def hole_profile(holes: Holes, shares: np.ndarray, headroom: float = 1.0) -> tuple[Holes, np.ndarray]:
     """Holes placed by distance from the vehicle's path as the real maps have them (mapfit.MapStats.holes: the
-    hole share per mapfit.HOLE_BANDS band, (B,)). The road-pixel and cell probabilities are scaled by one
-    factor so that a road pixel is a hole with the largest band's share (no radial growth: the distance from
-    the path replaces it); a lookup (HOLE_LUT,) uint8 per 1/4 m of that distance keeps a hole where a random
-    byte is below it (the band's share / the largest). `headroom` >= 1 raises the largest share by that factor
+    hole share per regime and mapfit.HOLE_BANDS band, (R, B)). The road-pixel and cell probabilities are
+    scaled by one factor so that a road pixel is a hole with the largest share (no radial growth: the distance
+    from the path replaces it); a lookup (R, HOLE_LUT) uint8 per regime and 1/4 m of that distance keeps a
+    hole where a random byte is below it (the band's share / the largest). `headroom` >= 1 raises the largest share by that factor
     (capped at 0.9), so that a map with more holes than the mean (`spare_holes`' scale) can have them.
     Returns the scaled Holes and the lookup."""
     top = float(np.clip(shares.max() * headroom, 1e-6, 0.9))
@@ -283,7 +283,7 @@ def hole_profile(holes: Holes, shares: np.ndarray, headroom: float = 1.0) -> tup
     p = np.minimum(lo * probs, 1.0)
     scaled = Holes(holes.sidewalk, *map(float, p), 0.0)
     band = np.searchsorted(np.asarray(HOLE_BANDS), np.arange(HOLE_LUT) / 4.0, side="right") - 1
-    return scaled, np.rint(255 * np.minimum(shares[band] / top, 1.0)).astype(np.uint8)
+    return scaled, np.rint(255 * np.minimum(shares[:, band] / top, 1.0)).astype(np.uint8)
 
 
 HOLE_BLOCK = 8  # px (4 m): fitted maps keep or drop the holes of a block together (real holes come in clumps)

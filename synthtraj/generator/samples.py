@@ -68,7 +68,8 @@ from synthtraj.generator.bank import (
     wrap,
 )
 from synthtraj.generator.chain import NOISE_BLOCKS, MarkovChain, TrackerNoise, held_headings
-from synthtraj.generator.mapfit import line_fields, path_line
+from synthtraj.generator.mapfit import COLUMNS, line_fields, path_line, turn_map
+from synthtraj.generator.regimes import regime
 from synthtraj.generator.maps import (
     HALF,
     SIDEWALK_LEVELS,
@@ -198,6 +199,7 @@ GENERATE_FLAGS = ("maps", "lane_width", "sidewalk_max", "branching", "max_future
                   "lidar_noise", "shift")
 # fitted maps' holes can reach this many times the mean real map's (capped at 0.9 a pixel)
 HOLE_HEADROOM = 2.5
+ANGLE, SPEED = COLUMNS.index("angle"), COLUMNS.index("speed")  # fitted maps: columns of the drawn window
 SIDEWALK_FIT_MAX = 6.0  # m: widest sidewalk of fitted maps (the real ratio of sidewalk to road, at its p99)
 # 0.5.0-0.8.0's default futures, the chain's continuations only (mostly other speeds on the same road): with
 # no fork, lateral_accel changes nothing, so this alone gives 0.8.0's samples (and the paper's mechanism)
@@ -560,13 +562,17 @@ def unreachable_roads(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Ve
     return np.bincount(o[chosen], minlength=n)
 
 
-def shift_offset(config: GeneratorConfig, vehicle: Vehicle, d: dict) -> np.ndarray:
-    """Stage 5: (n, 2) metres, the vehicle's offset from its road's centre line: across the road at the
-    present, a share N(shift_mean, shift_std) of the road width clipped to +-0.45,
-    > 0 = the driver's right."""
-    un = d["normal"]  # Box-Muller: a standard normal from two uniforms
-    normal = np.sqrt(-2 * np.log1p(-un[:, 0])) * np.cos(2 * np.pi * un[:, 1])
-    dd = vehicle.width * np.clip(config.shift_mean + config.shift_std * normal, -0.45, 0.45)
+def shift_offset(config: GeneratorConfig, vehicle: Vehicle, d: dict, reach: np.ndarray | None = None
+                 ) -> np.ndarray:
+    """Stage 5: (n, 2) metres, the vehicle's offset from its road's centre line across the road at the
+    present, > 0 = the driver's right: the drawn real window's (its offset column, fitted maps), else a share
+    N(shift_mean, shift_std) of the road width clipped to +-0.45."""
+    if reach is not None:
+        dd = reach[:, COLUMNS.index("offset")]
+    else:
+        un = d["normal"]  # Box-Muller: a standard normal from two uniforms
+        normal = np.sqrt(-2 * np.log1p(-un[:, 0])) * np.cos(2 * np.pi * un[:, 1])
+        dd = vehicle.width * np.clip(config.shift_mean + config.shift_std * normal, -0.45, 0.45)
     h = vehicle.heading[np.arange(len(dd)), vehicle.present - 1]
     return dd[:, None] * np.stack([-np.sin(h), np.cos(h)], axis=1)  # the driver's right: -x canonical
 
@@ -632,12 +638,14 @@ def rasterise(config: GeneratorConfig, vehicle: Vehicle, roads: Roads, offset: n
 
 
 def noise_windows(config: GeneratorConfig, seed: int, d: dict, shares: np.ndarray | None = None,
-                  level: np.ndarray | None = None) -> Callable[[np.ndarray, int, np.ndarray | None], None]:
+                  level: list | None = None, kind: list | None = None
+                  ) -> Callable[[np.ndarray, int, np.ndarray | None], None]:
     """Stage 7: LiDAR-like holes (maps.apply_holes) for the drawn map of row r, in place: pixel draws from a
     window of the run's texture at the sample's own offset, cell holes from a window of one of the run's cell
-    masks. With `shares` (fitted maps: the real maps' hole share by distance from the path, mapfit) the
-    holes are placed by each pixel's distance from the path line (maps.hole_profile), and `level` (n,) scales
-    them per map (the drawn real window's hole share relative to the mean). Returns noise(map, r, dist),
+    masks. With `shares` (fitted maps: the real maps' hole share per regime by distance from the path, (R, B),
+    mapfit) the holes are placed by each pixel's distance from the path line as in the regime `kind` (n,) of
+    the drawn real window (maps.hole_profile), and `level` (n,) scales them per map (that window's hole share
+    relative to the mean). Returns noise(map, r, dist),
     applied to each map as it is drawn (so it is still in the CPU's cache)."""
     headroom = 1.0 if level is None else HOLE_HEADROOM
     holes, lut = (config.holes, None) if shares is None else hole_profile(config.holes, shares, headroom)
@@ -652,20 +660,25 @@ def noise_windows(config: GeneratorConfig, seed: int, d: dict, shares: np.ndarra
         cells = masks[k, dy : dy + MAP_SIZE, dx : dx + MAP_SIZE]
         if lut is not None and dist is not None:
             scale = 1.0 if level is None else level[r]  # the lookup's largest share has the headroom
-            pixels, cells = spare_holes(pixels, cells, spare[y : y + MAP_SIZE, x : x + MAP_SIZE], lut, dist,
-                                        scale)
+            pixels, cells = spare_holes(pixels, cells, spare[y : y + MAP_SIZE, x : x + MAP_SIZE],
+                                        lut[kind[r]], dist, scale)
         apply_holes(m, pixels, cells)
 
     return noise
 
 
-def map_reach(config: GeneratorConfig, chain: MarkovChain, d: dict) -> np.ndarray | None:
-    """Fitted maps: (n, 4) metres [road width, reach behind, ahead, sideways] of one real window per sample
-    (the chain's map statistics, drawn uniformly); None for the paper's maps or a chain without them."""
+def map_reach(config: GeneratorConfig, chain: MarkovChain, vehicle: Vehicle, d: dict) -> np.ndarray | None:
+    """Fitted maps: (n, 9) the values (mapfit.COLUMNS: road width, reach, sidewalk, holes, offset, angle) of
+    one real window per sample, of about the vehicle's own mean speed (MapStats.pick; the angle kept for a
+    standing vehicle only); None for the paper's maps or a chain without them."""
     stats = chain.maps if config.maps == "fitted" else None
     if stats is None:
         return None
-    return stats.windows[_floor_int(d["window"][:, 0], len(stats.windows))].astype(np.float64)
+    own = np.concatenate([vehicle.past, vehicle.future], axis=1)  # (n, 60, 2) the smooth 6 s path
+    speed = np.hypot(*np.diff(own, axis=1).transpose(2, 0, 1)).mean(axis=1)  # (n,) m/step
+    reach = stats.pick(speed, d["window"][:, 0])
+    reach[regime(speed) != 0, ANGLE] = 0.0  # only a standing vehicle's road lies at an angle to its frame
+    return reach
 
 
 def fitted_sidewalks(config: GeneratorConfig, reach: np.ndarray) -> np.ndarray:
@@ -764,7 +777,7 @@ def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
     roads = Roads([], [], [], [])
     check_chain(config, chain)
     vehicle = vehicle_road(config, bank, d["road"], chain.window_speeds if config.match_speeds else None)
-    reach = map_reach(config, chain, d["maps"]) if "maps" in d else None
+    reach = map_reach(config, chain, vehicle, d["maps"]) if "maps" in d else None
     if reach is not None:  # the vehicle's road as wide as the real window's
         vehicle.width = np.maximum(reach[:, 0], 1.0)
     want = 1 + _floor_int(d["futures"]["want"][:, 0], config.max_futures)  # futures, uniform in 1..max
@@ -774,12 +787,13 @@ def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
     forks(config, bank, vehicle, branching - kept.sum(axis=1), d["forks"], roads)
     n_unreach = (unreachable_roads(config, bank, vehicle, roads, d["unreachable"]) if config.unreachable
                  else np.zeros(n, np.int64))
-    offset = shift_offset(config, vehicle, d["shift"]) if config.shift else np.zeros((n, 2))
+    offset = shift_offset(config, vehicle, d["shift"], reach) if config.shift else np.zeros((n, 2))
     plans = rasterise(config, vehicle, roads, offset,
                       None if reach is None else fitted_sidewalks(config, reach))
     shares = None if reach is None else chain.maps.holes.astype(np.float64)
     level = None if reach is None else reach[:, 5].tolist()
-    noise = noise_windows(config, seed, d["noise"], shares, level) if config.lidar_noise else None
+    kind = None if reach is None else regime(reach[:, SPEED]).tolist()
+    noise = noise_windows(config, seed, d["noise"], shares, level, kind) if config.lidar_noise else None
     past, futures = tracker_noise(chain.noise, vehicle.past, futures, kept, d["tracker_noise"])
     q_past, q_fut = _quantize(past), _quantize(futures)
     lanes = np.rint(vehicle.width / config.lane_width).astype(int)
@@ -789,6 +803,8 @@ def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
         dist = None if reach is None else show_reach(config, canvas, reach[r], past[r], futures[r][kept[r]])
         if noise is not None:
             noise(canvas, r, dist)
+        if reach is not None and reach[r, ANGLE]:  # a standing window's road at its angle to the frame
+            canvas = turn_map(canvas, reach[r, ANGLE])
         yield (Sample(index=index, source="synthetic", map=canvas, past=q_past[r], futures=q_fut[r][kept[r]],
                       tags={"branches": str(b), "unreachable": str(m), "lanes": str(k)}), plans[r])
 
