@@ -107,7 +107,8 @@ def planted(behind=20.0, ahead=30.0, side=12.0, holes=(0.0, 0.0, 0.1, 0.2, 0.4, 
     row = [width, behind, ahead, side, 1.0, 1.0, 0.0]
     windows = np.array([row + [angle if v == 0 else 0.0, v] for v in (0.0, 0.2, 1.0) for _ in range(20)],
                        np.float32)
-    return default_chain().with_maps(MapStats(windows, np.tile(np.array(holes, np.float32), (3, 1)), "planted"))
+    holes = np.tile(np.array(holes, np.float32), (3, 1))
+    return default_chain().with_maps(MapStats(windows, holes, "planted"))
 
 
 def test_generated_maps_keep_to_the_fitted_reach():

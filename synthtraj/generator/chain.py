@@ -650,7 +650,8 @@ class MarkovChain:
                                      "refit it with synthtraj fit-chain")
                 if version not in READ_VERSIONS:
                     raise ChainError(f"{path}: chain file version {version}; this synthtraj reads versions "
-                                     f"{', '.join(map(str, READ_VERSIONS))} (refit it with synthtraj fit-chain)")
+                                     f"{', '.join(map(str, READ_VERSIONS))} (refit it with synthtraj "
+                                     "fit-chain)")
                 data = {name: z[name] for name in z.files}
             meta = loads_json(str(data["meta"]))
             config = _checked_config(meta)

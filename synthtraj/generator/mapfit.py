@@ -83,8 +83,8 @@ class MapStats:
                                  "but the offset and the angle (within +-pi/2)")
         if h.shape != (len(REGIMES), len(HOLE_BANDS)) or not np.isfinite(h).all() or (h < 0).any() \
                 or (h > 1).any():
-            raise SynthtrajError(f"map statistics: holes must be {len(REGIMES)} x {len(HOLE_BANDS)} shares in "
-                                 "0..1")
+            raise SynthtrajError(f"map statistics: holes must be {len(REGIMES)} x {len(HOLE_BANDS)} "
+                                 "shares in 0..1")
 
         object.__setattr__(self, "index", SpeedIndex(w[:, COLUMNS.index("speed")]))
 

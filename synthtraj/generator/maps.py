@@ -271,8 +271,9 @@ def hole_profile(holes: Holes, shares: np.ndarray, headroom: float = 1.0) -> tup
     hole share per regime and mapfit.HOLE_BANDS band, (R, B)). The road-pixel and cell probabilities are
     scaled by one factor so that a road pixel is a hole with the largest share (no radial growth: the distance
     from the path replaces it); a lookup (R, HOLE_LUT) uint8 per regime and 1/4 m of that distance keeps a
-    hole where a random byte is below it (the band's share / the largest). `headroom` >= 1 raises the largest share by that factor
-    (capped at 0.9), so that a map with more holes than the mean (`spare_holes`' scale) can have them.
+    hole where a random byte is below it (the band's share / the largest). `headroom` >= 1 raises the
+    largest share by that factor (capped at 0.9), so that a map with more holes than the mean
+    (`spare_holes`' scale) can have them.
     Returns the scaled Holes and the lookup."""
     top = float(np.clip(shares.max() * headroom, 1e-6, 0.9))
     probs = np.array([holes.road, holes.cell2, holes.cell4, holes.cell8])

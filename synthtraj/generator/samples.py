@@ -69,7 +69,6 @@ from synthtraj.generator.bank import (
 )
 from synthtraj.generator.chain import NOISE_BLOCKS, MarkovChain, TrackerNoise, held_headings
 from synthtraj.generator.mapfit import COLUMNS, line_fields, path_line, turn_map
-from synthtraj.generator.regimes import regime
 from synthtraj.generator.maps import (
     HALF,
     SIDEWALK_LEVELS,
@@ -86,6 +85,7 @@ from synthtraj.generator.maps import (
     resample_rows,
     spare_holes,
 )
+from synthtraj.generator.regimes import regime
 from synthtraj.geometry import FUTURE_LEN, MAP_SIZE, PAST_LEN, canonical_angles
 from synthtraj.limits import MAX_BANK_SIZE
 from synthtraj.settings import check, setting
