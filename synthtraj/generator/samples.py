@@ -155,9 +155,10 @@ class GeneratorConfig:
         range="[0, inf)")
     shift: bool = setting(True, "Shift the trajectory across its road (paper; off: its ablation).",
                           flag="--no-shift")
-    shift_mean: float = setting(0.25, "Mean lateral offset as a share of the road width, > 0 = right.",
+    shift_mean: float = setting(0.25, "Paper maps: mean lateral offset, share of the road width, > 0 right.",
                                 range="[-1, 1]")
-    shift_std: float = setting(0.15, "Std of the lateral offset, share of the road width.", range="[0, 1]")
+    shift_std: float = setting(0.15, "Paper maps: std of the lateral offset, share of the road width.",
+                               range="[0, 1]")
     bank_size: int = setting(
         1024, "Chain walks drawn once per run and process that every sample's motion is spliced from "
         "(synthtraj.generator.bank).", range=f"[16, {MAX_BANK_SIZE}]")
@@ -578,7 +579,7 @@ def shift_offset(config: GeneratorConfig, vehicle: Vehicle, d: dict, reach: np.n
 
 
 def tracker_noise(noise: TrackerNoise, past: np.ndarray, futures: np.ndarray, kept: np.ndarray,
-                  d: dict) -> tuple[np.ndarray, np.ndarray]:
+                  d: dict, road_angle: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Stage 8, trajectories only: a residual sequence bootstrapped from blocks of real windows' steps
     (noise.replay: of the regime and about the speed of the own smooth 6 s path; draws d["window"],
     d["offset"], d["mirror"] (n, NOISE_BLOCKS)) laid onto the smooth past + each kept future, (n, 20, 2) and
@@ -587,15 +588,21 @@ def tracker_noise(noise: TrackerNoise, past: np.ndarray, futures: np.ndarray, ke
     behind past[-1] along the road; a future that pulls away from it goes on smooth from where it leaves. Then
     past and futures are re-expressed in the frame of the noisy past (origin past[-1], past[-5] on -y), as
     `convert` takes a real track's frame from its noisy points; the map is not moved. Futures not kept are
-    returned as they came."""
+    returned as they came. `road_angle` (n,) radians (fitted maps: a standing window's road angle, 0 for the
+    others) turns a standing sample's jitter, and so its frame, by that angle to the road, as a real standing
+    vehicle's frame lies at any angle to its road; one whose past[-5] is its present takes the angle itself.
+    Returns the past, the futures and the frame's angle (n,) radians: the road frame turned by it is the
+    sample's (the map of a standing sample is turned alike)."""
     r, f = np.nonzero(kept)  # row-major: each sample's own future first
     tracks = np.concatenate([past[r], futures[r, f]], axis=1)  # (m, 60, 2): past + one kept future
     own = tracks[f == 0]  # (n, 60, 2)
-    res, standing = noise.replay(np.hypot(*np.diff(own, axis=1).transpose(2, 0, 1)).mean(axis=1), d)
-    standing = standing[r, None]  # (m, 1); res (n, 60, 2) [along, across]
-    # a standing window turned so that its past[-5] - past[-1] lies along the road's -y: the frame re-taken
-    # below stays the road's, so the map and the ways the other futures pull away along it stay aligned
-    turn = canonical_angles(res[:, PAST_LEN - 5] - res[:, PAST_LEN - 1])[r, None]  # (m, 1)
+    res, stands = noise.replay(np.hypot(*np.diff(own, axis=1).transpose(2, 0, 1)).mean(axis=1), d)
+    standing = stands[r, None]  # (m, 1); res (n, 60, 2) [along, across]
+    # a standing window turned so that its past[-5] - past[-1] lies along the road's -y turned by -theta:
+    # the frame re-taken below is the road's turned by theta, the futures that pull away along the road with
+    # it (the map is turned by the same angle)
+    theta = np.zeros(len(own)) if road_angle is None else np.where(stands, road_angle, 0.0)  # (n,)
+    turn = (canonical_angles(res[:, PAST_LEN - 5] - res[:, PAST_LEN - 1]) - theta)[r, None]  # (m, 1)
     phi = np.where(standing, turn, held_headings(tracks))  # (m, 60)
     a, b = res[r, :, 0], res[r, :, 1]
     c, s = np.cos(phi), np.sin(phi)
@@ -610,13 +617,15 @@ def tracker_noise(noise: TrackerNoise, past: np.ndarray, futures: np.ndarray, ke
     tracks = np.where(standing[..., None], still, tracks + shift)  # the own path exactly its point + window
     own = tracks[f == 0]
     origin = own[:, PAST_LEN - 1]
-    angle = canonical_angles(own[:, PAST_LEN - 5] - origin)  # (n,)
+    jitter = own[:, PAST_LEN - 5] - origin
+    free = (jitter == 0).all(axis=1)  # past[-5] at the present: any frame is canonical, take theta's
+    angle = np.where(free & (theta != 0), theta, canonical_angles(jitter))  # (n,)
     c, s = np.cos(angle)[r, None], np.sin(angle)[r, None]
     x, y = (tracks - origin[r, None]).transpose(2, 0, 1)  # (m, 60) each
     out = np.stack([c * x - s * y, s * x + c * y], axis=-1)  # counter-clockwise by angle
     noisy = futures.copy()
     noisy[r, f] = out[:, PAST_LEN:]
-    return out[f == 0, :PAST_LEN], noisy
+    return out[f == 0, :PAST_LEN], noisy, angle
 
 
 def rasterise(config: GeneratorConfig, vehicle: Vehicle, roads: Roads, offset: np.ndarray,
@@ -699,6 +708,22 @@ def show_reach(config: GeneratorConfig, canvas: np.ndarray, reach: np.ndarray, p
     radius = max(reach[0], config.lane_width) / 2 + config.sidewalk_max
     reach_mask(canvas, dist, arc, reach, [past, *futures], radius)
     return dist
+
+
+def hole_paths(reach: np.ndarray, past: np.ndarray, futures: np.ndarray, kept: np.ndarray
+               ) -> tuple[list[int], list[int]]:
+    """Fitted maps: by which path each sample's holes are placed, and as in which regime (noise_windows).
+    The own path and the drawn window's regime, but for a standing sample whose fastest kept future pulls
+    away (is slow or fast over past + future): that future, in its regime. A real standing vehicle's future
+    stands, so the real maps say nothing of holes under one that drives off; a driving one's say where they
+    are. Returns (n,) future indices (0: the own) and (n,) regimes, as lists."""
+    path = np.concatenate([np.repeat(past[:, None], futures.shape[1], axis=1), futures], axis=2)  # n,F,60,2
+    speed = np.where(kept, np.hypot(*np.diff(path, axis=2).transpose(3, 0, 1, 2)).mean(axis=2), -1.0)
+    fastest = speed.argmax(axis=1)
+    fast_kind = regime(speed[np.arange(len(speed)), fastest])
+    kind = regime(reach[:, SPEED])
+    away = (kind == 0) & (fast_kind > 0)
+    return np.where(away, fastest, 0).tolist(), np.where(away, fast_kind, kind).tolist()
 
 
 def _draw_mask(taken: np.ndarray, pts: np.ndarray, owner: np.ndarray, width: np.ndarray) -> None:
@@ -792,19 +817,22 @@ def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
                       None if reach is None else fitted_sidewalks(config, reach))
     shares = None if reach is None else chain.maps.holes.astype(np.float64)
     level = None if reach is None else reach[:, 5].tolist()
-    kind = None if reach is None else regime(reach[:, SPEED]).tolist()
+    past, futures, frame = tracker_noise(chain.noise, vehicle.past, futures, kept, d["tracker_noise"],
+                                         None if reach is None else reach[:, ANGLE])
+    by, kind = (None, None) if reach is None else hole_paths(reach, past, futures, kept)
     noise = noise_windows(config, seed, d["noise"], shares, level, kind) if config.lidar_noise else None
-    past, futures = tracker_noise(chain.noise, vehicle.past, futures, kept, d["tracker_noise"])
     q_past, q_fut = _quantize(past), _quantize(futures)
     lanes = np.rint(vehicle.width / config.lane_width).astype(int)
     tags = zip(branching.tolist(), n_unreach.tolist(), lanes.tolist())
     for r, (index, (b, m, k)) in enumerate(zip(indices, tags)):
         canvas = draw(plans[r])
         dist = None if reach is None else show_reach(config, canvas, reach[r], past[r], futures[r][kept[r]])
+        if noise is not None and by is not None and by[r]:  # holes along the future that pulls away
+            dist = line_fields(*path_line(past[r], futures[r, by[r]]), coarse=True)[0]
         if noise is not None:
             noise(canvas, r, dist)
-        if reach is not None and reach[r, ANGLE]:  # a standing window's road at its angle to the frame
-            canvas = turn_map(canvas, reach[r, ANGLE])
+        if reach is not None and reach[r, ANGLE]:  # a standing sample: its road at its angle to the frame
+            canvas = turn_map(canvas, frame[r])
         yield (Sample(index=index, source="synthetic", map=canvas, past=q_past[r], futures=q_fut[r][kept[r]],
                       tags={"branches": str(b), "unreachable": str(m), "lanes": str(k)}), plans[r])
 
