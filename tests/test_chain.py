@@ -11,6 +11,7 @@ import pytest
 from synthtraj.errors import ChainError
 from synthtraj.generator.chain import (
     DEFAULT_CHAIN_PATH,
+    FORMAT_VERSION,
     ChainConfig,
     MarkovChain,
     default_chain,
@@ -398,7 +399,7 @@ def test_window_speeds_edited_are_refused(tmp_path):
     chain.save(path)
     with np.load(path) as z:
         arrays = {k: z[k] for k in z.files}
-    assert int(arrays["version"]) == 5
+    assert int(arrays["version"]) == FORMAT_VERSION
     for name, bad in (("window_speeds", arrays["window_speeds"] - 1),
                       ("window_speeds", arrays["window_speeds"][:, None])):
         edited = tmp_path / f"{name}.npz"

@@ -101,10 +101,10 @@ def test_line_fields_distance_and_arc():
 
 
 def planted(behind=20.0, ahead=30.0, side=12.0, holes=(0.0, 0.0, 0.1, 0.2, 0.4, 0.4), width=10.0,
-            angle=0.0):
+            angle=0.0, offset=0.0):
     """The default chain with planted map statistics: 20 windows of each regime (standing ones at `angle`),
     the same hole shares for all three."""
-    row = [width, behind, ahead, side, 1.0, 1.0, 0.0]
+    row = [width, behind, ahead, side, 1.0, 1.0, offset]
     windows = np.array([row + [angle if v == 0 else 0.0, v] for v in (0.0, 0.2, 1.0) for _ in range(20)],
                        np.float32)
     holes = np.tile(np.array(holes, np.float32), (3, 1))
@@ -208,3 +208,23 @@ def test_standing_maps_turned_by_the_window_angle():
     assert len(standing) >= 5 and len(moving) >= 5
     assert np.median(standing) == pytest.approx(0.8, abs=0.15)
     assert np.median(np.abs(moving)) < 0.15
+
+
+def test_offset_is_the_windows():
+    """Fitted maps: the vehicle sits the drawn window's offset (metres, > 0 = the driver's right, -x) from its
+    road's centre at the present; --no-shift centres it (the switch changes only the offset)."""
+    from synthtraj.generator.mapfit import road_area, road_run
+
+    def offsets(chain, cfg):
+        out = []
+        for s, _ in build_samples(replace(cfg, lidar_noise=False, branching=1, unreachable=False), chain, 0,
+                                  range(40)):
+            path = np.concatenate([s.past, s.futures[0]])
+            if np.hypot(*np.diff(path, axis=0).T).mean() > 0.2:  # moving: the frame is the road's
+                out.append(road_run(s.map, road_area(s.map))[1])
+        return np.array(out)
+
+    shifted = offsets(planted(offset=3.0, width=14.0), SMALL)
+    centred = offsets(planted(offset=3.0, width=14.0), replace(SMALL, shift=False))
+    assert len(shifted) >= 10 and np.median(shifted) == pytest.approx(3.0, abs=0.75)
+    assert abs(np.median(centred)) < 0.75

@@ -74,8 +74,9 @@ def test_every_future_runs_on_a_road(samples):
 
 
 def test_right_hand_shift_like_kitti(chain):
-    """Real KITTI vehicles sit ~1.5 m on the -x side of their road's centre (the driver's right in this
-    frame); the shift reproduces that, and --no-shift centres them."""
+    """The paper's maps: vehicles sit ~1.5 m on the -x side of their road's centre (the driver's right in this
+    frame, as on KITTI); the shift reproduces that, and --no-shift centres them. (Fitted maps take the real
+    window's offset: test_maps_fitted.)"""
 
     def offsets(cfg):
         out = []
@@ -91,7 +92,8 @@ def test_right_hand_shift_like_kitti(chain):
             out.append((180 - (left + right) / 2) / 2)
         return np.array(out)
 
-    shifted, centred = offsets(SMALL), offsets(replace(SMALL, shift=False))
+    paper = replace(SMALL, maps="paper")
+    shifted, centred = offsets(paper), offsets(replace(paper, shift=False))
     assert np.median(shifted) < -0.8 and (shifted < 0).mean() > 0.8
     assert abs(np.median(centred)) < 0.6
 
@@ -201,8 +203,10 @@ def _off_own_path(future: np.ndarray, own: np.ndarray) -> float:
 
 
 def _extra_futures(cfg, chain, n: int = 120):
-    """(extra future, own future, noise-free map) of the first n samples of run 0."""
-    return [(f, s.futures[0], draw(plan)) for s, plan in build_samples(cfg, chain, 0, range(n))
+    """(extra future, own future, noise-free map) of the first n samples of run 0 (the map of the same sample
+    without LiDAR noise: the switch changes only the holes)."""
+    clean = build_samples(replace(cfg, lidar_noise=False), chain, 0, range(n))
+    return [(f, s.futures[0], c.map) for (s, _), (c, _) in zip(build_samples(cfg, chain, 0, range(n)), clean)
             for f in s.futures[1:]]
 
 
@@ -396,15 +400,17 @@ def _speeds(samples) -> np.ndarray:
 def test_matched_speeds_follow_the_real_windows(chain):
     """--match-speeds: the samples' 6 s mean speeds follow the chain's real window speeds (KITTI train's)
     closer than the chain's long run does: the quantiles of 300 samples within a fraction of those of the
-    real windows, and closer to them than with uniform first pieces. Only the vehicle's motion changes: the
-    same lane tags, the same number of wanted futures."""
+    real windows, and closer to them than with uniform first pieces. With the paper's maps only the vehicle's
+    motion changes: the same lane tags (fitted maps take a real map window of the vehicle's speed)."""
     matched = [s for s, _ in build_samples(SMALL, chain, 5, range(300))]
     uniform = [s for s, _ in build_samples(replace(SMALL, match_speeds=False), chain, 5, range(300))]
     q = np.linspace(0.05, 0.95, 19)
     real = np.quantile(chain.window_speeds * 10, q)
     err = [np.abs(np.quantile(_speeds(x), q) - real).mean() for x in (matched, uniform)]
     assert err[0] < 1.0 and err[0] < 0.7 * err[1]  # m/s
-    assert [s.tags["lanes"] for s in matched] == [s.tags["lanes"] for s in uniform]
+    paper = [replace(SMALL, maps="paper", match_speeds=m) for m in (True, False)]
+    tags = [[s.tags["lanes"] for s, _ in build_samples(cfg, chain, 5, range(100))] for cfg in paper]
+    assert tags[0] == tags[1]
 
 
 def test_standing_vehicles_get_futures_that_pull_away(chain):

@@ -563,13 +563,16 @@ def unreachable_roads(config: GeneratorConfig, bank: TrajectoryBank, vehicle: Ve
     return np.bincount(o[chosen], minlength=n)
 
 
-def shift_offset(config: GeneratorConfig, vehicle: Vehicle, d: dict, reach: np.ndarray | None = None
-                 ) -> np.ndarray:
+def shift_offset(config: GeneratorConfig, vehicle: Vehicle, d: dict, reach: np.ndarray | None = None,
+                 leaves: np.ndarray | None = None) -> np.ndarray:
     """Stage 5: (n, 2) metres, the vehicle's offset from its road's centre line across the road at the
-    present, > 0 = the driver's right: the drawn real window's (its offset column, fitted maps), else a share
-    N(shift_mean, shift_std) of the road width clipped to +-0.45."""
+    present, > 0 = the driver's right: the drawn real window's (its offset column, fitted maps; a vehicle
+    parked beside its road is moved onto its edge where `leaves` (n,) bool, an extra future drives off along
+    the road), else a share N(shift_mean, shift_std) of the road width clipped to +-0.45."""
     if reach is not None:
         dd = reach[:, COLUMNS.index("offset")]
+        if leaves is not None:
+            dd = np.where(leaves, np.clip(dd, -vehicle.width / 2, vehicle.width / 2), dd)
     else:
         un = d["normal"]  # Box-Muller: a standard normal from two uniforms
         normal = np.sqrt(-2 * np.log1p(-un[:, 0])) * np.cos(2 * np.pi * un[:, 1])
@@ -812,7 +815,8 @@ def iter_samples(config: GeneratorConfig, chain: MarkovChain, seed: int,
     forks(config, bank, vehicle, branching - kept.sum(axis=1), d["forks"], roads)
     n_unreach = (unreachable_roads(config, bank, vehicle, roads, d["unreachable"]) if config.unreachable
                  else np.zeros(n, np.int64))
-    offset = shift_offset(config, vehicle, d["shift"], reach) if config.shift else np.zeros((n, 2))
+    offset = (shift_offset(config, vehicle, d["shift"], reach, kept[:, 1:].any(axis=1)) if config.shift
+              else np.zeros((n, 2)))
     plans = rasterise(config, vehicle, roads, offset,
                       None if reach is None else fitted_sidewalks(config, reach))
     shares = None if reach is None else chain.maps.holes.astype(np.float64)
