@@ -198,16 +198,22 @@ def test_chain_file_carries_the_map_statistics(tmp_path):
 
 
 def test_standing_maps_turned_by_the_window_angle():
-    """Standing samples' roads lie at the planted angle to their frame; moving samples' roads run along +y."""
+    """Standing samples' roads lie at the planted angle to their frame, and the futures that pull away turn
+    with them (on their road); moving samples' roads run along +y."""
     chain = planted(angle=0.8, width=12.0, side=40.0, ahead=80.0, behind=80.0)
-    standing, moving = [], []
+    standing, moving, on = [], [], []
     for s, _ in build_samples(replace(SMALL, lidar_noise=False), chain, 0, range(60)):
         path = np.concatenate([s.past, s.futures[0]])
         speed = np.hypot(*np.diff(path, axis=0).T).mean()
         (standing if speed < 0.02 else moving if speed > 0.2 else []).append(road_angle(s.map))
-    assert len(standing) >= 5 and len(moving) >= 5
+        if speed < 0.02:
+            pts = np.rint(s.futures[1:].reshape(-1, 2) * 2 + MAP_SIZE / 2).astype(int)
+            pts = pts[((pts >= 0) & (pts < MAP_SIZE)).all(axis=1)]
+            on.extend(s.map[pts[:, 1], pts[:, 0]] > 0)
+    assert len(standing) >= 5 and len(moving) >= 5 and len(on) > 100
     assert np.median(standing) == pytest.approx(0.8, abs=0.15)
     assert np.median(np.abs(moving)) < 0.15
+    assert np.mean(on) > 0.95  # the futures that pull away stay on their road
 
 
 def test_offset_is_the_windows():

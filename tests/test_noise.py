@@ -97,7 +97,7 @@ def _lay(noise, speed, n: int = 400, seed: int = 1) -> np.ndarray:
     futures = np.repeat(path[:, None, PAST_LEN:], 2, axis=1)
     kept = np.zeros((n, 2), bool)
     kept[:, 0] = True
-    past, fut = lay_noise(noise, path[:, :PAST_LEN], futures, kept, _draws(n, rng))
+    past, fut, _frame = lay_noise(noise, path[:, :PAST_LEN], futures, kept, _draws(n, rng))
     np.testing.assert_array_equal(fut[:, 1], futures[:, 1])  # a future not kept comes back as it was
     np.testing.assert_allclose(past[:, -1], 0, atol=1e-9)  # the frame is re-taken from the noisy past
     np.testing.assert_allclose(past[:, -5, 0], 0, atol=1e-9)
@@ -200,8 +200,8 @@ def test_a_standing_vehicle_pulls_away_smoothly(toy):
     away[:, j + 1 :, 1] = path[:, j, 1, None] + 0.3 * np.arange(1, WINDOW - j)  # pulls away at 3 m/s
     futures = np.stack([path[:, PAST_LEN:], away[:, PAST_LEN:]], axis=1)
     rng = np.random.default_rng(4)
-    past, fut = lay_noise(noise, path[:, :PAST_LEN], futures, np.ones((n, 2), bool),
-                          _draws(n, rng))
+    past, fut, _frame = lay_noise(noise, path[:, :PAST_LEN], futures, np.ones((n, 2), bool),
+                                  _draws(n, rng))
     step = np.diff(fut[:, 1, j - PAST_LEN :], axis=1)  # from the point it leaves on
     np.testing.assert_allclose(step, np.diff(away[:, j:], axis=1), atol=1e-9)  # the frame is the road's
     own = np.concatenate([past, fut[:, 0]], axis=1)
