@@ -21,9 +21,11 @@ from predictor.cli import Command
 from predictor.errors import PredictorError
 from synthtraj.reports.drawing import FONT, Axes, draw_axes, nice_ticks, write_png
 
-COLOURS = ((180, 90, 30), (40, 120, 230), (60, 160, 60), (150, 60, 170))  # BGR, one per run
+# BGR, one per run
+COLOURS = ((180, 90, 30), (40, 120, 230), (60, 160, 60), (150, 60, 170), (40, 40, 200), (120, 120, 0))
 SIZE = (760, 420)  # px (width, height)
-BOX = (70, 40, 740, 370)  # plot window (left, top, right, bottom) px
+BOX = (70, 60, 740, 370)  # plot window (left, top, right, bottom) px; the legend above it (more runs: lower)
+DASH = 8.0  # px of each dash and gap of the eval curves
 
 
 def read_curve(run: Path) -> dict[str, np.ndarray]:
@@ -46,7 +48,8 @@ def draw_curves(curves: list[dict[str, np.ndarray]], labels: list[str]) -> np.nd
     img = np.full((SIZE[1], SIZE[0], 3), 255, np.uint8)
     ys = np.concatenate([np.concatenate([c["val"], c["eval"]]) for c in curves])
     ys = ys[np.isfinite(ys)]
-    ax = Axes(BOX, (0.0, max(float(c["step"].max()) for c in curves)),
+    box = (BOX[0], max(BOX[1], 28 + 16 * len(curves)), *BOX[2:])
+    ax = Axes(box, (0.0, max(float(c["step"].max()) for c in curves)),
               (0.0, float(np.ceil(ys.max())) if len(ys) else 1.0))
     draw_axes(img, ax, [(v, f"{v:g}") for v in nice_ticks(*ax.xlim, 6)],
               [(v, f"{v:g}") for v in nice_ticks(*ax.ylim, 5)], "optimiser steps", "FDE@4s, m")
@@ -54,12 +57,16 @@ def draw_curves(curves: list[dict[str, np.ndarray]], labels: list[str]) -> np.nd
         colour = COLOURS[k % len(COLOURS)]
         for key, dashed in (("val", False), ("eval", True)):
             ok = np.isfinite(c[key])
-            pts = np.stack([ax.x(c["step"][ok]), ax.y(c[key][ok])], axis=1).round().astype(np.int32)
-            for i, (a, b) in enumerate(itertools.pairwise(pts)):
-                if not dashed or i % 2 == 0:
-                    cv2.line(img, tuple(map(int, a)), tuple(map(int, b)), colour, 2, cv2.LINE_AA)
-        cv2.putText(img, f"{label}: validation (solid), training drives (dashed)",
-                    (BOX[0] + 10, BOX[1] + 16 * k), FONT, 0.4, colour, 1, cv2.LINE_AA)
+            pts = np.stack([ax.x(c["step"][ok]), ax.y(c[key][ok])], axis=1)
+            for a, b in itertools.pairwise(pts):
+                n = max(1, int(np.hypot(*(b - a)) / DASH)) if dashed else 1
+                t = np.linspace(0.0, 1.0, n + 1)[:, None]
+                ends = np.rint(a + (b - a) * t).astype(int)
+                for j in range(0, n, 2 if dashed else 1):
+                    cv2.line(img, tuple(map(int, ends[j])), tuple(map(int, ends[j + 1])), colour, 2,
+                             cv2.LINE_AA)
+        cv2.putText(img, f"{label}: validation (solid), eval set (dashed)", (BOX[0] + 60, 16 + 16 * k), FONT,
+                    0.42, colour, 1, cv2.LINE_AA)
     return img
 
 
