@@ -411,11 +411,11 @@ def test_window_speeds_edited_are_refused(tmp_path):
 def test_default_chain_carries_the_tracker_noise_of_kitti_train():
     """The embedded chain's noise model: every KITTI train window, about half of them standing; moving windows
     a few centimetres off their smoothed path, sideways less than along."""
-    from synthtraj.generator.chain import NOISE_STANDING
+    from synthtraj.generator.regimes import STANDING
 
     noise = default_chain().noise
     assert len(noise.starts) > 8000 and default_chain().meta["noise_windows"] == len(noise.starts)
-    assert 0.3 < (noise.speed < NOISE_STANDING).mean() < 0.6
-    res = noise.residuals(np.flatnonzero(noise.speed >= NOISE_STANDING)[::10])
+    assert 0.3 < (noise.speed < STANDING).mean() < 0.6
+    res = noise.residuals(np.flatnonzero(noise.speed >= STANDING)[::10])
     along, across = np.sqrt(np.median(res.reshape(-1, 2) ** 2, axis=0))
     assert 0.003 < across < along < 0.3

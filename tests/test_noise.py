@@ -7,15 +7,14 @@ import pytest
 from synthtraj.errors import ChainError
 from synthtraj.generator.chain import (
     NOISE_BLOCKS,
-    NOISE_FAST,
     NOISE_SMOOTH,
-    NOISE_STANDING,
     WINDOW,
     ChainConfig,
     MarkovChain,
     held_headings,
     tracker_noise,
 )
+from synthtraj.generator.regimes import FAST, STANDING
 from synthtraj.generator.samples import tracker_noise as lay_noise
 from synthtraj.geometry import PAST_LEN
 
@@ -58,7 +57,7 @@ def test_fit_recovers_the_planted_noise_per_regime(toy):
     _, noise = toy
     assert len(noise.starts) == 90 * (200 - WINDOW + 1)  # the short track gives no window
     assert noise.window == NOISE_SMOOTH and noise.points.dtype == np.float32
-    regime = np.searchsorted([NOISE_STANDING, NOISE_FAST], noise.speed, side="right")
+    regime = np.searchsorted([STANDING, FAST], noise.speed, side="right")
     assert np.bincount(regime, minlength=3).tolist() == [30 * 141] * 3  # each track in its own regime
     for k, name in ((1, "slow"), (2, "fast")):
         w = np.flatnonzero(regime == k)
@@ -77,9 +76,9 @@ def test_pick_stays_in_the_regime_and_near_the_speed(toy):
     u = np.random.default_rng(0).random(300)
     for v in (0.0, 0.01, 0.1, 0.3, 0.9, 3.0):
         w = noise.pick(np.full(300, v), u)
-        k = np.searchsorted([NOISE_STANDING, NOISE_FAST], [v], side="right")[0]
-        assert (np.searchsorted([NOISE_STANDING, NOISE_FAST], noise.speed[w], side="right") == k).all(), v
-        assert len(np.unique(w)) > (100 if v < NOISE_STANDING else 16)  # standing: any standing window
+        k = np.searchsorted([STANDING, FAST], [v], side="right")[0]
+        assert (np.searchsorted([STANDING, FAST], noise.speed[w], side="right") == k).all(), v
+        assert len(np.unique(w)) > (100 if v < STANDING else 16)  # standing: any standing window
     np.testing.assert_array_equal(noise.pick(np.full(300, 0.3), u), noise.pick(np.full(300, 0.3), u))
 
 
@@ -132,7 +131,7 @@ def test_replay_keeps_each_regimes_noise_and_copies_no_window(toy):
     (standing), and replays no stored window whole: each sequence mixes NOISE_BLOCKS windows' steps."""
     _, noise = toy
     rng = np.random.default_rng(5)
-    regime = np.searchsorted([NOISE_STANDING, NOISE_FAST], noise.speed, side="right")
+    regime = np.searchsorted([STANDING, FAST], noise.speed, side="right")
     for k, speed in ((0, 0.0), (1, SPEED["slow"]), (2, SPEED["fast"])):
         res, standing = noise.replay(np.full(300, speed), _draws(300, rng))
         assert res.shape == (300, WINDOW, 2) and (standing == (k == 0)).all()

@@ -33,7 +33,7 @@ from sklearn.cluster import KMeans
 from synthtraj import __version__
 from synthtraj.errors import ChainError, SynthtrajError
 from synthtraj.generator.mapfit import NO_MAPS, MapStats
-from synthtraj.generator.regimes import FAST, STANDING, SpeedIndex
+from synthtraj.generator.regimes import STANDING, SpeedIndex
 from synthtraj.geometry import FUTURE_LEN, PAST_LEN, from_offsets, wrap_degrees
 from synthtraj.limits import CLUSTERS, MAX_CLUSTERS, SEED32_MAX
 from synthtraj.safety import loads_json
@@ -45,7 +45,6 @@ FORMAT_VERSION = 6  # the .npz layout written by MarkovChain.save (2: initial-st
 #   and speeds, hole shares per regime)
 READ_VERSIONS = (6,)  # older files hold no tracker-noise model or per-regime map statistics: refit them
 NOISE_SMOOTH = 31  # points (3.1 s) of the moving average a track's tracker noise is measured around
-NOISE_STANDING, NOISE_FAST = STANDING, FAST  # m/step: the noise regimes are the speed regimes (regimes.py)
 NOISE_MAX_POINTS = 60_000  # most track points the noise model keeps (~1 MB in the file; KITTI train: 29k)
 NOISE_NEAREST = 32  # a sample's noise blocks come from this many real windows of closest speed in its regime
 HELD = 1e-3  # m/step: a smoothed step shorter than this has no direction of its own (held_headings)
@@ -240,13 +239,13 @@ class TrackerNoise:
     def residuals(self, w: np.ndarray) -> np.ndarray:
         """(n, WINDOW, 2) [along, across] metres of windows w (n,): each point's offset from the smoothed path
         in the frame of that path's direction (held_headings); for a standing window (its smoothed speed below
-        NOISE_STANDING) the offset from the window's mean point, in the frame of the direction at its present
+        STANDING) the offset from the window's mean point, in the frame of the direction at its present
         (point PAST_LEN - 1): a standing vehicle's smooth path is a point, its tracker's still steps and jumps
         the whole of its motion."""
         rows = self.starts[w][:, None] + np.arange(WINDOW)
         x, s = self.points[rows].astype(np.float64), self.smooth[rows].astype(np.float64)
         phi = held_headings(s)  # (n, WINDOW)
-        standing = (self.speed[w] < NOISE_STANDING)[:, None]
+        standing = (self.speed[w] < STANDING)[:, None]
         r = np.where(standing[..., None], x - x.mean(axis=1, keepdims=True), x - s)
         phi = np.where(standing, phi[:, PAST_LEN - 1 : PAST_LEN], phi)
         c, sn = np.cos(phi), np.sin(phi)
@@ -269,7 +268,7 @@ class TrackerNoise:
         block[..., 1] *= np.where(u["mirror"] < 0.5, -1.0, 1.0)[..., None]
         flat = block.reshape(n, NOISE_BLOCKS * NOISE_BLOCK, 2)[:, : WINDOW - 1]
         r = np.concatenate([np.zeros((n, 1, 2)), np.cumsum(flat, axis=1)], axis=1)  # (n, WINDOW, 2)
-        standing = self.speed[w[:, 0]] < NOISE_STANDING
+        standing = self.speed[w[:, 0]] < STANDING
         t = np.arange(WINDOW) - (WINDOW - 1) / 2
         slope = (r * t[:, None]).sum(axis=1, keepdims=True) / (t**2).sum()  # (n, 1, 2) per step
         line = np.where(standing[:, None, None], 0.0, slope * t[:, None])

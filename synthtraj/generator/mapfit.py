@@ -42,7 +42,7 @@ import cv2
 import numpy as np
 
 from synthtraj.errors import SynthtrajError
-from synthtraj.generator.regimes import REGIMES, STANDING, SpeedIndex, regime
+from synthtraj.generator.regimes import REGIMES, STANDING, SpeedIndex, mean_speed, regime
 from synthtraj.geometry import MAP_RES, MAP_SIZE
 
 EXTEND = 150.0  # m the path line is prolonged straight at both ends (beyond the map's half diagonal, 127 m)
@@ -216,8 +216,7 @@ def measure_window(label_map: np.ndarray, past: np.ndarray, future: np.ndarray
     """One real window: COLUMNS' values (9,) (width and offset NaN with no road on the present's row; a
     standing window measured in its road's frame, module docstring) and the (hole, road-area) pixel counts
     per HOLE_BANDS band (B, 2)."""
-    path = np.concatenate([past, future])
-    speed = float(np.hypot(*np.diff(path, axis=0).T).mean())  # m/step
+    speed = float(mean_speed(np.concatenate([past, future])))
     angle = road_angle(label_map) if speed < STANDING else 0.0
     if angle:
         label_map = turn_map(label_map, -angle)

@@ -13,6 +13,12 @@ STANDING, FAST = 0.05, 0.5  # m/step (0.5 and 5 m/s): edges of the three regimes
 REGIMES = ("standing", "slow", "fast")
 
 
+def mean_speed(paths: np.ndarray) -> np.ndarray:
+    """(...) m/step: the mean step length of paths (..., T, 2) metres, the speed the regimes are of."""
+    step = np.diff(paths, axis=-2)
+    return np.hypot(step[..., 0], step[..., 1]).mean(axis=-1)
+
+
 def regime(speed: np.ndarray) -> np.ndarray:
     """(...) int64: the regime (0 standing, 1 slow, 2 fast) of mean speeds `speed` (...) m/step."""
     return np.searchsorted([STANDING, FAST], speed, side="right")

@@ -85,7 +85,7 @@ from synthtraj.generator.maps import (
     resample_rows,
     spare_holes,
 )
-from synthtraj.generator.regimes import regime
+from synthtraj.generator.regimes import mean_speed, regime
 from synthtraj.geometry import FUTURE_LEN, MAP_SIZE, PAST_LEN, canonical_angles
 from synthtraj.limits import MAX_BANK_SIZE
 from synthtraj.settings import check, setting
@@ -200,7 +200,8 @@ GENERATE_FLAGS = ("maps", "lane_width", "sidewalk_max", "branching", "max_future
                   "lidar_noise", "shift")
 # fitted maps' holes can reach this many times the mean real map's (capped at 0.9 a pixel)
 HOLE_HEADROOM = 2.5
-ANGLE, SPEED = COLUMNS.index("angle"), COLUMNS.index("speed")  # fitted maps: columns of the drawn window
+# fitted maps: columns of the drawn window
+OFFSET, ANGLE, SPEED = COLUMNS.index("offset"), COLUMNS.index("angle"), COLUMNS.index("speed")
 SIDEWALK_FIT_MAX = 6.0  # m: widest sidewalk of fitted maps (the real ratio of sidewalk to road, at its p99)
 # 0.5.0-0.8.0's default futures, the chain's continuations only (mostly other speeds on the same road): with
 # no fork, lateral_accel changes nothing, so this alone gives 0.8.0's samples (and the paper's mechanism)
@@ -570,7 +571,7 @@ def shift_offset(config: GeneratorConfig, vehicle: Vehicle, d: dict, reach: np.n
     parked beside its road is moved onto its edge where `leaves` (n,) bool, an extra future drives off along
     the road), else a share N(shift_mean, shift_std) of the road width clipped to +-0.45."""
     if reach is not None:
-        dd = reach[:, COLUMNS.index("offset")]
+        dd = reach[:, OFFSET]
         if leaves is not None:
             dd = np.where(leaves, np.clip(dd, -vehicle.width / 2, vehicle.width / 2), dd)
     else:
@@ -599,7 +600,7 @@ def tracker_noise(noise: TrackerNoise, past: np.ndarray, futures: np.ndarray, ke
     r, f = np.nonzero(kept)  # row-major: each sample's own future first
     tracks = np.concatenate([past[r], futures[r, f]], axis=1)  # (m, 60, 2): past + one kept future
     own = tracks[f == 0]  # (n, 60, 2)
-    res, stands = noise.replay(np.hypot(*np.diff(own, axis=1).transpose(2, 0, 1)).mean(axis=1), d)
+    res, stands = noise.replay(mean_speed(own), d)
     standing = stands[r, None]  # (m, 1); res (n, 60, 2) [along, across]
     # a standing window turned so that its past[-5] - past[-1] lies along the road's -y turned by -theta:
     # the frame re-taken below is the road's turned by theta, the futures that pull away along the road with
@@ -686,8 +687,7 @@ def map_reach(config: GeneratorConfig, chain: MarkovChain, vehicle: Vehicle, d: 
     stats = chain.maps if config.maps == "fitted" else None
     if stats is None:
         return None
-    own = np.concatenate([vehicle.past, vehicle.future], axis=1)  # (n, 60, 2) the smooth 6 s path
-    speed = np.hypot(*np.diff(own, axis=1).transpose(2, 0, 1)).mean(axis=1)  # (n,) m/step
+    speed = mean_speed(np.concatenate([vehicle.past, vehicle.future], axis=1))  # (n,) the smooth 6 s path
     reach = stats.pick(speed, d["window"][:, 0])
     reach[regime(speed) != 0, ANGLE] = 0.0  # only a standing vehicle's road lies at an angle to its frame
     return reach
@@ -721,7 +721,7 @@ def hole_paths(reach: np.ndarray, past: np.ndarray, futures: np.ndarray, kept: n
     stands, so the real maps say nothing of holes under one that drives off; a driving one's say where they
     are. Returns (n,) future indices (0: the own) and (n,) regimes, as lists."""
     path = np.concatenate([np.repeat(past[:, None], futures.shape[1], axis=1), futures], axis=2)  # n,F,60,2
-    speed = np.where(kept, np.hypot(*np.diff(path, axis=2).transpose(3, 0, 1, 2)).mean(axis=2), -1.0)
+    speed = np.where(kept, mean_speed(path), -1.0)
     fastest = speed.argmax(axis=1)
     fast_kind = regime(speed[np.arange(len(speed)), fastest])
     kind = regime(reach[:, SPEED])
